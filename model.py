@@ -1,0 +1,443 @@
+"""EMPlan network (paper Sec. III-A, Fig. 2): perception -> scene tokens E_env; trajectory decoder -> V_hat, S_im, S_sim, R.
+
+    python model.py --latency                   # latency / parameter table (paper Tables II and V) on this machine
+    python model.py --latency --preset paper    # the same with the paper's sizes (d_model 256, 256 x 1024 images)
+
+Perception: a small ResNet-style CNN on the stitched camera strip (the paper's V2-99 is out of reach offline), then a
+view transform in which learnable BEV queries cross-attend to the image tokens (a BEVFormer-style transform without
+deformable sampling). The fine BEV grid feeds the 7-class segmentation head; a stride-2 coarse grid plus learnable
+positional embeddings gives the scene tokens E_env. input_mode="bev" encodes the ground-truth BEV raster instead.
+Variants: "emplan" (the paper), "single" (TransFuser-like: same perception, one trajectory), "ego_mlp" (NAVSIM's
+EgoStatusMLP). The Hydra-MDP-like dense scorer is "emplan" with n_anchors=8192, use_offset=False and
+anchor_self_attn=False (cross-attention only, linear in N: self-attention over 8,192 tokens is quadratic).
+"""
+import argparse
+import dataclasses
+import math
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Tuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def arg(default, help):
+    """A dataclass field with a one-line help string (used to build argparse)."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class ModelConfig:
+    input_mode: str = arg("camera", "camera: stitched camera strip | bev: encode the ground-truth BEV raster (perception GT)")
+    variant: str = arg("emplan", "emplan (paper) | single (TransFuser-like, one trajectory) | ego_mlp (NAVSIM EgoStatusMLP)")
+    n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)")
+    use_offset: bool = arg(True, "offset head of Eq. (3) (paper: on; Table IV 'offset off' row)")
+    anchor_self_attn: bool = arg(True, "self-attention among planning tokens in the decoder (paper silent; WoTE on)")
+    d_model: int = arg(128, "token width (paper/TransFuser 256; 128 keeps CPU training cheap)")
+    n_heads: int = arg(4, "attention heads (TransFuser 8)")
+    n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)")
+    d_ffn: int = arg(256, "decoder feed-forward width (TransFuser 1024)")
+    L: int = arg(6, "Fourier bands of Eq. (1): Gamma in R^(3+6L) per pose (paper silent; Hydra-MDP nerf.py 6)")
+    T: int = arg(8, "poses per trajectory (paper: 8 at 2 Hz, 4 s)")
+    image_hw: Tuple[int, int] = arg((64, 256), "camera strip height, width (paper 256 x 1024)")
+    bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256)")
+    n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)")
+    cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)")
+    img_tokens_hw: Tuple[int, int] = arg((4, 16), "image token grid the backbone is pooled to (TransFuser 8 x 32)")
+    env_hw: Tuple[int, int] = arg((8, 16), "coarse BEV grid -> scene tokens E_env (TransFuser 8 x 8 = 64 tokens)")
+    bev_fine_up: int = arg(1, "fine BEV grid = env_hw x 2^bev_fine_up, feeds the segmentation head")
+    view_layers: int = arg(1, "cross-attention layers of the BEV queries over the image tokens")
+    w: Tuple[float, ...] = arg((0.1, 0.5, 0.5, 1.0), "reward weights w1..w4 of R (paper Sec. IV-A)")
+    eps: float = arg(1e-3, "log clip of the rule-score terms of R: log(max(S, eps)) (paper silent)")
+    ego_hidden: int = arg(512, "ego_mlp hidden width (NAVSIM hidden_layer_dim 512)")
+
+
+PRESETS = {
+    "cpu": {},
+    "paper": dict(d_model=256, n_heads=8, n_layers=3, d_ffn=1024, image_hw=(256, 1024), bev_hw=(128, 256),
+                  cnn_channels=(64, 128, 256, 512), img_tokens_hw=(8, 32), env_hw=(8, 16), bev_fine_up=2),
+}
+
+
+# ----------------------------------------------------------------------------- perception
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: conv3x3-BN-ReLU-conv3x3-BN + (projected) shortcut, ReLU."""
+
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.short = nn.Identity() if (cin == cout and stride == 1) else nn.Sequential(
+            nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x):
+        y = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(y)) + self.short(x))
+
+
+def conv_bn_relu(cin, cout, stride=1):
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+
+class Attention(nn.Module):
+    """Multi-head scaled dot-product attention with separate q, k, v projections (cheaper backward than
+    nn.MultiheadAttention's packed projection on CPU)."""
+
+    def __init__(self, d: int, n_heads: int):
+        super().__init__()
+        assert d % n_heads == 0, "d_model must be divisible by n_heads"
+        self.h = n_heads
+        self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
+
+    def forward(self, x: Tensor, mem: Tensor) -> Tensor:  # x (B, Nq, d), mem (B, Nk, d)
+        B, Nq, d = x.shape
+        q = self.q(x).view(B, Nq, self.h, -1).transpose(1, 2)                 # (B, h, Nq, d/h)
+        k = self.k(mem).view(B, mem.shape[1], self.h, -1).transpose(1, 2)     # (B, h, Nk, d/h)
+        v = self.v(mem).view(B, mem.shape[1], self.h, -1).transpose(1, 2)     # (B, h, Nk, d/h)
+        y = F.scaled_dot_product_attention(q, k, v)                          # (B, h, Nq, d/h)
+        return self.o(y.transpose(1, 2).reshape(B, Nq, d))                   # (B, Nq, d)
+
+
+class DecoderLayer(nn.Module):
+    """Post-norm transformer decoder layer (as nn.TransformerDecoderLayer, dropout 0), self-attention optional."""
+
+    def __init__(self, d: int, n_heads: int, d_ffn: int, self_attn: bool = True):
+        super().__init__()
+        self.self_attn = Attention(d, n_heads) if self_attn else None
+        self.cross_attn = Attention(d, n_heads)
+        self.ffn = nn.Sequential(nn.Linear(d, d_ffn), nn.ReLU(), nn.Linear(d_ffn, d))
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+
+    def forward(self, q: Tensor, kv: Tensor) -> Tensor:  # q (B, Nq, d), kv (B, Nk, d)
+        if self.self_attn is not None:
+            q = self.norm1(q + self.self_attn(q, q))
+        q = self.norm2(q + self.cross_attn(q, kv))
+        return self.norm3(q + self.ffn(q))
+
+
+def mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(), nn.Linear(hidden, cout))
+
+
+class Perception(nn.Module):
+    """Observation -> (E_env (B, n_env, d) scene tokens, bev_logits (B, 7, Hb, Wb)).
+    Coarse BEV grid (env_hw): learnable BEV queries cross-attend to the image tokens (camera) or a strided CNN encodes
+    the one-hot GT raster (bev); + learnable positional embeddings -> E_env. Fine BEV grid: transposed-conv upsampling
+    of the coarse grid (x 2^bev_fine_up, a TransFuser-style top-down path) -> segmentation head."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d, c = cfg.d_model, cfg.cnn_channels
+        self.cfg, n_env = cfg, cfg.env_hw[0] * cfg.env_hw[1]
+        if cfg.input_mode == "camera":
+            # image backbone: stem (stride 2) + stride-2 basic blocks, pooled to a fixed token grid
+            blocks = [conv_bn_relu(3, c[0], 2)] + [BasicBlock(c[i], c[i + 1], 2) for i in range(len(c) - 1)]
+            self.backbone = nn.Sequential(*blocks, nn.AdaptiveAvgPool2d(cfg.img_tokens_hw), nn.Conv2d(c[-1], d, 1))
+            n_img = cfg.img_tokens_hw[0] * cfg.img_tokens_hw[1]
+            self.img_pos = nn.Parameter(0.02 * torch.randn(1, n_img, d))
+            # view transform: one learnable query per coarse BEV cell cross-attends to all image tokens
+            self.bev_queries = nn.Parameter(0.02 * torch.randn(1, n_env, d))
+            self.view = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.d_ffn, self_attn=False)
+                                      for _ in range(cfg.view_layers))
+        elif cfg.input_mode == "bev":
+            # one-hot GT raster -> stride-2 CNN -> coarse grid
+            self.bev_encoder = nn.Sequential(conv_bn_relu(cfg.n_bev_classes, c[0], 2), BasicBlock(c[0], c[1], 2),
+                                             BasicBlock(c[1], d, 2), nn.AdaptiveAvgPool2d(cfg.env_hw))
+        else:
+            raise ValueError(f"input_mode must be 'camera' or 'bev', got {cfg.input_mode!r}")
+        self.env_pos = nn.Parameter(0.02 * torch.randn(1, n_env, d))  # learnable positional embeddings of E_env
+        # fine scale: upsample the coarse grid, then the TransFuser segmentation head (conv3x3-ReLU-conv1x1-upsample)
+        ups, ch = [], d
+        for _ in range(cfg.bev_fine_up):
+            ups += [nn.ConvTranspose2d(ch, 64, 2, 2, bias=False), nn.BatchNorm2d(64), nn.ReLU()]
+            ch = 64
+        self.fine = nn.Sequential(*ups)
+        self.seg_head = nn.Sequential(nn.Conv2d(ch, 32, 3, 1, 1), nn.ReLU(), nn.Conv2d(32, cfg.n_bev_classes, 1))
+
+    def forward(self, batch: Dict[str, Tensor]) -> Tuple[Tensor, Tensor]:
+        cfg = self.cfg
+        if cfg.input_mode == "camera":
+            img = batch["camera"]                                           # (B, 3, H, W) in [0, 1]
+            B = img.shape[0]
+            tok = self.backbone(img).flatten(2).transpose(1, 2) + self.img_pos   # (B, n_img, d)
+            q = self.bev_queries.expand(B, -1, -1)                          # (B, n_env, d)
+            for layer in self.view:
+                q = layer(q, tok)
+            coarse = q.transpose(1, 2).reshape(B, -1, *cfg.env_hw)         # (B, d, Hc, Wc)
+        else:
+            onehot = F.one_hot(batch["bev"].long(), cfg.n_bev_classes)      # (B, Hb, Wb, 7)
+            coarse = self.bev_encoder(onehot.permute(0, 3, 1, 2).float())   # (B, d, Hc, Wc)
+        fine = self.fine(coarse)                                            # (B, 64, Hf, Wf)
+        bev_logits = F.interpolate(self.seg_head(fine), size=tuple(cfg.bev_hw), mode="bilinear",
+                                   align_corners=False)                    # (B, 7, Hb, Wb)
+        E_env = coarse.flatten(2).transpose(1, 2) + self.env_pos            # (B, n_env, d)
+        return E_env, bev_logits
+
+
+# ----------------------------------------------------------------------------- trajectory decoder
+
+# Eq. (1a)-(1b): Gamma(V) = [V, phi_0(V), ..., phi_{L-1}(V)],  phi_k(V) = [sin(2^k pi V), cos(2^k pi V)]
+def fourier_encode(V: Tensor, L: int) -> Tensor:
+    """(..., 3) -> (..., 3 + 6L); V already normalised to about [-1, 1]."""
+    feats = [V]
+    for k in range(L):
+        feats += [torch.sin(2 ** k * math.pi * V), torch.cos(2 ** k * math.pi * V)]
+    return torch.cat(feats, dim=-1)
+
+
+def normalise(V: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """Map each coordinate (x, y, heading) from the anchor set's range [lo, hi] to [-1, 1]. V (..., 3)."""
+    return 2 * (V - lo) / (hi - lo) - 1
+
+
+# Eq. (6): R(x,y) = w1 log S_im + w2 log S_NC + w3 log S_DAC + w4 log((5 S_EP + 5 S_TTC + 2 S_C) / 12)
+def reward_R(log_S_im: Tensor, S_sim: Tensor, w=(0.1, 0.5, 0.5, 1.0), eps: float = 1e-3) -> Tensor:
+    """log_S_im (B, N) (log of the imitation score, exact), S_sim (B, N, 5) in [0, 1] ordered NC, DAC, EP, TTC, C
+    -> R (B, N). The rule-score logs are clipped at log(eps) because the evaluator's scores are exactly 0 on failures."""
+    S_NC, S_DAC, S_EP, S_TTC, S_C = S_sim.unbind(-1)                           # each (B, N)
+    return (w[0] * log_S_im
+            + w[1] * torch.log(S_NC.clamp_min(eps))
+            + w[2] * torch.log(S_DAC.clamp_min(eps))
+            + w[3] * torch.log(((5 * S_EP + 5 * S_TTC + 2 * S_C) / 12).clamp_min(eps)))
+
+
+# Eq. (7): pi_theta(y|x) = exp R(x,y) / sum_{y' in V} exp R(x,y')
+def pi_theta(R: Tensor) -> Tensor:
+    return R.softmax(dim=-1)                                                   # (B, N)
+
+
+class EMPlan(nn.Module):
+    """Hybrid anchor planner: Fourier anchor tokens + ego state -> E_plan -> TransformerDecoder over E_env
+    -> offset head (V_hat) and scorer head (S_im, S_sim) -> reward R."""
+
+    def __init__(self, cfg: ModelConfig, anchors: Tensor):
+        super().__init__()
+        d, T = cfg.d_model, cfg.T
+        self.cfg = cfg
+        self.perception = Perception(cfg)
+        self.register_buffer("V", anchors.float().clone())                  # (N, T, 3) anchors
+        lo, hi = self.V.flatten(0, 1).min(0).values, self.V.flatten(0, 1).max(0).values
+        hi = torch.maximum(hi, lo + 1e-2)                                    # degenerate range (e.g. all-zero heading)
+        self.register_buffer("V_lo", lo)
+        self.register_buffer("V_hi", hi)
+        self.anchor_mlp = mlp(T * (3 + 6 * cfg.L), d, d)                     # Gamma(V) per anchor -> d
+        self.ego_enc = nn.Linear(8, d)                                       # command(4), velocity(2), acceleration(2)
+        # E_plan = MLP([a, e]) (WoTE-style concat + MLP); the first layer W [a; e] = W_a a + W_e e is computed
+        # without materialising the (B, N, 2d) concatenation, as a is shared by the batch
+        self.fuse_a, self.fuse_e = nn.Linear(d, d), nn.Linear(d, d, bias=False)
+        self.fuse_out = nn.Linear(d, d)
+        self.decoder = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.d_ffn, cfg.anchor_self_attn)
+                                     for _ in range(cfg.n_layers))
+        self.offset_head = mlp(d, d, T * 3) if cfg.use_offset else None
+        if self.offset_head is not None:  # start from the anchors: V_hat = V at initialisation
+            nn.init.zeros_(self.offset_head[-1].weight)
+            nn.init.zeros_(self.offset_head[-1].bias)
+        self.scorer_head = mlp(d, d, 1 + 5)                                  # S_im logit, S_sim logits NC..C
+
+    def decode(self, E_env: Tensor, status: Tensor) -> Dict[str, Tensor]:
+        cfg, V = self.cfg, self.V
+        B, (N, T, _) = E_env.shape[0], V.shape
+        gamma = fourier_encode(normalise(V, self.V_lo, self.V_hi), cfg.L)   # (N, T, 3+6L)   Eq. (1)
+        a = self.anchor_mlp(gamma.flatten(1))                                # (N, d)
+        e = self.ego_enc(status)                                             # (B, d)
+        E_plan = self.fuse_out(F.relu(self.fuse_a(a)[None] + self.fuse_e(e)[:, None]))  # (B, N, d)
+        # Eq. (2): E_plan_hat = TransformerDecoder(Q=E_plan, K,V=E_env)
+        E_plan_hat = E_plan
+        for layer in self.decoder:
+            E_plan_hat = layer(E_plan_hat, E_env)                            # (B, N, d)
+        # Eq. (3): V_hat = V + OffsetHead(E_plan_hat)
+        if self.offset_head is not None:
+            V_hat = V + self.offset_head(E_plan_hat).view(B, N, T, 3)        # (B, N, T, 3)
+        else:
+            V_hat = V.expand(B, N, T, 3)
+        scores = self.scorer_head(E_plan_hat)                                # (B, N, 6)
+        S_im_logits, S_sim_logits = scores[..., 0], scores[..., 1:]          # (B, N), (B, N, 5)
+        R = reward_R(S_im_logits.log_softmax(-1), S_sim_logits.sigmoid(), cfg.w, cfg.eps)  # (B, N)  Eq. (6)
+        return {"V_hat": V_hat, "S_im_logits": S_im_logits, "S_sim_logits": S_sim_logits, "R": R, "V": V}
+
+    def forward(self, batch: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        E_env, bev_logits = self.perception(batch)
+        out = self.decode(E_env, batch["status"])
+        out["bev_logits"] = bev_logits
+        return out
+
+    @torch.no_grad()
+    def plan(self, batch: Dict[str, Tensor]) -> Tensor:
+        """The refined trajectory with the highest aggregated reward: (B, T, 3)."""
+        out = self(batch)
+        best = out["R"].argmax(-1)                                           # (B,)
+        return out["V_hat"][torch.arange(len(best), device=best.device), best]
+
+
+class SingleMode(nn.Module):
+    """TransFuser-like single-mode regression: same perception, one learned query + ego token -> one trajectory."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.perception = Perception(cfg)
+        self.query = nn.Parameter(0.02 * torch.randn(1, 1, d))
+        self.ego_enc = nn.Linear(8, d)
+        self.decoder = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.d_ffn, self_attn=False)
+                                     for _ in range(cfg.n_layers))
+        self.traj_head = mlp(d, cfg.d_ffn, cfg.T * 3)
+
+    def decode(self, E_env: Tensor, status: Tensor) -> Dict[str, Tensor]:
+        q = self.query + self.ego_enc(status)[:, None]                       # (B, 1, d)
+        for layer in self.decoder:
+            q = layer(q, E_env)
+        return {"trajectory": self.traj_head(q[:, 0]).view(-1, self.cfg.T, 3)}  # (B, T, 3)
+
+    def forward(self, batch):
+        E_env, bev_logits = self.perception(batch)
+        out = self.decode(E_env, batch["status"])
+        out["bev_logits"] = bev_logits
+        return out
+
+    @torch.no_grad()
+    def plan(self, batch):
+        return self(batch)["trajectory"]
+
+
+class EgoMLP(nn.Module):
+    """NAVSIM EgoStatusMLPAgent: status (8) -> 512 -> 512 -> 512 -> 8 x 3, ReLU. (NAVSIM orders the input velocity,
+    acceleration, command; ours is command, velocity, acceleration: a permutation of the first layer's columns.)"""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        h = cfg.ego_hidden
+        self.cfg = cfg
+        self.net = nn.Sequential(nn.Linear(8, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(),
+                                 nn.Linear(h, cfg.T * 3))
+
+    def forward(self, batch):
+        return {"trajectory": self.net(batch["status"]).view(-1, self.cfg.T, 3)}  # (B, T, 3)
+
+    @torch.no_grad()
+    def plan(self, batch):
+        return self(batch)["trajectory"]
+
+
+def build_model(cfg: ModelConfig, anchors: Tensor = None) -> nn.Module:
+    """anchors (N, T, 3) from data.load_anchors (needed for variant 'emplan' only)."""
+    if cfg.variant == "emplan":
+        anchors = torch.as_tensor(anchors)
+        assert anchors.shape == (cfg.n_anchors, cfg.T, 3), \
+            f"anchors {tuple(anchors.shape)} do not match n_anchors={cfg.n_anchors}, T={cfg.T}"
+        return EMPlan(cfg, anchors)
+    if cfg.variant == "single":
+        return SingleMode(cfg)
+    if cfg.variant == "ego_mlp":
+        return EgoMLP(cfg)
+    raise ValueError(f"variant must be 'emplan', 'single' or 'ego_mlp', got {cfg.variant!r}")
+
+
+# ----------------------------------------------------------------------------- command line and latency
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls) -> None:
+    """One --flag per dataclass field (tuples take several values, bools take true/false)."""
+    for f in dataclasses.fields(cls):
+        kw = dict(default=f.default, help=f.metadata.get("help", "") + f" (default {f.default})")
+        if isinstance(f.default, bool):
+            kw["type"] = lambda s: s.lower() in ("1", "true", "yes", "on")
+        elif isinstance(f.default, tuple):
+            kw.update(nargs="+", type=type(f.default[0]))
+        else:
+            kw["type"] = type(f.default)
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kw)
+
+
+def dataclass_from_args(cls, ns: argparse.Namespace):
+    return cls(**{f.name: (tuple(v) if isinstance(f.default, tuple) else v)
+                  for f in dataclasses.fields(cls) for v in [getattr(ns, f.name)]})
+
+
+def fan_anchors(N: int, T: int = 8) -> Tensor:
+    """Placeholder anchors for timing (a fan of constant-speed, constant-curvature arcs); values do not affect latency."""
+    g = torch.Generator().manual_seed(0)
+    v = 1 + 14 * torch.rand(N, 1, generator=g)                              # m/s
+    k = 0.15 * (2 * torch.rand(N, 1, generator=g) - 1)                       # 1/m
+    s = v * 0.5 * torch.arange(1, T + 1).float()                             # (N, T) arc length
+    h = k * s
+    x = torch.where(k.abs() > 1e-6, torch.sin(h) / k, s)
+    y = torch.where(k.abs() > 1e-6, (1 - torch.cos(h)) / k, torch.zeros_like(s))
+    return torch.stack([x, y, h], -1)                                        # (N, T, 3)
+
+
+def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int = 3) -> str:
+    """Median batch-1 latency of the full model and of the trajectory decoder only (perception features precomputed),
+    for EMPlan N = 128 / 256 / 512 and the dense 8,192-anchor scorer. Models are timed round-robin, so load changes
+    on a shared machine hit all of them alike; ratios are to EMPlan-256 from the same run."""
+    rows = [("EMPlan N=128", dict(n_anchors=128), 17.5),
+            ("EMPlan N=256", dict(n_anchors=256), 21.4),
+            ("EMPlan N=512", dict(n_anchors=512), 24.8),
+            ("Dense N=8192 (Hydra-MDP-like)", dict(n_anchors=8192, use_offset=False, anchor_self_attn=False), 104.7)]
+    torch.manual_seed(0)
+    H, W = base.image_hw
+    batch = {"camera": torch.rand(1, 3, H, W, device=device),
+             "bev": torch.randint(0, base.n_bev_classes, (1, *base.bev_hw), device=device),
+             "status": torch.randn(1, 8, device=device)}
+    models = []
+    for name, kw, paper_ms in rows:
+        cfg = dataclasses.replace(base, variant="emplan", **kw)
+        m = build_model(cfg, fan_anchors(cfg.n_anchors, cfg.T)).to(device).eval()
+        models.append((name, cfg, m, paper_ms))
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    times = {name: ([], []) for name, *_ in models}
+    with torch.inference_mode():
+        envs = {name: m.perception(batch)[0] for name, _, m, _ in models}
+        for it in range(warmup + repeats):
+            for name, cfg, m, _ in models:
+                sync(); t0 = time.perf_counter(); m(batch); sync(); t1 = time.perf_counter()
+                m.decode(envs[name], batch["status"]); sync(); t2 = time.perf_counter()
+                if it >= warmup:
+                    times[name][0].append(1e3 * (t1 - t0))
+                    times[name][1].append(1e3 * (t2 - t1))
+    med = {n: (statistics.median(a), statistics.median(b)) for n, (a, b) in times.items()}
+    ref_full, ref_dec = med["EMPlan N=256"]
+    lines = [f"device: {device} ({torch.get_num_threads()} threads), batch 1, median of {repeats} runs, "
+             f"d_model {base.d_model}, image {H}x{W}, input {base.input_mode}",
+             "| model | offset | anchor self-attn | params | full ms | x N=256 | decoder ms | x N=256 | paper ms | paper x |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, cfg, m, paper_ms in models:
+        full, dec = med[name]
+        n_par = sum(p.numel() for p in m.parameters())
+        lines.append(f"| {name} | {'on' if cfg.use_offset else 'off'} | {'on' if cfg.anchor_self_attn else 'off'} | "
+                     f"{n_par / 1e6:.2f} M | {full:.2f} | {full / ref_full:.2f} | {dec:.2f} | {dec / ref_dec:.2f} | "
+                     f"{paper_ms} | {paper_ms / 21.4:.2f} |")
+    r_dense = med["Dense N=8192 (Hydra-MDP-like)"][0] / ref_full
+    r_grow = med["EMPlan N=512"][0] / med["EMPlan N=128"][0]
+    lines.append(f"dense-8192 / EMPlan-256 full latency: {r_dense:.2f}x (target >= 3x: {'met' if r_dense >= 3 else 'NOT met'}; "
+                 f"paper 104.7/21.4 = 4.89x)")
+    lines.append(f"EMPlan 512 / 128 full latency: {r_grow:.2f}x (target < 1.5x: {'met' if r_grow < 1.5 else 'NOT met'}; "
+                 f"paper 24.8/17.5 = 1.42x)")
+    lines.append("paper: NVIDIA RTX A6000, V2-99 backbone, 113 M parameters at N=256 (Tables II and V)")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--latency", action="store_true", help="print the latency table (paper Tables II and V)")
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="size preset applied before the flags")
+    p.add_argument("--repeats", type=int, default=30, help="timed runs per model (median reported)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda")
+    add_dataclass_args(p, ModelConfig)
+    args = p.parse_args()
+    cfg = dataclass_from_args(ModelConfig, args)
+    # a preset replaces the defaults; flags given explicitly on the command line still win
+    given = {f.name for f in dataclasses.fields(ModelConfig) if getattr(args, f.name) != f.default}
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in PRESETS[args.preset].items() if k not in given})
+    if args.latency:
+        print(latency_table(cfg, args.device, args.repeats))
+    else:
+        m = build_model(cfg, fan_anchors(cfg.n_anchors, cfg.T))
+        print(cfg)
+        print(f"{cfg.variant}: {sum(p.numel() for p in m.parameters()) / 1e6:.2f} M parameters")
