@@ -254,7 +254,7 @@ def test_z0_is_detached_and_parameter_gradients_match_a_constant():
     (g2,) = torch.autograd.grad(Lo.L_KTO(r2, z0.clone(), D_pos, D_neg, cfg), R)
     assert torch.allclose(g1, g2, atol=1e-14)
     z_leaf = z0.clone().requires_grad_()              # L_KTO itself never backpropagates into z0
-    Lo.L_KTO(r2, z_leaf, D_pos, D_neg, cfg).backward()
+    Lo.L_KTO(Lo.r_theta(R, R_ref), z_leaf, D_pos, D_neg, cfg).backward()
     assert z_leaf.grad is None
     # per-scene z0 (Eq. 9) is the mean of r over that scene's D_ref
     assert torch.allclose(z0[:, 0], r.detach()[:, 6:9].mean(-1), atol=1e-12)
