@@ -4,9 +4,10 @@
     python model.py --latency --preset paper    # the same with the paper's sizes (d_model 256, 256 x 1024 images)
 
 Perception: a small ResNet-style CNN on the stitched camera strip (the paper's V2-99 is out of reach offline), then a
-view transform in which learnable BEV queries cross-attend to the image tokens (a BEVFormer-style transform without
-deformable sampling). The fine BEV grid feeds the 7-class segmentation head; a stride-2 coarse grid plus learnable
-positional embeddings gives the scene tokens E_env. input_mode="bev" encodes the ground-truth BEV raster instead.
+view transform in which one learnable query per coarse BEV cell cross-attends to all image tokens (a BEVFormer-style
+transform without deformable sampling or camera geometry). The coarse BEV grid plus learnable positional embeddings
+gives the scene tokens E_env; a transposed-conv upsampling of it (TransFuser's top-down path) gives the fine BEV grid
+that feeds the 7-class segmentation head. input_mode="bev" encodes the one-hot ground-truth BEV raster instead.
 Variants: "emplan" (the paper), "single" (TransFuser-like: same perception, one trajectory), "ego_mlp" (NAVSIM's
 EgoStatusMLP). The Hydra-MDP-like dense scorer is "emplan" with n_anchors=8192, use_offset=False and
 anchor_self_attn=False (cross-attention only, linear in N: self-attention over 8,192 tokens is quadratic).
@@ -37,14 +38,14 @@ class ModelConfig:
     n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)")
     use_offset: bool = arg(True, "offset head of Eq. (3) (paper: on; Table IV 'offset off' row)")
     anchor_self_attn: bool = arg(True, "self-attention among planning tokens in the decoder (paper silent; WoTE on)")
-    d_model: int = arg(128, "token width (paper/TransFuser 256; 128 keeps CPU training cheap)")
-    n_heads: int = arg(4, "attention heads (TransFuser 8)")
+    d_model: int = arg(128, "token width (paper silent; TransFuser/WoTE 256; 128 keeps CPU training cheap)")
+    n_heads: int = arg(4, "attention heads (paper silent; TransFuser 8)")
     n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)")
-    d_ffn: int = arg(256, "decoder feed-forward width (TransFuser 1024)")
+    d_ffn: int = arg(256, "decoder feed-forward width (paper silent; TransFuser 1024)")
     L: int = arg(6, "Fourier bands of Eq. (1): Gamma in R^(3+6L) per pose (paper silent; Hydra-MDP nerf.py 6)")
     T: int = arg(8, "poses per trajectory (paper: 8 at 2 Hz, 4 s)")
-    image_hw: Tuple[int, int] = arg((64, 256), "camera strip height, width (paper 256 x 1024)")
-    bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256)")
+    image_hw: Tuple[int, int] = arg((64, 256), "camera strip height, width (paper 256 x 1024; must match the data)")
+    bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256; must match the data)")
     n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)")
     cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)")
     img_tokens_hw: Tuple[int, int] = arg((4, 16), "image token grid the backbone is pooled to (TransFuser 8 x 32)")
@@ -56,6 +57,7 @@ class ModelConfig:
     ego_hidden: int = arg(512, "ego_mlp hidden width (NAVSIM hidden_layer_dim 512)")
 
 
+# "paper": the paper's image size; the widths it does not state follow TransFuser / WoTE (d 256, 8 heads, 3 layers)
 PRESETS = {
     "cpu": {},
     "paper": dict(d_model=256, n_heads=8, n_layers=3, d_ffn=1024, image_hw=(256, 1024), bev_hw=(128, 256),
