@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from model import arg, reward_R
+from model import arg, clip_log, reward_R
 
 METRICS = ("NC", "DAC", "EP", "TTC", "C")  # column order of S_sim / S_star / S_eval
 NC, DAC, EP = 0, 1, 2
@@ -38,7 +38,7 @@ class LossConfig:
     tau_im: float = arg(1.0, "temperature (m) of the imitation target softmax(-d/tau) (paper silent; WoTE 1)")
     # --- Stage II (Eq. 6-10)
     w: Tuple[float, ...] = arg((0.1, 0.5, 0.5, 1.0), "reward weights w1..w4 of R (paper Sec. IV-A)")
-    eps: float = arg(1e-3, "log clip log(max(S, eps)) of the rule-score terms of R (paper silent; = ModelConfig.eps)")
+    eps: float = arg(1e-3, "log clip log(max(S, eps)) of the evaluator's sub-scores in R* (paper silent; = ModelConfig.eps)")
     im_form: str = arg("softmax", "evaluator imitation score: softmax (over candidates, = L_im target) | exp (exp(-d/tau))")
     top_frac: float = arg(0.25, "keep the top fraction of candidates by L2 similarity to the expert (paper 25%)")
     set_rule: str = arg("threshold", "threshold (paper tau_high / tau_low) | quantile (q_high / q_low of kept rewards)")
@@ -170,8 +170,9 @@ def evaluator_imitation_score(candidates: Tensor, expert: Tensor, cfg: LossConfi
 
 def evaluator_reward(S_eval: Tensor, log_S_im_star: Tensor, cfg: LossConfig) -> Tensor:
     """R*(x, y): Eq. (6) (model.reward_R) on the evaluator's sub-scores S_eval (B, K, 5) of the refined candidates and
-    their imitation scores log S*_im (B, K); log 0 of a failed NC / DAC / PDMS-sum is clipped at log(cfg.eps)."""
-    return reward_R(log_S_im_star, S_eval, cfg.w, cfg.eps)                    # (B, K)
+    their imitation scores log S*_im (B, K). Each sub-score is clipped to [eps, 1] before its log, so log 0 -> log(eps)
+    (a failed NC costs w2 log eps = -3.45 at eps = 1e-3; a zero EP inside the PDMS sum counts as eps)."""
+    return reward_R(log_S_im_star, clip_log(S_eval, cfg.eps), cfg.w)          # (B, K)
 
 
 def preference_sets(R_star: Tensor, candidates: Tensor, expert: Tensor, cfg: LossConfig

@@ -53,7 +53,8 @@ class ModelConfig:
     bev_fine_up: int = arg(1, "fine BEV grid = env_hw x 2^bev_fine_up, feeds the segmentation head")
     view_layers: int = arg(1, "cross-attention layers of the BEV queries over the image tokens")
     w: Tuple[float, ...] = arg((0.1, 0.5, 0.5, 1.0), "reward weights w1..w4 of R (paper Sec. IV-A)")
-    eps: float = arg(1e-3, "log clip of the rule-score terms of R: log(max(S, eps)) (paper silent)")
+    eps: float = arg(1e-3, "Stage II log clip log(max(S, eps)) of the evaluator's sub-scores in R* (paper silent; "
+                           "the model's own R is exact)")
     ego_hidden: int = arg(512, "ego_mlp hidden width (NAVSIM hidden_layer_dim 512)")
 
 
@@ -200,14 +201,20 @@ def normalise(V: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
 
 
 # Eq. (6): R(x,y) = w1 log S_im + w2 log S_NC + w3 log S_DAC + w4 log((5 S_EP + 5 S_TTC + 2 S_C) / 12)
-def reward_R(log_S_im: Tensor, S_sim: Tensor, w=(0.1, 0.5, 0.5, 1.0), eps: float = 1e-3) -> Tensor:
-    """log_S_im (B, N) (log of the imitation score, exact), S_sim (B, N, 5) in [0, 1] ordered NC, DAC, EP, TTC, C
-    -> R (B, N). The rule-score logs are clipped at log(eps) because the evaluator's scores are exactly 0 on failures."""
-    S_NC, S_DAC, S_EP, S_TTC, S_C = S_sim.unbind(-1)                           # each (B, N)
-    return (w[0] * log_S_im
-            + w[1] * torch.log(S_NC.clamp_min(eps))
-            + w[2] * torch.log(S_DAC.clamp_min(eps))
-            + w[3] * torch.log(((5 * S_EP + 5 * S_TTC + 2 * S_C) / 12).clamp_min(eps)))
+def reward_R(log_S_im: Tensor, log_S_sim: Tensor, w=(0.1, 0.5, 0.5, 1.0)) -> Tensor:
+    """Eq. (6) in log space. log_S_im (B, N); log_S_sim (B, N, 5) = log of S_NC, S_DAC, S_EP, S_TTC, S_C -> R (B, N).
+    The PDMS-shaped sum is a logsumexp, so nothing underflows. The model passes exact log-softmax / log-sigmoid
+    values (no clip, no dead gradients); the evaluator's scores are exactly 0 on failures, so Stage II passes
+    clip_log(S, eps) for them."""
+    lNC, lDAC, lEP, lTTC, lC = log_S_sim.unbind(-1)                            # each (B, N)
+    log_pdm = torch.logsumexp(torch.stack([lEP + math.log(5), lTTC + math.log(5), lC + math.log(2)], -1), -1) \
+        - math.log(12)                                                         # log((5 EP + 5 TTC + 2 C) / 12)
+    return w[0] * log_S_im + w[1] * lNC + w[2] * lDAC + w[3] * log_pdm
+
+
+def clip_log(S: Tensor, eps: float) -> Tensor:
+    """log(max(S, eps)): every log 0 of a failed sub-score becomes log(eps)."""
+    return torch.log(S.clamp_min(eps))
 
 
 # Eq. (7): pi_theta(y|x) = exp R(x,y) / sum_{y' in V} exp R(x,y')
@@ -261,7 +268,7 @@ class EMPlan(nn.Module):
             V_hat = V.expand(B, N, T, 3)
         scores = self.scorer_head(E_plan_hat)                                # (B, N, 6)
         S_im_logits, S_sim_logits = scores[..., 0], scores[..., 1:]          # (B, N), (B, N, 5)
-        R = reward_R(S_im_logits.log_softmax(-1), S_sim_logits.sigmoid(), cfg.w, cfg.eps)  # (B, N)  Eq. (6)
+        R = reward_R(S_im_logits.log_softmax(-1), F.logsigmoid(S_sim_logits), cfg.w)  # (B, N)  Eq. (6)
         return {"V_hat": V_hat, "S_im_logits": S_im_logits, "S_sim_logits": S_sim_logits, "R": R, "V": V}
 
     def forward(self, batch: Dict[str, Tensor]) -> Dict[str, Tensor]:

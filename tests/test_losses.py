@@ -281,6 +281,9 @@ def test_evaluator_reward_and_clip():
     eps = cfg.eps
     assert torch.allclose(R, torch.tensor([0.1 * math.log(0.5), 0.1 * math.log(0.3) + 0.5 * math.log(eps),
                                            0.1 * math.log(0.2) + math.log(eps)], dtype=D64), atol=1e-12)
+    S = torch.tensor([[[1.0, 1.0, 0.0, 1.0, 1.0]]], dtype=D64)                # EP = 0 counts as eps in the sum
+    R = Lo.evaluator_reward(S, torch.zeros(1, 1, dtype=D64), cfg)
+    assert abs(R.item() - math.log((5 * eps + 5 + 2) / 12)) < 1e-12
     V, expert = anchors_and_expert()
     cand = V.expand(2, -1, -1, -1)
     assert torch.allclose(Lo.evaluator_imitation_score(cand, expert, cfg).exp(), Lo.imitation_target(V, expert, 1.0))

@@ -87,23 +87,31 @@ def test_refined_equals_anchor_when_offset_is_zero(small):
 def test_reward_aggregation_value_and_log_space_property():
     w = (0.1, 0.5, 0.5, 1.0)
     S = torch.tensor([[[0.9, 0.8, 0.5, 1.0, 1.0]]], dtype=torch.float64)        # NC, DAC, EP, TTC, C
-    R = M.reward_R(torch.log(torch.tensor([[0.2]], dtype=torch.float64)), S, w, eps=1e-3)
+    R = M.reward_R(torch.log(torch.tensor([[0.2]], dtype=torch.float64)), S.log(), w)
     hand = 0.1 * math.log(0.2) + 0.5 * math.log(0.9) + 0.5 * math.log(0.8) + math.log((2.5 + 5 + 2) / 12)
     assert abs(R.item() - hand) < 1e-12
-    # S_NC -> 0: R falls by 0.5 log(S_NC) without bound (down to the clip), and perfect EP/TTC/C cannot compensate
+    # S_NC -> 0: R falls by 0.5 log(S_NC) without bound, and perfect EP/TTC/C cannot compensate
     log_im = torch.zeros(1, 3, dtype=torch.float64)
-    S = torch.tensor([[[1.0, 1.0, 0.2, 0.0, 1.0],       # safe, slow, TTC violated, comfortable
+    S = torch.tensor([[[1.0, 1.0, 0.2, 1e-9, 1.0],      # safe, slow, TTC violated, comfortable
                        [1e-3, 1.0, 1.0, 1.0, 1.0],      # near-certain collision, perfect progress/TTC/comfort
                        [1.0, 1e-3, 1.0, 1.0, 1.0]]],    # near-certain off-road
                      dtype=torch.float64)
-    R = M.reward_R(log_im, S, w, eps=1e-3)[0]
+    R = M.reward_R(log_im, S.log(), w)[0]
     assert R[1] < R[0] - 2 and R[2] < R[0] - 2
     linear = (torch.tensor([0.5, 0.5, 1.0], dtype=torch.float64) *
               torch.stack([S[0, :, 0], S[0, :, 1], (5 * S[0, :, 2] + 5 * S[0, :, 3] + 2 * S[0, :, 4]) / 12], -1)).sum(-1)
     assert linear[1] > linear[0]          # ... whereas a weighted sum would prefer the colliding trajectory
-    # the clip: log 0 -> log(eps)
-    R0 = M.reward_R(log_im[:, :1], torch.tensor([[[0.0, 1, 1, 1, 1]]], dtype=torch.float64), w, eps=1e-3)
-    assert abs(R0.item() - 0.5 * math.log(1e-3)) < 1e-12
+    nc = torch.tensor([1.0, 1e-2, 1e-4, 1e-8], dtype=torch.float64)
+    S = torch.ones(1, 4, 5, dtype=torch.float64)
+    S[0, :, 0] = nc
+    R = M.reward_R(torch.zeros(1, 4, dtype=torch.float64), S.log(), w)[0]
+    assert torch.allclose(R, 0.5 * nc.log(), atol=1e-12)                      # unbounded: no floor in the model's R
+    # far in the tail (all of EP, TTC, C ~ e^-200) the logsumexp form stays finite and exact
+    tail = M.reward_R(torch.zeros(1, 1, dtype=torch.float64), torch.tensor([[[0.0, 0.0, -200.0, -200.0, -200.0]]],
+                                                                           dtype=torch.float64), w)
+    assert abs(tail.item() - (-200.0)) < 1e-9
+    # the evaluator's clip: log 0 -> log(eps)
+    assert M.clip_log(torch.tensor([0.0, 0.5]), 1e-3).tolist() == pytest.approx([math.log(1e-3), math.log(0.5)])
 
 
 def test_pi_theta_sums_to_one(small):
@@ -118,8 +126,8 @@ def test_model_reward_matches_formula_on_its_own_heads(small):
     out = m(make_batch(cfg))
     log_im = out["S_im_logits"].log_softmax(-1)
     S = out["S_sim_logits"].sigmoid()
-    hand = (0.1 * log_im + 0.5 * S[..., 0].clamp_min(cfg.eps).log() + 0.5 * S[..., 1].clamp_min(cfg.eps).log()
-            + ((5 * S[..., 2] + 5 * S[..., 3] + 2 * S[..., 4]) / 12).clamp_min(cfg.eps).log())
+    hand = (0.1 * log_im + 0.5 * S[..., 0].log() + 0.5 * S[..., 1].log()
+            + ((5 * S[..., 2] + 5 * S[..., 3] + 2 * S[..., 4]) / 12).log())
     assert torch.allclose(out["R"], hand, atol=1e-5)
 
 
