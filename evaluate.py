@@ -1,0 +1,391 @@
+"""Evaluation on the test split: the paper's Tables I, II (and IV, V, VI) on our benchmark, NAVSIM CSVs, figures.
+
+    python evaluate.py                      # Table I + Table II + figures, for every method whose checkpoint exists
+    python evaluate.py --seeds 0 1 2        # EMPlan rows as mean +- std over checkpoints/seed{s}/{pretrain,finetune}.pt
+    python evaluate.py --ablations true     # also Tables IV (offset, SFLoss), V (N, latency), VI (fine-tuning objective)
+
+Every method is scored by scorer.py (NAVSIM v1.1 PDM score) on the same split and writes one NAVSIM-format CSV,
+results/csv/<method>.csv (a row per scene and the `average` row). Table columns are NAVSIM's average row in percent:
+the mean over valid scenes of each sub-score, and PDMS = the mean of the per-scene scores (never recombined).
+A method whose checkpoint is missing is listed with the command that trains it.
+Outputs: results/table1.md (+ table2.md, ablations.md), results/csv/, results/figures/{fig3_qualitative,
+fig5_rewards,training_curves}.png.
+"""
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Tuple
+
+import matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+import data  # noqa: E402
+import scorer  # noqa: E402
+from model import arg  # noqa: E402
+from pretrain import (METRIC_FIELDS, load_checkpoint, parse_config, pick_device, predict, score_many,  # noqa: E402
+                      summarise, to_device)
+
+
+@dataclass
+class Config:
+    ckpt_dir: str = arg("checkpoints", "folder holding the checkpoints named in METHODS and ABLATIONS")
+    out_dir: str = arg("results", "tables, CSVs and figures are written here")
+    data_root: str = arg("", "dataset folder (default: the one stored in the EMPlan checkpoint)")
+    split: str = arg("test", "split to evaluate (test | val)")
+    seeds: Tuple[int, ...] = arg((), "EMPlan rows over checkpoints/seed{s}/pretrain.pt and finetune.pt (mean +- std)")
+    ablations: bool = arg(False, "also Tables IV, V, VI from the ablation checkpoints")
+    figures: bool = arg(True, "write the figures")
+    n_scenes: int = arg(4, "test scenes per figure")
+    latency_repeats: int = arg(30, "timed batch-1 forward passes per model (median reported)")
+    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda")
+    workers: int = arg(2, "processes that run scorer.py")
+
+
+# Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it
+METHODS = [
+    ("Human", "-", "-", "-", "expert", None),
+    ("PDM-Closed", "Perception GT", "-", "-", "pdm_closed", None),
+    ("Constant Velocity", "Ego status", "-", "-", "constant_velocity", None),
+    ("Ego-status MLP", "Ego status", "Human", "-", "ego_mlp.pt",
+     "python pretrain.py --variant ego_mlp --out checkpoints/ego_mlp.pt"),
+    ("TransFuser-like", "C", "Human", "-", "transfuser.pt",
+     "python pretrain.py --variant single --out checkpoints/transfuser.pt"),
+    ("Hydra-MDP-like", "C", "Human & Rule", "8192", "hydra_dense.pt",
+     "python pretrain.py --variant dense --out checkpoints/hydra_dense.pt"),
+    ("EMPlan w/o FT", "C", "Human & Rule", "256", "pretrain.pt", "python pretrain.py"),
+    ("EMPlan", "C", "Human & Rule", "256", "finetune.pt", "python finetune.py"),
+]
+ABLATIONS = {  # Table: (row label, checkpoint, command); the Stage I checkpoints are the 'w/o fine-tuning' models
+    "IV": [("offset off, SFLoss off", "abl_nooffset_nosf.pt", "python pretrain.py --model.use_offset false "
+            "--loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt"),
+           ("offset on, SFLoss off", "abl_nosf.pt",
+            "python pretrain.py --loss.sim_focal false --out checkpoints/abl_nosf.pt"),
+           ("offset on, SFLoss on", "pretrain.pt", "python pretrain.py")],
+    "V": [("N = 128", "abl_n128.pt", "python pretrain.py --model.n_anchors 128 --out checkpoints/abl_n128.pt"),
+          ("N = 256", "pretrain.pt", "python pretrain.py"),
+          ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
+    "VI": [("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
+           ("KTO + Score Sup.", "finetune_scoresup.pt",
+            "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
+           ("KTO + Reward Sup.", "finetune.pt", "python finetune.py")],
+}
+COLS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
+
+
+# ----------------------------------------------------------------------------- planners
+
+def constant_velocity(scene):
+    """NAVSIM ConstantVelocityAgent: speed = |v|, poses ((i+1) 0.5 s * speed, 0, 0), i = 0..7."""
+    speed = float(np.linalg.norm(scene.velocity))
+    return np.stack([(np.arange(1, 9) * 0.5 * speed), np.zeros(8), np.zeros(8)], -1)   # (8, 3)
+
+
+def rule_plans(rule, scenes):
+    if rule == "expert":
+        return np.stack([s.expert for s in scenes])
+    if rule == "pdm_closed":  # privileged: PDM-Closed on the ground-truth objects and map
+        return np.stack([s.metric_cache.reference if s.metric_cache.reference is not None
+                         else scorer.pdm_closed(s.metric_cache) for s in scenes])
+    if rule == "constant_velocity":
+        return np.stack([constant_velocity(s) for s in scenes])
+    raise ValueError(rule)
+
+
+@torch.no_grad()
+def latency_ms(net, dataset, device, repeats):
+    """Median wall time of one batch-1 forward pass + selection (model.plan) on real test inputs."""
+    batch = to_device(torch.utils.data.default_collate([dataset[0]]), device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    times = []
+    for it in range(repeats + 3):
+        sync()
+        t0 = time.perf_counter()
+        net.plan(batch)
+        sync()
+        if it >= 3:
+            times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+# ----------------------------------------------------------------------------- tables
+
+def fmt(vals):
+    """One value or a list over seeds -> '87.3' or '87.3 ± 0.4' (population std over seeds)."""
+    vals = [v for v in np.atleast_1d(vals)]
+    if len(vals) == 1:
+        return f"{vals[0]:.1f}"
+    return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}"
+
+
+def markdown(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+# ----------------------------------------------------------------------------- figures
+
+OBJ_COLORS = {"vehicle": "tab:blue", "pedestrian": "tab:orange", "bicycle": "tab:cyan"}
+
+
+def draw_scene(ax, scene, extent=(-10.0, 50.0, -22.0, 22.0)):
+    """BEV of a scene in its rear-axle frame, drawn with forward = up and left = left (plot x = -y, plot y = x)."""
+    c = scene.metric_cache
+    for poly in c.drivable_polygons:
+        ax.add_patch(Polygon(np.c_[-poly[:, 1], poly[:, 0]], closed=True, fc="0.88", ec="none", zorder=0))
+    for poly in c.lane_polygons:
+        ax.add_patch(Polygon(np.c_[-poly[:, 1], poly[:, 0]], closed=True, fc="none", ec="0.7", lw=0.4, zorder=1))
+    if len(c.centerline):
+        ax.plot(-c.centerline[:, 1], c.centerline[:, 0], "--", c="0.55", lw=0.8, zorder=1)
+    for m, typ in enumerate(c.obj_types):
+        if not c.obj_present[m, 0]:
+            continue
+        x, y, h, length, width = c.obj_boxes[m, 0, :5]
+        corners = scorer_box(x, y, h, length, width)
+        col = OBJ_COLORS.get(typ, "0.35")
+        ax.add_patch(Polygon(np.c_[-corners[:, 1], corners[:, 0]], closed=True, fc=col, ec="k", lw=0.4, alpha=0.8,
+                             zorder=3))
+        fut = c.obj_boxes[m, 1:9][c.obj_present[m, 1:9]]                     # positions 0.5..4 s
+        ax.plot(-fut[:, 1], fut[:, 0], ".", c=col, ms=2, alpha=0.6, zorder=3)
+    ego = scorer_box(data.EGO_CENTER, 0.0, 0.0, data.EGO_L, data.EGO_W)
+    ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="w", ec="k", lw=1.0, zorder=4))
+    x0, x1, y0, y1 = extent
+    ax.set_xlim(-y1, -y0)
+    ax.set_ylim(x0, x1)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def scorer_box(x, y, h, length, width):
+    """(4, 2) corners of a box centred at (x, y) with heading h."""
+    c, s = np.cos(h), np.sin(h)
+    d = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [length / 2, width / 2]
+    return np.c_[x + c * d[:, 0] - s * d[:, 1], y + s * d[:, 0] + c * d[:, 1]]
+
+
+def line(ax, traj, **kw):
+    t = np.vstack([[0, 0, 0], traj])
+    ax.plot(-t[:, 1], t[:, 0], **kw)
+
+
+def figure_qualitative(path, scenes, picks, plans, scores, candidates):
+    """Fig. 3 style: map, objects, expert, candidates (EMPlan's refined anchors) and each method's chosen trajectory."""
+    styles = {"TransFuser-like": dict(c="tab:purple", ls="--"), "Hydra-MDP-like": dict(c="tab:orange", ls=":"),
+              "EMPlan w/o FT": dict(c="tab:blue", ls="-."), "EMPlan": dict(c="tab:red", ls="-")}
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.8), squeeze=False)
+    for ax, i in zip(axes[0], picks):
+        draw_scene(ax, scenes[i])
+        if candidates is not None:
+            for cand in candidates[i]:
+                line(ax, cand, c="tab:gray", lw=0.3, alpha=0.25, zorder=2)
+        line(ax, scenes[i].expert, c="tab:green", lw=2.5, label="Human (expert)", zorder=5)
+        for name, st in styles.items():
+            if name in plans:
+                line(ax, plans[name][i], lw=1.8, zorder=6, label=f"{name} ({100 * scores[name][i]:.0f})", **st)
+        ax.set_title(f"{scenes[i].family}\n{scenes[i].token}", fontsize=9)
+        ax.legend(loc="lower left", fontsize=6.5, framealpha=0.8)
+    fig.suptitle("Chosen trajectories on challenging test scenes (per-scene PDMS in brackets; grey: EMPlan's "
+                 "refined candidates)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def figure_rewards(path, scenes, picks, V_hat, R, unsafe):
+    """Fig. 5 style: candidates coloured by predicted reward R; unsafe ones (scorer NC = 0 or DAC = 0) marked."""
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 5.0), squeeze=False)
+    vmin, vmax = np.percentile(R[picks], 5), R[picks].max()
+    cmap, norm = plt.get_cmap("viridis"), plt.Normalize(vmin, vmax)
+    for ax, i in zip(axes[0], picks):
+        draw_scene(ax, scenes[i])
+        for k in np.argsort(R[i]):                                            # high rewards drawn last (on top)
+            line(ax, V_hat[i, k], c=cmap(norm(R[i, k])), lw=0.9, alpha=0.9, zorder=2)
+        bad = np.flatnonzero(unsafe[i])
+        ax.scatter(-V_hat[i, bad, -1, 1], V_hat[i, bad, -1, 0], marker="x", c="red", s=12, lw=0.8, zorder=5,
+                   label=f"unsafe (NC or DAC = 0): {len(bad)}")
+        line(ax, scenes[i].expert, c="tab:green", lw=2.0, ls="--", zorder=6, label="expert")
+        best = int(R[i].argmax())
+        line(ax, V_hat[i, best], c="red", lw=2.0, zorder=7, label="chosen (max R)")
+        ax.set_title(f"{scenes[i].family}\n{scenes[i].token}", fontsize=9)
+        ax.legend(loc="lower left", fontsize=6.5, framealpha=0.8)
+    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[0].tolist(), shrink=0.8,
+                 label="predicted reward R (Eq. 6)")
+    fig.suptitle("EMPlan: candidates coloured by predicted reward", fontsize=10)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def figure_curves(path, hist1, hist2):
+    """Training curves of Stage I (losses, val PDMS) and Stage II (losses, z0, rewards of D+/D-, set sizes, val PDMS)."""
+    fig, ax = plt.subplots(2, 3, figsize=(14, 7))
+
+    def plot(a, hist, keys, title, log=False):
+        for k in keys:
+            pts = [(r["epoch"], r[k]) for r in hist if k in r and np.isfinite(r[k])]
+            if pts:
+                a.plot(*zip(*pts), "o-", ms=3, label=k)
+        a.set_title(title, fontsize=10)
+        a.set_xlabel("epoch")
+        if log:
+            a.set_yscale("log")
+        a.legend(fontsize=7)
+        a.grid(alpha=0.3)
+    if hist1:
+        plot(ax[0, 0], hist1, ["loss", "L_map", "L_traj", "L_im", "L_sim"], "Stage I losses (Eq. 5)", log=True)
+        plot(ax[0, 1], hist1, ["val_PDMS"], "Stage I validation PDMS (%)")
+    if hist2:
+        plot(ax[0, 2], hist2, ["val_PDMS"], "Stage II validation PDMS (%)")
+        plot(ax[1, 0], hist2, ["loss", "L_KTO", "L_sup"], "Stage II losses")
+        plot(ax[1, 1], hist2, ["z0", "rewards_desirable", "rewards_undesirable", "R_star_pos", "R_star_neg"],
+             "Stage II: z0, beta*r and evaluator reward R* of D+ / D-")
+        plot(ax[1, 2], hist2, ["n_pos", "n_neg", "n_ref"], "Stage II: |D+|, |D-|, |D_ref| per epoch")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- main
+
+def main(argv=None):
+    cfg = parse_config(Config, None, argv, __doc__)
+    t_start = time.time()
+    device = pick_device(cfg.device)
+    ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
+    (out / "csv").mkdir(parents=True, exist_ok=True)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+
+    root = cfg.data_root
+    if not root:
+        for name in ("finetune.pt", "pretrain.pt"):
+            if (ckdir / name).is_file():
+                root = torch.load(ckdir / name, map_location="cpu", weights_only=False)["config"]["data"]["root"]
+                break
+        root = root or data.DataConfig().root
+    scenes = data.load_scenes(root, cfg.split)
+    dataset = data.SceneDataset(root, cfg.split)
+    caches, tokens = [s.metric_cache for s in scenes], [s.token for s in scenes]
+    print(f"evaluating on {root} / {cfg.split}: {len(scenes)} scenes; device {device}")
+
+    cache = {}  # checkpoint path -> (summary, per-scene scores, plans, net)
+
+    def run(ckpt_path, csv_name):
+        """Plan with a checkpoint over the split, score with scorer.py, write its CSV."""
+        if ckpt_path in cache:
+            return cache[ckpt_path]
+        net, ckpt = load_checkpoint(ckpt_path, device)
+        plans = predict(net, dataset, device)["plan"]                         # (n, 8, 3)
+        res = score_many(caches, plans[:, None], cfg.workers)
+        scorer.write_csv(out / "csv" / f"{csv_name}.csv", tokens, res)
+        cache[ckpt_path] = (summarise(res), np.array([float(r.score[0]) for r in res]), plans, net)
+        return cache[ckpt_path]
+
+    def slug(name):
+        return name.lower().replace(" ", "_").replace("/", "").replace("-", "_")
+
+    # ---- Table I: every method on the same split
+    rows, plans_all, scores_all, missing = [], {}, {}, []
+    lat = {}
+    for name, inp, sup, anc, how, cmd in METHODS:
+        t0 = time.time()
+        if not how.endswith(".pt"):
+            plans = rule_plans(how, scenes)
+            res = score_many(caches, plans[:, None], cfg.workers)
+            scorer.write_csv(out / "csv" / f"{slug(name)}.csv", tokens, res)
+            summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
+        else:
+            seeded = cfg.seeds and how in ("pretrain.pt", "finetune.pt")
+            paths = [ckdir / f"seed{s}" / how for s in cfg.seeds] if seeded else [ckdir / how]
+            if not all(p.is_file() for p in paths):
+                missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
+                continue
+            got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
+            summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
+            lat[name] = latency_ms(net, dataset, device, cfg.latency_repeats)
+            if not seeded:
+                inp = {"camera": "C", "bev": "BEV GT"}.get(net.cfg.input_mode, inp) if inp == "C" else inp
+        plans_all[name], scores_all[name] = plans, per_scene
+        rows.append([name, inp, sup, anc] + [fmt([s[c] for s in summ]) for c in COLS])
+        print(f"  {name:20s} PDMS {rows[-1][-1]:>12s}  ({time.time() - t0:.1f} s)")
+    header = ["Method", "Input", "Supervision", "Anchor"] + [c + " ↑" for c in COLS]
+    table1 = markdown(header, rows)
+    notes = [f"Split {cfg.split} of {root}: {len(scenes)} scenes; NAVSIM v1.1 PDM score (scorer.py), in percent."]
+    if cfg.seeds:
+        notes.append(f"EMPlan rows: mean ± std over seeds {list(cfg.seeds)}.")
+    for name, paths, cmd in missing:
+        notes.append(f"missing {name}: {', '.join(paths)} (train with `{cmd}`)")
+    text = "Table I (our benchmark)\n\n" + table1 + "\n\n" + "\n".join(notes) + "\n"
+    (out / "table1.md").write_text(text)
+    print("\n" + text)
+
+    # ---- Table II: efficiency of the anchor-based methods
+    rows2 = [[n, rows[[r[0] for r in rows].index(n)][-1], f"{lat[n]:.1f} ms"] for n in
+             ("Hydra-MDP-like", "EMPlan") if n in lat]
+    if rows2:
+        text2 = (f"Table II (efficiency; batch 1, median of {cfg.latency_repeats}, {device.type}, "
+                 f"{torch.get_num_threads()} threads)\n\n" + markdown(["Method", "PDMS ↑", "Latency ↓"], rows2) + "\n")
+        (out / "table2.md").write_text(text2)
+        print(text2)
+
+    # ---- Tables IV, V, VI: ablations
+    if cfg.ablations:
+        parts = []
+        for tab, entries in ABLATIONS.items():
+            rows_a, miss = [], []
+            for label, fname, cmd in entries:
+                if not (ckdir / fname).is_file():
+                    miss.append(f"missing {label}: {ckdir / fname} (train with `{cmd}`)")
+                    continue
+                summ, _, _, net = run(ckdir / fname, Path(fname).stem)
+                extra = []
+                if tab == "V":
+                    extra = [f"{latency_ms(net, dataset, device, cfg.latency_repeats):.1f} ms",
+                             f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M"]
+                rows_a.append([label] + [f"{summ[c]:.1f}" for c in COLS] + extra)
+            head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
+            parts.append(f"Table {tab}\n\n" + markdown(head, rows_a) + ("\n\n" + "\n".join(miss) if miss else ""))
+        text3 = "\n\n".join(parts) + "\n"
+        (out / "ablations.md").write_text(text3)
+        print(text3)
+
+    # ---- figures
+    if cfg.figures:
+        emplan = ckdir / "finetune.pt" if (ckdir / "finetune.pt").is_file() else ckdir / "pretrain.pt"
+        hist = {n: torch.load(ckdir / n, map_location="cpu", weights_only=False)["history"]
+                for n in ("pretrain.pt", "finetune.pt") if (ckdir / n).is_file()}
+        figure_curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
+        if emplan.is_file():
+            # challenging scenes: lowest TransFuser-like (else EMPlan w/o FT) score, one per scenario family
+            ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT", "EMPlan") if n in scores_all), None)
+            order = np.lexsort((np.arange(len(scenes)), scores_all[ref]))
+            picks, fams = [], set()
+            for i in order:
+                if scenes[i].family not in fams:
+                    picks.append(int(i))
+                    fams.add(scenes[i].family)
+                if len(picks) == cfg.n_scenes:
+                    break
+            picks += [int(i) for i in order if int(i) not in picks][: cfg.n_scenes - len(picks)]
+            net, _ = load_checkpoint(emplan, device)
+            sub = torch.utils.data.Subset(dataset, picks)
+            pred = predict(net, sub, device, keys=("plan", "V_hat", "R"))
+            V_hat = np.zeros((len(scenes),) + pred["V_hat"].shape[1:], np.float32)
+            R = np.full((len(scenes), pred["R"].shape[1]), np.nan, np.float32)
+            V_hat[picks], R[picks] = pred["V_hat"], pred["R"]
+            res = score_many([caches[i] for i in picks], pred["V_hat"], cfg.workers)
+            unsafe = np.zeros(R.shape, bool)
+            unsafe[picks] = np.stack([(r.no_at_fault_collisions == 0) | (r.drivable_area_compliance == 0)
+                                      | ~r.valid for r in res])
+            figure_qualitative(out / "figures" / "fig3_qualitative.png", scenes, picks, plans_all, scores_all, V_hat)
+            figure_rewards(out / "figures" / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
+        print(f"figures in {out / 'figures'}")
+    print(f"evaluate.py: {time.time() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,436 @@
+"""Stage I of EMPlan (paper Sec. III-B): score-based policy learning with L_total (Eq. 5).
+
+    python pretrain.py                                   # CPU default (--preset tiny): builds data/synthetic if
+                                                         # missing, trains, writes checkpoints/pretrain.pt, runs/pretrain/
+    python pretrain.py --preset paper                    # the paper's sizes and 35 epochs (GPU)
+    python pretrain.py --seed 1 --out checkpoints/pretrain_seed1.pt
+    python pretrain.py --variant ego_mlp --out checkpoints/ego_mlp.pt       # Table I baselines, same data and budget
+    python pretrain.py --variant single --out checkpoints/transfuser.pt
+    python pretrain.py --variant dense --out checkpoints/hydra_dense.pt
+    python pretrain.py --model.use_offset false --loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt  # Table IV
+    python pretrain.py --help                            # every field, with the paper's value and the preset's
+
+Nested configs are flags with a dot: --data.* (data.DataConfig), --model.* (model.ModelConfig), --loss.*
+(losses.LossConfig). The small helpers at the top (config, seeding, device, checkpoints, scoring a split) are
+shared with finetune.py and evaluate.py, which import them from here.
+"""
+import argparse
+import copy
+import csv
+import dataclasses
+import inspect
+import json
+import os
+import random
+import re
+import time
+import typing
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import data
+import losses
+import model as model_lib
+import scorer
+from data import DataConfig
+from losses import LossConfig
+from model import ModelConfig, arg
+
+METRIC_FIELDS = ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
+                 "time_to_collision_within_bound", "comfort")  # scorer.PDMResults order = NC, DAC, EP, TTC, C
+
+
+# ----------------------------------------------------------------------------- config
+
+@dataclass
+class Config:
+    # --- run
+    seed: int = arg(0, "seed of the one seeding block (model init, data order)")
+    out: str = arg("checkpoints/pretrain.pt", "checkpoint path")
+    run_dir: str = arg("", "folder for config.json and the log (default runs/<out file stem>)")
+    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda")
+    variant: str = arg("emplan", "emplan (paper) | single (TransFuser-like) | ego_mlp | dense (Hydra-MDP-like, 8192 "
+                                 "anchors, no offset, no anchor self-attention)")
+    # --- optimisation (paper Sec. IV-A)
+    epochs: int = arg(35, "Stage I epochs (paper 35)")
+    batch_size: int = arg(16, "batch size (paper 16 per GPU, 2 GPUs)")
+    lr: float = arg(1e-4, "AdamW learning rate (paper 1e-4)")
+    weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)")
+    eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)")
+    workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)")
+    # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
+    dense_n: int = arg(8192, "anchors of the dense baseline (Hydra-MDP 8192)")
+    dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)")
+    # --- nested configs of the other stage files
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+# --preset: CPU-sized default ("tiny") and the paper's sizes ("paper", GPU); explicit flags override a preset.
+PRESETS = {
+    "tiny": {"epochs": 12},
+    "paper": {"epochs": 35, "batch_size": 16, "workers": 16,
+              "data.image_hw": (256, 1024), "data.bev_hw": (128, 256), "data.bev_res": 0.25,
+              **{"model." + k: v for k, v in model_lib.PRESETS["paper"].items()}},
+}
+
+
+def _field_help(cls):
+    """One-line help per field: the field's metadata, else its trailing source comment (dataclasses of other files)."""
+    helps = {f.name: f.metadata.get("help", "") for f in fields(cls)}
+    try:
+        for m in re.finditer(r"^\s+(\w+)\s*:[^#\n]*#\s*(.+)$", inspect.getsource(cls), re.M):
+            helps[m.group(1)] = helps.get(m.group(1)) or m.group(2).strip()
+    except (OSError, TypeError):
+        pass
+    return helps
+
+
+def _str2bool(s):
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+
+
+def _flat(obj, prefix=""):
+    """{dotted name: value} of a (nested) dataclass instance."""
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        out.update(_flat(v, prefix + f.name + ".") if is_dataclass(v) else {prefix + f.name: v})
+    return out
+
+
+def _set(obj, key, value):
+    *path, name = key.split(".")
+    for p in path:
+        obj = getattr(obj, p)
+    old = getattr(obj, name)
+    setattr(obj, name, tuple(value) if isinstance(old, tuple) else value)
+
+
+def parse_config(cls, presets, argv=None, doc=__doc__):
+    """argparse built from the dataclass `cls` (nested dataclasses give --group.field flags). The dataclass defaults
+    are the paper's values; --preset (default "tiny") replaces some of them; explicit flags win over both."""
+    default, presets = cls(), presets or {"none": {}}
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                usage="%(prog)s [--preset tiny|paper] [--field value ...] (fields below)")
+    if len(presets) > 1:
+        p.add_argument("--preset", default="tiny", choices=sorted(presets), help="size preset (default tiny = CPU)")
+
+    def add(obj, prefix):
+        helps, hints = _field_help(type(obj)), typing.get_type_hints(type(obj))
+        for f in fields(obj):
+            v, name = getattr(obj, f.name), prefix + f.name
+            if is_dataclass(v):
+                if f.metadata.get("cli", True):  # cli=False: filled at runtime (e.g. from a checkpoint)
+                    add(v, name + ".")
+                continue
+            shown = ", ".join(f"{k} {presets[k][name]}" for k in presets if name in presets[k])
+            kw = dict(default=argparse.SUPPRESS, dest=name,
+                      help=f"{helps.get(f.name, '')} [default {v}{'; preset ' + shown if shown else ''}]"
+                      .replace("%", "%%"))
+            if isinstance(v, bool):
+                kw.update(type=_str2bool, metavar="true|false")
+            elif isinstance(v, tuple):
+                item = [a for a in typing.get_args(hints.get(f.name)) if a is not Ellipsis]
+                kw.update(nargs="*", type=item[0] if item else (type(v[0]) if v else float))
+            else:
+                kw.update(type=type(v))
+            p.add_argument("--" + name, **kw)
+    add(default, "")
+    args = vars(p.parse_args(argv))
+    cfg = copy.deepcopy(default)
+    for k, v in {**presets[args.pop("preset", next(iter(presets)))], **args}.items():
+        _set(cfg, k, v)
+    return cfg
+
+
+def resolve(cfg):
+    """Fields computed at runtime, so the stage files agree: the model sees the data's image/BEV sizes, the dense
+    variant fixes its anchor settings, and the losses use the model's reward weights (one Eq. 6 everywhere)."""
+    m = cfg.model
+    m.image_hw, m.bev_hw = tuple(cfg.data.image_hw), tuple(cfg.data.bev_hw)
+    if cfg.variant == "dense":
+        m.variant, m.n_anchors, m.use_offset, m.anchor_self_attn = "emplan", cfg.dense_n, False, False
+    elif cfg.variant in ("emplan", "single", "ego_mlp"):
+        m.variant = cfg.variant
+    else:
+        raise SystemExit(f"--variant must be emplan, single, ego_mlp or dense, got {cfg.variant!r}")
+    cfg.loss.w, cfg.loss.eps = tuple(m.w), m.eps
+    cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
+    return cfg
+
+
+def default_run_dir(out):
+    """checkpoints/pretrain.pt -> runs/pretrain; checkpoints/seed1/finetune.pt -> runs/seed1/finetune."""
+    p = Path(out).with_suffix("")
+    parts = p.parts[1:] if len(p.parts) > 1 and p.parts[0] == "checkpoints" else (p.name,)
+    return str(Path("runs", *parts))
+
+
+# ----------------------------------------------------------------------------- system
+
+def seed_everything(seed):
+    """The one seeding block: Python, NumPy, PyTorch (CPU and CUDA), deterministic cuDNN."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.cuda.manual_seed_all(seed)
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
+
+
+def pick_device(name):
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def to_device(batch, device):
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def rng_state():
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history):
+    """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states, anchors, resolved config and the
+    log. Written to a temporary file, then renamed, so a kill never leaves a half-written checkpoint."""
+    ckpt = {"stage": stage, "model": net.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch,
+            "rng": rng_state(), "anchors": None if anchors is None else torch.as_tensor(anchors),
+            "config": asdict(cfg), "history": history}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, device="cpu"):
+    """-> (model in eval mode, checkpoint dict). The model is rebuilt from the checkpoint's own config and anchors."""
+    if not Path(path).is_file():
+        raise SystemExit(f"checkpoint {path} not found (train it first; see the README)")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file: holds RNG states and the config
+    mcfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"]["model"].items()})
+    net = model_lib.build_model(mcfg, ckpt["anchors"])
+    net.load_state_dict(ckpt["model"])
+    return net.to(device).eval(), ckpt
+
+
+def write_logs(run_dir, history):
+    """The curves as JSON (one dict per epoch) and CSV (one row per epoch)."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "log.json").write_text(json.dumps(history, indent=1))
+    keys = list(dict.fromkeys(k for row in history for k in row))
+    with open(run_dir / "log.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, keys)
+        w.writeheader()
+        w.writerows(history)
+
+
+def write_config(run_dir, cfg):
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    (Path(run_dir) / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+
+
+# ----------------------------------------------------------------------------- scoring with scorer.py
+
+_CACHES = None  # metric caches of the split being scored, inherited by forked workers
+
+
+def _score_one(args):
+    i, trajs = args
+    return scorer.score(_CACHES[i], trajs)
+
+
+def score_many(caches, trajs, workers=1, desc=None):
+    """scorer.score for every scene: trajs[i] (K, 8, 3) against caches[i] (all K candidates of a scene in one call)
+    -> list of PDMResults. `workers` > 1 forks processes (the scorer is NumPy, one core each)."""
+    global _CACHES
+    _CACHES = caches
+    jobs = [(i, np.asarray(t, np.float64)) for i, t in enumerate(trajs)]
+    bar = dict(total=len(jobs), desc=desc, leave=False, disable=desc is None)
+    if workers <= 1 or len(jobs) < 8:
+        return [_score_one(j) for j in tqdm(jobs, **bar)]
+    with ProcessPoolExecutor(workers, mp_context=torch.multiprocessing.get_context("fork")) as ex:
+        return list(tqdm(ex.map(_score_one, jobs, chunksize=4), **bar))
+
+
+def summarise(results):
+    """Per-scene PDMResults (one row each) -> {NC, DAC, EP, TTC, C, PDMS} in percent: NAVSIM's average row, i.e. the
+    mean over valid scenes of each per-scene column (PDMS is the mean per-scene score, never recombined)."""
+    cols = {k: np.array([float(getattr(r, k)[0]) for r in results]) for k in METRIC_FIELDS + ("score",)}
+    valid = np.array([bool(r.valid[0]) for r in results])
+    names = dict(zip(METRIC_FIELDS + ("score",), ("NC", "DAC", "EP", "TTC", "C", "PDMS")))
+    out = {names[k]: 100 * float(np.nanmean(v[valid])) if valid.any() else float("nan") for k, v in cols.items()}
+    out["n_invalid"] = int((~valid).sum())
+    return out
+
+
+@torch.no_grad()
+def predict(net, dataset, device, batch_size=32, keys=("plan",)):
+    """Run a model over a split in order. keys: "plan" (B, 8, 3) chosen trajectory, and for EMPlan "V_hat" (B, N, 8, 3)
+    and "R" (B, N). Returns {key: numpy array over the split}."""
+    net.eval()
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    outs = {k: [] for k in keys}
+    for batch in loader:
+        batch = to_device(batch, device)
+        if keys == ("plan",):
+            outs["plan"].append(net.plan(batch).cpu())
+            continue
+        out = net(batch)
+        best = out["R"].argmax(-1)                                             # (B,)
+        plan = out["V_hat"][torch.arange(len(best), device=best.device), best]  # (B, 8, 3)
+        for k in keys:
+            outs[k].append((plan if k == "plan" else out[k]).float().cpu())
+    return {k: torch.cat(v).numpy() for k, v in outs.items()}
+
+
+def val_pdms(net, dataset, scenes, device, workers=1):
+    plans = predict(net, dataset, device)["plan"]                               # (n, 8, 3)
+    return summarise(score_many([s.metric_cache for s in scenes], plans[:, None], workers))
+
+
+# ----------------------------------------------------------------------------- dense baseline targets
+
+class DenseTargets(torch.utils.data.Dataset):
+    """Hydra-MDP-like baseline (8192 anchors): scoring all anchors of every training scene costs 32x EMPlan's targets
+    and decoding all of them in every step 16x its compute. So the 8192 anchors are split into random blocks of
+    `block` anchors; scene i gets block (i mod n_blocks), scored once with scorer.py (same cost as EMPlan's 256
+    targets per scene) and cached; a batch holds scenes of one block and decodes only that block (sampled softmax
+    for L_im). Evaluation decodes and ranks all 8192 anchors."""
+
+    def __init__(self, base, caches, anchors, block, seed, cache_path, workers):
+        n = len(anchors)
+        self.base, self.n_blocks = base, n // block
+        perm = np.random.default_rng(seed).permutation(n)[: self.n_blocks * block]
+        self.blocks = perm.reshape(self.n_blocks, block)                      # (n_blocks, block) anchor ids
+        self.block_of = np.arange(len(base)) % self.n_blocks                   # (n_scenes,)
+        if Path(cache_path).is_file():
+            self.S = np.load(cache_path)["S_star"]
+        else:
+            t0 = time.time()
+            res = score_many(caches, [anchors[self.blocks[b]] for b in self.block_of], workers, "dense targets")
+            self.S = np.stack([np.stack([getattr(r, k) for k in METRIC_FIELDS], -1) for r in res])  # (n, block, 5)
+            self.S = np.nan_to_num(self.S).astype(np.float32)
+            np.savez(cache_path, S_star=self.S)
+            print(f"dense targets: {len(base)} scenes x {block} anchors scored in {time.time() - t0:.0f} s "
+                  f"-> {cache_path}")
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        item = dict(self.base[i])
+        item["S_star"] = torch.from_numpy(self.S[i])                           # (block, 5) for anchors blocks[block_of[i]]
+        item["block"] = torch.tensor(self.block_of[i])
+        return item
+
+    def batches(self, batch_size, gen):
+        """Batches of scenes that share a block, in random order."""
+        out = []
+        for b in range(self.n_blocks):
+            idx = np.flatnonzero(self.block_of == b)
+            idx = idx[torch.randperm(len(idx), generator=gen).numpy()]
+            out += [idx[j:j + batch_size].tolist() for j in range(0, len(idx), batch_size)]
+        return [out[j] for j in torch.randperm(len(out), generator=gen).tolist()]
+
+
+class anchor_block:
+    """Temporarily decode only anchors `ids` (model.EMPlan keeps its anchors in the buffer V; without anchor self-
+    attention every anchor is decoded independently, so a subset gives exactly those anchors' outputs)."""
+
+    def __init__(self, net, ids):
+        self.net, self.ids = net, ids
+
+    def __enter__(self):
+        self.full = self.net.V
+        self.net.V = self.full[self.ids]
+
+    def __exit__(self, *exc):
+        self.net.V = self.full
+
+
+# ----------------------------------------------------------------------------- main
+
+def main(argv=None):
+    cfg = resolve(parse_config(Config, PRESETS, argv))
+    t_start = time.time()
+    seed_everything(cfg.seed)
+    device = pick_device(cfg.device)
+    write_config(cfg.run_dir, cfg)
+
+    # data: generated once (data.build_cache), then read from disk
+    root = data.build_cache(cfg.data)
+    n_anchors = cfg.model.n_anchors if cfg.variant == "emplan" else cfg.data.n_anchors
+    train_set = data.SceneDataset(root, "train", n_anchors=n_anchors)
+    val_set = data.SceneDataset(root, "val", n_anchors=n_anchors)
+    val_scenes = data.load_scenes(root, "val")
+    anchors = torch.as_tensor(data.load_anchors(root, cfg.model.n_anchors)).float() \
+        if cfg.model.variant == "emplan" else None
+    gen = torch.Generator().manual_seed(cfg.seed)                              # data order
+    if cfg.variant == "dense":
+        train_set = DenseTargets(train_set, [s.metric_cache for s in data.load_scenes(root, "train")],
+                                 anchors.numpy(), cfg.dense_block, cfg.seed,
+                                 Path(root) / f"dense_targets_{cfg.dense_n}_b{cfg.dense_block}_s{cfg.seed}.npz",
+                                 cfg.workers)
+    print(f"data {root}: {len(train_set)} train / {len(val_set)} val scenes; device {device}; "
+          f"variant {cfg.variant}; run folder {cfg.run_dir}")
+
+    net = model_lib.build_model(cfg.model, anchors).to(device)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    print(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
+          f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
+
+    history = []
+    for epoch in range(1, cfg.epochs + 1):
+        t0 = time.time()
+        net.train()
+        if cfg.variant == "dense":
+            loader = torch.utils.data.DataLoader(train_set, batch_sampler=train_set.batches(cfg.batch_size, gen))
+        else:
+            loader = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen,
+                                                 drop_last=len(train_set) > cfg.batch_size)
+        sums, n = {}, 0
+        for batch in tqdm(loader, desc=f"epoch {epoch}/{cfg.epochs}", leave=False):
+            batch = to_device(batch, device)
+            if cfg.variant == "dense":
+                with anchor_block(net, torch.as_tensor(train_set.blocks[int(batch["block"][0])], device=device)):
+                    out = net(batch)
+            else:
+                out = net(batch)
+            loss, terms = losses.L_total(out, batch, cfg.loss)                 # Eq. (5)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n += 1
+        row = {"epoch": epoch, **{k: v / max(n, 1) for k, v in sums.items()}, "train_s": time.time() - t0}
+        if epoch % cfg.eval_every == 0 or epoch == cfg.epochs:
+            val = val_pdms(net, val_set, val_scenes, device, cfg.workers)
+            row.update({f"val_{k}": v for k, v in val.items() if k != "n_invalid"})
+        row["time_s"] = time.time() - t0
+        history.append(row)
+        terms_txt = " ".join(f"{k} {row[k]:.3f}" for k in ("L_map", "L_traj", "L_im", "L_sim") if k in row)
+        val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
+        print(f"epoch {epoch:3d}/{cfg.epochs} | loss {row['loss']:.4f} ({terms_txt}){val_txt} | {row['time_s']:.0f} s")
+        save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history)
+        write_logs(cfg.run_dir, history)
+    print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
