@@ -113,10 +113,10 @@ class MetricCache:
             raise ValueError("MetricCache.obj_tokens: duplicate tokens")
         if not np.all(np.isfinite(boxes[present.astype(bool)])):
             raise ValueError("MetricCache.obj_boxes: non-finite values in a present keyframe")
-        for name, types in (("drivable_polygons", self.drivable_types), ("lane_polygons", self.lane_ids)):
-            polys = getattr(self, name)
+        for name, tname in (("drivable_polygons", "drivable_types"), ("lane_polygons", "lane_ids")):
+            polys, types = getattr(self, name), getattr(self, tname)
             if len(types) != len(polys):
-                raise ValueError(f"MetricCache.{name}: {len(polys)} polygons but {len(types)} types/ids")
+                raise ValueError(f"MetricCache.{tname}: {len(types)} entries for {len(polys)} {name}")
             for p in polys:
                 p = np.asarray(p)
                 if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3 or not np.all(np.isfinite(p)):
