@@ -1,0 +1,999 @@
+"""NAVSIM-shaped scenes: a procedural driving world (default), k-means anchors, anchor targets, dataset cache.
+
+    python data.py                 # build ./data/synthetic if missing or its config changed, print the time
+    python data.py --stats         # test split: families, commands, PDMS of Human / PDM-Closed / Constant Velocity
+    python data.py --show 8        # PNGs (camera strip, BEV map, expert) of 8 test scenes into data/synthetic/show
+
+Every scene follows NAVSIM conventions (navsim_pdm_v1.md §2): the local frame sits at the current rear axle, x
+forward, y left, heading CCW in radians; 4 history poses (-1.5..0 s) and 8 future poses (0.5..4.0 s) at 2 Hz.
+The world is a small lane graph (roads = a reference line with parallel lanes; junctions = a box with lane
+connectors); other agents are non-reactive IDM path followers (as in NAVSIM's log replay) and the expert is a
+privileged IDM driver that sees the agents' true futures.
+"""
+import argparse, hashlib, json, os, pickle, sys, time, zipfile
+from math import comb
+from dataclasses import asdict, dataclass, field, fields
+from multiprocessing import Pool
+from pathlib import Path
+from typing import List, Optional
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import scorer
+from scorer import MetricCache
+
+FORMAT_VERSION = 1
+SPLITS = {"train": 1, "val": 2, "test": 3}               # disjoint seed streams
+EGO_L, EGO_W, EGO_FRONT, EGO_CENTER = 5.176, 2.297, 4.049, 1.461   # Pacifica (navsim_pdm_v1.md §1.2)
+BEV_CLASSES = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")
+DT, T0, T1 = 0.25, -2.0, 5.0                              # simulation step and span (s); t = 0 is the current frame
+TT = np.round(np.arange(T0, T1 + 1e-9, DT), 3)
+I0, K = int(round(-T0 / DT)), int(round(0.5 / DT))        # index of t = 0; steps per 2 Hz frame
+
+
+@dataclass
+class DataConfig:
+    root: str = "data/synthetic"            # cache folder
+    n_train: int = 1000                     # training scenes (CPU-sized; NAVSIM navtrain has 103k)
+    n_val: int = 100                        # validation scenes
+    n_test: int = 300                       # test scenes (NAVSIM navtest has 12k)
+    seed: int = 0                           # master seed; splits use disjoint seed streams
+    image_hw: tuple = (64, 256)             # stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)
+    bev_hw: tuple = (64, 128)               # BEV rows (forward) x cols (left); TransFuser: 128 x 256
+    bev_res: float = 0.5                    # m per BEV pixel (TransFuser: 0.25)
+    n_anchors: int = 256                    # anchors whose targets S_star are computed eagerly (paper: 256)
+    anchor_sizes: tuple = (128, 256, 512)   # anchor vocabularies saved with the data (8192 on demand)
+    heading_scale: float = 1.0              # k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE
+    ep_mode: str = "pairwise"               # EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token
+    shard_size: int = 256                   # scenes per shard file
+    workers: int = 0                        # processes (0 = all cores); does not change the data
+
+
+@dataclass
+class Scene:
+    token: str
+    family: str                  # scenario family name
+    ego_history: np.ndarray      # (4, 3) poses at -1.5,-1.0,-0.5,0 s in the current rear-axle frame (last = 0,0,0)
+    velocity: np.ndarray         # (2,) body frame vx, vy
+    acceleration: np.ndarray     # (2,) body frame ax, ay
+    command: np.ndarray          # (4,) one-hot left, straight, right, unknown
+    expert: np.ndarray           # (8, 3) human future
+    camera: Optional[np.ndarray] # (H, W, 3) uint8 stitched L0|F0|R0 (None for bev-only data)
+    bev: np.ndarray              # (Hb, Wb) uint8 TransFuser 7 classes, row = forward, col = left(+)
+    metric_cache: MetricCache
+    sensor_dependent: bool       # expert behaviour depends on something only sensors show
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Geometry: polylines (P, 3) = x, y, heading at ~1 m spacing
+def resample(xy, step=1.0):
+    xy = np.asarray(xy, float)[:, :2]
+    d = np.r_[0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+    s = np.arange(0, d[-1] + 1e-6, step)
+    x, y = np.interp(s, d, xy[:, 0]), np.interp(s, d, xy[:, 1])
+    return np.stack([x, y, np.arctan2(np.gradient(y), np.gradient(x))], 1)
+
+
+def turtle(start, segments):
+    """Polyline from (length, curvature) segments: straight roads, arcs, S-bends all share one builder."""
+    x, y, h = start
+    out = [np.array([[x, y]])]
+    for L, k in segments:
+        s = np.arange(1, int(np.ceil(L)) + 1) * (L / np.ceil(L))
+        if abs(k) < 1e-9:
+            px, py = x + s * np.cos(h), y + s * np.sin(h)
+        else:
+            px, py = x + (np.sin(h + k * s) - np.sin(h)) / k, y - (np.cos(h + k * s) - np.cos(h)) / k
+        out.append(np.stack([px, py], 1))
+        x, y, h = px[-1], py[-1], h + k * L
+    return resample(np.concatenate(out))
+
+
+def offset(path, d):
+    """Points offset by d (scalar or per point) along the left normal."""
+    return path[:, :2] + np.asarray(d, float).reshape(-1, 1) * np.stack([-np.sin(path[:, 2]), np.cos(path[:, 2])], 1)
+
+
+def extend(path, before, after):
+    """Straight extensions at both ends (agents keep driving past the mapped area)."""
+    a = path[0, :2] - np.arange(before, 0, -1)[:, None] * [np.cos(path[0, 2]), np.sin(path[0, 2])]
+    b = path[-1, :2] + np.arange(1, after + 1)[:, None] * [np.cos(path[-1, 2]), np.sin(path[-1, 2])]
+    return resample(np.concatenate([a, path[:, :2], b]))
+
+
+def simplify(poly, eps=0.02):
+    return cv2.approxPolyDP(poly.astype(np.float32).reshape(-1, 1, 2), eps, True).reshape(-1, 2).astype(float)
+
+
+def box_corners(x, y, h, l, w):
+    """(..., 4, 2) corners FL, RL, RR, FR of boxes centred at x, y."""
+    c, s = np.cos(h)[..., None], np.sin(h)[..., None]
+    dx, dy = np.array([1, -1, -1, 1]) * np.asarray(l)[..., None] / 2, np.array([1, 1, -1, -1]) * np.asarray(w)[..., None] / 2
+    return np.stack([x[..., None] + c * dx - s * dy, y[..., None] + s * dx + c * dy], -1)
+
+
+def to_local(xyh, pose):
+    """World poses (..., 2|3) into the frame of pose (x, y, heading)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dy = xyh[..., 0] - pose[0], xyh[..., 1] - pose[1]
+    out = [c * dx + s * dy, -s * dx + c * dy]
+    if xyh.shape[-1] > 2:
+        out.append(np.arctan2(np.sin(xyh[..., 2] - pose[2]), np.cos(xyh[..., 2] - pose[2])))
+    return np.stack(out, -1)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Map: one lane-graph representation for straight roads, curves and junctions
+ASPHALT, SHOULDER, WALK, GRASS, SKY = (92, 92, 96), (110, 108, 104), (178, 170, 160), (88, 118, 70), (150, 190, 230)
+WHITE, YELLOW = (235, 235, 235), (230, 190, 40)
+
+
+class Map:
+    def __init__(self):
+        self.lanes = {}        # id -> dict(pts (P,3) travel direction, w, kind LANE|LANE_CONNECTOR, group)
+        self.drivable = []     # (polygon, ROADBLOCK|INTERSECTION)
+        self.walkways = []     # polygons
+        self.ground = []       # (polygon, rgb) drawn in order for the cameras
+        self.lights = []       # dict(xy, h (facing direction of travel), group, red)
+
+    def strip(self, ref, dl, dr, color=None, kind=None, every=2, chunk=5, dash=None):
+        """Polygon between offsets dl > dr of ref; chunked for rendering, simplified for the metric cache."""
+        L, R = offset(ref, dl), offset(ref, dr)
+        if kind is not None:
+            self.drivable.append((simplify(np.concatenate([L, R[::-1]])), kind))
+        if color is not None:
+            idx = np.arange(0, len(ref), every)
+            for a in range(0, len(idx) - 1, chunk):
+                i = idx[a:a + chunk + 1]
+                if dash is None or (a // chunk) % dash[1] < dash[0]:
+                    self.ground.append((np.concatenate([L[i], R[i][::-1]]), color))
+        return np.concatenate([L, R[::-1]])
+
+    def road(self, name, ref, nf, nb, w, edges=True):
+        """nf lanes along ref (right side), nb lanes against it (left side), 0.5 m shoulder, walkways."""
+        el, er = nb * w, -nf * w
+        if edges:
+            self.walkways += [simplify(self.strip(ref, el + 3.5, el + 1.0, WALK)), simplify(self.strip(ref, er - 1.0, er - 3.5, WALK))]
+        self.strip(extend(ref, 1, 1), el + 0.5, er - 0.5, SHOULDER, "ROADBLOCK")
+        self.strip(ref, el, er, ASPHALT)
+        for i in range(nf):
+            self.lanes[f"{name}_f{i}"] = dict(pts=resample(offset(ref, -(i + 0.5) * w)), w=w, kind="LANE", group=f"{name}_f")
+        for i in range(nb):
+            p = offset(ref, (i + 0.5) * w)[::-1]
+            self.lanes[f"{name}_b{i}"] = dict(pts=resample(p), w=w, kind="LANE", group=f"{name}_b")
+        for d in [-i * w for i in range(1, nf)] + [i * w for i in range(1, nb)]:
+            self.strip(ref, d + 0.08, d - 0.08, WHITE, dash=(1, 2), chunk=2, every=2)
+        if nf and nb:
+            self.strip(ref, 0.12, -0.12, YELLOW)
+        if edges:
+            self.strip(ref, el - 0.1, el - 0.25, WHITE), self.strip(ref, er + 0.25, er + 0.1, WHITE)
+
+
+def junction(M, arms, n_ew, n_ns, w, r, length=150.0):
+    """Signalised box junction. arms: subset of 'ENWS'; E-W road has n_ew lanes per direction, N-S n_ns."""
+    hx, hy = n_ns * w + 0.5 + r, n_ew * w + 0.5 + r          # box half extents (corner radius r)
+    M.drivable.append((np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]), "INTERSECTION"))
+    M.ground.append((M.drivable[-1][0].copy(), ASPHALT))
+    ang = dict(E=0.0, N=np.pi / 2, W=np.pi, S=-np.pi / 2)
+    for a in arms:       # arm reference lines point outwards from the box edge
+        u = np.array([np.cos(ang[a]), np.sin(ang[a])])
+        n = n_ew if a in "EW" else n_ns
+        start = u * (hx if a in "EW" else hy)
+        M.road(a, turtle((*start, ang[a]), [(length, 0.0)]), n, n, w)
+        stop = M.lanes[f"{a}_b0"]["pts"][-1]
+        M.strip(resample([offset(stop[None], 0.5 * w)[0], offset(stop[None], (0.5 - n) * w)[0]]), 0.0, -0.4, WHITE, chunk=50)
+        far = start - u * 2 * (hx if a in "EW" else hy) - u * 1.0          # light head across the box
+        M.lights.append(dict(xy=offset(np.r_[far, ang[a]][None], n * w / 2)[0], h=ang[a] + np.pi, group=a))
+    for a in arms:
+        for b in arms:
+            if a == b:
+                continue
+            turn = np.angle(np.exp(1j * (ang[b] - ang[a] - np.pi)))      # 0 straight, +pi/2 left, -pi/2 right
+            n_in, n_out = (n_ew if a in "EW" else n_ns), (n_ew if b in "EW" else n_ns)
+            pairs = [(i, i) for i in range(min(n_in, n_out))] if abs(turn) < 0.1 else [(0, 0)] if turn > 0 else [(n_in - 1, n_out - 1)]
+            for i, j in pairs:
+                p0, p3 = M.lanes[f"{a}_b{i}"]["pts"][-1], M.lanes[f"{b}_f{j}"]["pts"][0]
+                # quintic Bezier with three collinear control points at each end: zero curvature where it meets the lanes
+                c = np.hypot(*(p3[:2] - p0[:2])) * (0.2 if abs(turn) < 0.1 else 0.22)
+                d0, d3 = np.r_[np.cos(p0[2]), np.sin(p0[2])], np.r_[np.cos(p3[2]), np.sin(p3[2])]
+                P = [p0[:2], p0[:2] + c * d0, p0[:2] + 2 * c * d0, p3[:2] - 2 * c * d3, p3[:2] - c * d3, p3[:2]]
+                tb = np.linspace(0, 1, 80)[:, None]
+                curve = sum(comb(5, m) * (1 - tb) ** (5 - m) * tb ** m * P[m] for m in range(6))
+                M.lanes[f"c_{a}{i}_{b}{j}"] = dict(pts=resample(curve), w=w, kind="LANE_CONNECTOR", group=f"c_{a}_{b}")
+    return hx, hy
+
+
+def route(M, lane_ids):
+    """Concatenated lane centerlines (P, 3) at 1 m."""
+    return resample(np.concatenate([M.lanes[i]["pts"][:, :2] for i in lane_ids]))
+
+
+def lane_polygon(lane):
+    return simplify(np.concatenate([offset(lane["pts"], lane["w"] / 2), offset(lane["pts"], -lane["w"] / 2)[::-1]]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Agents: non-reactive IDM path followers (they never see the ego, as in NAVSIM's log replay)
+EXT = 60                                                  # paths are extended 60 m backwards and 300 m forwards
+PALETTE = [(220, 220, 220), (40, 40, 45), (150, 150, 155), (30, 60, 140), (150, 30, 30), (200, 200, 190), (60, 100, 60)]
+
+
+@dataclass
+class Ent:
+    kind: str                    # OBJECT_TYPES name
+    path: np.ndarray             # (P, 3) path of the box centre at 1 m (a single pose for static objects)
+    s: float = EXT               # arc length along path at t = T0
+    v: float = 0.0               # speed at T0 (m/s)
+    l: float = 4.6
+    w: float = 1.9
+    h: float = 1.6
+    v_des: float = 10.0          # IDM desired speed
+    T: float = 1.5               # IDM time headway
+    a_max: float = 1.5
+    b: float = 2.0
+    go_at: float = -np.inf       # stands still before this time (queues that start, pedestrians that step out)
+    brake_at: float = np.inf     # scripted hard braking to a stop (braking leads)
+    brake: float = 0.0
+    red_s: float = np.inf        # arc length of a red stop line on its path
+    walk: bool = False           # constant speed after go_at, no IDM (pedestrians)
+    moving: bool = True
+    blocker: bool = False        # blocks a lane for good (the expert changes lane around it)
+    color: tuple = (200, 200, 200)
+
+
+def car(rng, path, s, v, v_des, **kw):
+    big = rng.random() < 0.08
+    l, w, h = (rng.uniform(9, 12), 2.5, 3.0) if big else (rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.0), rng.uniform(1.45, 1.8))
+    return Ent("vehicle", path, s, v, l, w, h, v_des, T=rng.uniform(1.0, 1.8), color=PALETTE[rng.integers(len(PALETTE))], **kw)
+
+
+def speed_cap(path, a_lat=2.0, b=1.5, win=60):
+    """Curvature speed limit with look-ahead: min over s' >= s of sqrt(vcap(s')^2 + 2 b (s' - s))."""
+    k = np.abs(np.gradient(np.unwrap(path[:, 2])))
+    k = np.convolve(k, np.ones(5) / 5, "same")
+    vcap = np.sqrt(a_lat / np.maximum(k, 1e-4))
+    pad = np.r_[vcap, np.full(win, vcap[-1])]
+    view = np.lib.stride_tricks.sliding_window_view(pad, win)[: len(vcap)]
+    return np.sqrt(view ** 2 + 2 * b * np.arange(win)).min(1)
+
+
+def idm(paths, vcaps, s, v, front, half_w, prm, obj, me=None, a_min=-8.0, win=100):
+    """IDM acceleration of A path followers w.r.t. objects projected onto their paths (and red stop lines).
+    paths (A, L, 3) padded; obj: dict of (M,) arrays x, y, h, l, w, v, tau (look-ahead time of that sample)."""
+    A, L = paths.shape[:2]
+    i0 = np.clip(np.floor(s).astype(int), 0, L - 1)
+    wi = np.clip(i0[:, None] + np.arange(win), 0, L - 1)                               # (A, win)
+    P = paths[np.arange(A)[:, None], wi]                                               # (A, win, 3)
+    d2 = (P[:, None, :, 0] - obj["x"][None, :, None]) ** 2 + (P[:, None, :, 1] - obj["y"][None, :, None]) ** 2
+    q = d2.argmin(-1)                                                                  # (A, M)
+    pp = P[np.arange(A)[:, None], q]                                                   # (A, M, 3)
+    dx, dy = obj["x"][None] - pp[..., 0], obj["y"][None] - pp[..., 1]
+    c, sn = np.cos(pp[..., 2]), np.sin(pp[..., 2])
+    lat, lon = -sn * dx + c * dy, c * dx + sn * dy
+    dh = obj["h"][None] - pp[..., 2]
+    ch, sh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+    vl = np.maximum(obj["v"][None] * np.cos(dh), 0.0)
+    sj = wi[np.arange(A)[:, None], q] + lon - vl * obj["tau"][None]                    # where it would be now
+    gap = sj - s[:, None] - front[:, None] - 0.5 * (obj["l"][None] * ch + obj["w"][None] * sh)
+    ok = (np.abs(lat) < half_w[:, None] + 0.5 * (obj["w"][None] * ch + obj["l"][None] * sh) + 0.3)
+    ok &= (q < win - 1) & (sj > s[:, None])
+    if me is not None:
+        ok &= obj["id"][None] != me[:, None]
+    rs = prm["red_s"][:, None] - s[:, None] - front[:, None]                           # red stop line as a wall
+    gap, vl = np.concatenate([gap, rs], 1), np.concatenate([vl, np.zeros((A, 1))], 1)
+    ok = np.concatenate([ok, rs > -0.5], 1)
+    v0 = np.minimum(prm["v_des"], vcaps[np.arange(A), i0])
+    root = 2 * np.sqrt(prm["a_max"] * prm["b"])
+    sstar = 2.0 + np.maximum(0.0, v[:, None] * prm["T"][:, None] + v[:, None] * (v[:, None] - vl) / root[:, None])
+    inter = np.where(ok, (sstar / np.maximum(gap, 0.1)) ** 2, 0.0).max(1)
+    a = prm["a_max"] * (1 - (v / np.maximum(v0, 0.1)) ** 4 - inter)
+    return np.maximum(a, a_min)
+
+
+def simulate(ents):
+    """Roll the moving entities from T0 to T1: centres (A, T, 3), speeds (A, T)."""
+    A, nT = len(ents), len(TT)
+    X, V = np.zeros((A, nT, 3)), np.zeros((A, nT))
+    mov = [i for i, e in enumerate(ents) if e.moving]
+    for i, e in enumerate(ents):
+        if not e.moving:
+            X[i] = e.path[0]
+    if not mov:
+        return X, V
+    L = max(len(ents[i].path) for i in mov)
+    paths = np.stack([np.concatenate([ents[i].path, np.repeat(ents[i].path[-1:], L - len(ents[i].path), 0)]) for i in mov])
+    vcaps = np.stack([np.r_[speed_cap(ents[i].path), np.full(L - len(ents[i].path), 1e3)] for i in mov])
+    prm = {k: np.array([getattr(ents[i], k) for i in mov], float) for k in ("v_des", "T", "a_max", "b", "red_s", "go_at", "brake_at", "brake")}
+    walk = np.array([ents[i].walk for i in mov])
+    front = np.array([ents[i].l / 2 for i in mov]); half_w = np.array([ents[i].w / 2 for i in mov])
+    s, v = np.array([ents[i].s for i in mov]), np.array([ents[i].v for i in mov])
+    static = dict(l=np.array([e.l for e in ents]), w=np.array([e.w for e in ents]), tau=np.zeros(A), id=np.arange(A))
+    for k, t in enumerate(TT):
+        idx = np.clip(s, 0, L - 1.001); i0 = idx.astype(int); f = (idx - i0)[:, None]
+        pose = paths[np.arange(len(mov)), i0] * (1 - f) + paths[np.arange(len(mov)), i0 + 1] * f
+        pose[:, 2] = paths[np.arange(len(mov)), np.rint(idx).astype(int), 2]
+        X[mov, k], V[mov, k] = pose, v
+        obj = dict(static, x=X[:, k, 0], y=X[:, k, 1], h=X[:, k, 2], v=V[:, k])
+        a = idm(paths, vcaps, s, v, front, half_w, prm, obj, me=np.array(mov))
+        a = np.where(t >= prm["brake_at"], -prm["brake"], a)
+        hold = t < prm["go_at"]
+        vn = np.where(walk, prm["v_des"], np.maximum(v + a * DT, 0.0))
+        vn = np.where(hold, 0.0, vn)
+        s, v = s + 0.5 * (v + vn) * DT * ~hold, vn
+    return X, V
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Sensors: three front pinhole cameras (L0 | F0 | R0 as TransFuser stitches them) and the TransFuser BEV raster
+CAM_YAW = (np.deg2rad(55.0), 0.0, np.deg2rad(-55.0))     # nuPlan CAM_L0, CAM_F0, CAM_R0 (approximate)
+CAM_XYZ = np.array([1.5, 0.0, 1.6])                      # m, in the rear-axle frame
+FACES = ((0, 3, 7, 4), (1, 2, 6, 5), (0, 1, 5, 4), (3, 2, 6, 7), (4, 5, 6, 7))   # front, rear, left, right, top
+NEAR = 0.5
+
+
+def clip_near(pc):
+    """Sutherland-Hodgman clip of a camera-frame polygon (P, 3) against z >= NEAR."""
+    out = []
+    for a, b in zip(pc, np.roll(pc, -1, 0)):
+        if a[2] >= NEAR:
+            out.append(a)
+        if (a[2] >= NEAR) != (b[2] >= NEAR):
+            out.append(a + (b - a) * (NEAR - a[2]) / (b[2] - a[2]))
+    return np.array(out)
+
+
+def render_cameras(ground, objects, hw):
+    """ground: [(polygon (P,2), rgb)] in draw order; objects: [(x, y, h, l, w, z0, z1, rgb, front_rgb)]."""
+    H, W = hw
+    wf = int(round(W * 1920 / 4096)); ws = (W - wf) // 2   # F0 full width, L0/R0 cropped to 1088 of 1920 columns
+    fx, fy = 1545.0 * W / 4096, 1545.0 * H / 1024           # nuPlan focal length ~1545 px at 1920 x 1080
+    order = sorted(objects, key=lambda o: -np.hypot(o[0] - CAM_XYZ[0], o[1] - CAM_XYZ[1]))
+    strips = []
+    for yaw, wc in zip(CAM_YAW, (ws, wf, W - ws - wf)):
+        img = np.empty((H, wc, 3), np.uint8)
+        img[: H // 2], img[H // 2:] = SKY, GRASS
+        c, s = np.cos(yaw), np.sin(yaw)
+        tan = (wc / 2) / fx * 1.2
+
+        def cam(P3):
+            d = P3 - CAM_XYZ
+            return np.stack([s * d[:, 0] - c * d[:, 1], -d[:, 2], c * d[:, 0] + s * d[:, 1]], 1)   # right, down, fwd
+
+        def draw(pc, color):
+            if pc[:, 2].min() < NEAR:
+                pc = clip_near(pc)
+            uv = np.stack([wc / 2 + fx * pc[:, 0] / pc[:, 2], H / 2 + fy * pc[:, 1] / pc[:, 2]], 1)
+            cv2.fillPoly(img, [np.round(np.clip(uv, -4 * W, 4 * W) * 16).astype(np.int32)], color, cv2.LINE_AA, shift=4)
+
+        def visible(pc, starts):   # any vertex in front, not all beyond 150 m, not all outside one side of the view
+            z, x = pc[:, 2], pc[:, 0]
+            red = lambda f, v: f.reduceat(v, starts)
+            return (red(np.maximum, z) > NEAR) & (red(np.minimum, z) < 150) & ~red(np.minimum, x > z * tan + 1).astype(bool) & ~red(np.minimum, -x > z * tan + 1).astype(bool)
+
+        starts = np.cumsum([0] + [len(g) for g, _ in ground[:-1]])
+        pcg = cam(np.c_[np.concatenate([g for g, _ in ground]), np.zeros(starts[-1] + len(ground[-1][0]))])
+        for (g, color), st, vis in zip(ground, starts, visible(pcg, starts)):
+            if vis:
+                draw(pcg[st: st + len(g)], color)
+        for x, y, h, l, w, z0, z1, color, front in order:
+            xy = box_corners(np.array(x), np.array(y), np.array(h), l, w)
+            P = np.r_[np.c_[xy, np.full(4, z0)], np.c_[xy, np.full(4, z1)]]
+            nrm = [(np.cos(h), np.sin(h), 0), (-np.cos(h), -np.sin(h), 0), (-np.sin(h), np.cos(h), 0), (np.sin(h), -np.cos(h), 0), (0, 0, 1)]
+            for f, (face, n) in enumerate(zip(FACES, nrm)):
+                if np.dot(n, P[list(face)].mean(0) - CAM_XYZ) < 0:
+                    shade = 1.0 if f == 4 else 0.62 + 0.25 * abs(n[0])
+                    col = front if (f == 0 and front is not None) else tuple(int(ch * shade) for ch in color)
+                    pc = cam(P[list(face)])
+                    if visible(pc, [0])[0]:
+                        draw(pc, col)
+        strips.append(img)
+    return np.concatenate(strips, 1)
+
+
+def render_bev(lanes, inters, walks, centers, boxes, types, hw, res):
+    """TransFuser BEV semantics over the forward half: row = x / res, col = y / res + W / 2 (left = larger col)."""
+    Hb, Wb = hw
+    img = np.zeros((Hb, Wb), np.uint8)
+    px = lambda p: np.round(np.stack([p[:, 1] / res + Wb / 2, p[:, 0] / res], 1) * 8).astype(np.int32)
+    for polys, cls in ((lanes + inters, 1), (walks, 2)):
+        for p in polys:
+            cv2.fillPoly(img, [px(p)], cls, shift=3)
+    cv2.polylines(img, [px(c) for c in centers], False, 3, 1, shift=3)
+    for cls, names in ((4, ("traffic_cone", "barrier", "czone_sign", "generic_object")), (5, ("vehicle",)), (6, ("pedestrian",))):
+        for b, t in zip(boxes, types):
+            if t in names:
+                cv2.fillPoly(img, [px(box_corners(b[0], b[1], b[2], b[3], b[4]))], cls, shift=3)
+    return img
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Scenario families. Each returns a world: map, ego route and driver, agents, lights, speed limit.
+def lane_path(M, ids, d=0.0):
+    return extend(resample(offset(route(M, ids), d)), EXT, 300)
+
+
+def walkers(rng, M, n):
+    out = []
+    for _ in range(n):
+        wk = M.walkways[rng.integers(len(M.walkways))]
+        side = wk[: len(wk) // 2] if rng.random() < 0.5 else wk[len(wk) // 2:]
+        p = extend(resample(side), 0, 50)
+        out.append(Ent("pedestrian", p, rng.uniform(0, max(1, len(p) - 60)), 1.3, 0.6, 0.6, 1.75, rng.uniform(0.9, 1.6), walk=True))
+    return out
+
+
+def queue(rng, path, s_tail, n, v_des, go_at=np.inf):
+    """n stopped cars, the last one's rear at s_tail; the head car starts at go_at (never, by default)."""
+    ents, s = [], s_tail
+    for q in range(n):
+        e = car(rng, path, 0.0, 0.0, v_des, go_at=go_at if q == n - 1 else -np.inf)
+        e.s = s + e.l / 2; ents.append(e); s += e.l + rng.uniform(2.0, 3.5)
+    return ents
+
+
+def road_world(rng, fam):
+    highway = fam in ("cruise", "cut_in", "lead_brake") and rng.random() < 0.4
+    limit = rng.uniform(22, 31) if highway else rng.uniform(8, 16)
+    nf = int(rng.integers(2, 4)) if highway or fam == "cut_in" else int(rng.integers(1, 3))
+    nb = 0 if highway else int(rng.integers(1, 3))
+    w, k = rng.uniform(3.3, 3.8), int(rng.integers(nf))
+    v0 = limit * rng.uniform(0.5, 1.0)
+    s_sp = 40.0                                               # ego arc position (m from the road start) at T0
+    segs = [(330.0, 0.0)]
+    if fam == "curve" or (not highway and rng.random() < 0.35) or (highway and rng.random() < 0.3):
+        R = rng.uniform(300, 700) if highway else rng.uniform(35, 150)
+        c0 = max(5.0, s_sp + 2 * v0 + rng.uniform(-45, 35))
+        arc = min(rng.uniform(0.3, 1.6) * R, 330 - c0 - 80)
+        segs = [(c0, 0.0), (arc, rng.choice([-1, 1]) / R), (330 - c0 - arc, 0.0)]
+    M = Map(); ref = turtle((0.0, 0.0, 0.0), segs)
+    M.road("R", ref, nf, nb, w)
+    ego_ids, ents, adj = [f"R_f{k}"], [], [d for d, j in ((w, k - 1), (-w, k + 1)) if 0 <= j < nf]
+    lane = lambda i, rev=False: lane_path(M, [f"R_{'b' if rev else 'f'}{i}"])
+    flow = lambda: limit * rng.uniform(0.6, 1.0)
+    # background traffic: other same-direction lanes, oncoming lanes, leads in the ego lane, walkers
+    for j in range(nf):
+        for s in (s_sp + np.cumsum(rng.uniform(14, 45, rng.integers(0, 4))) - 40 if j != k else []):
+            ents.append(car(rng, lane(j), EXT + s, flow(), flow()))
+    for j in range(nb):
+        for s in np.cumsum(rng.uniform(15, 60, rng.integers(0, 5))):
+            ents.append(car(rng, lane(j, True), EXT + len(ref) - 1 - (s_sp + s), flow(), flow()))
+    if fam in ("cruise", "curve", "cut_in") and rng.random() < 0.6:
+        vl = flow()
+        ents.append(car(rng, lane(k), EXT + s_sp + rng.uniform(12, 60) + v0, vl, vl))
+    if fam == "lead_brake":
+        vl = v0 * rng.uniform(0.9, 1.1)
+        ents.append(car(rng, lane(k), EXT + s_sp + EGO_FRONT + 3 + vl * rng.uniform(1.0, 2.2), vl, vl,
+                        brake_at=rng.uniform(-1.0, 2.0), brake=rng.uniform(3.0, 6.0)))
+    if fam == "queue":
+        standstill = rng.random() < 0.4
+        v0 = 0.0 if standstill else v0
+        D = EGO_FRONT + rng.uniform(2.5, 5) if standstill else rng.uniform(v0 ** 2 / 5 + 10, 80)
+        ents += queue(rng, lane(k), EXT + s_sp + D, int(rng.integers(2, 6)), limit, go_at=rng.uniform(-1.5, 2.0) if standstill else np.inf)
+        for j in (k - 1, k + 1):
+            if 0 <= j < nf and rng.random() < 0.5:
+                ents += queue(rng, lane(j), EXT + s_sp + rng.uniform(10, 70), int(rng.integers(1, 4)), limit)
+    if fam == "obstacle":
+        free = nf > 1 and rng.random() < 0.6
+        D = rng.uniform(max(25, v0 ** 2 / 5 + 15), 75)
+        p = lane(k)[int(EXT + s_sp + D)]
+        kind = rng.choice(["cones", "barrier", "parked"])
+        if kind == "parked":
+            ents.append(Ent("vehicle", p[None], 0, 0, 4.7, 1.9, 1.6, moving=False, blocker=True, color=PALETTE[rng.integers(7)]))
+        else:
+            for c in range(5 if kind == "cones" else 2):
+                q = lane(k)[int(EXT + s_sp + D + (3 * c if kind == "cones" else 0))]
+                lat = (-w / 2 + 0.4 + c * (w - 0.8) / 4) if kind == "cones" else (c - 0.5) * 1.8
+                pose = np.r_[offset(q[None], lat)[0], q[2] + (0 if kind == "cones" else np.pi / 2 * 0)]
+                ents.append(Ent("traffic_cone" if kind == "cones" else "barrier", pose[None], 0, 0, *((0.4, 0.4, 0.7) if kind == "cones" else (0.4, 1.8, 1.0)),
+                                moving=False, blocker=True, color=(255, 120, 0) if kind == "cones" else (220, 50, 40)))
+        for j in (k - 1, k + 1):
+            if 0 <= j < nf and not free:
+                s_list = s_sp + rng.uniform(-30, -10) + np.cumsum(rng.uniform(14, 22, 7))
+                vq = rng.uniform(2, 7)
+                ents += [car(rng, lane(j), EXT + s, vq, vq) for s in s_list]
+            elif 0 <= j < nf:
+                ents = [e for e in ents if np.hypot(*(e.path[int(e.s)][:2] - p[:2])) > 130]
+    if fam == "pedestrian":
+        D = rng.uniform(max(20, v0 ** 2 / 5 + 12), 65)
+        q = ref[int(min(len(ref) - 1, s_sp + D))]
+        a, b = (-nf * w - 2.2, nb * w + 2.2) if rng.random() < 0.5 else (nb * w + 2.2, -nf * w - 2.2)
+        pp = extend(resample([offset(q[None], a)[0], offset(q[None], b)[0]]), 5, 30)
+        vp = rng.uniform(1.0, 1.8)
+        t_hit = (D - EGO_FRONT) / max(v0, 1.0) + rng.uniform(-1.5, 1.0) + T0
+        go = t_hit - abs(-(k + 0.5) * w - a) / vp
+        s_p = 5 + max(0.0, T0 - go) * vp
+        ents.append(Ent("pedestrian", pp, s_p, 0, 0.6, 0.6, 1.75, vp, walk=True, go_at=max(go, T0), color=(190, 50, 170)))
+    if fam == "cut_in":
+        j = k + (1 if k + 1 < nf and (k == 0 or rng.random() < 0.5) else -1)
+        vc, tc, dur = v0 * rng.uniform(0.65, 1.0), rng.uniform(-1.5, 1.0), rng.uniform(2.5, 4.0)
+        base = lane(j); s_c0 = EXT + s_sp + EGO_FRONT + rng.uniform(3, 15) + 2.3
+        sa = s_c0 + vc * (tc - T0); u = np.clip((np.arange(len(base)) - sa) / (vc * dur + 1), 0, 1)
+        ents.append(car(rng, resample(offset(base, (j - k) * w * (3 * u ** 2 - 2 * u ** 3))), s_c0, vc, vc))
+    ents += walkers(rng, M, int(rng.integers(0, 4)))
+    return M, dict(ids=ego_ids, s=EXT + s_sp, v=v0, adj=adj, red_s=np.inf), ents, limit, False
+
+
+def junction_world(rng, fam):
+    arms = "ENWS" if fam != "t_junction" else "ENWS".replace(str(rng.choice(list("ENS"))), "")
+    n_ew, n_ns, w = int(rng.integers(1, 3)), int(rng.integers(1, 3)), rng.uniform(3.2, 3.7)
+    M = Map(); hx, hy = junction(M, arms, n_ew, n_ns, w, rng.uniform(6, 10))
+    red = fam == "red_light" or (fam == "t_junction" and rng.random() < 0.3)
+    for L in M.lights:
+        L["red"] = (L["group"] in "EW") == red
+    b = str(rng.choice([a for a in "ENS" if a in arms]))
+    i, j = {"E": (int(rng.integers(n_ew)),) * 2, "N": (0, 0), "S": (n_ew - 1, n_ns - 1)}[b]
+    ids = [f"W_b{i}", f"c_W{i}_{b}{j}", f"{b}_f{j}"]
+    limit = rng.uniform(9, 15)
+    L_in = len(M.lanes[f"W_b{i}"]["pts"]) - 1                # arc length of the stop line on every inbound path
+    v0 = limit * rng.uniform(0.4, 1.0)
+    if red:
+        v0 = 0.0 if rng.random() < 0.3 else v0
+        D = EGO_FRONT + rng.uniform(2, 4) if v0 == 0 else rng.uniform(v0 ** 2 / 4 + 8, 70)
+    else:
+        D = (rng.uniform(-2, 22) if b != "E" else rng.uniform(-10, 50)) + 2 * v0
+    ents, flow = [], lambda: limit * rng.uniform(0.6, 1.0)
+
+    def through(a, i, n_stop, s_list, v, red_arm):
+        o = {"E": "W", "W": "E", "N": "S", "S": "N"}[a]
+        if o not in arms:
+            return []
+        p = lane_path(M, [f"{a}_b{i}", f"c_{a}{i}_{o}{i}", f"{o}_f{i}"])
+        rs = EXT + L_in_a(a, i) - 1.0 if red_arm else np.inf
+        return [car(rng, p, EXT + L_in_a(a, i) - s, v if not red_arm or s > 25 else 0.0, limit, red_s=rs) for s in s_list]
+
+    L_in_a = lambda a, i: len(M.lanes[f"{a}_b{i}"]["pts"]) - 1
+    for a in arms.replace("W", ""):
+        n = n_ew if a in "EW" else n_ns
+        red_arm = (a in "EW") == red
+        for q in range(n):
+            gaps = rng.uniform(9, 30, rng.integers(0, 4)) if red_arm else rng.uniform(12, 40, rng.integers(0, 5))
+            start = rng.uniform(3, 12) if red_arm else rng.uniform(-12, 25)
+            ents += through(a, q, 0, start + np.r_[0, np.cumsum(gaps)][: len(gaps)], flow(), red_arm)
+    if rng.random() < 0.5 and D > 15:                       # traffic ahead of the ego in its own lane
+        o = "E" if i < n_ew else None
+        if o and "E" in arms:
+            ents += through("W", i, 0, [D - EGO_FRONT - rng.uniform(8, 14)], v0, red)
+    ents += walkers(rng, M, int(rng.integers(0, 4)))
+    ego = dict(ids=ids, s=EXT + L_in - D, v=v0, lat=(0.2, 0.45) if b == "S" else (-0.2, 0.2), adj=[], red_s=EXT + L_in - rng.uniform(0.3, 1.5) if red else np.inf)
+    return M, ego, ents, limit, red
+
+
+FAMILIES = {"cruise": 1.0, "curve": 1.2, "lead_brake": 0.8, "queue": 0.8, "obstacle": 1.0, "pedestrian": 0.8,
+            "cut_in": 0.8, "junction": 1.6, "t_junction": 1.2, "red_light": 1.2}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The expert: a privileged IDM driver on its route that sees the agents' true futures (0..3 s ahead)
+def drive(path, s, v, prm, X, V, ents, blind=False):
+    """Ego rear-axle poses (T, 3), speeds and accelerations along path."""
+    vcap = speed_cap(path, a_lat=1.6)[None]
+    P, taus = path[None], np.arange(0, 3.01, 0.5)
+    pr = {k: np.array([prm[k]], float) for k in ("v_des", "T", "a_max", "b")}
+    pr["red_s"] = np.array([np.inf if blind else prm["red_s"]])
+    ll, ww = np.array([e.l for e in ents] + [0.0]), np.array([e.w for e in ents] + [0.0])
+    EX, EV, EA = np.zeros((len(TT), 3)), np.zeros(len(TT)), np.zeros(len(TT))
+    s, v = np.array([s]), np.array([v])
+    for k in range(len(TT)):
+        i0 = int(min(s[0], len(path) - 2)); f = s[0] - i0
+        EX[k] = path[i0] * (1 - f) + path[i0 + 1] * f; EX[k, 2] = path[int(round(min(s[0], len(path) - 1))), 2]
+        ks = np.minimum(k + np.rint(taus / DT).astype(int), len(TT) - 1)
+        if blind or not ents:
+            obj = dict(x=np.zeros(1), y=np.full(1, 1e6), h=np.zeros(1), l=np.zeros(1), w=np.zeros(1), v=np.zeros(1), tau=np.zeros(1))
+        else:
+            obj = dict(x=X[:, ks, 0].ravel(), y=X[:, ks, 1].ravel(), h=X[:, ks, 2].ravel(), v=V[:, ks].ravel(),
+                       l=np.repeat(ll[:-1], len(ks)), w=np.repeat(ww[:-1], len(ks)), tau=np.tile((ks - k) * DT, len(ents)))
+        a = idm(P, vcap, s, v, np.array([EGO_FRONT]), np.array([EGO_W / 2]), pr, obj, a_min=-6.0, win=120)
+        vn = np.maximum(v + a * DT, 0.0)
+        EV[k], EA[k] = v[0], (vn - v)[0] / DT
+        s, v = s + 0.5 * (v + vn) * DT, vn
+    return EX, EV, EA
+
+
+def plan_lane_change(path, s0, v0, adj, ents, X, w_half=1.15):
+    """Lateral offset profile (P,) around a lane blocker, if an adjacent lane stays free; else None (stop)."""
+    proj = lambda xy: (np.argmin(((path[None, :, :2] - xy[:, None]) ** 2).sum(-1), 1), )
+    for e in (e for e in ents if e.blocker):
+        q = proj(e.path[:1, :2])[0][0]
+        lat = to_local(e.path[:1, :2], path[q])[0, 1]
+        if abs(lat) > w_half + e.w / 2 + 0.3 or q < s0:
+            continue
+        L = np.clip(2.5 * v0, 20, 40); sb = q - 12 - e.l / 2; sa = max(s0 + 3, sb - L)
+        if sb - sa < 15:
+            return None
+        for d in adj:
+            busy = False
+            for m, o in enumerate(ents):
+                if o.kind == "pedestrian" or o is e:
+                    continue
+                pts = X[m, :, :2]; qs = proj(pts)[0]
+                loc = np.array([to_local(pts[t:t + 1], path[qs[t]])[0] for t in range(0, len(TT), K)])
+                near = (np.abs(loc[:, 1] - d) < 3.0) & (qs[::K] > s0 - 40) & (qs[::K] < q + 40)
+                busy |= bool(near.any())
+            if not busy:
+                u = np.clip((np.arange(len(path)) - sa) / (sb - sa), 0, 1)
+                return d * (3 * u ** 2 - 2 * u ** 3)
+        return None
+    return None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# One scene: world -> agents -> expert -> NAVSIM sample (status, expert, sensors, metric cache)
+def driving_command(centerline, distance=20.0, lateral=2.0):
+    """NAVSIM get_driving_command: route centerline 20 m ahead of the ego's projection, y in that pose's frame."""
+    d = np.r_[0, np.cumsum(np.hypot(*np.diff(centerline[:, :2], axis=0).T))]
+    p0 = d[np.argmin(np.hypot(centerline[:, 0], centerline[:, 1]))]
+    at = lambda s: np.r_[np.interp(s, d, centerline[:, 0]), np.interp(s, d, centerline[:, 1]), np.interp(s, d, np.unwrap(centerline[:, 2]))]
+    y = to_local(at(p0 + distance)[None], at(p0))[0, 1]
+    return np.eye(4, dtype=np.float32)[0 if y >= lateral else 2 if y <= -lateral else 1]
+
+
+def build_scene(cfg, rng, token):
+    names = list(FAMILIES); p = np.array(list(FAMILIES.values())); fam = str(rng.choice(names, p=p / p.sum()))
+    M, ego, ents, limit, red = (junction_world if "junction" in fam or fam == "red_light" else road_world)(rng, fam)
+    X, V = simulate(ents)
+    base = lane_path(M, ego["ids"])
+    path = resample(offset(base, rng.uniform(*ego.get("lat", (-0.2, 0.2)))))   # human lateral offset (away from the kerb in right turns)
+    lc = plan_lane_change(path, ego["s"], ego["v"], ego["adj"], ents, X)
+    if lc is not None:
+        path = resample(offset(path, lc))
+    prm = dict(v_des=limit * rng.uniform(0.8, 1.0), T=rng.uniform(1.2, 1.8), a_max=rng.uniform(1.0, 1.8),
+               b=rng.uniform(1.5, 2.5), red_s=ego["red_s"])
+    EX, EV, EA = drive(path, ego["s"], ego["v"], prm, X, V, ents)
+    _, EVb, _ = drive(path, ego["s"], ego["v"], prm, X, V, ents, blind=True)
+    pose0 = EX[I0]
+    # route centerline: the route lanes from the lane that holds the rear axle at t = 0
+    q = int(np.argmin(np.hypot(*(base[:, :2] - pose0[:2]).T)))
+    dl = lc[-1] if lc is not None and abs(to_local(pose0[None], base[q])[0, 1]) > abs(lc[-1]) / 2 else 0.0
+    cl_w = resample(offset(base, dl)); q = int(np.argmin(np.hypot(*(cl_w[:, :2] - pose0[:2]).T)))
+    centerline = to_local(cl_w[max(0, q - 30): q + 200], pose0)
+    # objects within 100 m: 11 keyframes 0..5 s at 2 Hz, centre boxes and velocities in the local frame
+    keep = [m for m in range(len(ents)) if np.hypot(*(X[m, I0, :2] - pose0[:2])) < 100]
+    kf = I0 + K * np.arange(11)
+    boxes = np.zeros((len(keep), 11, 7))
+    for r, m in enumerate(keep):
+        loc = to_local(X[m, kf], pose0)
+        boxes[r] = np.c_[loc, np.full(11, ents[m].l), np.full(11, ents[m].w), V[m, kf, None] * np.stack([np.cos(loc[:, 2]), np.sin(loc[:, 2])], 1)]
+    lanes = {i: to_local(lane_polygon(L), pose0) for i, L in M.lanes.items()}
+    groups = {M.lanes[i]["group"] for i in ego["ids"]} | ({M.lanes[ego["ids"][0]]["group"]})
+    yaw_rate = np.angle(np.exp(1j * (EX[I0 + 1, 2] - EX[I0 - 1, 2]))) / (2 * DT)
+    cache = MetricCache(
+        ego=np.array([0, 0, 0, EV[I0], 0, EA[I0], EV[I0] * yaw_rate]),
+        obj_tokens=[f"{token}_{m}" for m in keep], obj_types=[ents[m].kind for m in keep], obj_boxes=boxes,
+        obj_present=np.ones((len(keep), 11), bool),
+        drivable_polygons=[to_local(p, pose0) for p, _ in M.drivable], drivable_types=[t for _, t in M.drivable],
+        lane_polygons=list(lanes.values()), lane_ids=list(lanes), route_lane_ids=[i for i in M.lanes if M.lanes[i]["group"] in groups],
+        centerline=centerline, speed_limit=float(limit),
+        red_light_polygons=[lanes[i] for i in M.lanes if red and M.lanes[i]["group"] == M.lanes[ego["ids"][1]]["group"]])
+    # sensors at t = 0
+    ground = [(to_local(g, pose0), c) for g, c in M.ground if np.hypot(*(g[:, :2] - pose0[:2]).T).min() < 160]
+    objs = [(b[0, 0], b[0, 1], b[0, 2], ents[m].l, ents[m].w, 0.0, ents[m].h, ents[m].color, None) for b, m in zip(boxes, keep)]
+    for L in M.lights:
+        x, y = to_local(L["xy"][None], pose0)[0]
+        objs.append((x, y, L["h"] + np.pi - pose0[2], 0.5, 1.0, 4.6, 5.8, (40, 40, 40), (255, 30, 30) if L["red"] else (40, 220, 80)))
+    camera = render_cameras(ground, objs, cfg.image_hw) if cfg.image_hw else None
+    bev = render_bev([lanes[i] for i in M.lanes], [to_local(p, pose0) for p, t in M.drivable if t == "INTERSECTION"],
+                     [to_local(p, pose0) for p in M.walkways], [to_local(L["pts"], pose0) for L in M.lanes.values()],
+                     boxes[:, 0], cache.obj_types, cfg.bev_hw, cfg.bev_res)
+    expert = to_local(EX[I0 + K: I0 + 8 * K + 1: K], pose0)
+    dep = np.abs(EV[I0:I0 + 8 * K + 1] - EVb[I0:I0 + 8 * K + 1]).max() > 1.0 or np.abs(expert[:, 1]).max() > 1.0
+    return Scene(token, fam, to_local(EX[I0 - 3 * K: I0 + 1: K], pose0), np.array([EV[I0], 0.0]), cache.ego[5:7].copy(),
+                 driving_command(centerline), expert, camera, bev, cache, bool(dep))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Anchors: k-means++ over the training experts' (8, 3) futures
+def kmeans(X, k, seed=0, iters=60):
+    """k-means with k-means++ initialisation (fixed seed); X (n, d) -> centres (k, d)."""
+    rng = np.random.default_rng(seed)
+    sq = lambda A, C: np.maximum((A ** 2).sum(1)[:, None] - 2 * A @ C.T + (C ** 2).sum(1)[None], 0)
+    C = np.empty((k, X.shape[1])); C[0] = X[rng.integers(len(X))]
+    d2 = ((X - C[0]) ** 2).sum(1)
+    for j in range(1, k):
+        C[j] = X[rng.choice(len(X), p=d2 / d2.sum())] if d2.sum() > 0 else X[rng.integers(len(X))]
+        d2 = np.minimum(d2, ((X - C[j]) ** 2).sum(1))
+    for _ in range(iters):
+        lab = np.concatenate([sq(X[a:a + 4096], C).argmin(1) for a in range(0, len(X), 4096)])
+        cnt = np.bincount(lab, minlength=k)
+        new = np.zeros_like(C); np.add.at(new, lab, X)
+        new = np.where(cnt[:, None] > 0, new / np.maximum(cnt, 1)[:, None], C)    # empty clusters keep their centre
+        if np.allclose(new, C):
+            break
+        C = new
+    return C
+
+
+def fit_anchors(experts, n, heading_scale=1.0, seed=0):
+    """(n, 8, 3) anchors; feature = flattened (x, y, heading * heading_scale). Large vocabularies (n > len/4)
+    cluster an augmented pool (mirrored left/right and scaled by 0.8..1.2), since there are fewer experts than 4n."""
+    X = np.asarray(experts, float)
+    if n * 4 > len(X):
+        mir = X * np.array([1, -1, -1])
+        X = np.concatenate([f * np.array([1, 1, 0]) * B + np.array([0, 0, 1]) * B for B in (X, mir) for f in (0.8, 0.9, 1.0, 1.1, 1.2)])
+    F = X.reshape(len(X), 8, 3) * np.array([1, 1, heading_scale])
+    C = kmeans(F.reshape(len(F), -1), n, seed)
+    return (C.reshape(n, 8, 3) / np.array([1, 1, heading_scale])).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Dataset cache: sharded npz files with a format version and the generating config
+class CacheError(RuntimeError):
+    pass
+
+
+def _cfg(cfg):
+    return json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
+
+
+def _read(path, root_meta=None):
+    """All arrays of an npz file; a corrupt, truncated or foreign file raises CacheError naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+        meta = json.loads(str(out.pop("meta")))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+        raise CacheError(f"{path}: corrupt or truncated cache file ({type(e).__name__}: {e}); delete it and run "
+                         f"`python data.py` to regenerate") from e
+    if meta.get("format") != FORMAT_VERSION or (root_meta is not None and meta.get("config") != root_meta["config"]):
+        raise CacheError(f"{path}: written by another format/config than {Path(path).parent.parent}/meta.json; regenerate")
+    return out
+
+
+def _write(path, meta, **arrays):
+    tmp = Path(str(path) + ".tmp.npz")
+    np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, path)
+
+
+def _token(cfg, split, i):
+    return hashlib.sha1(f"{cfg.seed}/{split}/{i}".encode()).hexdigest()[:16]
+
+
+def make_scene(job):
+    """Worker: scene i of a split, with its PDM-Closed reference. Like navtest's filtering, a draw whose expert
+    does not score NC = DAC = 1 is replaced by the next sub-seed (the count is reported)."""
+    cfg, split, i = job
+    cv2.setNumThreads(1)
+    for attempt in range(50):
+        sc = build_scene(cfg, np.random.default_rng([cfg.seed, SPLITS[split], i, attempt]), _token(cfg, split, i))
+        sc.metric_cache.reference = scorer.pdm_closed(sc.metric_cache)
+        r = scorer.score(sc.metric_cache, sc.expert[None])
+        if r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1:
+            return sc, attempt
+    raise RuntimeError(f"scene {split}/{i}: no valid expert in 50 draws")
+
+
+def _init(anchors, ep_mode):
+    global _ANCHORS, _EP
+    _ANCHORS, _EP = anchors, ep_mode
+    cv2.setNumThreads(1)
+
+
+def anchor_targets(cache):
+    """S*_sim (N, 5): NC, DAC, EP, TTC, C of every anchor, scored like a NAVSIM token (scorer.score)."""
+    r = scorer.score(cache, _ANCHORS, _EP)
+    return np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
+                     r.time_to_collision_within_bound, r.comfort], 1).astype(np.float32)
+
+
+def _pool(cfg, fn, jobs, desc, init=None):
+    n = cfg.workers or os.cpu_count() or 1
+    if n == 1:
+        if init:
+            _init(*init)
+        return [fn(j) for j in tqdm(jobs, desc=desc, leave=False)]
+    with Pool(n, initializer=_init if init else None, initargs=init or ()) as p:
+        return list(tqdm(p.imap(fn, jobs, chunksize=4), total=len(jobs), desc=desc, leave=False))
+
+
+def _targets(cfg, root, split, scenes, n):
+    anchors = load_anchors(root, n)
+    t = time.time()
+    S = np.stack(_pool(cfg, anchor_targets, [s.metric_cache for s in scenes], f"S_star {split} N={n}", (anchors, cfg.ep_mode)))
+    _write(root / split / f"S_star_{n}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg), n_anchors=n), S_star=S)
+    return S, time.time() - t
+
+
+def build_cache(cfg: DataConfig) -> Path:
+    """Generate the splits into cfg.root unless a complete cache with the same config exists; returns the root."""
+    root = Path(cfg.root)
+    if (root / "meta.json").exists():
+        meta = json.loads((root / "meta.json").read_text())
+        if meta.get("format") == FORMAT_VERSION and meta.get("config") == _cfg(cfg):
+            return root
+        print(f"{root}: config or format changed, regenerating")
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "meta.json").unlink(missing_ok=True)
+    t0, times, counts, redraws, scenes = time.time(), {}, {}, {}, {}
+    sizes = {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test}
+    for split, n in sizes.items():
+        t = time.time()
+        res = _pool(cfg, make_scene, [(cfg, split, i) for i in range(n)], f"scenes {split}")
+        scenes[split] = [s for s, _ in res]
+        redraws[split] = int(sum(a for _, a in res))
+        (root / split).mkdir(exist_ok=True)
+        for f in (root / split).glob("*.npz"):
+            f.unlink()
+        for j, a in enumerate(range(0, n, cfg.shard_size)):
+            part = scenes[split][a:a + cfg.shard_size]
+            arrays = dict(bev=np.stack([s.bev for s in part]), expert=np.stack([s.expert for s in part]).astype(np.float32),
+                          status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
+                          family=np.array([s.family for s in part]), sensor_dependent=np.array([s.sensor_dependent for s in part]))
+            if part[0].camera is not None:
+                arrays["camera"] = np.stack([s.camera for s in part])
+            light = [{**s.__dict__, "camera": None, "bev": None} for s in part]      # plain dicts: no __main__ classes
+            arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
+            _write(root / split / f"shard_{j:03d}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg)), **arrays)
+        times[f"scenes_{split}"] = round(time.time() - t, 1)
+        counts[split] = n
+    t = time.time()
+    experts = np.stack([s.expert for s in scenes["train"]])
+    for n in cfg.anchor_sizes:
+        np.save(root / f"anchors_{n}.npy", fit_anchors(experts, n, cfg.heading_scale, cfg.seed))
+    times["anchors"] = round(time.time() - t, 1)
+    for split in sizes:
+        times[f"S_star_{split}"] = round(_targets(cfg, root, split, scenes[split], cfg.n_anchors)[1], 1)
+    times["total"] = round(time.time() - t0, 1)
+    meta = dict(format=FORMAT_VERSION, config=_cfg(cfg), counts=counts, redraws=redraws, time_s=times,
+                workers=cfg.workers or os.cpu_count())
+    (root / "meta.json").write_text(json.dumps(meta, indent=1))
+    return root
+
+
+def _root_meta(root):
+    p = Path(root) / "meta.json"
+    if not p.exists():
+        raise CacheError(f"{p} missing: run `python data.py` (or build_cache) first")
+    return json.loads(p.read_text())
+
+
+def load_anchors(root, n_anchors=256) -> np.ndarray:
+    """(N, 8, 3) anchors saved with the data; other sizes (e.g. 8192) are fitted on first use and saved."""
+    p = Path(root) / f"anchors_{n_anchors}.npy"
+    if not p.exists():
+        meta = _root_meta(root)
+        experts = np.concatenate([_read(f, meta)["expert"] for f in sorted((Path(root) / "train").glob("shard_*.npz"))])
+        np.save(p, fit_anchors(experts, n_anchors, meta["config"]["heading_scale"], meta["config"]["seed"]))
+    try:
+        A = np.load(p, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise CacheError(f"{p}: corrupt or truncated anchor file ({e}); delete it to refit") from e
+    if A.shape != (n_anchors, 8, 3):
+        raise CacheError(f"{p}: expected shape ({n_anchors}, 8, 3), got {A.shape}")
+    return A
+
+
+def _shards(root, split):
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {tuple(SPLITS)}, got {split!r}")
+    meta = _root_meta(root)
+    files = sorted((Path(root) / split).glob("shard_*.npz"))
+    if not files:
+        raise CacheError(f"{Path(root) / split}: no shards; regenerate with `python data.py`")
+    return meta, [_read(f, meta) for f in files]
+
+
+def load_scenes(root, split) -> List[Scene]:
+    """Full Scene objects (metric caches included) of a split, in order."""
+    out = []
+    for z in _shards(root, split)[1]:
+        for j, d in enumerate(pickle.loads(z["scenes"].tobytes())):
+            out.append(Scene(**{**d, "camera": z["camera"][j] if "camera" in z else None, "bev": z["bev"][j]}))
+    return out
+
+
+def load_targets(root, split, n_anchors=256) -> np.ndarray:
+    """S_star (n, N, 5) of a split; computed (scorer over every anchor of every scene) and saved on first use."""
+    root, meta = Path(root), _root_meta(root)
+    p = root / split / f"S_star_{n_anchors}.npz"
+    if not p.exists():
+        cfg = DataConfig(**{**meta["config"], "image_hw": tuple(meta["config"]["image_hw"] or ()) or None})
+        print(f"{p}: computing anchor targets for N={n_anchors} (once)")
+        return _targets(cfg, root, split, load_scenes(root, split), n_anchors)[0]
+    return _read(p, meta)["S_star"]
+
+
+class SceneDataset(torch.utils.data.Dataset):
+    """Batched tensors of one split for the model (see CONTRACTS.md)."""
+
+    def __init__(self, root, split, n_anchors=256):
+        meta, shards = _shards(root, split)
+        cat = lambda k: np.concatenate([z[k] for z in shards]) if k in shards[0] else None
+        self.camera, self.bev, self.status, self.expert = cat("camera"), cat("bev"), cat("status"), cat("expert")
+        self.family = cat("family")
+        self.S_star = load_targets(root, split, n_anchors)
+        if len(self.S_star) != len(self.bev):
+            raise CacheError(f"{root}/{split}: {len(self.S_star)} targets for {len(self.bev)} scenes; regenerate")
+
+    def __len__(self):
+        return len(self.bev)
+
+    def __getitem__(self, i):
+        out = {"bev": torch.from_numpy(self.bev[i].astype(np.int64)), "status": torch.from_numpy(self.status[i]),
+               "expert": torch.from_numpy(self.expert[i]), "S_star": torch.from_numpy(self.S_star[i]),
+               "index": torch.tensor(i, dtype=torch.int64)}
+        if self.camera is not None:
+            out["camera"] = torch.from_numpy(self.camera[i]).permute(2, 0, 1).float() / 255.0
+        return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Figures for a person to look at
+BEV_RGB = np.array([(40, 40, 40), (120, 120, 120), (200, 180, 140), (255, 255, 255), (255, 140, 0), (60, 120, 255), (230, 40, 200)], np.uint8)
+
+
+def show(scenes, out, res):
+    """Camera strip, BEV map (forward up, left on the left) and the expert's future per scene."""
+    import matplotlib; matplotlib.use("Agg"); import matplotlib.pyplot as plt
+    out.mkdir(parents=True, exist_ok=True)
+    for sc in scenes:
+        fig, ax = plt.subplots(1, 2, figsize=(13, 3.6), gridspec_kw=dict(width_ratios=[2.4, 1]))
+        if sc.camera is not None:
+            ax[0].imshow(sc.camera); W = sc.camera.shape[1]; ws = (W - int(round(W * 1920 / 4096))) // 2
+            for x in (ws, W - ws):
+                ax[0].axvline(x - 0.5, color="k", lw=0.6)
+        ax[0].set_title(f"{sc.token}  {sc.family}   L0 | F0 | R0"); ax[0].axis("off")
+        Hb, Wb = sc.bev.shape
+        ax[1].imshow(BEV_RGB[sc.bev[:, ::-1]], origin="lower", extent=(Wb / 2 * res, -Wb / 2 * res, -res / 2, (Hb - 0.5) * res))
+        ax[1].plot(sc.expert[:, 1], sc.expert[:, 0], "o-", color="lime", ms=3)
+        ax[1].plot(sc.metric_cache.centerline[:, 1], sc.metric_cache.centerline[:, 0], "--", color="yellow", lw=0.8)
+        ax[1].set_xlim(Wb / 2 * res, -Wb / 2 * res); ax[1].set_ylim(-res / 2, (Hb - 0.5) * res)
+        cmd = ["left", "straight", "right", "unknown"][int(np.argmax(sc.command))]
+        ax[1].set_title(f"v={sc.velocity[0]:.1f} m/s  cmd={cmd}  sensor-dep={sc.sensor_dependent}", fontsize=9)
+        fig.tight_layout(); fig.savefig(out / f"{sc.token}.png", dpi=90); plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+def pdms_table(scenes):
+    """Mean NC, DAC, EP, TTC, C, PDMS (%) of Human, PDM-Closed and Constant Velocity over the scenes."""
+    rows = []
+    for s in scenes:
+        cv = np.stack([np.arange(1, 9) * 0.5 * np.hypot(*s.velocity), np.zeros(8), np.zeros(8)], 1)   # NAVSIM CV agent
+        r = scorer.score(s.metric_cache, np.stack([s.expert, s.metric_cache.reference, cv]))
+        rows.append(np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
+                              r.time_to_collision_within_bound, r.comfort, r.score], 1))
+    return 100 * np.nanmean(np.array(rows), 0)                                                  # (3, 6)
+
+
+def stats(root):
+    meta, scenes = _root_meta(root), load_scenes(root, "test")
+    n = len(scenes)
+    print(f"test split: {n} scenes (train {meta['counts']['train']}, val {meta['counts']['val']}); generation + "
+          f"scoring took {meta['time_s']['total']:.0f} s on {meta['workers']} workers; expert redraws {meta['redraws']}")
+    fam = {f: sum(s.family == f for s in scenes) for f in FAMILIES}
+    print("\n| family | scenes | share |\n|---|---|---|")
+    for f, c in fam.items():
+        print(f"| {f} | {c} | {100 * c / n:.1f}% |")
+    cmd = 100 * np.mean([s.command for s in scenes], 0)
+    print(f"\ncommands: left {cmd[0]:.1f}%, straight {cmd[1]:.1f}%, right {cmd[2]:.1f}%, unknown {cmd[3]:.1f}%; "
+          f"sensor-dependent scenes {100 * np.mean([s.sensor_dependent for s in scenes]):.1f}%\n")
+    print("| agent | NC | DAC | EP | TTC | C | PDMS |\n|---|---|---|---|---|---|---|")
+    for name, r in zip(("Human (expert)", "PDM-Closed", "Constant Velocity"), pdms_table(scenes)):
+        print(f"| {name} | " + " | ".join(f"{x:.1f}" for x in r) + " |")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in fields(DataConfig):
+        tup = isinstance(f.default, tuple)
+        ap.add_argument(f"--{f.name}", type=type(f.default[0] if tup else f.default), nargs="+" if tup else None, default=f.default)
+    ap.add_argument("--stats", action="store_true", help="print the test-split statistics and PDMS table")
+    ap.add_argument("--show", type=int, default=0, help="write PNGs of this many test scenes")
+    a = ap.parse_args()
+    cfg = DataConfig(**{f.name: tuple(getattr(a, f.name)) if isinstance(f.default, tuple) else getattr(a, f.name) for f in fields(DataConfig)})
+    t = time.time()
+    root = build_cache(cfg)
+    meta = _root_meta(root)
+    print(f"{root}: {meta['counts']} scenes, anchors {list(cfg.anchor_sizes)}, S_star N={cfg.n_anchors} "
+          f"({time.time() - t:.1f} s now; generation took {meta['time_s']})")
+    if a.stats:
+        stats(root)
+    if a.show:
+        show(load_scenes(root, "test")[: a.show], root / "show", cfg.bev_res)
+        print(f"wrote {a.show} PNGs to {root / 'show'}")
+
+
+if __name__ == "__main__":
+    main()
