@@ -1,0 +1,69 @@
+"""Smoke test of the main job at a tiny budget: pretrain -> finetune -> evaluate, as a user runs them (subprocesses),
+on a tiny synthetic split in a temporary folder. Checks that the checkpoints, a NAVSIM CSV per method and the table
+are produced, that the checkpoint alone rebuilds the model, and that every score is finite."""
+import csv
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_DATA = ["--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "256"]
+TINY_MODEL = ["--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
+              "--model.cnn_channels", "8", "16", "16", "32"]
+
+
+def run(*args):
+    proc = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"{' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+def test_pretrain_finetune_evaluate(tmp_path):
+    ck, res, root = tmp_path / "checkpoints", tmp_path / "results", tmp_path / "data"
+    common = ["--data.root", str(root), "--epochs", "1", "--batch_size", "8", "--workers", "1", "--device", "cpu"]
+    out1 = run("pretrain.py", *common, *TINY_DATA, *TINY_MODEL, "--out", str(ck / "pretrain.pt"),
+               "--run_dir", str(tmp_path / "runs" / "pretrain"))
+    assert "val PDMS" in out1
+    run("finetune.py", "--init", str(ck / "pretrain.pt"), "--out", str(ck / "finetune.pt"), "--epochs", "1",
+        "--batch_size", "8", "--workers", "1", "--device", "cpu", "--run_dir", str(tmp_path / "runs" / "finetune"))
+    run("pretrain.py", *common, *TINY_DATA, "--variant", "ego_mlp", "--out", str(ck / "ego_mlp.pt"),
+        "--run_dir", str(tmp_path / "runs" / "ego_mlp"))
+    out3 = run("evaluate.py", "--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--latency_repeats",
+               "2", "--device", "cpu")
+
+    # checkpoints: resolved config, anchors, RNG states, history; the file alone rebuilds the model
+    sys.path.insert(0, str(REPO))
+    from pretrain import load_checkpoint
+    for name, stage in (("pretrain.pt", "pretrain"), ("finetune.pt", "finetune")):
+        net, ckpt = load_checkpoint(ck / name)
+        assert ckpt["stage"] == stage and ckpt["epoch"] == 1
+        assert ckpt["anchors"].shape == (256, 8, 3) and {"python", "numpy", "torch"} <= set(ckpt["rng"])
+        assert ckpt["config"]["data"]["root"] == str(root)
+        assert all(math.isfinite(v) for row in ckpt["history"] for v in row.values() if isinstance(v, float))
+        assert torch.isfinite(net.V).all()
+    assert (tmp_path / "runs" / "pretrain" / "config.json").is_file()
+    assert (tmp_path / "runs" / "finetune" / "log.csv").is_file()
+    ft = torch.load(ck / "finetune.pt", weights_only=False)["history"]
+    assert {"L_KTO", "z0", "n_pos", "n_neg", "val_PDMS"} <= set(ft[-1])
+
+    # one NAVSIM CSV per method that ran; the average row is finite and in [0, 1]
+    for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft", "emplan"):
+        rows = list(csv.reader(open(res / "csv" / f"{method}.csv")))
+        assert rows[0][1:] == ["token", "valid", "no_at_fault_collisions", "drivable_area_compliance",
+                               "ego_progress", "time_to_collision_within_bound", "comfort",
+                               "driving_direction_compliance", "score"]
+        assert len(rows) == 1 + 6 + 1 and rows[-1][1] == "average"
+        assert 0.0 <= float(rows[-1][-1]) <= 1.0
+    # the table: every present method has six finite numbers; missing ones are named with their command
+    table = (res / "table1.md").read_text()
+    assert table.splitlines()[2] in out3  # the printed table is the saved one
+    for method in ("Human", "PDM-Closed", "Constant Velocity", "Ego-status MLP", "EMPlan w/o FT", "| EMPlan |"):
+        line = next(l for l in table.splitlines() if l.startswith(method if method.startswith("|") else f"| {method} |"))
+        nums = [float(x) for x in line.strip("|").split("|")[-6:]]
+        assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
+    assert "missing TransFuser-like" in table and "--variant single" in table
+    for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png"):
+        assert (res / "figures" / fig).stat().st_size > 10_000
