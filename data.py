@@ -172,38 +172,39 @@ class Map:
             self.strip(ref, el - 0.1, el - 0.25, WHITE), self.strip(ref, er + 0.25, er + 0.1, WHITE)
 
 
-def junction(M, arms, n_ew, n_ns, w, r, length=150.0):
-    """Signalised box junction. arms: subset of 'ENWS'; E-W road has n_ew lanes per direction, N-S n_ns."""
-    hx, hy = n_ns * w + 0.5 + r, n_ew * w + 0.5 + r          # box half extents (corner radius r)
-    M.drivable.append((np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]), "INTERSECTION"))
-    M.ground.append((M.drivable[-1][0].copy(), ASPHALT))
-    ang = dict(E=0.0, N=np.pi / 2, W=np.pi, S=-np.pi / 2)
-    for a in arms:       # arm reference lines point outwards from the box edge
+def junction(M, arms, n_ew, n_ns, w, r, skew, length=150.0):
+    """Signalised junction: arms (subset of 'ENWS'; W is the ego's approach) leave a convex INTERSECTION polygon at
+    skew[a] rad off the compass directions; the E-W road has n_ew lanes per direction, the N-S road n_ns."""
+    ang = {a: h + skew.get(a, 0.0) for a, h in dict(E=0.0, N=np.pi / 2, W=np.pi, S=-np.pi / 2).items()}
+    corners = []
+    for a in arms:       # arm reference lines point outwards from the junction edge
         u = np.array([np.cos(ang[a]), np.sin(ang[a])])
-        n = n_ew if a in "EW" else n_ns
-        start = u * (hx if a in "EW" else hy)
-        M.road(a, turtle((*start, ang[a]), [(length, 0.0)]), n, n, w)
+        n, cross = (n_ew, n_ns) if a in "EW" else (n_ns, n_ew)
+        R = (cross * w + 0.5) * 1.2 + r
+        M.road(a, turtle((*(u * R), ang[a]), [(length, 0.0)]), n, n, w)
+        corners += [u * R + s * (n * w + 0.5) * np.array([-u[1], u[0]]) for s in (-1, 1)]
         stop = M.lanes[f"{a}_b0"]["pts"][-1]
         M.strip(resample([offset(stop[None], 0.5 * w)[0], offset(stop[None], (0.5 - n) * w)[0]]), 0.0, -0.4, WHITE, chunk=50)
-        far = start - u * 2 * (hx if a in "EW" else hy) - u * 1.0          # light head across the box
-        M.lights.append(dict(xy=offset(np.r_[far, ang[a]][None], n * w / 2)[0], h=ang[a] + np.pi, group=a))
+        M.lights.append(dict(xy=offset(np.r_[-u * (R + 1.0), ang[a]][None], n * w / 2)[0], h=ang[a] + np.pi, group=a))
+    hull = cv2.convexHull(np.array(corners, np.float32)).reshape(-1, 2).astype(float)
+    M.drivable.append((hull, "INTERSECTION"))
+    M.ground.append((hull.copy(), ASPHALT))
     for a in arms:
         for b in arms:
             if a == b:
                 continue
-            turn = np.angle(np.exp(1j * (ang[b] - ang[a] - np.pi)))      # 0 straight, +pi/2 left, -pi/2 right
+            turn = np.angle(np.exp(1j * (ang[b] - ang[a] - np.pi)))      # ~0 straight, ~+pi/2 left, ~-pi/2 right
             n_in, n_out = (n_ew if a in "EW" else n_ns), (n_ew if b in "EW" else n_ns)
-            pairs = [(i, i) for i in range(min(n_in, n_out))] if abs(turn) < 0.1 else [(0, 0)] if turn > 0 else [(n_in - 1, n_out - 1)]
+            pairs = [(i, i) for i in range(min(n_in, n_out))] if abs(turn) < 0.6 else [(0, 0)] if turn > 0 else [(n_in - 1, n_out - 1)]
             for i, j in pairs:
                 p0, p3 = M.lanes[f"{a}_b{i}"]["pts"][-1], M.lanes[f"{b}_f{j}"]["pts"][0]
                 # quintic Bezier with three collinear control points at each end: zero curvature where it meets the lanes
-                c = np.hypot(*(p3[:2] - p0[:2])) * (0.2 if abs(turn) < 0.1 else 0.22)
+                c = np.hypot(*(p3[:2] - p0[:2])) * (0.2 if abs(turn) < 0.6 else 0.22)
                 d0, d3 = np.r_[np.cos(p0[2]), np.sin(p0[2])], np.r_[np.cos(p3[2]), np.sin(p3[2])]
                 P = [p0[:2], p0[:2] + c * d0, p0[:2] + 2 * c * d0, p3[:2] - 2 * c * d3, p3[:2] - c * d3, p3[:2]]
                 tb = np.linspace(0, 1, 80)[:, None]
                 curve = sum(comb(5, m) * (1 - tb) ** (5 - m) * tb ** m * P[m] for m in range(6))
                 M.lanes[f"c_{a}{i}_{b}{j}"] = dict(pts=resample(curve), w=w, kind="LANE_CONNECTOR", group=f"c_{a}_{b}")
-    return hx, hy
 
 
 def route(M, lane_ids):
@@ -373,9 +374,9 @@ def render_cameras(ground, objects, hw):
             red = lambda f, v: f.reduceat(v, starts)
             return (red(np.maximum, z) > NEAR) & (red(np.minimum, z) < 150) & ~red(np.minimum, x > z * tan + 1).astype(bool) & ~red(np.minimum, -x > z * tan + 1).astype(bool)
 
-        starts = np.cumsum([0] + [len(g) for g, _ in ground[:-1]])
-        pcg = cam(np.c_[np.concatenate([g for g, _ in ground]), np.zeros(starts[-1] + len(ground[-1][0]))])
-        for (g, color), st, vis in zip(ground, starts, visible(pcg, starts)):
+        starts = np.cumsum([0] + [len(g) for g, _ in ground])
+        pcg = cam(np.concatenate([np.c_[g, np.zeros(len(g))] for g, _ in ground] + [np.zeros((1, 3))]))
+        for (g, color), st, vis in zip(ground, starts, visible(pcg, starts[:-1]) if ground else []):
             if vis:
                 draw(pcg[st: st + len(g)], color)
         for x, y, h, l, w, z0, z1, color, front in order:
@@ -434,6 +435,13 @@ def queue(rng, path, s_tail, n, v_des, go_at=np.inf):
     return ents
 
 
+def crossing(rng, q, a, b, d_hit, t_hit):
+    """A pedestrian crossing the road at pose q from lateral offset a to b, at offset d_hit at time t_hit."""
+    p, vp = extend(resample([offset(q[None], a)[0], offset(q[None], b)[0]]), 5, 30), rng.uniform(1.0, 1.8)
+    go = t_hit - abs(d_hit - a) / vp
+    return Ent("pedestrian", p, 5 + max(0.0, T0 - go) * vp, 0, 0.6, 0.6, 1.75, vp, walk=True, go_at=max(go, T0), color=(190, 50, 170))
+
+
 def road_world(rng, fam):
     highway = fam in ("cruise", "cut_in", "lead_brake") and rng.random() < 0.4
     limit = rng.uniform(22, 31) if highway else rng.uniform(8, 16)
@@ -445,7 +453,7 @@ def road_world(rng, fam):
     segs = [(330.0, 0.0)]
     if fam == "curve" or (not highway and rng.random() < 0.35) or (highway and rng.random() < 0.3):
         R = rng.uniform(300, 700) if highway else rng.uniform(35, 150)
-        c0 = max(5.0, s_sp + 2 * v0 + rng.uniform(-45, 35))
+        c0 = max(5.0, s_sp + 2 * v0 + (rng.uniform(-40, 12) if fam == "curve" else rng.uniform(-45, 35)))
         arc = min(rng.uniform(0.3, 1.6) * R, 330 - c0 - 80)
         segs = [(c0, 0.0), (arc, rng.choice([-1, 1]) / R), (330 - c0 - arc, 0.0)]
     M = Map(); ref = turtle((0.0, 0.0, 0.0), segs)
@@ -470,7 +478,7 @@ def road_world(rng, fam):
     if fam == "queue":
         standstill = rng.random() < 0.4
         v0 = 0.0 if standstill else v0
-        D = EGO_FRONT + rng.uniform(2.5, 5) if standstill else rng.uniform(v0 ** 2 / 5 + 10, 80)
+        D = EGO_FRONT + rng.uniform(2.5, 5) if standstill else v0 ** 2 / 5 + 10 + rng.uniform(0, 2.5 * v0 + 10)
         ents += queue(rng, lane(k), EXT + s_sp + D, int(rng.integers(2, 6)), limit, go_at=rng.uniform(-1.5, 2.0) if standstill else np.inf)
         for j in (k - 1, k + 1):
             if 0 <= j < nf and rng.random() < 0.5:
@@ -498,18 +506,13 @@ def road_world(rng, fam):
                 ents = [e for e in ents if np.hypot(*(e.path[int(e.s)][:2] - p[:2])) > 130]
     if fam == "pedestrian":
         D = rng.uniform(max(20, v0 ** 2 / 5 + 12), 65)
-        q = ref[int(min(len(ref) - 1, s_sp + D))]
-        a, b = (-nf * w - 2.2, nb * w + 2.2) if rng.random() < 0.5 else (nb * w + 2.2, -nf * w - 2.2)
-        pp = extend(resample([offset(q[None], a)[0], offset(q[None], b)[0]]), 5, 30)
-        vp = rng.uniform(1.0, 1.8)
-        t_hit = (D - EGO_FRONT) / max(v0, 1.0) + rng.uniform(-1.5, 1.0) + T0
-        go = t_hit - abs(-(k + 0.5) * w - a) / vp
-        s_p = 5 + max(0.0, T0 - go) * vp
-        ents.append(Ent("pedestrian", pp, s_p, 0, 0.6, 0.6, 1.75, vp, walk=True, go_at=max(go, T0), color=(190, 50, 170)))
+        ab = (-nf * w - 2.2, nb * w + 2.2)
+        ents.append(crossing(rng, ref[int(min(len(ref) - 1, s_sp + D))], *(ab if rng.random() < 0.5 else ab[::-1]),
+                             -(k + 0.5) * w, (D - EGO_FRONT) / max(v0, 1.0) + rng.uniform(-1.5, 1.0) + T0))
     if fam == "cut_in":
         j = k + (1 if k + 1 < nf and (k == 0 or rng.random() < 0.5) else -1)
-        vc, tc, dur = v0 * rng.uniform(0.65, 1.0), rng.uniform(-1.5, 1.0), rng.uniform(2.5, 4.0)
-        base = lane(j); s_c0 = EXT + s_sp + EGO_FRONT + rng.uniform(3, 15) + 2.3
+        vc, tc, dur = v0 * rng.uniform(0.5, 0.85), rng.uniform(-0.5, 1.5), rng.uniform(2.5, 4.0)
+        base = lane(j); s_c0 = EXT + s_sp + EGO_FRONT + rng.uniform(5, 12) + 2.3 + (v0 - vc) * 2
         sa = s_c0 + vc * (tc - T0); u = np.clip((np.arange(len(base)) - sa) / (vc * dur + 1), 0, 1)
         ents.append(car(rng, resample(offset(base, (j - k) * w * (3 * u ** 2 - 2 * u ** 3))), s_c0, vc, vc))
     ents += walkers(rng, M, int(rng.integers(0, 4)))
@@ -517,23 +520,28 @@ def road_world(rng, fam):
 
 
 def junction_world(rng, fam):
-    arms = "ENWS" if fam != "t_junction" else "ENWS".replace(str(rng.choice(list("ENS"))), "")
+    arms = "ENWS" if fam != "t_junction" else "ENWS".replace(str(rng.choice(list("ENS"), p=[0.5, 0.25, 0.25])), "")
     n_ew, n_ns, w = int(rng.integers(1, 3)), int(rng.integers(1, 3)), rng.uniform(3.2, 3.7)
-    M = Map(); hx, hy = junction(M, arms, n_ew, n_ns, w, rng.uniform(6, 10))
+    skew = {a: rng.uniform(-0.1 if a == "S" else -0.3, 0.3) * (rng.random() < 0.7) for a in "ENS"}   # no hairpin rights
+    M = Map(); junction(M, arms, n_ew, n_ns, w, rng.uniform(6, 10), skew)
     red = fam == "red_light" or (fam == "t_junction" and rng.random() < 0.3)
     for L in M.lights:
         L["red"] = (L["group"] in "EW") == red
-    b = str(rng.choice([a for a in "ENS" if a in arms]))
+    opts = [a for a in "ENS" if a in arms]                 # route: E straight, N left, S right
+    p = np.array([dict(E=0.25, N=0.35, S=0.4)[a] for a in opts])
+    b = str(rng.choice(opts, p=p / p.sum()))
     i, j = {"E": (int(rng.integers(n_ew)),) * 2, "N": (0, 0), "S": (n_ew - 1, n_ns - 1)}[b]
     ids = [f"W_b{i}", f"c_W{i}_{b}{j}", f"{b}_f{j}"]
     limit = rng.uniform(9, 15)
     L_in = len(M.lanes[f"W_b{i}"]["pts"]) - 1                # arc length of the stop line on every inbound path
     v0 = limit * rng.uniform(0.4, 1.0)
     if red:
-        v0 = 0.0 if rng.random() < 0.3 else v0
-        D = EGO_FRONT + rng.uniform(2, 4) if v0 == 0 else rng.uniform(v0 ** 2 / 4 + 8, 70)
+        v0 = 0.0 if rng.random() < 0.15 else v0             # the event falls inside the 4 s horizon
+        v0 = v0 if b == "E" else v0 * 0.7
+        D = EGO_FRONT + rng.uniform(2, 4) if v0 == 0 else 1.6 * v0 + v0 ** 2 / 4.4 + rng.uniform(3, 12)
     else:
-        D = (rng.uniform(-2, 22) if b != "E" else rng.uniform(-10, 50)) + 2 * v0
+        v0 = v0 if b == "E" else rng.uniform(2.5, 7.0)
+        D = (rng.uniform(-10, 50) if b == "E" else rng.uniform(-8, 8)) + 1.5 * v0
     ents, flow = [], lambda: limit * rng.uniform(0.6, 1.0)
 
     def through(a, i, n_stop, s_list, v, red_arm):
@@ -549,20 +557,25 @@ def junction_world(rng, fam):
         n = n_ew if a in "EW" else n_ns
         red_arm = (a in "EW") == red
         for q in range(n):
-            gaps = rng.uniform(9, 30, rng.integers(0, 4)) if red_arm else rng.uniform(12, 40, rng.integers(0, 5))
-            start = rng.uniform(3, 12) if red_arm else rng.uniform(-12, 25)
+            gaps = rng.uniform(9, 30, rng.integers(0, 4)) if red_arm else rng.uniform(9, 18, rng.integers(3, 7))
+            start = rng.uniform(3, 12) if red_arm else rng.uniform(-20, 10)
             ents += through(a, q, 0, start + np.r_[0, np.cumsum(gaps)][: len(gaps)], flow(), red_arm)
-    if rng.random() < 0.5 and D > 15:                       # traffic ahead of the ego in its own lane
-        o = "E" if i < n_ew else None
-        if o and "E" in arms:
-            ents += through("W", i, 0, [D - EGO_FRONT - rng.uniform(8, 14)], v0, red)
+    if rng.random() < 0.5 and D > 15:                       # a car ahead of the ego on the same movement
+        ents.append(car(rng, lane_path(M, ids), EXT + L_in - D + EGO_FRONT + 4 + v0 * rng.uniform(1.0, 1.8), v0,
+                        limit, red_s=EXT + L_in - 1.0 if red else np.inf))
+    if not red and rng.random() < 0.4:                      # a pedestrian crossing the exit arm
+        n_out = n_ew if b in "EW" else n_ns
+        s_q = L_in + len(M.lanes[ids[1]]["pts"]) + 2.0
+        q = route(M, ids)[int(s_q)]
+        ents.append(crossing(rng, q, *(np.array([-1, 1]) * (n_out * w + 2.2) + (j + 0.5) * w)[:: rng.choice([-1, 1])], 0.0,
+                             (s_q - (L_in - D)) / max(0.7 * v0, 3.0) + rng.uniform(-1.5, 1.0) + T0))
     ents += walkers(rng, M, int(rng.integers(0, 4)))
     ego = dict(ids=ids, s=EXT + L_in - D, v=v0, lat=(0.2, 0.45) if b == "S" else (-0.2, 0.2), adj=[], red_s=EXT + L_in - rng.uniform(0.3, 1.5) if red else np.inf)
     return M, ego, ents, limit, red
 
 
-FAMILIES = {"cruise": 1.0, "curve": 1.2, "lead_brake": 0.8, "queue": 0.8, "obstacle": 1.0, "pedestrian": 0.8,
-            "cut_in": 0.8, "junction": 1.6, "t_junction": 1.2, "red_light": 1.2}
+FAMILIES = {"cruise": 0.5, "curve": 1.5, "lead_brake": 1.0, "queue": 1.0, "obstacle": 1.0, "pedestrian": 1.0,
+            "cut_in": 0.9, "junction": 1.6, "t_junction": 1.2, "red_light": 1.4}          # relative frequencies
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -639,8 +652,8 @@ def build_scene(cfg, rng, token):
     lc = plan_lane_change(path, ego["s"], ego["v"], ego["adj"], ents, X)
     if lc is not None:
         path = resample(offset(path, lc))
-    prm = dict(v_des=limit * rng.uniform(0.8, 1.0), T=rng.uniform(1.2, 1.8), a_max=rng.uniform(1.0, 1.8),
-               b=rng.uniform(1.5, 2.5), red_s=ego["red_s"])
+    prm = dict(v_des=limit * rng.uniform(0.9, 1.05), T=rng.uniform(1.0, 1.6), a_max=rng.uniform(1.3, 2.0),
+               b=rng.uniform(2.0, 3.0), red_s=ego["red_s"])                   # human variation
     EX, EV, EA = drive(path, ego["s"], ego["v"], prm, X, V, ents)
     _, EVb, _ = drive(path, ego["s"], ego["v"], prm, X, V, ents, blind=True)
     pose0 = EX[I0]
