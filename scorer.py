@@ -6,20 +6,20 @@ scenes scored by NAVSIM itself.
 
     python scorer.py --benchmark        # trajectories/s on one thread, K=256 and K=8192
 
-One scene (MetricCache) and K candidates (K, 8, 3) of rear-axle poses at 0.5..4.0 s:
-  interpolate to 41 states at 10 Hz -> LQR + kinematic bicycle re-simulation -> ego boxes -> NC, DAC, DDC, EP, TTC, C
-  -> score = NC * DAC * (5 EP + 5 TTC + 2 C) / 12   (spec §1.12)
+One scene (MetricCache), K candidates (K, 8, 3) of rear-axle poses at 0.5..4.0 s -> 41 states at 10 Hz -> LQR +
+kinematic bicycle re-simulation -> ego boxes -> NC, DAC, DDC, EP, TTC, C -> NC * DAC * (5 EP + 5 TTC + 2 C) / 12.
 """
 import argparse
 import csv
 import math
 import os
+import pickle
 import time
 
 if __name__ == "__main__":                      # single-threaded BLAS for the benchmark (must precede numpy)
     for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import List, Optional
 
 import numpy as np
@@ -34,7 +34,6 @@ HALF_LENGTH, HALF_WIDTH, REAR_AXLE_TO_CENTER, FRONT_LENGTH, WHEEL_BASE = 5.176 /
 DT, N_STATES, N_FRAMES = 0.1, 41, 51          # 10 Hz; 41 simulated states (0..4 s); 51 observation frames (0..5 s)
 X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, YAW_RATE, YAW_ACC = range(11)   # NAVSIM StateIndex
 
-
 @dataclass
 class PDMConfig:
     """The constants of NAVSIM v1.1's PDMScorerConfig, LQR tracker and bicycle model (spec §1.3, §1.13)."""
@@ -42,34 +41,23 @@ class PDMConfig:
     progress_distance_threshold: float = 5.0     # m, EP normaliser threshold (strict >)
     ttc_stopped_speed: float = 5e-3              # m/s, TTC skips steps with ego speed below this
     stopped_speed: float = 5e-2                  # m/s, ego-stopped and track-stopped thresholds of NC
-    ddc_horizon: int = 10                        # steps (1.0 s) of the DDC sliding window
-    ddc_thresholds: tuple = (2.0, 6.0)           # m, DDC 1 / 0.5 / 0 bounds
-    q_lon: float = 10.0                          # LQR longitudinal Q
-    r_lon: float = 1.0                           # LQR longitudinal R
-    q_lat: tuple = (1.0, 10.0, 0.0)              # LQR lateral Q (lateral error, heading error, steering angle)
-    r_lat: float = 1.0                           # LQR lateral R
+    ddc: tuple = (10, 2.0, 6.0)                  # DDC window (steps = 1.0 s), 1 / 0.5 / 0 bounds (m)
+    lqr_lon: tuple = (10.0, 1.0)                 # longitudinal LQR Q, R
+    lqr_lat: tuple = (1.0, 10.0, 0.0, 1.0)       # lateral LQR Q (lateral error, heading error, steering), R
     horizon: int = 10                            # LQR tracking horizon (steps)
-    jerk_penalty: float = 1e-4                   # velocity-profile fit regulariser
-    curvature_rate_penalty: float = 1e-2         # curvature-profile fit regulariser
-    initial_curvature_penalty: float = 1e-10     # curvature-profile fit regulariser on kappa_0
-    stopping_gain: float = 0.5                   # P gain of the stopping controller
-    stopping_velocity: float = 0.2               # m/s, stopping controller engages below this
+    fit_penalties: tuple = (1e-4, 1e-2, 1e-10)   # profile fits: jerk, curvature rate, initial curvature
+    stopping: tuple = (0.5, 0.2)                 # stopping controller: P gain, engage below this speed (m/s)
     max_steering: float = math.pi / 3            # rad, bicycle model steering limit
-    tau_accel: float = 0.2                       # s, acceleration low-pass time constant
-    tau_steer: float = 0.05                      # s, steering low-pass time constant
+    tau: tuple = (0.2, 0.05)                     # s, low-pass time constants of acceleration and steering
     chunk: int = 1024                            # candidates per vectorised chunk (bounds memory at large K)
 
-
 CFG = PDMConfig()
-
 
 @dataclass
 class MetricCache:
     """One scene's evaluator inputs, in the scene's current rear-axle frame (x forward, y left, CCW heading).
-
-    Candidate and reference poses are always relative to the ego rear axle `ego[:3]`, which is (0, 0, 0) for caches
-    in the local frame; a global ego pose works too (tests/golden.py keeps NAVSIM's global frame).
-    """
+    Candidate and reference poses are relative to the ego rear axle `ego[:3]`: (0, 0, 0) for caches in the local
+    frame; a global ego pose works too (tests/golden.py keeps NAVSIM's global frame)."""
     ego: np.ndarray                      # (7,) x, y, heading, vx, vy, ax, ay (rear axle; vel/acc in body frame)
     obj_tokens: List[str]                # (M,) track tokens
     obj_types: List[str]                 # (M,) names from OBJECT_TYPES
@@ -83,7 +71,7 @@ class MetricCache:
     centerline: np.ndarray               # (C, 3) route centerline x, y, heading (about 1 m spacing)
     reference: Optional[np.ndarray] = None   # (8, 3) PDM-Closed poses at 0.5..4.0 s, same frame as candidates
     speed_limit: float = 15.0            # m/s, for PDM-Closed's IDM (NAVSIM fallback_target_velocity 15)
-    red_light_polygons: List[np.ndarray] = field(default_factory=list)  # used by PDM-Closed only (v1.1 scoring ignores lights)
+    red_light_polygons: List[np.ndarray] = field(default_factory=list)  # PDM-Closed only (v1.1 scoring ignores them)
     drivable_holes: List[List[np.ndarray]] = field(default_factory=list)  # optional holes per drivable polygon
     lane_holes: List[List[np.ndarray]] = field(default_factory=list)      # optional holes per lane polygon
 
@@ -105,10 +93,9 @@ class MetricCache:
         boxes, present = arr("obj_boxes", (m, 11, 7), False), arr("obj_present", (m, 11), False)
         check(np.all(np.isfinite(boxes[present.astype(bool)])), "obj_boxes", "non-finite values in a present keyframe")
         check(len(self.obj_types) == m, "obj_types", f"{len(self.obj_types)} entries for {m} tokens")
-        bad = [t for t in self.obj_types if t not in OBJECT_TYPES]
-        check(not bad, "obj_types", f"unknown type {bad[:1]}, not in {OBJECT_TYPES}")
-        bad = [t for t in self.drivable_types if t not in DRIVABLE_TYPES]
-        check(not bad, "drivable_types", f"unknown type {bad[:1]}, not in {DRIVABLE_TYPES}")
+        for name, allowed in (("obj_types", OBJECT_TYPES), ("drivable_types", DRIVABLE_TYPES)):
+            bad = [t for t in getattr(self, name) if t not in allowed]
+            check(not bad, name, f"unknown type {bad[:1]}, not in {allowed}")
         for name, tname in (("drivable_polygons", "drivable_types"), ("lane_polygons", "lane_ids")):
             polys, types = getattr(self, name), getattr(self, tname)
             check(len(types) == len(polys), tname, f"{len(types)} entries for {len(polys)} {name}")
@@ -123,7 +110,6 @@ class MetricCache:
 
     def __getstate__(self):                      # never pickle the per-scene precomputation
         return {k: v for k, v in self.__dict__.items() if k != "_prep"}
-
 
 @dataclass
 class PDMResults:
@@ -145,48 +131,41 @@ def _ring_edges(rings):
     rings = [np.asarray(r, np.float64)[:-1 if np.array_equal(r[0], r[-1]) else None] for r in rings]
     return np.concatenate([np.concatenate([r, np.roll(r, -1, axis=0)], axis=1) for r in rings])
 
-
 def _interpolate_objects(c: MetricCache):
     """Spec §1.4: 11 keyframes -> 51 frames (linear, unwrapped heading); no extrapolation; single-keyframe tracks
     frozen in every frame; size and velocity (hence 'stopped') from the first appearance."""
-    m = len(c.obj_tokens)
+    m, boxes = len(c.obj_tokens), np.asarray(c.obj_boxes, np.float64)
     t_key, t_frame = np.arange(11, dtype=np.float64) * 0.5, np.arange(N_FRAMES, dtype=np.float64) * DT
     xyh, present, size, speed = np.zeros((m, N_FRAMES, 3)), np.zeros((m, N_FRAMES), bool), np.zeros((m, 2)), np.zeros(m)
-    boxes, pres = np.asarray(c.obj_boxes, np.float64), np.asarray(c.obj_present, bool)
-    for i, k in enumerate(map(np.flatnonzero, pres)):
+    for i, k in enumerate(map(np.flatnonzero, np.asarray(c.obj_present, bool))):
         if len(k) == 0:
             continue
         first = boxes[i, k[0]]
         size[i], speed[i] = first[3:5], math.hypot(first[5], first[6]) if c.obj_types[i] in AGENT_TYPES else 0.0
-        if len(k) == 1:
-            present[i], xyh[i] = True, first[:3]
-            continue
-        present[i] = (t_key[k[0]] <= t_frame) & (t_frame <= t_key[k[-1]])
+        # present only within [first, last] keyframe, except a single-keyframe track: there in all 51 frames (quirk)
+        present[i] = True if len(k) == 1 else (t_key[k[0]] <= t_frame) & (t_frame <= t_key[k[-1]])
         f = np.flatnonzero(present[i])
         for j, vals in enumerate((boxes[i, k, 0], boxes[i, k, 1], np.unwrap(boxes[i, k, 2]))):
             xyh[i, f, j] = np.interp(t_frame[f], t_key[k], vals)
         xyh[i, f, 2] = _wrap(xyh[i, f, 2])
     return xyh, present, size, speed
 
-
 class _Scene:
     """Everything of a MetricCache that does not depend on the candidates, computed once per cache."""
-
     def __init__(self, c: MetricCache):
         xyh, self.present, size, speed = _interpolate_objects(c)
         self.obj_xy, self.obj_cos, self.obj_sin = xyh[..., :2], np.cos(xyh[..., 2]), np.sin(xyh[..., 2])
         self.obj_hl, self.obj_hw = size[:, 0] / 2, size[:, 1] / 2                 # (M,) half length / width
         self.obj_radius = np.hypot(self.obj_hl, self.obj_hw)
-        self.obj_x_far = np.where(self.present, self.obj_xy[..., 0], 1e12)       # absent objects never meet
-        self.obj_y_far = np.where(self.present, self.obj_xy[..., 1], 1e12)
+        self.obj_xy_far = np.where(self.present[..., None], self.obj_xy, 1e12)   # absent objects never meet
         agent = np.array([t in AGENT_TYPES for t in c.obj_types], bool)
         self.obj_stopped = ~agent | (speed <= CFG.stopped_speed)                 # nuPlan is_track_stopped
         self.obj_value = np.where(agent, 0.0, 0.5)                               # NC value of an at-fault hit
-        prep = lambda polys, holes: [(e, np.r_[e[:, [0, 2]].min(), e[:, [1, 3]].min(), e[:, [0, 2]].max(),
-                                               e[:, [1, 3]].max()]) for e in
-                                     (_ring_edges([p] + list(h)) for p, h in zip(polys, list(holes) + [[]] * len(polys)))]
-        self.drivable, self.drivable_types = prep(c.drivable_polygons, c.drivable_holes), list(c.drivable_types)
-        self.lanes, self.lane_on_route = prep(c.lane_polygons, c.lane_holes), [i in c.route_lane_ids for i in c.lane_ids]
+        edges = lambda polys, holes: [_ring_edges([p, *h]) for p, h in zip(polys, [*holes] + [[]] * len(polys))]
+        bbox = lambda e: np.r_[e[:, [0, 2]].min(), e[:, [1, 3]].min(), e[:, [0, 2]].max(), e[:, [1, 3]].max()]
+        self.drivable = [(e, bbox(e)) for e in edges(c.drivable_polygons, c.drivable_holes)]   # (edges, bbox) pairs
+        self.lanes = [(e, bbox(e)) for e in edges(c.lane_polygons, c.lane_holes)]
+        self.drivable_types, self.lane_on_route = list(c.drivable_types), [i in c.route_lane_ids for i in c.lane_ids]
         cl = np.asarray(c.centerline, np.float64)[:, :2]
         self.seg_a, self.seg_d = cl[:-1], np.diff(cl, axis=0)                    # (S, 2) centerline segments
         len2 = (self.seg_d ** 2).sum(-1)
@@ -194,20 +173,12 @@ class _Scene:
         self.seg_start = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
         self.ref_key, self.ref_metrics, self.pdm_closed = None, None, None
 
-
 def _prepare(c: MetricCache) -> _Scene:
     """Validate, then return the per-scene precomputation memoised on the cache (rebuilt if any input changed)."""
-    c.validate()
-    b = lambda a: np.asarray(a, np.float64).tobytes()
-    key = hash((b(c.ego), b(c.obj_boxes), np.asarray(c.obj_present, bool).tobytes(), tuple(c.obj_tokens),
-                tuple(c.obj_types), tuple(map(b, c.drivable_polygons)), tuple(c.drivable_types),
-                tuple(map(b, c.lane_polygons)), tuple(c.lane_ids), tuple(c.route_lane_ids), b(c.centerline),
-                tuple(b(h) for hs in list(c.drivable_holes) + list(c.lane_holes) for h in hs), c.speed_limit,
-                tuple(map(b, c.red_light_polygons))))
-    prep = c.__dict__.get("_prep")
-    if prep is None or prep[0] != key:
-        prep = c.__dict__["_prep"] = (key, _Scene(c))
-    return prep[1]
+    key = hash(pickle.dumps({k: v for k, v in c.validate().__dict__.items() if k not in ("_prep", "reference")}))
+    if c.__dict__.get("_prep", (None,))[0] != key:
+        c.__dict__["_prep"] = (key, _Scene(c))
+    return c.__dict__["_prep"][1]
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -225,10 +196,8 @@ def _crossing_inside(qx, qy, edges):
               (qy >= np.minimum(y1, y2)) & (qy <= np.maximum(y1, y2))
     return odd & ~on_edge.any(axis=0)
 
-
 class _Points:
-    """Points bucketed once by x (radix sort of 1 m bins) so that each polygon visits only those of its x-range."""
-
+    """Points (N, 2) bucketed once by x (radix sort of 1 m bins): each polygon visits only those of its x-range."""
     def __init__(self, flat):
         self.x0 = np.nanmin(flat[:, 0]) if np.isfinite(flat[:, 0]).any() else 0.0
         key = self._bin(np.nan_to_num(flat[:, 0], nan=np.inf))
@@ -241,13 +210,12 @@ class _Points:
     def inside(self, edges, bbox):
         """(N,) bool in the original order: strictly inside the polygon with these edges and bounding box."""
         out = np.zeros(self.sx.shape, bool)
-        lo, hi = np.searchsorted(self.key, self._bin(bbox[0]), "left"), np.searchsorted(self.key, self._bin(bbox[2]), "right")
+        lo, hi = (np.searchsorted(self.key, self._bin(b), side) for b, side in ((bbox[0], "left"), (bbox[2], "right")))
         sx, sy = self.sx[lo:hi], self.sy[lo:hi]
         idx = np.flatnonzero((sx > bbox[0]) & (sx < bbox[2]) & (sy > bbox[1]) & (sy < bbox[3]))
         if len(idx):
             out[self.order[idx + lo]] = _crossing_inside(sx[idx], sy[idx], edges)
         return out
-
 
 def _boxes_overlap(d, ca, sa, la, wa, cb, sb, lb, wb):
     """Separating-axis test of oriented rectangles A, B (touching counts, as shapely `intersects`).
@@ -258,17 +226,14 @@ def _boxes_overlap(d, ca, sa, la, wa, cb, sb, lb, wb):
     return ((dua <= la + lb * c + wb * s) & (dva <= wa + lb * s + wb * c) &
             (dub <= lb + la * c + wa * s) & (dvb <= wb + la * s + wa * c))
 
-
 def _relative_angle(rx, ry, h, ox, oy):
     """nuPlan's relative angle: arccos(ego heading . unit(object - ego rear axle)), NaN at zero distance (no clip)."""
-    vx, vy = ox - rx, oy - ry
+    vx, vy, n = ox - rx, oy - ry, np.hypot(ox - rx, oy - ry)
     with np.errstate(divide="ignore", invalid="ignore"):
-        n = np.hypot(vx, vy)
         return np.arccos(np.cos(h) * (vx / n) + np.sin(h) * (vy / n))
 
-
 def _ego_geometry(states):
-    """Spec §1.2: centre = rear axle + 1.461 m along heading; corners FL, RL, RR, FR -> (K, T, 4, 2), centre (K, T, 2)."""
+    """Spec §1.2: centre = rear axle + 1.461 m along heading; corners FL, RL, RR, FR (K, T, 4, 2), centre (K, T, 2)."""
     cos, sin = np.cos(states[..., HEADING]), np.sin(states[..., HEADING])
     cx, cy = states[..., X] + REAR_AXLE_TO_CENTER * cos, states[..., Y] + REAR_AXLE_TO_CENTER * sin
     corners = np.empty(states.shape[:-1] + (4, 2))
@@ -279,23 +244,16 @@ def _ego_geometry(states):
 
 
 # ------------------------------------------------------------------------------------------------ simulation
-def _wrap(a):
-    return np.arctan2(np.sin(a), np.cos(a))                                     # NAVSIM normalize_angle
-
-
-def _principal(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi                                     # nuPlan principal_value
-
+_wrap = lambda a: np.arctan2(np.sin(a), np.cos(a))                             # NAVSIM normalize_angle
+_principal = lambda a: (a + np.pi) % (2 * np.pi) - np.pi                        # nuPlan principal_value
 
 def interpolate_poses(ego, traj):
     """Spec §1.1 steps 3-4: (K, 8, 3) poses relative to the ego rear axle -> (K, 41, 3) in the cache frame.
     The real initial pose is prepended at t=0; x, y linear, heading unwrapped then linear (interp1d in us)."""
-    ce, se = math.cos(ego[2]), math.sin(ego[2])
-    knots = np.empty((len(traj), 9, 3))
-    knots[:, 0] = ego[:3]
-    knots[:, 1:, 0] = ego[0] + ce * traj[..., 0] - se * traj[..., 1]             # relative_to_absolute_poses
-    knots[:, 1:, 1] = ego[1] + se * traj[..., 0] + ce * traj[..., 1]
-    knots[:, 1:, 2] = _wrap(ego[2] + traj[..., 2])
+    c, s = math.cos(ego[2]), math.sin(ego[2])                                    # relative_to_absolute_poses:
+    glob = np.stack([ego[0] + c * traj[..., 0] - s * traj[..., 1], ego[1] + s * traj[..., 0] + c * traj[..., 1],
+                     _wrap(ego[2] + traj[..., 2])], -1)
+    knots = np.concatenate([np.broadcast_to(ego[:3], (len(traj), 1, 3)), glob], axis=1)
     knots[..., 2] = np.unwrap(knots[..., 2], axis=1)
     t_knot, t = np.arange(9) * 500000, np.arange(N_STATES) * 100000              # us
     hi = np.clip(np.searchsorted(t_knot, t, side="left"), 1, 8)
@@ -304,7 +262,6 @@ def interpolate_poses(ego, traj):
     out[..., 2] = _principal(out[..., 2])
     return out
 
-
 def _velocity_fit_matrix(m=N_STATES - 1, dt=DT):
     """pinv(A^T A + jerk R^T R) of the velocity least squares (batch_lqr_utils). A^T A does not depend on the
     headings (cos^2 + sin^2 = 1): entry (j, k) = c_j c_k (m - max(j, k)), c_0 = dt, c_j = dt^2."""
@@ -312,27 +269,22 @@ def _velocity_fit_matrix(m=N_STATES - 1, dt=DT):
     ata = c[:, None] * c[None, :] * (m - np.maximum(j[:, None], j[None, :]))
     # nuPlan's banded "difference" matrix: its second assignment overwrites the first, leaving -I plus one +1 in the
     # last column, so the "jerk" penalty is in effect a penalty on the accelerations. Reproduced as is.
-    band = np.zeros((m - 2, m - 1))
-    band[:, 1:] = np.eye(m - 2)
-    band[:, :-1] = -np.eye(m - 2)
-    r = np.concatenate([np.zeros((m - 2, 1)), band], axis=1)
-    return np.linalg.pinv(ata + CFG.jerk_penalty * r.T @ r), c
-
+    r = np.zeros((m - 2, m))                                                    # columns: v0, a_0..a_{m-2}
+    r[:, 1:m - 1], r[-1, -1] = -np.eye(m - 2), 1.0
+    return np.linalg.pinv(ata + CFG.fit_penalties[0] * r.T @ r), c
 
 def _lateral_coefficients(hz=CFG.horizon):
     """With v_k = v + k*alpha (constant acceleration, k = 0..hz-1), every entry of NAVSIM's composed lateral system
     x_N = A x_0 + B u + g is a polynomial in (v, alpha) with these coefficients; g is linear in kappa_k as well."""
     k = np.arange(hz, dtype=np.float64)
     rest, later = hz - 1 - k, np.array([k[i + 1:].sum() for i in range(hz)])     # count / index sum of later steps
-    c1, c2, c3 = rest, k * rest + later, k * later
+    c1, c2, c3 = rest, k * rest + later, k * later                               # kappa_k weights of g
     poly = dict(a01=(hz, k.sum()), a02=(c1.sum(), c2.sum(), c3.sum()), b1=(rest.sum(), later.sum()),
                 b0=((k * c1).sum(), (k * c2).sum(), (k * c3).sum()))
     return poly, np.stack([np.ones(hz), k, c1, c2, c3], axis=1)                  # (hz, 5) kappa weights
 
-
 _VEL_PINV, _VEL_C = _velocity_fit_matrix()
 _LAT, _LAT_KAPPA = _lateral_coefficients()
-
 
 def _fit_profiles(poses):
     """Spec §1.3 reference profiles: regularised least squares of (v0, accelerations) and (kappa0, curvature rates)
@@ -343,9 +295,9 @@ def _fit_profiles(poses):
     v = sol[:, :1] + np.pad(np.cumsum(sol[:, 1:] * DT, axis=1), ((0, 0), (1, 0)))
     # Curvature: minimise sum (v_i dt k_i - dh_i)^2 + (lambda/dt^2) sum (k_i - k_{i-1})^2 + eps k_0^2 over the
     # profile k itself (same minimiser as NAVSIM's pinv over (k0, rates)); tridiagonal -> Thomas algorithm.
-    w, mu, n = v * DT, CFG.curvature_rate_penalty / DT ** 2, v.shape[1]
+    w, mu, n = v * DT, CFG.fit_penalties[1] / DT ** 2, v.shape[1]
     diag, rhs = w * w + 2 * mu, w * _wrap(np.diff(poses[..., 2], axis=1))
-    diag[:, 0] += CFG.initial_curvature_penalty - mu
+    diag[:, 0] += CFG.fit_penalties[2] - mu
     diag[:, -1] -= mu
     cp, dp, kappa = np.empty_like(w), np.empty_like(w), np.empty_like(w)
     cp[:, 0], dp[:, 0] = -mu / diag[:, 0], rhs[:, 0] / diag[:, 0]
@@ -357,10 +309,9 @@ def _fit_profiles(poses):
         kappa[:, i] = dp[:, i] - cp[:, i] * kappa[:, i + 1]
     return v, kappa
 
-
 def _simulate_poses(ego, ref):
     """Spec §1.3: batch LQR tracker + kinematic bicycle, 40 steps of 0.1 s from the logged state. ref (K, 41, 3)."""
-    k, hz, (q0, q1, _) = len(ref), CFG.horizon, CFG.q_lat
+    k, hz, (q0, q1, _, r_lat), (q_lon, r_lon) = len(ref), CFG.horizon, CFG.lqr_lat, CFG.lqr_lon
     v_prof, kappa = _fit_profiles(ref)
     kappa = np.concatenate([kappa, np.repeat(kappa[:, -1:], hz, axis=1)], axis=1)
     s = np.zeros((k, N_STATES, 11))
@@ -371,9 +322,9 @@ def _simulate_poses(ego, ref):
         hr = ref[:, t, 2]                                                        # errors w.r.t. the pose at index t
         e_lat, e_head = -(x - ref[:, t, 0]) * np.sin(hr) + (y - ref[:, t, 1]) * np.cos(hr), _wrap(h - hr)
         v_ref = v_prof[:, min(t + hz, v_prof.shape[1] - 1)]
-        stop = (v_ref <= CFG.stopping_velocity) & (v <= CFG.stopping_velocity)
-        acc_cmd = np.where(stop, -CFG.stopping_gain * (v - v_ref),
-                           -1.0 / (b_lon * CFG.q_lon * b_lon + CFG.r_lon) * b_lon * CFG.q_lon * (v - v_ref))
+        stop = (v_ref <= CFG.stopping[1]) & (v <= CFG.stopping[1])
+        acc_cmd = np.where(stop, -CFG.stopping[0] * (v - v_ref),
+                           -1.0 / (b_lon * q_lon * b_lon + r_lon) * b_lon * q_lon * (v - v_ref))
         # lateral LQR (batch_lqr._lateral_lqr_controller) over the horizon, x_N = A x_0 + B u + g with
         # A_k = I + v_k dt E01 + v_k dt / L E12, in closed form (see _lateral_coefficients)
         al = acc_cmd * DT
@@ -385,10 +336,10 @@ def _simulate_poses(ego, ref):
         b1 = DT * DT / WHEEL_BASE * (_LAT["b1"][0] * v + _LAT["b1"][1] * al)
         err0 = e_lat + a01 * e_head + a02 * d - DT * DT * (vv * ks[:, 2] + va * ks[:, 3] + aa * ks[:, 4])
         err1 = _wrap(e_head + a01 / WHEEL_BASE * d - DT * (v * ks[:, 0] + al * ks[:, 1]))
-        rate_cmd = np.where(stop, 0.0, -(b0 * q0 * err0 + b1 * q1 * err1) / (b0 * b0 * q0 + b1 * b1 * q1 + CFG.r_lat))
+        rate_cmd = np.where(stop, 0.0, -(b0 * q0 * err0 + b1 * q1 * err1) / (b0 * b0 * q0 + b1 * b1 * q1 + r_lat))
         # kinematic bicycle with first-order command delays; derivatives use the current v and steering
-        a_new = DT / (DT + CFG.tau_accel) * (acc_cmd - a) + a
-        rate = (DT / (DT + CFG.tau_steer) * ((DT * rate_cmd + d) - d) + d - d) / DT
+        a_new = DT / (DT + CFG.tau[0]) * (acc_cmd - a) + a
+        rate = (DT / (DT + CFG.tau[1]) * ((DT * rate_cmd + d) - d) + d - d) / DT
         x, y = x + v * np.cos(h) * DT, y + v * np.sin(h) * DT
         h = _principal(h + v * np.tan(d) / WHEEL_BASE * DT)
         v = v + a_new * DT
@@ -400,14 +351,13 @@ def _simulate_poses(ego, ref):
         a, w = a_new, w_new
     return s
 
-
 def simulate(cache: MetricCache, trajectories) -> np.ndarray:
     """(K, 8, 3) rear-axle poses at 0.5..4.0 s relative to the ego -> (K, 41, 11) simulated states (NAVSIM layout,
     cache frame). Rows are independent: a NaN row gives NaN states and leaves the others unchanged."""
     traj, ego = np.asarray(trajectories, np.float64), np.asarray(cache.ego, np.float64)
     if traj.ndim != 3 or traj.shape[1:] != (8, 3):
         raise ValueError(f"trajectories: expected (K, 8, 3), got {traj.shape}")
-    with np.errstate(invalid="ignore", over="ignore"):
+    with np.errstate(all="ignore"):
         return _simulate_poses(ego, interpolate_poses(ego, traj))
 
 
@@ -416,8 +366,7 @@ def _ego_areas(sc: _Scene, corners, center, rear):
     """Spec §1.5: MULTIPLE_LANES (> 1 lane holds a corner, none holds all 4), NON_DRIVABLE_AREA (a corner in no
     ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE polygon), ONCOMING_TRAFFIC (centre in no on-route lane) per (K, T), and
     rear axle inside an INTERSECTION (for TTC). All strict interior, as shapely `contains`."""
-    k, t = center.shape[:2]
-    n = k * t
+    (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]
     pts = _Points(np.concatenate([corners.reshape(-1, 2), center.reshape(-1, 2), rear.reshape(-1, 2)]))
     all4 = np.frombuffer(np.ones(4, bool).tobytes(), np.uint32)[0]
     # the (K*T*4,) corner flags viewed as one uint32 per (k, t): != 0 -> some corner inside, == all4 -> all four
@@ -435,7 +384,6 @@ def _ego_areas(sc: _Scene, corners, center, rear):
     return (((n_touched > 1) & ~one_lane).reshape(k, t), (corner_ok.view(np.uint32) != all4).reshape(k, t),
             ~on_route.reshape(k, t), junction.reshape(k, t))
 
-
 def _contacts(sc, center, cos, sin, shift, f_idx):
     """All (k, t, f, m) with the ego box at step t shifted by shift[..., f, :] overlapping object m at frame
     t + f_idx[f]. Bounding-circle prefilter per object, then the exact separating-axis test on the survivors."""
@@ -443,7 +391,7 @@ def _contacts(sc, center, cos, sin, shift, f_idx):
     centers = center[:, :, None, :] + shift                                       # (K, T, F, 2)
     cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)       # (K, T*F)
     frame = (np.arange(t_n)[:, None] + f_idx[None, :]).ravel()                    # (T*F,)
-    ox, oy = sc.obj_x_far[:, frame], sc.obj_y_far[:, frame]                       # (M, T*F), absent = far away
+    ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]               # (M, T*F), absent = far away
     rad2, hits = (math.hypot(HALF_LENGTH, HALF_WIDTH) + sc.obj_radius + 1e-6) ** 2, []
     for mm in range(len(rad2)):
         dx, dy = cx - ox[mm], cy - oy[mm]
@@ -456,14 +404,11 @@ def _contacts(sc, center, cos, sin, shift, f_idx):
                         sc.obj_hl[mi], sc.obj_hw[mi])
     return ki[ok], ti[ok], fi[ok], mi[ok]
 
-
 def _first_contact_rule(k, m, ki, si, mi, bad):
-    """Per proposal k and token m, events ordered by si; an event counts only if no earlier event of the same
-    (k, m) was harmless (a harmless event puts the token on that proposal's ignore list)."""
+    """Events (k, si, m): counts only if no earlier event of the same (k, m) was harmless (-> ignore list)."""
     first_harmless = np.full(k * m, np.iinfo(np.int64).max)
     np.minimum.at(first_harmless, (ki * m + mi)[~bad], si[~bad])
     return bad & (si < first_harmless[ki * m + mi])
-
 
 def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
     """NC (spec §1.6): at every step 0..40 the ego box meets the objects of the same 10 Hz frame. Type by precedence:
@@ -471,8 +416,7 @@ def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
     heading, seen from the rear axle), front (front edge FL-FR touches), lateral. At fault: front, stopped track, or
     lateral while in multiple lanes / off-road; value 0 for agents, 0.5 for static objects, NC = min. A token whose
     first contact is not at fault is ignored for the rest of that proposal. Returns NC (K,)."""
-    k, m = states.shape[0], len(sc.obj_hl)
-    nc = np.ones(k)
+    k, m, nc = states.shape[0], len(sc.obj_hl), np.ones(states.shape[0])
     ki, ti, _, mi = _contacts(sc, center, cos, sin, np.zeros((1, 2)), np.array([0]))  # contacts at f = 0
     st, obj = states[ki, ti], sc.obj_xy[mi, ti]
     ego_stopped = np.hypot(st[:, VX], st[:, VY]) <= CFG.stopped_speed
@@ -481,13 +425,11 @@ def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
     front_mid = center[ki, ti] + HALF_LENGTH * np.stack([ca, sa], -1)            # front edge = zero-length box
     front = _boxes_overlap(obj - front_mid, ca, sa, 0.0, HALF_WIDTH, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
                            sc.obj_hl[mi], sc.obj_hw[mi])
-    stopped_track = sc.obj_stopped[mi]
-    lateral = ~stopped_track & ~behind & ~front
-    fault = ~ego_stopped & (stopped_track | (~behind & front) | (lateral & at_risk[ki, ti]))
+    stopped_track = sc.obj_stopped[mi]                                           # lateral = none of the others
+    fault = ~ego_stopped & (stopped_track | (~behind & front) | (~stopped_track & ~behind & ~front & at_risk[ki, ti]))
     counted = _first_contact_rule(k, m, ki, ti, mi, fault)
     np.minimum.at(nc, ki[counted], sc.obj_value[mi[counted]])
     return nc
-
 
 def time_to_collision(sc, states, cos, sin, center, at_risk_or_junction):
     """TTC (spec §1.9): for t = 0..40 and f = 0, 3, 6, 9 the ego box, moved by speed*(cos h, sin h)*0.1 f, meets the
@@ -506,23 +448,18 @@ def time_to_collision(sc, states, cos, sin, center, at_risk_or_junction):
     ttc[ki[_first_contact_rule(k, m, ki, ti * len(f_idx) + fi, mi, bad)]] = 0.0
     return ttc
 
-
 def drivable_area_compliance(non_drivable):
     """DAC (spec §1.7): 0 if at any step 0..40 a corner of the ego box lies in no ROADBLOCK / INTERSECTION /
     CARPARK_AREA / DRIVABLE_AREA polygon (strict interior; lanes do not count, the centre is not checked), else 1."""
     return np.where(non_drivable.any(axis=1), 0.0, 1.0)
 
-
 def driving_direction_compliance(center, oncoming):
     """DDC (spec §1.8): centre displacement summed over oncoming steps (centre in no on-route lane) in every
     11-sample window; max < 2 m -> 1, < 6 m -> 0.5, else 0. Weight 0 in v1.1 (reported only)."""
-    step = np.zeros(oncoming.shape)
-    step[:, 1:] = np.linalg.norm(center[:, 1:] - center[:, :-1], axis=-1)
-    step[~oncoming] = 0.0
-    padded = np.pad(step, ((0, 0), (CFG.ddc_horizon, 0)))
-    worst = np.lib.stride_tricks.sliding_window_view(padded, CFG.ddc_horizon + 1, axis=1).sum(-1).max(axis=1)
-    return np.where(worst < CFG.ddc_thresholds[0], 1.0, np.where(worst < CFG.ddc_thresholds[1], 0.5, 0.0))
-
+    step = np.where(oncoming, np.pad(np.linalg.norm(np.diff(center, axis=1), axis=-1), ((0, 0), (1, 0))), 0.0)
+    win, lo, hi = CFG.ddc
+    worst = np.lib.stride_tricks.sliding_window_view(np.pad(step, ((0, 0), (win, 0))), win + 1, axis=1).sum(-1).max(1)
+    return np.where(worst < lo, 1.0, np.where(worst < hi, 0.5, 0.0))
 
 def progress_raw(sc, center):
     """EP raw progress (spec §1.10): arc length of the box centre at t=40 minus t=0, projected on the centerline
@@ -535,9 +472,7 @@ def progress_raw(sc, center):
     arc = (sc.seg_start[seg] + frac[np.arange(len(seg)), seg] * sc.seg_len[seg]).reshape(-1, 2)
     return np.clip(arc[:, 1] - arc[:, 0], 0.0, None)
 
-
 _DX = np.diff(np.arange(N_STATES).astype(np.float64) * DT).mean()            # NAVSIM's savgol delta
-
 
 def comfort(states):
     """C (spec §1.11): all 41 simulated states, scipy savgol_filter exactly as NAVSIM (mode 'interp', values rounded
@@ -545,32 +480,28 @@ def comfort(states):
     |jerk| of |a| and |lon. jerk| (acc window 8 poly 2, then derivative window 41 poly 2) < 8.37 and < 4.13;
     heading phase-unwrapped, |yaw rate| (window 5, poly 2) < 0.95 and |yaw acc| (window 5, poly 3, 2nd deriv) < 1.93.
     Signals that share filter parameters are stacked into one savgol_filter call (rows are filtered independently)."""
-    ax, ay, hd = states[..., AX], states[..., AY], states[..., HEADING]
-    n = ax.shape[1]
+    ax, ay, hd, n = states[..., AX], states[..., AY], states[..., HEADING], states.shape[1]
     sg = lambda sig, win, poly, **kw: np.round(savgol_filter(sig, window_length=min(win, n), polyorder=poly,
                                                              axis=-1, **kw), 8)
     lon, lat = np.split(sg(np.concatenate([ax, ay]), n, 2), 2)
     acc = sg(np.concatenate([np.hypot(ax, ay), ax]), 8, 2)
     jerk, lon_jerk = np.split(sg(acc, n, 2, deriv=1, delta=_DX), 2)
-    adj = np.zeros_like(hd)                                                       # NAVSIM _phase_unwrap
-    adj[..., 1:] = np.cumsum(np.round(np.diff(hd, axis=-1) / (2 * np.pi)), axis=-1)
-    unwrapped = hd - 2 * np.pi * adj
+    unwrapped = hd - 2 * np.pi * np.pad(np.cumsum(np.round(np.diff(hd, axis=-1) / (2 * np.pi)), axis=-1),
+                                        ((0, 0), (1, 0)))                         # NAVSIM _phase_unwrap
     yaw_rate, yaw_acc = sg(unwrapped, 5, 2, deriv=1, delta=_DX), sg(unwrapped, 5, 3, deriv=2, delta=_DX)
     ok = (((lon > -4.05) & (lon < 2.40)).all(-1) & (np.abs(lat) < 4.89).all(-1) & (np.abs(jerk) < 8.37).all(-1) &
           (np.abs(lon_jerk) < 4.13).all(-1) & (np.abs(yaw_rate) < 0.95).all(-1) & (np.abs(yaw_acc) < 1.93).all(-1))
     return ok.astype(np.float64)
-
 
 def _score_states(sc: _Scene, states):
     """All per-proposal metrics of simulated states (K, 41, 11); EP normalisation is left to the caller."""
     corners, center, cos, sin = _ego_geometry(states)
     multiple, non_drivable, oncoming, junction = _ego_areas(sc, corners, center, states[..., :2])
     at_risk = multiple | non_drivable
-    return dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk),
+    return dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk), c=comfort(states),
+                ttc=time_to_collision(sc, states, cos, sin, center, at_risk | junction),
                 dac=drivable_area_compliance(non_drivable), ddc=driving_direction_compliance(center, oncoming),
-                progress=progress_raw(sc, center), c=comfort(states),
-                ttc=time_to_collision(sc, states, cos, sin, center, at_risk | junction))
-
+                progress=progress_raw(sc, center))
 
 def _aggregate(met, norm_raw):
     """Spec §1.10 EP and §1.12 score. norm_raw: (K,) max of progress*NC*DAC over the proposals of each candidate's
@@ -579,27 +510,23 @@ def _aggregate(met, norm_raw):
     with np.errstate(divide="ignore", invalid="ignore"):
         ep = np.where(norm_raw > CFG.progress_distance_threshold, met["progress"] * multi / norm_raw,
                       np.where(multi == 0.0, 0.0, 1.0))
-    w = CFG.weights
-    return ep, multi * (w[0] * ep + w[1] * met["ttc"] + w[2] * met["c"] + w[3] * met["ddc"]) / sum(w)
+    return ep, multi * np.dot(CFG.weights, [ep, met["ttc"], met["c"], met["ddc"]]) / sum(CFG.weights)
 
+def _row(r):
+    """One candidate as an (8, 3) float array, or all-NaN (invalid) for anything else."""
+    try:
+        r = np.asarray(r, np.float64)
+    except (TypeError, ValueError):
+        return np.full((8, 3), np.nan)
+    return r if r.shape == (8, 3) else np.full((8, 3), np.nan)
 
 def _check_rows(trajectories):
     """(K, 8, 3) float array with invalid rows zeroed, and the (K,) validity mask (wrong shape or non-finite)."""
-    if isinstance(trajectories, np.ndarray) and trajectories.ndim == 3 and trajectories.shape[1:] == (8, 3):
-        arr = trajectories.astype(np.float64)
-        valid = np.isfinite(arr).all(axis=(1, 2))
-        return np.where(valid[:, None, None], arr, 0.0), valid
-    rows = list(trajectories)
-    out, valid = np.zeros((len(rows), 8, 3)), np.zeros(len(rows), bool)
-    for i, r in enumerate(rows):
-        try:
-            r = np.asarray(r, np.float64)
-        except (TypeError, ValueError):
-            continue
-        if r.shape == (8, 3) and np.all(np.isfinite(r)):
-            out[i], valid[i] = r, True
-    return out, valid
-
+    if not (isinstance(trajectories, np.ndarray) and trajectories.ndim == 3 and trajectories.shape[1:] == (8, 3)):
+        trajectories = np.array([_row(r) for r in trajectories])
+    arr = np.asarray(trajectories, np.float64).reshape(-1, 8, 3)
+    valid = np.isfinite(arr).all(axis=(1, 2))
+    return np.where(valid[:, None, None], arr, 0.0), valid
 
 def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise") -> PDMResults:
     """PDM sub-scores of K candidates (K, 8, 3) (rear-axle poses at 0.5..4.0 s relative to the ego).
@@ -642,14 +569,12 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
     sc = _prepare(cache)
     if sc.pdm_closed is None:
         ego, cl = np.asarray(cache.ego, np.float64), np.asarray(cache.centerline, np.float64)
-        agent = np.array([t in AGENT_TYPES for t in cache.obj_types], bool)
-        now = np.asarray(cache.obj_present, bool)[:, 0]
-        b0 = np.asarray(cache.obj_boxes, np.float64)[now, 0]                 # (N, 7) objects at t=0
-        obs = [np.c_[b0[:, :2], np.maximum(b0[:, 3], b0[:, 4]) / 2, b0[:, 5:7] * agent[now, None]],
-               np.array([[1e9, 1e9, 0.0, 0.0, 0.0]])]                         # sentinel: never on the path
-        for poly in map(np.asarray, cache.red_light_polygons):               # x, y, half extent, vx, vy
-            obs.append(np.r_[poly.mean(0), np.ptp(poly, 0).max() / 2, 0.0, 0.0][None])
-        obs, frac, proposals = np.concatenate(obs), np.array([0.2, 0.4, 0.6, 0.8, 1.0])[:, None], []
+        b0 = _forecast_cache(cache).obj_boxes[:, 0]                          # (N, 7) objects at t=0
+        obs = np.concatenate([np.c_[b0[:, :2], np.maximum(b0[:, 3], b0[:, 4]) / 2, b0[:, 5:7]],  # x, y, r, vx, vy
+                              [[1e9, 1e9, 0.0, 0.0, 0.0]]] +                  # sentinel: never on the path
+                             [np.r_[p.mean(0), np.ptp(p, 0).max() / 2, 0, 0][None] for p in map(np.asarray,
+                                                                                             cache.red_light_polygons)])
+        frac, proposals, heading = np.array([0.2, 0.4, 0.6, 0.8, 1.0])[:, None], [], np.unwrap(cl[:, 2])
         for offset in (0.0, -1.0, 1.0):
             path = cl[:, :2] + offset * np.stack([-np.sin(cl[:, 2]), np.cos(cl[:, 2])], -1)
             arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
@@ -661,7 +586,7 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
                 rear = s_obs + v_obs * step * DT - obs[:, 2]                 # obstacle rear along the path
                 ahead = on_path & (rear > s)                                 # (5, N)
                 j = np.argmin(np.where(ahead, rear, np.inf), axis=1)
-                has = ahead[np.arange(5), j][:, None]
+                has = ahead[np.arange(5), j][:, None]                        # a lead exists
                 gap = np.where(has, rear[j][:, None] - s - FRONT_LENGTH, np.inf)
                 v_lead = np.where(has, np.maximum(v_obs[j][:, None], 0.0), v)
                 s_star = 1.0 + v * 1.5 + v * (v - v_lead) / (2 * math.sqrt(1.5 * 3.0))
@@ -669,13 +594,13 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
                 v_next = np.maximum(v + np.clip(acc, -3.0, 1.5) * DT, 0.0)
                 s, v = s + (v + v_next) / 2 * DT, v_next
                 traj_s.append(s[:, 0])
-            proposals += [_to_relative(ego, _path_poses(path, arc, sk[4::5])) for sk in np.array(traj_s).T]
+            proposals += [_to_relative(ego, np.stack([np.interp(sk, arc, p) for p in (path[:, 0], path[:, 1], heading)],
+                                                     -1)) for sk in np.array(traj_s)[4::5].T]   # at 0.5..4.0 s
         proposals, forecast = np.array(proposals), _forecast_cache(cache)   # (15, 8, 3)
         met = _score_states(_prepare(forecast), simulate(forecast, proposals))
         raw = met["progress"] * met["nc"] * met["dac"]
         sc.pdm_closed = proposals[int(np.argmax(_aggregate(met, np.full(len(raw), raw.max()))[1]))]
     return sc.pdm_closed.copy()
-
 
 def _project(path, arc, pts):
     """Arc length, signed lateral offset and unit tangent of points (N, 2) on a polyline."""
@@ -687,22 +612,10 @@ def _project(path, arc, pts):
     tan, r = d[j] / np.sqrt(l2[j])[:, None], rel[n, j]
     return arc[j] + f[n, j] * np.sqrt(l2[j]), tan[:, 0] * r[:, 1] - tan[:, 1] * r[:, 0], tan
 
-
-def _path_poses(path, arc, s):
-    """Poses (x, y, heading) at arc lengths s along a polyline (clamped to its ends)."""
-    s = np.clip(s, 0, arc[-1])
-    j = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(path) - 2)
-    d = path[j + 1] - path[j]
-    xy = path[j] + ((s - arc[j]) / np.maximum(arc[j + 1] - arc[j], 1e-12))[:, None] * d
-    return np.concatenate([xy, np.arctan2(d[:, 1], d[:, 0])[:, None]], axis=1)
-
-
 def _to_relative(ego, poses):
-    """Cache-frame poses -> poses relative to the ego rear axle."""
-    c, s = math.cos(ego[2]), math.sin(ego[2])
-    dx, dy = poses[:, 0] - ego[0], poses[:, 1] - ego[1]
+    """Cache-frame poses -> poses relative to the ego rear axle (inverse of relative_to_absolute_poses)."""
+    c, s, dx, dy = math.cos(ego[2]), math.sin(ego[2]), poses[:, 0] - ego[0], poses[:, 1] - ego[1]
     return np.stack([c * dx + s * dy, -s * dx + c * dy, _wrap(poses[:, 2] - ego[2])], -1)
-
 
 def _forecast_cache(cache: MetricCache) -> MetricCache:
     """Copy of the cache whose objects are those present at t=0, moved at constant velocity (PDM-Closed's view)."""
@@ -712,89 +625,71 @@ def _forecast_cache(cache: MetricCache) -> MetricCache:
     boxes[..., 5:7] *= agent[:, None, None]                                  # static objects do not move
     boxes[..., :2] += boxes[..., 5:7] * (np.arange(11) * 0.5)[None, :, None]
     pick = lambda xs: [x for x, k in zip(xs, keep) if k]
-    return MetricCache(cache.ego, pick(cache.obj_tokens), pick(cache.obj_types), boxes, np.ones(boxes.shape[:2], bool),
-                       cache.drivable_polygons, cache.drivable_types, cache.lane_polygons, cache.lane_ids,
-                       cache.route_lane_ids, cache.centerline, np.zeros((8, 3)), cache.speed_limit,
-                       drivable_holes=cache.drivable_holes, lane_holes=cache.lane_holes)
+    return replace(cache, obj_tokens=pick(cache.obj_tokens), obj_types=pick(cache.obj_types), obj_boxes=boxes,
+                   obj_present=np.ones(boxes.shape[:2], bool), reference=np.zeros((8, 3)))
 
 
 # ------------------------------------------------------------------------------------------------ CSV
 CSV_COLUMNS = ("token", "valid", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
                "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score")
 
-
 def write_csv(path, tokens, results) -> float:
     """NAVSIM's CSV (spec §4): an unnamed index column, one row per scene, then the `average` row = mean over valid
     rows of each column (per-scene scores averaged, never recombined). `results`: one PDMResults with (N,) arrays
     (one row per scene) or a list of per-scene PDMResults of length 1. Returns the average score."""
     results = [results] if isinstance(results, PDMResults) else results
-    cols = {c: np.concatenate([np.atleast_1d(getattr(r, c)) for r in results]) for c in CSV_COLUMNS[1:]}
+    cols = {c: np.concatenate([np.atleast_1d(getattr(r, c)) for r in results]) for c in CSV_COLUMNS[1:]}  # (N,)
     if len(cols["score"]) != len(tokens):
         raise ValueError(f"write_csv: {len(tokens)} tokens for {len(cols['score'])} result rows")
-    metrics = CSV_COLUMNS[2:]
+    metrics, fmt = CSV_COLUMNS[2:], lambda x: "" if np.isnan(x) else repr(float(x))
     avg = [float(np.nanmean(cols[m])) if np.any(~np.isnan(cols[m])) else float("nan") for m in metrics]
     with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow([""] + list(CSV_COLUMNS))
-        for i, tok in enumerate(tokens):
-            w.writerow([i, tok, bool(cols["valid"][i])] + ["" if np.isnan(cols[m][i]) else repr(float(cols[m][i]))
-                                                           for m in metrics])
-        w.writerow([len(tokens), "average", bool(np.all(cols["valid"]))] + [repr(a) for a in avg])
+        rows = [[i, tok, bool(cols["valid"][i])] + [fmt(cols[m][i]) for m in metrics] for i, tok in enumerate(tokens)]
+        csv.writer(fh).writerows([[""] + list(CSV_COLUMNS)] + rows +
+                                 [[len(tokens), "average", bool(np.all(cols["valid"]))] + [fmt(a) for a in avg]])
     return avg[-1]
 
 
 # ------------------------------------------------------------------------------------------------ benchmark
-def benchmark_scene(n_objects=24, seed=0) -> MetricCache:
-    """Synthetic 2-lane road with a 0.5 m shoulder: 10 sections x (1 roadblock + 2 lanes) = 30 map polygons, and
-    `n_objects` objects (vehicles moving in both lanes, pedestrians and cyclists beside the road, cones and barriers
-    on the shoulders); ego at 10 m/s in the right lane."""
-    rng, rect = np.random.default_rng(seed), lambda x0, y0, y1: np.array([[x0, y0], [x0 + 30, y0], [x0 + 30, y1],
-                                                                             [x0, y1]], np.float64)
-    x0s = -50.0 + 30 * np.arange(10)
-    lanes, ids = [rect(x, y0, y0 + 3.5) for x in x0s for y0 in (-1.75, 1.75)], [f"l{i}" for i in range(20)]
-    kinds = [("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier")[i] for i in
-             (0, 1, 0, 2, 0, 3, 0, 1, 0, 4, 0, 2)][:n_objects] * (n_objects // 12 + 1)
-    boxes, tk = np.zeros((n_objects, 11, 7)), np.arange(11) * 0.5
-    for m, typ in enumerate(kinds[:n_objects]):
-        size, y, v, x = {"vehicle": ((4.8, 2.0), rng.choice([0.0, 3.5]), rng.uniform(4, 14),  # >= 12 m away
-                                     rng.choice([-1, 1]) * rng.uniform(12, 60) + 20 * (m % 3 > 0)),
-                         "pedestrian": ((0.6, 0.6), rng.choice([-3.0, 7.0]), rng.uniform(0.5, 2), rng.uniform(0, 100)),
-                         "bicycle": ((1.8, 0.7), rng.choice([-3.0, 7.0]), rng.uniform(1, 5), rng.uniform(0, 100))
-                         }.get(typ, ((0.5, 0.5), rng.choice([-2.0, 5.5]), 0.0, rng.uniform(10, 100)))
-        boxes[m, :, 0], boxes[m, :, 1], boxes[m, :, 3], boxes[m, :, 4], boxes[m, :, 5] = x + v * tk, y, *size, v
+def benchmark_scene(seed=0) -> MetricCache:
+    """Synthetic 2-lane road with a 0.5 m shoulder: 10 sections x (1 roadblock + 2 lanes) = 30 map polygons, and 24
+    objects: 12 vehicles in both lanes (4..14 m/s, >= 12 m from the ego), 4 pedestrians and 4 cyclists beside the
+    road, 2 cones and 2 barriers on the shoulders; ego at 10 m/s in the right lane."""
+    rng, x0s = np.random.default_rng(seed), -50.0 + 30 * np.arange(10)
+    box = lambda x, y0, y1: np.array([[x, y0], [x + 30, y0], [x + 30, y1], [x, y1]], np.float64)
+    lanes, ids = [box(x, y, y + 3.5) for x in x0s for y in (-1.75, 1.75)], [f"lane_{i}" for i in range(20)]
+    spec = ([("vehicle", 4.8, 2.0, (0.0, 3.5), (4, 14), (-60, 80))] * 12 +      # type, size, y, speed, x ranges
+            [("pedestrian", 0.6, 0.6, (-3.0, 7.0), (0.5, 2), (0, 100)), ("bicycle", 1.8, 0.7, (-3.0, 7.0), (1, 5),
+             (0, 100))] * 4 + [(typ, 0.5, 0.5, (-2.0, 5.5), (0, 0), (10, 100)) for typ in ("traffic_cone", "barrier")]
+            * 2)
+    boxes, tk = np.zeros((len(spec), 11, 7)), np.arange(11) * 0.5
+    for m, (typ, length, width, ys, vs, xs) in enumerate(spec):
+        v, x = rng.uniform(*vs), rng.uniform(*xs)
+        x += 24 * (typ == "vehicle" and abs(x) < 12)                             # clear of the ego at t = 0
+        boxes[m, :, 0], boxes[m, :, 1], boxes[m, :, 3:6] = x + v * tk, rng.choice(ys), (length, width, v)
     cl = np.stack([np.arange(-50, 250.0), np.zeros(300), np.zeros(300)], 1)
-    return MetricCache(np.array([0, 0, 0, 10.0, 0, 0, 0]), [f"obj_{m}" for m in range(n_objects)], kinds[:n_objects],
-                       boxes, np.ones((n_objects, 11), bool), [rect(x, -2.25, 5.75) for x in x0s], ["ROADBLOCK"] * 10,
+    return MetricCache(np.array([0, 0, 0, 10.0, 0, 0, 0]), [f"obj_{m}" for m in range(len(spec))], [t[0] for t in spec],
+                       boxes, np.ones(boxes.shape[:2], bool), [box(x, -2.25, 5.75) for x in x0s], ["ROADBLOCK"] * 10,
                        lanes, ids, ids[::2], cl)
-
-
-def benchmark_candidates(k, seed=1):
-    """k random smooth candidates: speeds 2..14 m/s, lateral moves of -0.5..4 m (lane changes), mild curvature."""
-    rng, t = np.random.default_rng(seed), np.arange(1, 9) * 0.5
-    v, lat, yaw = rng.uniform(2, 14, (k, 1)), rng.uniform(-0.5, 4.0, (k, 1)), rng.uniform(-0.02, 0.02, (k, 1))
-    x = v * t
-    y = lat * (1 - np.cos(np.pi * t / 4)) / 2 + yaw * x ** 2 / 20
-    return np.stack([x, y, np.arctan2(np.gradient(y, axis=1), np.gradient(x, axis=1) + 1e-6)], -1)
-
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--benchmark", action="store_true", help="print trajectories/s for K=256 and K=8192")
     ap.add_argument("--repeats", type=int, default=5, help="timed repetitions per K (best and median reported)")
-    args = ap.parse_args()
-    if not args.benchmark:
+    if not (args := ap.parse_args()).benchmark:
         return ap.print_help()
+    rng, t = np.random.default_rng(1), np.arange(1, 9) * 0.5     # candidates: 2..14 m/s, lateral -0.5..4 m, curving
+    v, lat, yaw = rng.uniform(2, 14, (8192, 1)), rng.uniform(-0.5, 4.0, (8192, 1)), rng.uniform(-0.02, 0.02, (8192, 1))
+    x, y = v * t, lat * (1 - np.cos(np.pi * t / 4)) / 2 + yaw * (v * t) ** 2 / 20
+    cands = np.stack([x, y, np.arctan2(np.gradient(y, axis=1), np.gradient(x, axis=1) + 1e-6)], -1)
     cache, t0 = benchmark_scene(), time.perf_counter()
     cache.reference = pdm_closed(cache)
-    score(cache, benchmark_candidates(1))
+    score(cache, cands[:1])
     print(f"scene: {len(cache.obj_tokens)} objects, {len(cache.drivable_polygons) + len(cache.lane_polygons)} map "
           f"polygons; per-scene preparation + PDM-Closed {1e3 * (time.perf_counter() - t0):.1f} ms (once per scene)")
     for k in (256, 8192):
-        cand, times = benchmark_candidates(k), []
-        for _ in range(args.repeats if k == 256 else max(1, args.repeats // 2)):
-            t0 = time.perf_counter()
-            res = score(cache, cand)
-            times.append(time.perf_counter() - t0)
+        runs = [(time.perf_counter(), score(cache, cands[:k]), time.perf_counter()) for _ in range(args.repeats)]
+        res, times = runs[-1][1], [end - start for start, _, end in runs]
         best, med = min(times), float(np.median(times))
         print(f"K={k:5d}: {k / best:8.0f} traj/s best, {k / med:8.0f} traj/s median ({1e3 * med:.1f} ms per call; "
               f"mean PDMS {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k})")
