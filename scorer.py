@@ -366,7 +366,7 @@ def _ego_areas(sc: _Scene, corners, center, rear):
     """Spec §1.5: MULTIPLE_LANES (> 1 lane holds a corner, none holds all 4), NON_DRIVABLE_AREA (a corner in no
     ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE polygon), ONCOMING_TRAFFIC (centre in no on-route lane) per (K, T), and
     rear axle inside an INTERSECTION (for TTC). All strict interior, as shapely `contains`."""
-    (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]
+    (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]                # n = K * T ego states
     pts = _Points(np.concatenate([corners.reshape(-1, 2), center.reshape(-1, 2), rear.reshape(-1, 2)]))
     all4 = np.frombuffer(np.ones(4, bool).tobytes(), np.uint32)[0]
     # the (K*T*4,) corner flags viewed as one uint32 per (k, t): != 0 -> some corner inside, == all4 -> all four
@@ -386,19 +386,20 @@ def _ego_areas(sc: _Scene, corners, center, rear):
 
 def _contacts(sc, center, cos, sin, shift, f_idx):
     """All (k, t, f, m) with the ego box at step t shifted by shift[..., f, :] overlapping object m at frame
-    t + f_idx[f]. Bounding-circle prefilter per object, then the exact separating-axis test on the survivors."""
-    k, t_n, f_n = center.shape[0], center.shape[1], len(f_idx)
-    centers = center[:, :, None, :] + shift                                       # (K, T, F, 2)
+    t + f_idx[f]. Prefilters: the envelope of all K ego centres per (t, f), then bounding circles; exact test: SAT."""
+    (k, t_n), f_n, centers = center.shape[:2], len(f_idx), center[:, :, None, :] + shift   # (K, T, F, 2)
     cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)       # (K, T*F)
     frame = (np.arange(t_n)[:, None] + f_idx[None, :]).ravel()                    # (T*F,)
     ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]               # (M, T*F), absent = far away
-    rad2, hits = (math.hypot(HALF_LENGTH, HALF_WIDTH) + sc.obj_radius + 1e-6) ** 2, []
-    for mm in range(len(rad2)):
-        dx, dy = cx - ox[mm], cy - oy[mm]
-        ki, ji = np.nonzero(dx * dx + dy * dy <= rad2[mm])
-        hits.append((ki, ji, np.full(len(ki), mm)))
+    rad, hits = math.hypot(HALF_LENGTH, HALF_WIDTH) + sc.obj_radius + 1e-6, []
+    x_lo, x_hi, y_lo, y_hi = np.fmin.reduce(cx), np.fmax.reduce(cx), np.fmin.reduce(cy), np.fmax.reduce(cy)  # NaN-safe
+    for mm, r in enumerate(rad):
+        cols = np.flatnonzero((ox[mm] >= x_lo - r) & (ox[mm] <= x_hi + r) & (oy[mm] >= y_lo - r) & (oy[mm] <= y_hi + r))
+        dx, dy = cx[:, cols] - ox[mm, cols], cy[:, cols] - oy[mm, cols]
+        ki, jj = np.nonzero(dx * dx + dy * dy <= r * r)
+        hits.append((ki, cols[jj], np.full(len(ki), mm)))
     ki, ji, mi = (np.concatenate(z) for z in zip(*hits)) if hits else (np.zeros(0, int),) * 3
-    ti, fi, fr = ji // f_n, ji % f_n, frame[ji]
+    ti, fi, fr = ji // f_n, ji % f_n, frame[ji]                                  # step, projection, frame
     d = np.stack([sc.obj_xy[mi, fr, 0] - cx[ki, ji], sc.obj_xy[mi, fr, 1] - cy[ki, ji]], -1)
     ok = _boxes_overlap(d, cos[ki, ti], sin[ki, ti], HALF_LENGTH, HALF_WIDTH, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
                         sc.obj_hl[mi], sc.obj_hw[mi])
@@ -463,14 +464,15 @@ def driving_direction_compliance(center, oncoming):
 
 def progress_raw(sc, center):
     """EP raw progress (spec §1.10): arc length of the box centre at t=40 minus t=0, projected on the centerline
-    polyline (shapely LineString.project: nearest point, first segment on ties), clipped at 0."""
-    pts = center[:, [0, -1]].reshape(-1, 2)                                       # (2K, 2)
+    polyline (shapely LineString.project: nearest point, first segment on ties), clipped at 0. All rows share the
+    logged t=0 state, so the start is projected once."""
+    pts = np.concatenate([center[:1, 0], center[:, -1]])                          # (1 + K, 2)
     rx, ry = pts[:, :1] - sc.seg_a[:, 0], pts[:, 1:] - sc.seg_a[:, 1]             # (2K, S)
     frac = np.clip((rx * sc.seg_d[:, 0] + ry * sc.seg_d[:, 1]) * sc.seg_inv_len2, 0.0, 1.0)
     ex, ey = rx - frac * sc.seg_d[:, 0], ry - frac * sc.seg_d[:, 1]
     seg = np.argmin(np.nan_to_num(ex * ex + ey * ey, nan=np.inf), axis=1)
-    arc = (sc.seg_start[seg] + frac[np.arange(len(seg)), seg] * sc.seg_len[seg]).reshape(-1, 2)
-    return np.clip(arc[:, 1] - arc[:, 0], 0.0, None)
+    arc = sc.seg_start[seg] + frac[np.arange(len(seg)), seg] * sc.seg_len[seg]
+    return np.clip(arc[1:] - arc[0], 0.0, None)
 
 _DX = np.diff(np.arange(N_STATES).astype(np.float64) * DT).mean()            # NAVSIM's savgol delta
 
@@ -542,8 +544,7 @@ def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise") -> PDMRes
     """
     if ep_mode not in ("pairwise", "batch"):
         raise ValueError(f"ep_mode must be 'pairwise' or 'batch', got {ep_mode!r}")
-    sc = _prepare(cache)
-    traj, valid = _check_rows(trajectories)
+    sc, (traj, valid) = _prepare(cache), _check_rows(trajectories)
     ref = np.asarray(cache.reference if cache.reference is not None else pdm_closed(cache), np.float64)
     if sc.ref_key != ref.tobytes():
         sc.ref_metrics, sc.ref_key = _score_states(sc, simulate(cache, ref[None])), ref.tobytes()
