@@ -515,20 +515,19 @@ def _aggregate(met, norm_raw):
     return ep, multi * np.dot(CFG.weights, [ep, met["ttc"], met["c"], met["ddc"]]) / sum(CFG.weights)
 
 def _row(r):
-    """One candidate as an (8, 3) float array, or all-NaN (invalid) for anything else."""
+    """One candidate (or a whole batch) as a float array; an all-NaN (8, 3) row for anything that is not numeric."""
     try:
-        r = np.asarray(r, np.float64)
+        return np.asarray(r, np.float64)
     except (TypeError, ValueError):
         return np.full((8, 3), np.nan)
-    return r if r.shape == (8, 3) else np.full((8, 3), np.nan)
 
 def _check_rows(trajectories):
     """(K, 8, 3) float array with invalid rows zeroed, and the (K,) validity mask (wrong shape or non-finite)."""
-    if not (isinstance(trajectories, np.ndarray) and trajectories.ndim == 3 and trajectories.shape[1:] == (8, 3)):
-        trajectories = np.array([_row(r) for r in trajectories])
-    arr = np.asarray(trajectories, np.float64).reshape(-1, 8, 3)
-    valid = np.isfinite(arr).all(axis=(1, 2))
-    return np.where(valid[:, None, None], arr, 0.0), valid
+    arr = _row(trajectories)                                                     # fast path: a (K, 8, 3) array
+    if arr.ndim != 3 or arr.shape[1:] != (8, 3):                                 # else row by row
+        arr = np.array([r if r.shape == (8, 3) else np.full((8, 3), np.nan) for r in map(_row, trajectories)])
+    valid = np.isfinite(arr.reshape(-1, 24)).all(axis=1)
+    return np.where(valid[:, None, None], arr.reshape(-1, 8, 3), 0.0), valid
 
 def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise") -> PDMResults:
     """PDM sub-scores of K candidates (K, 8, 3) (rear-axle poses at 0.5..4.0 s relative to the ego).
