@@ -304,16 +304,15 @@ def test_heading_wrap_across_pi():
 
 
 def test_human_row_formula():
-    """Per-scene formula only: NC 1, DAC 1, EP 0.875, TTC 1, C 0.999 -> 94.8 (the paper's Human row)."""
-    met = {"nc": np.array([1.0]), "dac": np.array([1.0]), "progress": np.array([0.875]), "ttc": np.array([1.0]),
-           "c": np.array([0.999]), "ddc": np.array([1.0])}
-    ep, total = scorer._aggregate(met, np.array([1.0]))              # normaliser 1 m (< 5 m threshold -> EP 1)
-    assert ep[0] == 1.0
-    ep, total = scorer._aggregate(met, np.array([6.0]))
-    met["progress"] = np.array([0.875 * 6.0])
-    ep, total = scorer._aggregate(met, np.array([6.0]))
+    """Per-scene formula only: NC 1, DAC 1, EP 0.875, TTC 1, C 0.999 -> 94.8 (the paper's Human row), plus the EP
+    threshold: a best progress of <= 5 m gives EP 1 (spec §1.10, §1.12)."""
+    met = {"nc": np.array([1.0]), "dac": np.array([1.0]), "progress": np.array([0.875 * 6.0]),
+           "ttc": np.array([1.0]), "c": np.array([0.999]), "ddc": np.array([1.0])}
+    ep, total = scorer._aggregate(met, np.array([6.0]))                 # normaliser 6 m > 5 m: EP = raw / max
     assert ep[0] == pytest.approx(0.875) and round(100 * total[0], 1) == 94.8
     assert total[0] == pytest.approx((5 * 0.875 + 5 * 1 + 2 * 0.999) / 12)
+    ep, total = scorer._aggregate(met, np.array([5.0]))                 # exactly 5 m is not > 5 m: EP = 1
+    assert ep[0] == 1.0 and total[0] == pytest.approx((5 + 5 + 2 * 0.999) / 12)
 
 
 def test_dataset_average_over_valid_rows(tmp_path):
