@@ -186,15 +186,14 @@ def _crossing_inside(qx, qy, edges):
     """Crossing-number point-in-polygon, strict interior (points on an edge are outside, as shapely `contains`).
     qx, qy: (n,) -> (n,) bool; edges: (E, 4) x1, y1, x2, y2 of all rings (holes flip the parity)."""
     span = (np.minimum(edges[:, 1], edges[:, 3]) <= qy.max()) & (np.maximum(edges[:, 1], edges[:, 3]) >= qy.min())
-    x1, y1, x2, y2 = (col[:, None] for col in edges[span].T)                    # (E', 1): edges that can matter
-    straddle = (y1 > qy) != (y2 > qy)                                            # (E', n), half-open rule
+    odd, on_edge = np.zeros(qx.shape, bool), np.zeros(qx.shape, bool)
     with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = x1 + (qy - y1) * (x2 - x1) / (y2 - y1)
-    odd = np.count_nonzero(straddle & (qx < x_cross), axis=0) % 2 == 1
-    cross = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)                        # on an edge -> outside
-    on_edge = (cross == 0) & (qx >= np.minimum(x1, x2)) & (qx <= np.maximum(x1, x2)) & \
-              (qy >= np.minimum(y1, y2)) & (qy <= np.maximum(y1, y2))
-    return odd & ~on_edge.any(axis=0)
+        for x1, y1, x2, y2 in edges[span]:                                       # edges that can matter
+            dy = qy - y1
+            odd ^= ((y1 > qy) != (y2 > qy)) & (qx < x1 + dy * (x2 - x1) / (y2 - y1))   # half-open rule
+            on_edge |= ((x2 - x1) * dy == (y2 - y1) * (qx - x1)) & (qx >= min(x1, x2)) & (qx <= max(x1, x2)) & \
+                       (qy >= min(y1, y2)) & (qy <= max(y1, y2))                 # on an edge -> outside
+    return odd & ~on_edge
 
 class _Points:
     """Points (N, 2) bucketed once by x (radix sort of 1 m bins): each polygon visits only those of its x-range."""
