@@ -687,11 +687,12 @@ def main():
     print(f"scene: {len(cache.obj_tokens)} objects, {len(cache.drivable_polygons) + len(cache.lane_polygons)} map "
           f"polygons; per-scene preparation + PDM-Closed {1e3 * (time.perf_counter() - t0):.1f} ms (once per scene)")
     for k in (256, 8192):
-        runs = [(time.perf_counter(), score(cache, cands[:k]), time.perf_counter()) for _ in range(args.repeats)]
-        res, times = runs[-1][1], [end - start for start, _, end in runs]
-        best, med = min(times), float(np.median(times))
-        print(f"K={k:5d}: {k / best:8.0f} traj/s best, {k / med:8.0f} traj/s median ({1e3 * med:.1f} ms per call; "
-              f"mean PDMS {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k})")
+        runs = [(time.perf_counter(), time.process_time(), score(cache, cands[:k]), time.perf_counter(),
+                 time.process_time()) for _ in range(args.repeats)]    # wall and CPU time (the CPU is shared)
+        res, wall, cpu = runs[-1][2], [r[3] - r[0] for r in runs], min(r[4] - r[1] for r in runs)
+        print(f"K={k:5d}: {k / min(wall):6.0f} traj/s best, {k / np.median(wall):6.0f} median wall clock "
+              f"({1e3 * np.median(wall):.1f} ms per call); {k / cpu:6.0f} traj/s per CPU-second; "
+              f"mean PDMS {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k}")
 
 
 if __name__ == "__main__":
