@@ -1,0 +1,854 @@
+"""Readers that turn real logs (NAVSIM OpenScene, Argoverse 2, nuScenes via ScenarioNet) into data.Scene, so every
+later stage runs on them unchanged.
+
+    python real.py --real-root ../shared/real            # Table I layout on the real logs (Human, PDM-Closed, CV)
+    python real.py --real-root ../shared/real --ckpt checkpoints/ego_mlp.pt   # + bev-mode / ego-status checkpoints
+    python real.py --real-root ../shared/real --show 4   # PNGs of the samples where the human fails NC or DAC
+
+Every sample follows NAVSIM's structure (navsim_pdm_v1.md §2): rear-axle frame at the current pose, 4 history poses
+(-1.5..0 s), 8 expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, BEV raster as
+data.render_bev. Sources:
+- "navsim": OpenScene log pickles (lists of per-frame dicts), 14-frame SceneFilter windows, token = frame 3. The map
+  comes from the nuPlan map API or from NAVSIM's metric cache; both need the devkits installed (never a fallback).
+- "av2", "nuscenes", "real" (both): the logs in ../shared/real (see its README), bev input (camera None), samples
+  every 0.5 s where 1.5 s of history and 5 s of future exist. No devkit needed (pyarrow for AV2's feather files).
+build_cache() writes the scenes in data.py's cache format, so data.load_scenes / data.SceneDataset read them as is.
+"""
+import argparse, glob, hashlib, json, lzma, os, pickle, sys, time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import cv2
+import numpy as np
+from matplotlib.path import Path as MplPath
+
+import data
+import scorer
+from data import DataConfig, Scene
+from scorer import MetricCache
+
+# Vehicles (length, width, rear axle -> box centre) for the footprint diagnostic. The scorer always scores the nuPlan
+# Pacifica (5.176 x 2.297 m, centre 1.461 m ahead), as NAVSIM does for every log; these are the recording cars.
+VEHICLES = {"av2": (4.869, 1.852, 1.339),        # Ford Fusion Hybrid, py123d estimate (shared/real README §2)
+            "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe (README §4 quirk 1: the file's l/w are swapped)
+            "pacifica": (data.EGO_L, data.EGO_W, data.EGO_CENTER)}
+AV2_TYPES = {**dict.fromkeys(("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "TRUCK",
+                              "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE"), "vehicle"),
+             **dict.fromkeys(("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER"), "pedestrian"),
+             **dict.fromkeys(("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER"),
+                             "bicycle"),
+             "CONSTRUCTION_CONE": "traffic_cone", "BOLLARD": "barrier", "CONSTRUCTION_BARREL": "barrier",
+             "MESSAGE_BOARD_TRAILER": "czone_sign", "MOBILE_PEDESTRIAN_SIGN": "czone_sign", "TRAFFIC_LIGHT_TRAILER":
+             "czone_sign"}                      # anything else (SIGN, STOP_SIGN, DOG, ANIMAL) -> generic_object
+SN_TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "bicycle", "TRAFFIC_CONE": "traffic_cone",
+            "TRAFFIC_BARRIER": "barrier"}
+SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Closed fallback_target_velocity
+RADIUS = 100.0          # m: objects and map kept around the ego (NAVSIM's metric cache map_radius)
+HIST, FUT, KEY = 4, 8, 11   # history poses (incl. current), expert poses, object keyframes (0..5 s)
+INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com/autonomousvision/navsim) and set "
+                  "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache with --navsim-metric-cache")
+
+
+class LogFormatError(ValueError):
+    """A malformed log: the message names the log file and the frame."""
+
+
+# ------------------------------------------------------------------------------------------------ geometry
+def wrap(a):
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def quat_yaw(q):
+    """Yaw of unit quaternions (..., 4) scalar first (w, x, y, z): pyquaternion yaw_pitch_roll[0]."""
+    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def quat_matrix(q):
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) scalar first."""
+    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def to_global(xyh, pose):
+    """Local poses (..., 2|3) in the frame of `pose` (x, y, heading) -> world (inverse of data.to_local)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    out = [pose[0] + c * xyh[..., 0] - s * xyh[..., 1], pose[1] + s * xyh[..., 0] + c * xyh[..., 1]]
+    return np.stack(out + ([wrap(xyh[..., 2] + pose[2])] if xyh.shape[-1] > 2 else []), -1)
+
+
+def rotate(v, angle):
+    """Vectors (..., 2) rotated by angle (rad)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def ego_status(p_prev, p0, p_next, dt=0.5):
+    """Body-frame velocity and acceleration at p0 from central differences of world poses 0.5 s apart. The real
+    logs have no measured ego dynamics (NAVSIM logs do: ego_dynamic_state); the central difference is the unbiased
+    estimate of the instantaneous value, and uses the pose 0.5 s ahead (the expert's first pose)."""
+    v = (p_next[:2] - p_prev[:2]) / (2 * dt)
+    a = (p_next[:2] - 2 * p0[:2] + p_prev[:2]) / dt ** 2
+    return rotate(v, -p0[2]), rotate(a, -p0[2])
+
+
+def track_velocity(t, xy, span=5):
+    """(n, 2) world velocities of a track from central differences over +-span samples (shrunk at the ends)."""
+    n, out = len(t), np.zeros((len(t), 2))
+    for k in range(n):
+        a, b = max(0, k - span), min(n - 1, k + span)
+        if b > a:
+            out[k] = (xy[b] - xy[a]) / (t[b] - t[a])
+    return out
+
+
+def thin_path(xy, step=0.5):
+    """Keep points at least `step` apart (removes the standstill jitter that would zig-zag a resampled path)."""
+    keep = [0]
+    for k in range(1, len(xy)):
+        if np.hypot(*(xy[k] - xy[keep[-1]])) >= step:
+            keep.append(k)
+    return xy[keep]
+
+
+def near(poly, pose, r=RADIUS + 20):
+    """True if the bounding box of a polygon/polyline (P, 2+) comes within r of the pose."""
+    lo, hi = poly[:, :2].min(0), poly[:, :2].max(0)
+    return np.hypot(*np.maximum(0, np.maximum(lo - pose[:2], pose[:2] - hi))) < r
+
+
+# ------------------------------------------------------------------------------------------------ one sample
+def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, route_xy=None, reference=None,
+               camera=None):
+    """Assemble a data.Scene from world-frame parts.
+    poses: (12, 3) ego rear-axle poses at -1.5..4.0 s (index 3 = now); vel, acc: (2,) body frame; command: (4,)
+    one-hot or None (-> derived from the centerline, NAVSIM's rule); objects: list of (track, type, boxes (11, 7)
+    world x, y, heading, length, width, vx, vy, present (11,)); world: map dict (see _map_dict) in world coordinates;
+    route_xy: (P, 2) the ego's logged path, used as route centerline when world has none; reference: (8, 3) local
+    PDM-Closed poses (e.g. NAVSIM's metric cache), else scorer.pdm_closed."""
+    p0 = poses[HIST - 1]
+    loc = lambda a: data.to_local(np.asarray(a, np.float64), p0)
+    tokens, types, boxes, present = [], [], [], []
+    for track, typ, b, pr in objects:
+        if not pr.any() or np.hypot(*(b[pr, :2] - p0[:2]).T).min() > RADIUS:
+            continue
+        lb = b.copy()
+        lb[:, :3], lb[:, 5:7] = loc(b[:, :3]), rotate(b[:, 5:7], -p0[2])
+        lb[~pr] = 0.0
+        tokens.append(str(track)), types.append(typ), boxes.append(lb), present.append(pr)
+    boxes = np.array(boxes, np.float64).reshape(-1, KEY, 7)
+    present = np.array(present, bool).reshape(-1, KEY)
+    keep = lambda polys: [i for i, p in enumerate(polys) if near(np.asarray(p), p0)]
+    di = keep(world["drivable"])
+    if world.get("even_odd"):        # one polygon whose other rings are holes: the crossing parity = even-odd rule
+        drivable, holes, dtypes = ([loc(world["drivable"][di[0]])], [[loc(world["drivable"][i]) for i in di[1:]]],
+                                   [world["drivable_types"][di[0]]]) if di else ([], [], [])
+    else:
+        drivable = [loc(world["drivable"][i]) for i in di]
+        holes = [[loc(h) for h in world["drivable_holes"][i]] for i in di] if world.get("drivable_holes") else []
+        dtypes = [world["drivable_types"][i] for i in di]
+    li = keep(world["lanes"])
+    lanes, lane_ids = [loc(world["lanes"][i]) for i in li], [world["lane_ids"][i] for i in li]
+    if world.get("centerline") is not None:
+        centerline, route_ids = loc(world["centerline"]), set(world["route_lane_ids"])
+    else:
+        centerline, route_ids = route_centerline(route_xy, p0), route_lanes(world, route_xy, li)
+    cache = MetricCache(ego=np.r_[0.0, 0.0, 0.0, vel, acc], obj_tokens=tokens, obj_types=types, obj_boxes=boxes,
+                        obj_present=present, drivable_polygons=drivable, drivable_types=dtypes,
+                        lane_polygons=lanes, lane_ids=lane_ids, route_lane_ids=[i for i in lane_ids if i in route_ids],
+                        centerline=centerline, speed_limit=SPEED_LIMIT, drivable_holes=holes).validate()
+    cache.reference = np.asarray(reference, np.float64) if reference is not None else scorer.pdm_closed(cache)
+    bev = render_bev(world, p0, cache, cfg)
+    command = np.asarray(command, np.float32) if command is not None else data.driving_command(centerline)
+    return Scene(token, family, loc(poses[:HIST]), np.asarray(vel, np.float64), np.asarray(acc, np.float64),
+                 command, loc(poses[HIST:HIST + FUT]), camera, bev, cache, False)
+
+
+def route_centerline(route_xy, p0, before=30.0, after=200.0):
+    """Route centerline (C, 3) at 1 m in the local frame: the ego's logged path (the logs have no route), extended
+    straight at both ends and cut to [-before, +after] m of arc around the ego. A parked ego gets a straight line."""
+    xy = thin_path(np.asarray(route_xy, np.float64)[:, :2])
+    if len(xy) < 3:
+        xy = p0[:2] + np.outer(np.arange(-1.0, 2.0), [np.cos(p0[2]), np.sin(p0[2])])
+    path = data.extend(data.resample(xy), int(before) + 50, int(after) + 50)
+    arc = np.r_[0, np.cumsum(np.hypot(*np.diff(path[:, :2], axis=0).T))]
+    s0 = arc[np.argmin(np.hypot(*(path[:, :2] - p0[:2]).T))]
+    return data.to_local(path[(arc >= s0 - before) & (arc <= s0 + after)], p0)
+
+
+def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
+    """On-route lanes: lane polygons holding points of the ego's logged path while heading the same way (< 60 deg)."""
+    xy, out = thin_path(np.asarray(route_xy, np.float64)[:, :2]), set()
+    xy = data.resample(xy) if len(xy) > 2 else np.zeros((0, 3))          # a parked ego has no route
+    for i in idx if len(xy) > 2 else []:
+        inside = MplPath(world["lanes"][i][:, :2]).contains_points(xy[:, :2])
+        cl = world["lane_centers"][i]
+        for p in xy[inside]:
+            j = np.argmin(np.hypot(*(cl[:, :2] - p[:2]).T))
+            if abs(wrap(cl[j, 2] - p[2])) < max_angle:
+                out.add(world["lane_ids"][i])
+                break
+    return out
+
+
+def render_bev(world, p0, cache, cfg):
+    """data.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections), plus the drivable
+    area where these maps have lanes without polygons (nuScenes lane connectors), painted first (even-odd fill)."""
+    reach = np.hypot(cfg.bev_hw[0], cfg.bev_hw[1] / 2) * cfg.bev_res + 10
+    loc = lambda p: data.to_local(np.asarray(p, np.float64)[:, :2], p0)
+    sel = lambda polys: [loc(p) for p in polys if near(np.asarray(p), p0, reach)]
+    present = cache.obj_present[:, 0]
+    bev = data.render_bev(sel(world["lanes"]), sel(world.get("intersections", [])), sel(world.get("walkways", [])),
+                          sel(world["lane_centers"]), cache.obj_boxes[present, 0],
+                          [t for t, p in zip(cache.obj_types, present) if p], cfg.bev_hw, cfg.bev_res)
+    if world.get("road_from_drivable"):
+        Hb, Wb = cfg.bev_hw
+        px = lambda p: np.round(np.stack([p[:, 1] / cfg.bev_res + Wb / 2, p[:, 0] / cfg.bev_res], 1) * 8).astype(np.int32)
+        rings = [px(np.clip(p, -1e4, 1e4)) for p in sel(world["drivable"])]
+        for h in world.get("drivable_holes", []) or []:
+            rings += [px(np.clip(r, -1e4, 1e4)) for r in sel(h)]
+        mask = np.zeros(cfg.bev_hw, np.uint8)
+        for group in ([rings] if world.get("even_odd") else [[r] for r in rings]) if rings else []:
+            cv2.fillPoly(mask, group, 1, shift=3)       # even-odd: one call over all rings, so holes stay empty
+        bev[(bev == 0) & (mask == 1)] = 1
+    return bev
+
+
+def _map_dict(**kw):
+    """World map parts: drivable (rings), drivable_types, [drivable_holes], even_odd, lanes (polygons), lane_ids,
+    lane_centers ((P, 3) per lane polygon; extra polylines after them are centreline-only lanes), [intersections,
+    walkways], [centerline (C, 3), route_lane_ids] for a given route, road_from_drivable (BEV)."""
+    return dict(dict(drivable_holes=[], even_odd=False, intersections=[], walkways=[], centerline=None,
+                     route_lane_ids=[], road_from_drivable=False), **kw)
+
+
+def lane_center(left, right, n=None):
+    """Centreline (n, 3) of a lane from its two boundaries resampled by arc length (what av2.map does)."""
+    def at(p, u):
+        d = np.r_[0, np.cumsum(np.hypot(*np.diff(p[:, :2], axis=0).T))]
+        return np.stack([np.interp(u * d[-1], d, p[:, 0]), np.interp(u * d[-1], d, p[:, 1])], 1)
+    u = np.linspace(0, 1, n or max(len(left), len(right), 2))
+    c = (at(left, u) + at(right, u)) / 2
+    return np.c_[c, np.arctan2(np.gradient(c[:, 1]), np.gradient(c[:, 0]))]
+
+
+# ------------------------------------------------------------------------------------------------ Argoverse 2
+def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
+    """One AV2 sensor log (annotations.feather, city_SE3_egovehicle.feather, map/log_map_archive_*.json) -> Scenes
+    at sweeps 15, 20, ... (0.5 s) while 5 s of future sweeps exist. City frame; pose origin = rear axle."""
+    try:
+        import pyarrow.feather as feather
+    except ImportError:
+        raise SystemExit("reading Argoverse 2 feather files needs pyarrow: pip install pyarrow") from None
+    log_dir, name = Path(log_dir), Path(log_dir).name
+    ann = feather.read_table(log_dir / "annotations.feather").to_pydict()
+    pose = {k: np.asarray(v) for k, v in feather.read_table(log_dir / "city_SE3_egovehicle.feather").to_pydict().items()}
+    order = np.argsort(pose["timestamp_ns"], kind="stable")
+    pose = {k: v[order] for k, v in pose.items()}
+    # quirk: 245 near-duplicate rows 1-13 ns after their predecessor; keep rows > 1 us after it (README §2)
+    keep = np.r_[True, np.diff(pose["timestamp_ns"]) > 1000]
+    pose = {k: v[keep] for k, v in pose.items()}
+    tp = pose["timestamp_ns"]
+    q_ego, t_ego = np.stack([pose[k] for k in ("qw", "qx", "qy", "qz")], 1), np.stack([pose[k] for k in ("tx_m", "ty_m", "tz_m")], 1)
+    yaw_ego = np.unwrap(quat_yaw(q_ego))
+    at = lambda t: np.stack([np.interp(t, tp, t_ego[:, 0]), np.interp(t, tp, t_ego[:, 1]), wrap(np.interp(t, tp, yaw_ego))], -1)
+    # boxes: ego frame of their own sweep -> city, full SE(3) (README quirk 1); every sweep has an exact pose row
+    ts = np.asarray(ann["timestamp_ns"])
+    row = np.searchsorted(tp, ts)
+    if not np.all(tp[np.minimum(row, len(tp) - 1)] == ts):
+        raise LogFormatError(f"{log_dir}: a sweep timestamp has no exact row in city_SE3_egovehicle.feather")
+    R_ego, cat = quat_matrix(q_ego[row]), np.asarray(ann["category"])
+    p = np.einsum("nij,nj->ni", R_ego, np.stack([ann[k] for k in ("tx_m", "ty_m", "tz_m")], 1)) + t_ego[row]
+    R = R_ego @ quat_matrix(np.stack([ann[k] for k in ("qw", "qx", "qy", "qz")], 1))
+    box = np.c_[p[:, :2], np.arctan2(R[:, 1, 0], R[:, 0, 0]), ann["length_m"], ann["width_m"], np.zeros((len(ts), 2))]
+    sweeps = np.unique(ts)
+    tracks, uuid = {}, np.asarray(ann["track_uuid"])
+    for uid in dict.fromkeys(uuid):
+        m = np.flatnonzero((uuid == uid) & (cat != "EGO_VEHICLE"))
+        if len(m):
+            m = m[np.argsort(ts[m])]
+            box[m, 5:7] = track_velocity(ts[m] * 1e-9, box[m, :2])
+            tracks[uid] = (AV2_TYPES.get(cat[m[0]], "generic_object"), dict(zip(np.searchsorted(sweeps, ts[m]), box[m])))
+    world = av2_map(next(iter(sorted((log_dir / "map").glob("log_map_archive_*.json")))))
+    route = at(tp[(tp >= sweeps[0]) & (tp <= sweeps[-1])])[:, :2]
+    scenes = []
+    for i in range(3 * 5, len(sweeps) - 10 * 5, 5):
+        t0 = sweeps[i] * 1e-9
+        poses = at(1e9 * (t0 + 0.5 * np.arange(-3, FUT + 1)))
+        vel, acc = ego_status(poses[2], poses[3], poses[4])
+        objects = []
+        for uid, (typ, rows) in tracks.items():
+            b, pr = np.zeros((KEY, 7)), np.zeros(KEY, bool)
+            for j in range(KEY):
+                if i + 5 * j in rows:
+                    b[j], pr[j] = rows[i + 5 * j], True
+            objects.append((uid, typ, b, pr))
+        scenes.append(make_scene(f"av2-{name[:8]}-{i:03d}", "av2", poses, vel, acc, None, objects, world, cfg, route))
+    return scenes
+
+
+def av2_map(path) -> dict:
+    """AV2 map archive (city frame): drivable areas (open rings -> polygons), lane segments (left + reversed right
+    boundary; BIKE lanes left out, nuPlan has none), intersection lanes also as INTERSECTION polygons (TTC's junction
+    rule; they lie inside the drivable area), centrelines = averaged boundaries."""
+    m = json.loads(Path(path).read_text())
+    xy = lambda pts: np.array([[q["x"], q["y"]] for q in pts], np.float64)
+    drivable = [xy(a["area_boundary"]) for a in m["drivable_areas"].values()]
+    lanes, ids, centers, inters = [], [], [], []
+    for seg in m["lane_segments"].values():
+        if seg["lane_type"] == "BIKE":
+            continue
+        left, right = xy(seg["left_lane_boundary"]), xy(seg["right_lane_boundary"])
+        lanes.append(np.concatenate([left, right[::-1]])), ids.append(str(seg["id"])), centers.append(lane_center(left, right))
+        if seg["is_intersection"]:
+            inters.append(lanes[-1])
+    return _map_dict(drivable=drivable + inters, drivable_types=["DRIVABLE_AREA"] * len(drivable) +
+                     ["INTERSECTION"] * len(inters), lanes=lanes, lane_ids=ids, lane_centers=centers,
+                     intersections=inters, road_from_drivable=True)
+
+
+# ------------------------------------------------------------------------------------------------ ScenarioNet
+NUMPY_GLOBALS = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+                 ("numpy", "ndarray"), ("numpy", "dtype")}
+OPENSCENE_GLOBALS = NUMPY_GLOBALS | {("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar")}
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """Unpickler that resolves only an allow-list of globals (numpy arrays), so a foreign pickle cannot run code."""
+    def __init__(self, f, allowed=NUMPY_GLOBALS):
+        super().__init__(f)
+        self.allowed = allowed
+
+    def find_class(self, module, name):
+        if (module, name) not in self.allowed:
+            raise pickle.UnpicklingError(f"blocked global {module}.{name} (allowed: numpy arrays only)")
+        return getattr(__import__(module, fromlist=[name]), name)
+
+
+def safe_load(path, allowed=NUMPY_GLOBALS):
+    with open(path, "rb") as f:
+        return RestrictedUnpickler(f, allowed).load()
+
+
+def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
+    """One ScenarioNet scenario pickle (nuScenes converter of May 2023) -> Scenes at steps 15, 20, ... (keyframes,
+    README §5: steps = 0 mod 5 are real annotations) while 5 s of future exist and the ego track is CAN-based."""
+    sd = safe_load(path)
+    ego = sd["tracks"][sd["metadata"]["sdc_id"]]["state"]
+    T, ts = int(sd["length"]), np.asarray(sd["metadata"]["ts"], np.float64)
+    exy, eh = ego["position"][:, :2], ego["heading"]
+    # quirk: l/w swapped for the ego (1.73 x 4.08): detected, not assumed; the scorer uses the Pacifica anyway
+    el, ew = float(ego["length"][0, 0]), float(ego["width"][0, 0])
+    if el < ew:
+        el, ew = ew, el
+    # quirk: the last CAN-less steps fall back to keyframe interpolation and jump backwards: cut the log there
+    step = np.einsum("ni,ni->n", np.diff(exy, axis=0), np.stack([np.cos(eh[:-1]), np.sin(eh[:-1])], 1))
+    back = np.flatnonzero(step < -0.2)
+    end = int(back[0]) + 1 if len(back) else T                       # first fall-back step
+    world = scenarionet_map(sd["map_features"])
+    tracks = []
+    for tid, tr in sd["tracks"].items():
+        if tid == sd["metadata"]["sdc_id"]:
+            continue
+        st, valid = tr["state"], tr["state"]["valid"] > 0.5            # sizes are 0 where valid = 0 (quirk 4)
+        b = np.zeros((T, 7))
+        b[:, :2], b[:, 2], b[:, 3], b[:, 4] = st["position"][:, :2], st["heading"], st["length"][:, 0], st["width"][:, 0]
+        k = np.flatnonzero(valid)
+        if len(k):
+            b[k, 5:7] = track_velocity(ts[k], b[k, :2])               # the file's velocity is 0 next to gaps
+            tracks.append((tid, SN_TYPES.get(tr["type"], "generic_object"), b, valid))
+    poses_all = np.c_[exy, eh]
+    scenes = []
+    for i in range(15, end - 50, 5):
+        poses = poses_all[i - 15: i + 41: 5]
+        vel, acc = ego_status(poses[2], poses[3], poses[4])
+        objects = [(tid, typ, b[i:i + 51:5], valid[i:i + 51:5]) for tid, typ, b, valid in tracks]
+        scenes.append(make_scene(f"nus-{sd['id']}-{i:03d}", "nuscenes", poses, vel, acc, None, objects, world, cfg,
+                                 exy[:end]))
+    return scenes
+
+
+def scenarionet_map(features) -> dict:
+    """ScenarioNet map features: drivable = even-odd area of the `boundary_*` rings (road_segment + road_block; the
+    lane polygons cover only 54-100 % of the expert's path, README quirk 5); lanes = LANE_SURFACE_STREET polygons
+    (nuScenes lanes; lane connectors have none, so they appear only as BEV centrelines); polyline column 3 is yaw."""
+    rings, lanes, ids, centers, extra = [], [], [], [], []
+    for fid, f in features.items():
+        pl = np.asarray(f["polyline"], np.float64)
+        if str(fid).startswith("boundary_"):
+            rings.append(pl[:, :2])
+        elif f["type"] == "LANE_SURFACE_STREET":
+            c = np.c_[pl[:, :2], pl[:, 2]] if pl.shape[1] >= 3 else lane_center(pl, pl)
+            poly = np.asarray(f.get("polygon", []), np.float64).reshape(-1, 2)
+            if len(poly) >= 3:
+                lanes.append(poly), ids.append(str(fid)), centers.append(c)
+            else:
+                extra.append(c)
+    return _map_dict(drivable=rings, drivable_types=["DRIVABLE_AREA"] * len(rings), even_odd=True, lanes=lanes,
+                     lane_ids=ids, lane_centers=centers + extra, road_from_drivable=True)
+
+
+# ------------------------------------------------------------------------------------------------ NAVSIM OpenScene
+FRAME_KEYS = {"token": None, "timestamp": None, "log_name": None, "map_location": None, "roadblock_ids": None,
+              "ego2global_translation": (3,), "ego2global_rotation": (4,), "ego_dynamic_state": (4,),
+              "driving_command": (4,)}
+ANN_KEYS = {"gt_boxes": (None, 7), "gt_names": (None,), "gt_velocity_3d": (None, 3), "track_tokens": (None,)}
+NAVSIM_TYPES = set(scorer.OBJECT_TYPES)          # NAVSIM names; "ego" and unknown names are not scored objects
+
+
+def check_log(frames, log) -> List[dict]:
+    """Raise LogFormatError naming the log and frame for a missing key, a wrong shape or a frame gap (2 Hz)."""
+    if not isinstance(frames, list) or not frames:
+        raise LogFormatError(f"{log}: expected a non-empty list of per-frame dicts, got {type(frames).__name__}")
+    for i, f in enumerate(frames):
+        where = f"{log} frame {i} (token {f.get('token', '?') if isinstance(f, dict) else '?'})"
+        if not isinstance(f, dict):
+            raise LogFormatError(f"{where}: not a dict")
+        for key, shape in list(FRAME_KEYS.items()) + [(f"anns.{k}", s) for k, s in ANN_KEYS.items() if "anns" in f]:
+            d = f["anns"] if key.startswith("anns.") else f
+            k = key.split(".")[-1]
+            if not isinstance(d, dict) or k not in d:
+                raise LogFormatError(f"{where}: missing key {key!r}")
+            if shape is not None:
+                a = np.asarray(d[k])
+                n = len(np.asarray(f["anns"]["gt_names"])) if key.startswith("anns.") else None
+                want = tuple(n if s is None else s for s in shape)
+                if a.shape != want or (a.dtype.kind in "fc" and not np.all(np.isfinite(a))):
+                    raise LogFormatError(f"{where}: {key} has shape {a.shape}, expected {want} (finite)")
+        if i and not 0.4e6 <= f["timestamp"] - frames[i - 1]["timestamp"] <= 0.6e6:
+            raise LogFormatError(f"{where}: frame gap of {(f['timestamp'] - frames[i - 1]['timestamp']) / 1e6:.2f} s "
+                                 f"after the previous frame (OpenScene logs are 2 Hz, 0.5 s)")
+    return frames
+
+
+def read_log(path) -> List[dict]:
+    """An OpenScene log pickle (list of plain per-frame dicts), with the restricted unpickler (numpy arrays only)."""
+    try:
+        frames = safe_load(path, OPENSCENE_GLOBALS)
+    except (pickle.UnpicklingError, EOFError, OSError) as e:
+        raise LogFormatError(f"{path}: not a readable OpenScene log ({e})") from e
+    return check_log(frames, path)
+
+
+def scene_windows(frames, num_history=4, num_future=10, frame_interval=None, has_route=True, tokens=None):
+    """NAVSIM SceneFilter (dataloader.filter_scenes): windows frames[i:i+14] every frame_interval (default 14), dropped
+    if short, without a route at the current frame (index 3) or not in `tokens`. Returns [(token, window)]."""
+    n, out = num_history + num_future, []
+    for i in range(0, len(frames), frame_interval or n):
+        w = frames[i:i + n]
+        if len(w) < n or (has_route and not w[num_history - 1]["roadblock_ids"]):
+            continue
+        token = w[num_history - 1]["token"]
+        if tokens is None or token in tokens:
+            out.append((token, w))
+    return out
+
+
+def frame_pose(f):
+    return np.r_[np.asarray(f["ego2global_translation"], np.float64)[:2], quat_yaw(f["ego2global_rotation"])]
+
+
+def window_objects(window, start=HIST - 1):
+    """Annotations of frames 3..13 -> [(track, type, boxes (11, 7) world, present (11,))]: boxes are in each frame's
+    ego frame (x, y, z, l, w, h, yaw), velocities gt_velocity_3d[:2] in that ego frame (navsim_pdm_v1.md §1.4)."""
+    tracks = {}
+    for j, f in enumerate(window[start:start + KEY]):
+        a, pose = f.get("anns"), frame_pose(f)
+        if a is None:
+            continue
+        b, v = np.asarray(a["gt_boxes"], np.float64).reshape(-1, 7), np.asarray(a["gt_velocity_3d"], np.float64).reshape(-1, 3)
+        for k, (name, tok) in enumerate(zip(a["gt_names"], a["track_tokens"])):
+            if name not in NAVSIM_TYPES:
+                continue
+            typ, boxes, pr = tracks.setdefault(str(tok), (str(name), np.zeros((KEY, 7)), np.zeros(KEY, bool)))
+            boxes[j] = np.r_[to_global(b[k, [0, 1, 6]], pose), b[k, 3:5], rotate(v[k, :2], pose[2])]
+            pr[j] = True
+    return [(tok, typ, b, pr) for tok, (typ, b, pr) in tracks.items()]
+
+
+def scene_from_window(token, window, cfg: DataConfig, map_provider, sensor_root=None) -> Scene:
+    """One NAVSIM scene: ego status of frame 3 (pose, ego_dynamic_state, driving_command), history frames 0..3,
+    expert frames 4..11 relative to frame 3, objects of frames 3..13, map (and optionally the PDM-Closed reference)
+    from map_provider(token, window, pose0), cameras L0/F0/R0 of frame 3 when sensor_root is given."""
+    poses = np.stack([frame_pose(f) for f in window[:HIST + FUT]])
+    f0 = window[HIST - 1]
+    dyn = np.asarray(f0["ego_dynamic_state"], np.float64)
+    world = map_provider(token, window, poses[HIST - 1])
+    camera = stitch_cameras(f0, sensor_root, cfg.image_hw) if sensor_root and cfg.image_hw else None
+    return make_scene(token, f"navsim-{f0['map_location']}", poses, dyn[:2], dyn[2:4], f0["driving_command"],
+                      window_objects(window), world, cfg, reference=world.get("reference"), camera=camera)
+
+
+def stitch_cameras(frame, sensor_root, hw):
+    """TransFuser's camera feature: L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416], resized to (W, H)."""
+    imgs = []
+    for cam, crop in (("CAM_L0", True), ("CAM_F0", False), ("CAM_R0", True)):
+        path = Path(sensor_root) / frame["cams"][cam]["data_path"]
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FileNotFoundError(f"{frame['log_name']} token {frame['token']}: sensor blob {path} missing or unreadable")
+        img = img[28:-28, 416:-416] if crop else img[28:-28]
+        imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
+def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0, 0.7), t0_us=1_600_000_000_000_000):
+    """Data.Scenes -> one OpenScene-format log (14 frames per scene, concatenated; the tests' round trip). Each scene
+    is placed at a global pose; frames 12, 13 (4.5, 5.0 s) continue the expert at constant velocity; frames 3..13
+    carry the objects of keyframes 0..10 in their own ego frame. Returns (frames, {token: world map dict})."""
+    frames, maps = [], {}
+    for n, s in enumerate(scenes):
+        p0 = np.array([origin[0] + 500.0 * n, origin[1], origin[2] + 0.3 * n])
+        loc = np.concatenate([s.ego_history, s.expert, s.expert[-1] + np.outer([1, 2], s.expert[-1] - s.expert[-2])])
+        glob_ = to_global(loc, p0)                                     # (14, 3)
+        c = s.metric_cache
+        for k in range(14):
+            pose, j = glob_[k], k - (HIST - 1)
+            f = dict(token=s.token if j == 0 else f"{s.token}_f{k}", frame_idx=len(frames), log_name=log_name,
+                     timestamp=t0_us + 500_000 * len(frames), log_token=log_name, scene_name=f"scene_{n}",
+                     scene_token=f"scene_{n}", map_location="synthetic", roadblock_ids=["rb_0"], vehicle_name="sim",
+                     ego2global_translation=np.r_[pose[:2], 0.0], driving_command=np.asarray(s.command, np.float64),
+                     ego2global_rotation=np.r_[np.cos(pose[2] / 2), 0.0, 0.0, np.sin(pose[2] / 2)],
+                     ego_dynamic_state=np.r_[s.velocity, s.acceleration] if j == 0 else np.zeros(4))
+            m = np.flatnonzero(c.obj_present[:, j]) if 0 <= j < KEY else np.zeros(0, int)
+            b = c.obj_boxes[m, j] if len(m) else np.zeros((0, 7))
+            lb = data.to_local(to_global(b[:, :3], p0), pose)          # scene frame -> this frame's ego frame
+            f["anns"] = dict(gt_boxes=np.c_[lb[:, :2], np.zeros(len(m)), b[:, 3:5], np.full(len(m), 1.5), lb[:, 2]],
+                             gt_names=np.array([c.obj_types[i] for i in m], dtype=object),
+                             gt_velocity_3d=np.c_[rotate(rotate(b[:, 5:7], p0[2]), -pose[2]), np.zeros(len(m))],
+                             track_tokens=np.array([c.obj_tokens[i] for i in m], dtype=object),
+                             instance_tokens=np.array([c.obj_tokens[i] for i in m], dtype=object))
+            frames.append(f)
+        g = lambda p: to_global(np.asarray(p, np.float64), p0)
+        maps[s.token] = _map_dict(drivable=[g(p) for p in c.drivable_polygons], drivable_types=list(c.drivable_types),
+                                  lanes=[g(p) for p in c.lane_polygons], lane_ids=list(c.lane_ids),
+                                  lane_centers=[g(np.c_[p, np.zeros(len(p))])[:, :3] for p in c.lane_polygons],
+                                  centerline=g(c.centerline), route_lane_ids=list(c.route_lane_ids))
+    return frames, maps
+
+
+def static_maps(maps: Dict[str, dict]):
+    """Map provider from world map dicts keyed by token (export_log's output; also any user-made map)."""
+    return lambda token, window, pose0: maps[token]
+
+
+def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
+    """Map provider through the nuPlan map API (drivable ROADBLOCK / INTERSECTION / CARPARK_AREA, lanes and lane
+    connectors, walkways; route = lanes of the frame's roadblock_ids; centerline = their baseline paths, chained
+    from the lane holding the ego). Needs nuplan-devkit and NUPLAN_MAPS_ROOT. Not testable without them."""
+    try:
+        from nuplan.common.actor_state.state_representation import Point2D
+        from nuplan.common.maps.maps_datatypes import SemanticMapLayer as L
+        from nuplan.common.maps.nuplan_map.map_factory import get_maps_api
+    except ImportError:
+        raise RuntimeError(f"the NAVSIM map needs the nuPlan map API: {INSTALL_NAVSIM}") from None
+    root, apis = maps_root or os.environ.get("NUPLAN_MAPS_ROOT"), {}
+    if not root:
+        raise RuntimeError(f"NUPLAN_MAPS_ROOT is not set: {INSTALL_NAVSIM}")
+    names = {"las_vegas": "us-nv-las-vegas-strip", "boston": "us-ma-boston", "pittsburgh": "us-pa-pittsburgh-hazelwood",
+             "singapore": "sg-one-north"}
+
+    def provide(token, window, pose0):
+        name = names.get(window[0]["map_location"], window[0]["map_location"])
+        api = apis.setdefault(name, get_maps_api(root, version, name))
+        layers = [L.ROADBLOCK, L.ROADBLOCK_CONNECTOR, L.INTERSECTION, L.CARPARK_AREA, L.WALKWAYS]
+        objs = api.get_proximal_map_objects(Point2D(*pose0[:2]), radius, layers)
+        ring = lambda poly: np.asarray(poly.exterior.coords)[:-1, :2]
+        drivable, types, holes = [], [], []
+        for layer in (L.ROADBLOCK, L.INTERSECTION, L.CARPARK_AREA):
+            for o in objs[layer]:
+                drivable.append(ring(o.polygon)), types.append(layer.name)
+                holes.append([np.asarray(h.coords)[:-1, :2] for h in o.polygon.interiors])
+        lanes, ids, centers, route, rb = [], [], [], set(), set(map(str, window[HIST - 1]["roadblock_ids"]))
+        lane_of = {}
+        for block in objs[L.ROADBLOCK] + objs[L.ROADBLOCK_CONNECTOR]:
+            for lane in block.interior_edges:
+                lanes.append(ring(lane.polygon)), ids.append(str(lane.id))
+                centers.append(np.array([[p.x, p.y, p.heading] for p in lane.baseline_path.discrete_path]))
+                lane_of[str(lane.id)] = lane
+                if str(block.id) in rb:
+                    route.add(str(lane.id))
+        # centerline: from the on-route lane closest to the rear axle, follow on-route successors (<= 30 lanes)
+        start = min(route, key=lambda i: np.hypot(*(centers[ids.index(i)][:, :2] - pose0[:2]).T).min(), default=None)
+        path, lane = [], lane_of.get(start)
+        for _ in range(30 if lane else 0):
+            path.append(centers[ids.index(str(lane.id))])
+            nxt = [e for e in lane.outgoing_edges if str(e.id) in route and str(e.id) in lane_of]
+            if not nxt:
+                break
+            lane = nxt[0]
+        centerline = data.resample(np.concatenate(path)) if path else None
+        return _map_dict(drivable=drivable, drivable_types=types, drivable_holes=holes, lanes=lanes, lane_ids=ids,
+                         lane_centers=centers, walkways=[ring(o.polygon) for o in objs[L.WALKWAYS]],
+                         intersections=[ring(o.polygon) for o in objs[L.INTERSECTION]], centerline=centerline,
+                         route_lane_ids=sorted(route))
+    return provide
+
+
+def metric_cache_maps(cache_root):
+    """Map provider from NAVSIM's own metric cache (lzma pickles, navsim_pdm_v1.md §2.5): its drivable map, route
+    lanes, centerline and PDM-Closed trajectory (the reference NAVSIM scores EP against). Unpickling it needs navsim
+    and nuplan-devkit importable (the pickles hold their classes)."""
+    try:
+        from navsim.common.dataloader import MetricCacheLoader
+    except ImportError:
+        raise RuntimeError(f"reading a NAVSIM metric cache needs navsim: {INSTALL_NAVSIM}") from None
+    loader = MetricCacheLoader(Path(cache_root))
+
+    def provide(token, window, pose0):
+        mc = loader.get_from_token(token)
+        dm, ring = mc.drivable_area_map, lambda g: np.asarray(g.exterior.coords)[:-1, :2]
+        parts = list(zip(dm._tokens, [t.name for t in dm._map_types], dm._geometries))
+        drv = [(ring(g), t, [np.asarray(h.coords)[:-1, :2] for h in g.interiors]) for _, t, g in parts
+               if t not in ("LANE", "LANE_CONNECTOR")]
+        lanes = [(str(i), ring(g)) for i, t, g in parts if t in ("LANE", "LANE_CONNECTOR")]
+        states = mc.trajectory.get_sampled_trajectory()
+        t_us = np.array([s.time_point.time_us for s in states], np.float64) - mc.ego_state.time_point.time_us
+        xyh = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+        at = 0.5e6 * np.arange(1, FUT + 1)
+        ref = np.stack([np.interp(at, t_us, xyh[:, 0]), np.interp(at, t_us, xyh[:, 1]),
+                        wrap(np.interp(at, t_us, np.unwrap(xyh[:, 2])))], 1)
+        return dict(_map_dict(drivable=[d[0] for d in drv], drivable_types=[d[1] for d in drv],
+                              drivable_holes=[d[2] for d in drv], lanes=[p for _, p in lanes],
+                              lane_ids=[i for i, _ in lanes], lane_centers=[np.c_[p, np.zeros(len(p))] for _, p in lanes],
+                              centerline=np.array([[s.x, s.y, s.heading] for s in mc.centerline.discrete_path]),
+                              route_lane_ids=[str(i) for i in mc.route_lane_ids]),
+                    reference=data.to_local(ref, pose0))
+    return provide
+
+
+def read_tokens(path) -> set:
+    """Tokens of a NAVSIM split YAML (navtrain.yaml / navtest.yaml: a `tokens:` list) or a text file (one a line)."""
+    text, out, inside = Path(path).read_text().splitlines(), set(), not str(path).endswith((".yaml", ".yml"))
+    for line in text:
+        s = line.strip()
+        if inside and s.startswith("- "):
+            out.add(s[2:].strip().strip("'\""))
+        elif inside and s and not s.startswith("#") and not str(path).endswith((".yaml", ".yml")):
+            out.add(s)
+        elif s.endswith(":"):
+            inside = s == "tokens:"
+    return out
+
+
+def write_submission(path, tokens, trajectories, team_name, authors, email, institution, country):
+    """NAVSIM v1.1 submission pickle {team_name, authors, email, institution, country / region, predictions:
+    [{token: Trajectory}]} (run_create_submission_pickle.py). Needs navsim for its Trajectory class."""
+    try:
+        from navsim.common.dataclasses import Trajectory
+    except ImportError:
+        raise RuntimeError(f"writing a NAVSIM submission needs navsim's Trajectory class: {INSTALL_NAVSIM}") from None
+    preds = {str(t): Trajectory(np.asarray(p, np.float32)) for t, p in zip(tokens, trajectories)}
+    sub = {"team_name": team_name, "authors": authors, "email": email, "institution": institution,
+           "country / region": country, "predictions": [preds]}
+    with open(path, "wb") as f:
+        pickle.dump(sub, f)
+    return path
+
+
+def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None, tokens=None, sensors=True,
+                frame_interval=None, max_scenes=None) -> List[Scene]:
+    """OpenScene logs of `split` (navsim_logs/<split>/*.pkl under root = $OPENSCENE_DATA_ROOT) -> Scenes. tokens: a
+    navtrain/navtest YAML or token file; navtest uses frame_interval 1. Map from metric_cache if given, else nuPlan."""
+    root = Path(root or os.environ.get("OPENSCENE_DATA_ROOT", ""))
+    logs = sorted((root / "navsim_logs" / split).glob("*.pkl"))
+    if not logs:
+        raise FileNotFoundError(f"no OpenScene logs in {root / 'navsim_logs' / split} (set OPENSCENE_DATA_ROOT)")
+    provider = metric_cache_maps(metric_cache) if metric_cache else nuplan_maps(maps_root)
+    keep = read_tokens(tokens) if tokens else None
+    sensor_root = root / "sensor_blobs" / split if sensors and cfg.image_hw else None
+    out = []
+    for log in logs:
+        for token, w in scene_windows(read_log(log), frame_interval=frame_interval, tokens=keep):
+            out.append(scene_from_window(token, w, cfg, provider, sensor_root))
+            if max_scenes and len(out) >= max_scenes:
+                return out
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ for the scripts
+def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, **navsim) -> List[Scene]:
+    """Scenes of a real source. kind: navsim (root = OPENSCENE_DATA_ROOT, split = navsim_logs/<split>; keyword
+    arguments of load_navsim) | av2 | nuscenes | real (= av2 + nuscenes from ../shared/real; split ignored)."""
+    cfg, root = cfg or DataConfig(), Path(root)
+    if kind == "navsim":
+        return load_navsim(root, split, cfg, **navsim)
+    if kind not in ("av2", "nuscenes", "real"):
+        raise ValueError(f"unknown source {kind!r}: navsim | av2 | nuscenes | real")
+    logs = (sorted(d for d in (root / "av2").glob("*") if (d / "annotations.feather").exists()) if kind != "nuscenes" else [])
+    pkls = sorted((root / "nuscenes_scenarionet").glob("*.pkl")) if kind != "av2" else []
+    if not logs and not pkls:
+        raise FileNotFoundError(f"no {kind} logs under {root} (expected av2/<log>/ and nuscenes_scenarionet/*.pkl)")
+    return [s for d in logs for s in load_av2(d, cfg)] + [s for p in pkls for s in load_scenarionet(p, cfg)]
+
+
+def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root="data/synthetic", **navsim) -> Path:
+    """Write the scenes of `splits` into cfg.root in data.py's cache format (meta.json, <split>/shard_*.npz,
+    anchors_*.npy), so data.load_scenes / data.SceneDataset / data.load_targets read them unchanged. Anchors are
+    copied from anchors_root (the planners' vocabulary) when it has them, else fitted on this train split. Skips the
+    work when cfg.root already holds the same source and config."""
+    root, conf = Path(cfg.root), json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
+    source = dict(kind=kind, root=str(Path(src_root).resolve()), splits=list(splits),
+                  **{k: str(v) for k, v in navsim.items()})
+    if (root / "meta.json").exists():
+        meta = json.loads((root / "meta.json").read_text())
+        if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
+            return root
+    t0, counts, scenes = time.time(), {}, {}
+    for split in splits:
+        scenes[split] = load_source(kind, src_root, split, cfg, **navsim)
+        (root / split).mkdir(parents=True, exist_ok=True)
+        for f in (root / split).glob("*.npz"):
+            f.unlink()
+        for j, a in enumerate(range(0, len(scenes[split]), cfg.shard_size)):
+            part = scenes[split][a:a + cfg.shard_size]
+            arrays = dict(bev=np.stack([s.bev for s in part]), expert=np.stack([s.expert for s in part]).astype(np.float32),
+                          status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
+                          family=np.array([s.family for s in part]), sensor_dependent=np.array([s.sensor_dependent for s in part]))
+            if part[0].camera is not None:
+                arrays["camera"] = np.stack([s.camera for s in part])
+            light = [{**s.__dict__, "camera": None, "bev": None} for s in part]
+            arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
+            np.savez(root / split / f"shard_{j:03d}.npz", meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf))), **arrays)
+        counts[split] = len(scenes[split])
+    for n in cfg.anchor_sizes:
+        src = Path(anchors_root) / f"anchors_{n}.npy"
+        if src.exists():
+            np.save(root / f"anchors_{n}.npy", np.load(src))
+        elif "train" in scenes:
+            np.save(root / f"anchors_{n}.npy", data.fit_anchors(np.stack([s.expert for s in scenes["train"]]), n,
+                                                                 cfg.heading_scale, cfg.seed))
+    for f in root.glob("*/S_star_*.npz"):
+        f.unlink()                                   # targets of earlier contents; data.load_targets recomputes them
+    (root / "meta.json").write_text(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, counts=counts, redraws={},
+                                                    time_s={"total": round(time.time() - t0, 1)}, workers=1,
+                                                    source=source), indent=1))
+    return root
+
+
+class SceneList:
+    """In-memory SceneDataset-like items of a list of Scenes (bev, status, expert, index; camera when present)."""
+    def __init__(self, scenes):
+        self.scenes = scenes
+
+    def __len__(self):
+        return len(self.scenes)
+
+    def __getitem__(self, i):
+        import torch
+        s = self.scenes[i]
+        out = dict(bev=torch.from_numpy(s.bev.astype(np.int64)), expert=torch.from_numpy(s.expert.astype(np.float32)),
+                   status=torch.from_numpy(np.r_[s.command, s.velocity, s.acceleration].astype(np.float32)),
+                   index=torch.tensor(i))
+        if s.camera is not None:
+            out["camera"] = torch.from_numpy(s.camera).permute(2, 0, 1).float() / 255.0
+        return out
+
+
+# ------------------------------------------------------------------------------------------------ checks, table
+def footprint_ok(scene, vehicle):
+    """Expert poses 0.5..4 s with a given car (length, width, rear axle -> centre): all corners in the drivable area
+    and no overlap with an object box of the same keyframe (the README's check; no simulation). -> (8,) bool."""
+    L, W, C = VEHICLES[vehicle]
+    c, e = scene.metric_cache, scene.expert
+    corners = data.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
+    pts, inside = corners.reshape(-1, 2), np.zeros(32, int)
+    for p, holes in zip(c.drivable_polygons, c.drivable_holes or [[]] * len(c.drivable_polygons)):
+        par = sum(MplPath(r).contains_points(pts) for r in [p, *holes]) % 2    # even-odd with the holes
+        inside |= par.astype(int)
+    ok = inside.reshape(8, 4).all(1)
+    for m in range(len(c.obj_tokens)):
+        for k in np.flatnonzero(c.obj_present[m, 1:9]):
+            b = c.obj_boxes[m, k + 1]
+            ok[k] &= not boxes_overlap(corners[k], data.box_corners(*b[:5]))
+    return ok
+
+
+def boxes_overlap(a, b):
+    """Separating-axis test of two convex quadrilaterals (4, 2)."""
+    for poly in (a, b):
+        for e in np.diff(np.r_[poly, poly[:1]], axis=0):
+            n = np.array([-e[1], e[0]])
+            if (a @ n).max() < (b @ n).min() or (b @ n).max() < (a @ n).min():
+                return False
+    return True
+
+
+def real_table(scenes, ckpts=(), workers=1, device="cpu"):
+    """Table I layout (NC, DAC, EP, TTC, C, PDMS in %) on the scenes: Human, PDM-Closed, Constant Velocity and the
+    given checkpoints whose input is ego status or the BEV (cameras do not exist here). Returns (markdown, stats)."""
+    import evaluate, pretrain                        # lazy: evaluate.py imports this file for --data real
+    caches, rows, per = [s.metric_cache for s in scenes], [], {}
+    plans = {name: evaluate.rule_plans(how, scenes) for name, how in
+             (("Human", "expert"), ("PDM-Closed", "pdm_closed"), ("Constant Velocity", "constant_velocity"))}
+    notes = []
+    for p in ckpts:
+        net, ck = pretrain.load_checkpoint(p, device)
+        if net.cfg.variant != "ego_mlp" and net.cfg.input_mode != "bev":
+            notes.append(f"skipped {p}: input {net.cfg.input_mode} (real logs have no cameras here)")
+            continue
+        if tuple(ck["config"]["data"]["bev_hw"]) != tuple(scenes[0].bev.shape):
+            notes.append(f"skipped {p}: trained on BEV {ck['config']['data']['bev_hw']}, scenes have {scenes[0].bev.shape}")
+            continue
+        plans[f"{Path(p).stem} ({net.cfg.variant}, {net.cfg.input_mode})"] = pretrain.predict(net, SceneList(scenes), device)["plan"]
+    for name, pl in plans.items():
+        res = pretrain.score_many(caches, np.asarray(pl)[:, None], workers)
+        per[name] = res
+        summ = pretrain.summarise(res)
+        rows.append([name] + [f"{summ[c]:.1f}" for c in evaluate.COLS])
+    h = per["Human"]
+    ok = np.array([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in h])
+    fams = sorted({s.family for s in scenes})
+    text = [f"Real logs: {len(scenes)} samples ({', '.join(f'{f} {sum(s.family == f for s in scenes)}' for f in fams)});"
+            f" NAVSIM v1.1 PDM score (scorer.py, Pacifica ego), in percent.", "",
+            evaluate.markdown(["Method"] + [c + " ↑" for c in evaluate.COLS], rows), "",
+            f"Human NC = 1 and DAC = 1: {ok.sum()}/{len(ok)} = {100 * ok.mean():.1f}% of samples"]
+    for f in fams:
+        idx = [i for i, s in enumerate(scenes) if s.family == f]
+        fp = [footprint_ok(scenes[i], "av2" if f == "av2" else "nuscenes" if f == "nuscenes" else "pacifica")
+              for i in idx]
+        text.append(f"  {f}: human NC = DAC = 1 in {ok[idx].sum()}/{len(idx)}; expert footprint of the recording car "
+                    f"clear (drivable, no object box) in {int(np.sum(fp))}/{8 * len(idx)} poses")
+    return "\n".join(text + notes), dict(human_ok=ok, results=per, plans=plans)
+
+
+def show_failures(scenes, stats, out, n=4):
+    """PNGs of samples where the human fails NC or DAC (map, objects, expert, PDM-Closed)."""
+    import matplotlib; matplotlib.use("Agg"); import matplotlib.pyplot as plt; import evaluate
+    Path(out).mkdir(parents=True, exist_ok=True)
+    for i in np.flatnonzero(~stats["human_ok"])[:n]:
+        fig, ax = plt.subplots(figsize=(5, 6))
+        evaluate.draw_scene(ax, scenes[i])
+        evaluate.line(ax, scenes[i].expert, c="tab:green", lw=2, label="human")
+        evaluate.line(ax, scenes[i].metric_cache.reference, c="tab:red", lw=1.5, label="PDM-Closed")
+        r = stats["results"]["Human"][i]
+        ax.set_title(f"{scenes[i].token}\nNC {r.no_at_fault_collisions[0]} DAC {r.drivable_area_compliance[0]}", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.savefig(Path(out) / f"{scenes[i].token}.png", dpi=110)
+        plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--real-root", default="../shared/real", help="folder with av2/ and nuscenes_scenarionet/")
+    ap.add_argument("--source", default="real", help="real | av2 | nuscenes")
+    ap.add_argument("--ckpt", nargs="*", default=[], help="checkpoints to add (ego_mlp or input_mode bev)")
+    ap.add_argument("--bev-hw", type=int, nargs=2, default=DataConfig().bev_hw, help="BEV raster (rows, cols)")
+    ap.add_argument("--bev-res", type=float, default=DataConfig().bev_res, help="m per BEV pixel")
+    ap.add_argument("--workers", type=int, default=1, help="scoring processes")
+    ap.add_argument("--show", type=int, default=0, help="PNGs of this many human failures into results/real_show")
+    a = ap.parse_args(argv)
+    cfg, t = replace(DataConfig(), bev_hw=tuple(a.bev_hw), bev_res=a.bev_res, image_hw=None), time.time()
+    scenes = load_source(a.source, a.real_root, cfg=cfg)
+    print(f"loaded {len(scenes)} samples in {time.time() - t:.1f} s")
+    text, stats = real_table(scenes, a.ckpt, a.workers)
+    print(text)
+    if a.show:
+        show_failures(scenes, stats, "results/real_show", a.show)
+
+
+if __name__ == "__main__":
+    main()
