@@ -136,7 +136,7 @@ def main(argv=None):
         print(f"epoch {epoch:3d}/{cfg.epochs} | loss {g('loss'):.4f} (L_KTO {g('L_KTO'):.4f} L_sup {g('L_sup'):.4f}) "
               f"| z0 {g('z0'):+.4f} | D+ {row.get('n_pos', 0)} R* {g('R_star_pos'):+.2f} | D- {row.get('n_neg', 0)} "
               f"R* {g('R_star_neg'):+.2f} | D_ref {row.get('n_ref', 0)}{val_txt} | {row['time_s']:.0f} s")
-        save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch, anchors, cfg, history)
+        save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch, anchors, cfg, history, gen)
         write_logs(cfg.run_dir, history)
     print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
 

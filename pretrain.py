@@ -204,11 +204,13 @@ def rng_state():
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
 
 
-def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history):
-    """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states, anchors, resolved config and the
-    log. Written to a temporary file, then renamed, so a kill never leaves a half-written checkpoint."""
+def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, data_rng=None):
+    """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states (incl. the data-order generator),
+    anchors, resolved config and the log. Written to a temporary file, then renamed, so a kill never leaves a
+    half-written checkpoint."""
+    rng = {**rng_state(), "data": None if data_rng is None else data_rng.get_state()}
     ckpt = {"stage": stage, "model": net.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch,
-            "rng": rng_state(), "anchors": None if anchors is None else torch.as_tensor(anchors),
+            "rng": rng, "anchors": None if anchors is None else torch.as_tensor(anchors),
             "config": asdict(cfg), "history": history}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     tmp = f"{path}.tmp"
@@ -279,11 +281,12 @@ def summarise(results):
 
 
 @torch.no_grad()
-def predict(net, dataset, device, batch_size=32, keys=("plan",)):
+def predict(net, dataset, device, keys=("plan",)):
     """Run a model over a split in order. keys: "plan" (B, 8, 3) chosen trajectory, and for EMPlan "V_hat" (B, N, 8, 3)
     and "R" (B, N). Returns {key: numpy array over the split}."""
     net.eval()
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    n_anchors = getattr(net.cfg, "n_anchors", 256) if net.cfg.variant == "emplan" else 1
+    loader = torch.utils.data.DataLoader(dataset, batch_size=max(1, 32 * 256 // max(n_anchors, 256)), shuffle=False)
     outs = {k: [] for k in keys}
     for batch in loader:
         batch = to_device(batch, device)
@@ -427,7 +430,7 @@ def main(argv=None):
         terms_txt = " ".join(f"{k} {row[k]:.3f}" for k in ("L_map", "L_traj", "L_im", "L_sim") if k in row)
         val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
         print(f"epoch {epoch:3d}/{cfg.epochs} | loss {row['loss']:.4f} ({terms_txt}){val_txt} | {row['time_s']:.0f} s")
-        save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history)
+        save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen)
         write_logs(cfg.run_dir, history)
     print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
 
