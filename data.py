@@ -37,9 +37,9 @@ I0, K = int(round(-T0 / DT)), int(round(0.5 / DT))        # index of t = 0; step
 @dataclass
 class DataConfig:
     root: str = "data/synthetic"            # cache folder
-    n_train: int = 1000                     # training scenes (CPU-sized; NAVSIM navtrain has 103k)
-    n_val: int = 100                        # validation scenes
-    n_test: int = 300                       # test scenes (NAVSIM navtest has 12k)
+    n_train: int = 2000                     # training scenes (CPU-sized; NAVSIM navtrain has 103k)
+    n_val: int = 200                        # validation scenes
+    n_test: int = 400                       # test scenes (NAVSIM navtest has 12k)
     seed: int = 0                           # master seed; splits use disjoint seed streams
     image_hw: tuple = (64, 256)             # stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)
     bev_hw: tuple = (64, 128)               # BEV rows (forward) x cols (left); TransFuser: 128 x 256
@@ -152,11 +152,10 @@ class Map:
                     self.ground.append((np.concatenate([L[i], R[i][::-1]]), color))
         return np.concatenate([L, R[::-1]])
 
-    def road(self, name, ref, nf, nb, w, edges=True):
+    def road(self, name, ref, nf, nb, w):
         """nf lanes along ref (right side), nb lanes against it (left side), 0.5 m shoulder, walkways."""
         el, er = nb * w, -nf * w
-        if edges:
-            self.walkways += [simplify(self.strip(ref, el + 3.5, el + 1.0, WALK)), simplify(self.strip(ref, er - 1.0, er - 3.5, WALK))]
+        self.walkways += [simplify(self.strip(ref, el + 3.5, el + 1.0, WALK)), simplify(self.strip(ref, er - 1.0, er - 3.5, WALK))]
         self.strip(extend(ref, 1, 1), el + 0.5, er - 0.5, SHOULDER, "ROADBLOCK")
         self.strip(ref, el, er, ASPHALT)
         for i in range(nf):
@@ -168,8 +167,7 @@ class Map:
             self.strip(ref, d + 0.08, d - 0.08, WHITE, dash=(1, 2), chunk=2, every=2)
         if nf and nb:
             self.strip(ref, 0.12, -0.12, YELLOW)
-        if edges:
-            self.strip(ref, el - 0.1, el - 0.25, WHITE), self.strip(ref, er + 0.25, er + 0.1, WHITE)
+        self.strip(ref, el - 0.1, el - 0.25, WHITE), self.strip(ref, er + 0.25, er + 0.1, WHITE)
 
 
 def junction(M, arms, n_ew, n_ns, w, r, skew, length=150.0):
@@ -187,6 +185,8 @@ def junction(M, arms, n_ew, n_ns, w, r, skew, length=150.0):
         M.strip(resample([offset(stop[None], 0.5 * w)[0], offset(stop[None], (0.5 - n) * w)[0]]), 0.0, -0.4, WHITE, chunk=50)
         M.lights.append(dict(xy=offset(np.r_[-u * (R + 1.0), ang[a]][None], n * w / 2)[0], h=ang[a] + np.pi, group=a))
     hull = cv2.convexHull(np.array(corners, np.float32)).reshape(-1, 2).astype(float)
+    rad = hull - hull.mean(0)
+    hull += 1.5 * rad / np.linalg.norm(rad, axis=1, keepdims=True)          # paved corners beyond the arm edges
     M.drivable.append((hull, "INTERSECTION"))
     M.ground.append((hull.copy(), ASPHALT))
     for a in arms:
@@ -347,49 +347,38 @@ def clip_near(pc):
 
 
 def render_cameras(ground, objects, hw):
-    """ground: [(polygon (P,2), rgb)] in draw order; objects: [(x, y, h, l, w, z0, z1, rgb, front_rgb)]."""
+    """ground: [(polygon (P,2), rgb)] in draw order; objects: [(x, y, h, l, w, z0, z1, rgb, front_rgb)] boxes drawn
+    far to near (painter's order), each showing only its camera-facing faces."""
     H, W = hw
     wf = int(round(W * 1920 / 4096)); ws = (W - wf) // 2   # F0 full width, L0/R0 cropped to 1088 of 1920 columns
     fx, fy = 1545.0 * W / 4096, 1545.0 * H / 1024           # nuPlan focal length ~1545 px at 1920 x 1080
-    order = sorted(objects, key=lambda o: -np.hypot(o[0] - CAM_XYZ[0], o[1] - CAM_XYZ[1]))
+    G = np.concatenate([g for g, _ in ground] + [np.zeros((0, 2))])
+    polys, colors, sizes = [np.concatenate([G, np.zeros((len(G), 1))], 1)], [c for _, c in ground], [len(g) for g, _ in ground]
+    for x, y, h, l, w, z0, z1, color, front in sorted(objects, key=lambda o: -np.hypot(o[0] - CAM_XYZ[0], o[1] - CAM_XYZ[1])):
+        xy = box_corners(np.array(x), np.array(y), np.array(h), l, w)
+        P = np.concatenate([np.c_[xy, np.full(4, z0)], np.c_[xy, np.full(4, z1)]])
+        c, s = np.cos(h), np.sin(h)
+        for f, (face, n) in enumerate(zip(FACES, [(c, s, 0), (-c, -s, 0), (-s, c, 0), (s, -c, 0), (0, 0, 1)])):
+            if np.dot(n, P[list(face)].mean(0) - CAM_XYZ) < 0:                 # faces the (shared) camera centre
+                shade = 1.0 if f == 4 else 0.62 + 0.25 * abs(n[0])
+                polys.append(P[list(face)]); sizes.append(4)
+                colors.append(front if (f == 0 and front is not None) else tuple(int(ch * shade) for ch in color))
+    starts = np.cumsum([0] + sizes)
+    V = np.concatenate(polys + [np.zeros((1, 3))]) - CAM_XYZ
     strips = []
     for yaw, wc in zip(CAM_YAW, (ws, wf, W - ws - wf)):
         img = np.empty((H, wc, 3), np.uint8)
         img[: H // 2], img[H // 2:] = SKY, GRASS
-        c, s = np.cos(yaw), np.sin(yaw)
-        tan = (wc / 2) / fx * 1.2
-
-        def cam(P3):
-            d = P3 - CAM_XYZ
-            return np.stack([s * d[:, 0] - c * d[:, 1], -d[:, 2], c * d[:, 0] + s * d[:, 1]], 1)   # right, down, fwd
-
-        def draw(pc, color):
-            if pc[:, 2].min() < NEAR:
-                pc = clip_near(pc)
-            uv = np.stack([wc / 2 + fx * pc[:, 0] / pc[:, 2], H / 2 + fy * pc[:, 1] / pc[:, 2]], 1)
-            cv2.fillPoly(img, [np.round(np.clip(uv, -4 * W, 4 * W) * 16).astype(np.int32)], color, cv2.LINE_AA, shift=4)
-
-        def visible(pc, starts):   # any vertex in front, not all beyond 150 m, not all outside one side of the view
-            z, x = pc[:, 2], pc[:, 0]
-            red = lambda f, v: f.reduceat(v, starts)
-            return (red(np.maximum, z) > NEAR) & (red(np.minimum, z) < 150) & ~red(np.minimum, x > z * tan + 1).astype(bool) & ~red(np.minimum, -x > z * tan + 1).astype(bool)
-
-        starts = np.cumsum([0] + [len(g) for g, _ in ground])
-        pcg = cam(np.concatenate([np.c_[g, np.zeros(len(g))] for g, _ in ground] + [np.zeros((1, 3))]))
-        for (g, color), st, vis in zip(ground, starts, visible(pcg, starts[:-1]) if ground else []):
-            if vis:
-                draw(pcg[st: st + len(g)], color)
-        for x, y, h, l, w, z0, z1, color, front in order:
-            xy = box_corners(np.array(x), np.array(y), np.array(h), l, w)
-            P = np.r_[np.c_[xy, np.full(4, z0)], np.c_[xy, np.full(4, z1)]]
-            nrm = [(np.cos(h), np.sin(h), 0), (-np.cos(h), -np.sin(h), 0), (-np.sin(h), np.cos(h), 0), (np.sin(h), -np.cos(h), 0), (0, 0, 1)]
-            for f, (face, n) in enumerate(zip(FACES, nrm)):
-                if np.dot(n, P[list(face)].mean(0) - CAM_XYZ) < 0:
-                    shade = 1.0 if f == 4 else 0.62 + 0.25 * abs(n[0])
-                    col = front if (f == 0 and front is not None) else tuple(int(ch * shade) for ch in color)
-                    pc = cam(P[list(face)])
-                    if visible(pc, [0])[0]:
-                        draw(pc, col)
+        c, s, tan = np.cos(yaw), np.sin(yaw), (wc / 2) / fx * 1.2
+        pc = np.stack([s * V[:, 0] - c * V[:, 1], -V[:, 2], c * V[:, 0] + s * V[:, 1]], 1)   # right, down, forward
+        z, x, red = pc[:, 2], pc[:, 0], lambda f, v: f.reduceat(v, starts[:-1])
+        vis = (red(np.maximum, z) > NEAR) & (red(np.minimum, z) < 150)                     # in front, not too far,
+        vis &= ~red(np.minimum, x > z * tan + 1).astype(bool) & ~red(np.minimum, -x > z * tan + 1).astype(bool)  # in view
+        for i in np.flatnonzero(vis) if sizes else []:
+            q = pc[starts[i]:starts[i + 1]]
+            q = clip_near(q) if q[:, 2].min() < NEAR else q
+            uv = np.stack([wc / 2 + fx * q[:, 0] / q[:, 2], H / 2 + fy * q[:, 1] / q[:, 2]], 1)
+            cv2.fillPoly(img, [np.round(np.clip(uv, -4 * W, 4 * W) * 16).astype(np.int32)], colors[i], cv2.LINE_AA, shift=4)
         strips.append(img)
     return np.concatenate(strips, 1)
 
@@ -412,8 +401,8 @@ def render_bev(lanes, inters, walks, centers, boxes, types, hw, res):
 
 # ----------------------------------------------------------------------------------------------------------------
 # Scenario families. Each returns a world: map, ego route and driver, agents, lights, speed limit.
-def lane_path(M, ids, d=0.0):
-    return extend(resample(offset(route(M, ids), d)), EXT, 300)
+def lane_path(M, ids):
+    return extend(route(M, ids), EXT, 300)
 
 
 def walkers(rng, M, n):
@@ -443,6 +432,8 @@ def crossing(rng, q, a, b, d_hit, t_hit):
 
 
 def road_world(rng, fam):
+    """cruise, curve, lead_brake, queue, obstacle, pedestrian, cut_in on one straight or curved multi-lane road
+    (highway variant: 2-3 lanes, 22-31 m/s) with background traffic in every lane and walkers."""
     highway = fam in ("cruise", "cut_in", "lead_brake") and rng.random() < 0.4
     limit = rng.uniform(22, 31) if highway else rng.uniform(8, 16)
     nf = int(rng.integers(2, 4)) if highway or fam == "cut_in" else int(rng.integers(1, 3))
@@ -511,7 +502,7 @@ def road_world(rng, fam):
                              -(k + 0.5) * w, (D - EGO_FRONT) / max(v0, 1.0) + rng.uniform(-1.5, 1.0) + T0))
     if fam == "cut_in":
         j = k + (1 if k + 1 < nf and (k == 0 or rng.random() < 0.5) else -1)
-        vc, tc, dur = v0 * rng.uniform(0.5, 0.85), rng.uniform(-0.5, 1.5), rng.uniform(2.5, 4.0)
+        vc, tc, dur = v0 * rng.uniform(0.6, 0.9), rng.uniform(-0.5, 1.5), rng.uniform(2.5, 4.0)
         base = lane(j); s_c0 = EXT + s_sp + EGO_FRONT + rng.uniform(5, 12) + 2.3 + (v0 - vc) * 2
         sa = s_c0 + vc * (tc - T0); u = np.clip((np.arange(len(base)) - sa) / (vc * dur + 1), 0, 1)
         ents.append(car(rng, resample(offset(base, (j - k) * w * (3 * u ** 2 - 2 * u ** 3))), s_c0, vc, vc))
@@ -520,6 +511,8 @@ def road_world(rng, fam):
 
 
 def junction_world(rng, fam):
+    """junction (4-way, green), t_junction, red_light: the ego approaches from W on a left/straight/right route;
+    the green axis flows straight through, the red axis queues at its stop lines."""
     arms = "ENWS" if fam != "t_junction" else "ENWS".replace(str(rng.choice(list("ENS"), p=[0.5, 0.25, 0.25])), "")
     n_ew, n_ns, w = int(rng.integers(1, 3)), int(rng.integers(1, 3)), rng.uniform(3.2, 3.7)
     skew = {a: rng.uniform(-0.1 if a == "S" else -0.3, 0.3) * (rng.random() < 0.7) for a in "ENS"}   # no hairpin rights
@@ -528,7 +521,7 @@ def junction_world(rng, fam):
     for L in M.lights:
         L["red"] = (L["group"] in "EW") == red
     opts = [a for a in "ENS" if a in arms]                 # route: E straight, N left, S right
-    p = np.array([dict(E=0.25, N=0.35, S=0.4)[a] for a in opts])
+    p = np.array([dict(E=0.2, N=0.45, S=0.35)[a] for a in opts])
     b = str(rng.choice(opts, p=p / p.sum()))
     i, j = {"E": (int(rng.integers(n_ew)),) * 2, "N": (0, 0), "S": (n_ew - 1, n_ns - 1)}[b]
     ids = [f"W_b{i}", f"c_W{i}_{b}{j}", f"{b}_f{j}"]
@@ -541,10 +534,10 @@ def junction_world(rng, fam):
         D = EGO_FRONT + rng.uniform(2, 4) if v0 == 0 else 1.6 * v0 + v0 ** 2 / 4.4 + rng.uniform(3, 12)
     else:
         v0 = v0 if b == "E" else rng.uniform(2.5, 7.0)
-        D = (rng.uniform(-10, 50) if b == "E" else rng.uniform(-8, 8)) + 1.5 * v0
+        D = {"E": rng.uniform(-10, 50), "N": rng.uniform(-10, 5), "S": rng.uniform(-8, 8)}[b] + 1.5 * v0
     ents, flow = [], lambda: limit * rng.uniform(0.6, 1.0)
 
-    def through(a, i, n_stop, s_list, v, red_arm):
+    def through(a, i, s_list, v, red_arm):           # cars going straight from arm a, lane i (s: m before the line)
         o = {"E": "W", "W": "E", "N": "S", "S": "N"}[a]
         if o not in arms:
             return []
@@ -559,7 +552,7 @@ def junction_world(rng, fam):
         for q in range(n):
             gaps = rng.uniform(9, 30, rng.integers(0, 4)) if red_arm else rng.uniform(9, 18, rng.integers(3, 7))
             start = rng.uniform(3, 12) if red_arm else rng.uniform(-20, 10)
-            ents += through(a, q, 0, start + np.r_[0, np.cumsum(gaps)][: len(gaps)], flow(), red_arm)
+            ents += through(a, q, start + np.r_[0, np.cumsum(gaps)][: len(gaps)], flow(), red_arm)
     if rng.random() < 0.5 and D > 15:                       # a car ahead of the ego on the same movement
         ents.append(car(rng, lane_path(M, ids), EXT + L_in - D + EGO_FRONT + 4 + v0 * rng.uniform(1.0, 1.8), v0,
                         limit, red_s=EXT + L_in - 1.0 if red else np.inf))
@@ -575,7 +568,7 @@ def junction_world(rng, fam):
 
 
 FAMILIES = {"cruise": 0.5, "curve": 1.5, "lead_brake": 1.0, "queue": 1.0, "obstacle": 1.0, "pedestrian": 1.0,
-            "cut_in": 0.9, "junction": 1.6, "t_junction": 1.2, "red_light": 1.4}          # relative frequencies
+            "cut_in": 0.9, "junction": 1.8, "t_junction": 1.2, "red_light": 1.4}          # relative frequencies
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -598,37 +591,37 @@ def drive(path, s, v, prm, X, V, ents, blind=False):
         else:
             obj = dict(x=X[:, ks, 0].ravel(), y=X[:, ks, 1].ravel(), h=X[:, ks, 2].ravel(), v=V[:, ks].ravel(),
                        l=np.repeat(ll[:-1], len(ks)), w=np.repeat(ww[:-1], len(ks)), tau=np.tile((ks - k) * DT, len(ents)))
-        a = idm(P, vcap, s, v, np.array([EGO_FRONT]), np.array([EGO_W / 2]), pr, obj, a_min=-6.0, win=120)
+        a = idm(P, vcap, s, v, np.array([EGO_FRONT]), np.array([EGO_W / 2]), pr, obj, a_min=-4.5, win=120)
         vn = np.maximum(v + a * DT, 0.0)
         EV[k], EA[k] = v[0], (vn - v)[0] / DT
         s, v = s + 0.5 * (v + vn) * DT, vn
     return EX, EV, EA
 
 
-def plan_lane_change(path, s0, v0, adj, ents, X, w_half=1.15):
-    """Lateral offset profile (P,) around a lane blocker, if an adjacent lane stays free; else None (stop)."""
-    proj = lambda xy: (np.argmin(((path[None, :, :2] - xy[:, None]) ** 2).sum(-1), 1), )
-    for e in (e for e in ents if e.blocker):
-        q = proj(e.path[:1, :2])[0][0]
-        lat = to_local(e.path[:1, :2], path[q])[0, 1]
-        if abs(lat) > w_half + e.w / 2 + 0.3 or q < s0:
-            continue
-        L = np.clip(2.5 * v0, 20, 40); sb = q - 12 - e.l / 2; sa = max(s0 + 3, sb - L)
-        if sb - sa < 15:
-            return None
-        for d in adj:
-            busy = False
-            for m, o in enumerate(ents):
-                if o.kind == "pedestrian" or o is e:
-                    continue
-                pts = X[m, :, :2]; qs = proj(pts)[0]
-                loc = np.array([to_local(pts[t:t + 1], path[qs[t]])[0] for t in range(0, len(TT), K)])
-                near = (np.abs(loc[:, 1] - d) < 3.0) & (qs[::K] > s0 - 40) & (qs[::K] < q + 40)
-                busy |= bool(near.any())
-            if not busy:
-                u = np.clip((np.arange(len(path)) - sa) / (sb - sa), 0, 1)
-                return d * (3 * u ** 2 - 2 * u ** 3)
+def project(path, xy):
+    """Index (arc length, m) and signed lateral offset of points xy (N, 2) on a 1 m path."""
+    q = np.argmin(((path[None, :, :2] - xy[:, None]) ** 2).sum(-1), 1)
+    d = xy - path[q, :2]
+    return q, -np.sin(path[q, 2]) * d[:, 0] + np.cos(path[q, 2]) * d[:, 1]
+
+
+def plan_lane_change(path, s0, v0, adj, ents, X):
+    """Lateral offset profile (P,) around a blocker in the ego lane if an adjacent lane (offset d in adj) stays free
+    of other road users for the whole scene; None if there is no blocker or no free lane (the expert then stops)."""
+    blk = [e.path[0, :2] for e in ents if e.blocker]
+    if not blk:
         return None
+    q, lat = project(path, np.array(blk))
+    ahead = (np.abs(lat) < 2.5) & (q > s0)
+    if not ahead.any():
+        return None
+    sb = q[ahead].min() - 15.0; sa = max(s0 + 3, sb - np.clip(2.5 * v0, 20, 40))
+    others = [m for m, e in enumerate(ents) if e.kind != "pedestrian"]
+    qs, ls = project(path, X[others][:, ::K, :2].reshape(-1, 2))
+    for d in adj if sb - sa >= 15 else []:
+        if not ((np.abs(ls - d) < 1.8) & (qs > s0 - 40) & (qs < sb + 55)).any():
+            u = np.clip((np.arange(len(path)) - sa) / (sb - sa), 0, 1)
+            return d * (3 * u ** 2 - 2 * u ** 3)
     return None
 
 
@@ -681,7 +674,9 @@ def build_scene(cfg, rng, token):
         centerline=centerline, speed_limit=float(limit),
         red_light_polygons=[lanes[i] for i in M.lanes if red and M.lanes[i]["group"] == M.lanes[ego["ids"][1]]["group"]])
     # sensors at t = 0
-    ground = [(to_local(g, pose0), c) for g, c in M.ground if np.hypot(*(g[:, :2] - pose0[:2]).T).min() < 160]
+    near = [(g, c) for g, c in M.ground if np.abs(g[0] - pose0[:2]).max() < 160]
+    cut = np.cumsum([len(g) for g, _ in near])[:-1]
+    ground = list(zip(np.split(to_local(np.concatenate([g for g, _ in near]), pose0), cut), [c for _, c in near]))
     objs = [(b[0, 0], b[0, 1], b[0, 2], ents[m].l, ents[m].w, 0.0, ents[m].h, ents[m].color, None) for b, m in zip(boxes, keep)]
     for L in M.lights:
         x, y = to_local(L["xy"][None], pose0)[0]
@@ -719,12 +714,14 @@ def kmeans(X, k, seed=0, iters=60):
 
 
 def fit_anchors(experts, n, heading_scale=1.0, seed=0):
-    """(n, 8, 3) anchors; feature = flattened (x, y, heading * heading_scale). Large vocabularies (n > len/4)
-    cluster an augmented pool (mirrored left/right and scaled by 0.8..1.2), since there are fewer experts than 4n."""
+    """(n, 8, 3) anchors; feature = flattened (x, y, heading * heading_scale). A vocabulary larger than a quarter of
+    the experts (e.g. 8192) clusters an augmented pool of >= 4n: experts mirrored left/right and scaled in space by
+    0.7..1.3 (same shape, other speed)."""
     X = np.asarray(experts, float)
     if n * 4 > len(X):
         mir = X * np.array([1, -1, -1])
-        X = np.concatenate([f * np.array([1, 1, 0]) * B + np.array([0, 0, 1]) * B for B in (X, mir) for f in (0.8, 0.9, 1.0, 1.1, 1.2)])
+        scales = np.linspace(0.7, 1.3, max(3, int(np.ceil(2 * n / len(X)))) | 1)
+        X = np.concatenate([B * np.array([f, f, 1.0]) for B in (X, mir) for f in scales])
     F = X.reshape(len(X), 8, 3) * np.array([1, 1, heading_scale])
     C = kmeans(F.reshape(len(F), -1), n, seed)
     return (C.reshape(n, 8, 3) / np.array([1, 1, heading_scale])).astype(np.float32)
