@@ -21,6 +21,7 @@ from typing import Dict, List, Optional
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 from matplotlib.path import Path as MplPath
 
 import data
@@ -159,7 +160,8 @@ def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, rou
     cache = MetricCache(ego=np.r_[0.0, 0.0, 0.0, vel, acc], obj_tokens=tokens, obj_types=types, obj_boxes=boxes,
                         obj_present=present, drivable_polygons=drivable, drivable_types=dtypes,
                         lane_polygons=lanes, lane_ids=lane_ids, route_lane_ids=[i for i in lane_ids if i in route_ids],
-                        centerline=centerline, speed_limit=SPEED_LIMIT, drivable_holes=holes).validate()
+                        centerline=centerline, speed_limit=world.get("speed_limit") or SPEED_LIMIT, drivable_holes=holes,
+                        red_light_polygons=[loc(p) for p in world.get("red_lights", [])]).validate()
     cache.reference = np.asarray(reference, np.float64) if reference is not None else scorer.pdm_closed(cache)
     bev = render_bev(world, p0, cache, cfg)
     command = np.asarray(command, np.float32) if command is not None else data.driving_command(centerline)
@@ -495,41 +497,6 @@ def stitch_cameras(frame, sensor_root, hw):
     return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
-def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0, 0.7), t0_us=1_600_000_000_000_000):
-    """Data.Scenes -> one OpenScene-format log (14 frames per scene, concatenated; the tests' round trip). Each scene
-    is placed at a global pose; frames 12, 13 (4.5, 5.0 s) continue the expert at constant velocity; frames 3..13
-    carry the objects of keyframes 0..10 in their own ego frame. Returns (frames, {token: world map dict})."""
-    frames, maps = [], {}
-    for n, s in enumerate(scenes):
-        p0 = np.array([origin[0] + 500.0 * n, origin[1], origin[2] + 0.3 * n])
-        loc = np.concatenate([s.ego_history, s.expert, s.expert[-1] + np.outer([1, 2], s.expert[-1] - s.expert[-2])])
-        glob_ = to_global(loc, p0)                                     # (14, 3)
-        c = s.metric_cache
-        for k in range(14):
-            pose, j = glob_[k], k - (HIST - 1)
-            f = dict(token=s.token if j == 0 else f"{s.token}_f{k}", frame_idx=len(frames), log_name=log_name,
-                     timestamp=t0_us + 500_000 * len(frames), log_token=log_name, scene_name=f"scene_{n}",
-                     scene_token=f"scene_{n}", map_location="synthetic", roadblock_ids=["rb_0"], vehicle_name="sim",
-                     ego2global_translation=np.r_[pose[:2], 0.0], driving_command=np.asarray(s.command, np.float64),
-                     ego2global_rotation=np.r_[np.cos(pose[2] / 2), 0.0, 0.0, np.sin(pose[2] / 2)],
-                     ego_dynamic_state=np.r_[s.velocity, s.acceleration] if j == 0 else np.zeros(4))
-            m = np.flatnonzero(c.obj_present[:, j]) if 0 <= j < KEY else np.zeros(0, int)
-            b = c.obj_boxes[m, j] if len(m) else np.zeros((0, 7))
-            lb = data.to_local(to_global(b[:, :3], p0), pose)          # scene frame -> this frame's ego frame
-            f["anns"] = dict(gt_boxes=np.c_[lb[:, :2], np.zeros(len(m)), b[:, 3:5], np.full(len(m), 1.5), lb[:, 2]],
-                             gt_names=np.array([c.obj_types[i] for i in m], dtype=object),
-                             gt_velocity_3d=np.c_[rotate(rotate(b[:, 5:7], p0[2]), -pose[2]), np.zeros(len(m))],
-                             track_tokens=np.array([c.obj_tokens[i] for i in m], dtype=object),
-                             instance_tokens=np.array([c.obj_tokens[i] for i in m], dtype=object))
-            frames.append(f)
-        g = lambda p: to_global(np.asarray(p, np.float64), p0)
-        maps[s.token] = _map_dict(drivable=[g(p) for p in c.drivable_polygons], drivable_types=list(c.drivable_types),
-                                  lanes=[g(p) for p in c.lane_polygons], lane_ids=list(c.lane_ids),
-                                  lane_centers=[g(np.c_[p, np.zeros(len(p))])[:, :3] for p in c.lane_polygons],
-                                  centerline=g(c.centerline), route_lane_ids=list(c.route_lane_ids))
-    return frames, maps
-
-
 def static_maps(maps: Dict[str, dict]):
     """Map provider from world map dicts keyed by token (export_log's output; also any user-made map)."""
     return lambda token, window, pose0: maps[token]
@@ -581,7 +548,8 @@ def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
                 break
             lane = nxt[0]
         centerline = data.resample(np.concatenate(path)) if path else None
-        return _map_dict(drivable=drivable, drivable_types=types, drivable_holes=holes, lanes=lanes, lane_ids=ids,
+        red = {str(i) for i, is_red in window[HIST - 1]["traffic_lights"] if is_red}
+        return _map_dict(red_lights=[lanes[ids.index(i)] for i in red if i in ids],drivable=drivable, drivable_types=types, drivable_holes=holes, lanes=lanes, lane_ids=ids,
                          lane_centers=centers, walkways=[ring(o.polygon) for o in objs[L.WALKWAYS]],
                          intersections=[ring(o.polygon) for o in objs[L.INTERSECTION]], centerline=centerline,
                          route_lane_ids=sorted(route))
@@ -701,7 +669,7 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
     for split in splits:
         scenes[split] = load_source(kind, src_root, split, cfg, **navsim)
         (root / split).mkdir(parents=True, exist_ok=True)
-        for f in (root / split).glob("*.npz"):
+        for f in (root / split).glob("*.npz"):          # shards and S_star of earlier contents
             f.unlink()
         for j, a in enumerate(range(0, len(scenes[split]), cfg.shard_size)):
             part = scenes[split][a:a + cfg.shard_size]
@@ -721,8 +689,15 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
         elif "train" in scenes:
             np.save(root / f"anchors_{n}.npy", data.fit_anchors(np.stack([s.expert for s in scenes["train"]]), n,
                                                                  cfg.heading_scale, cfg.seed))
-    for f in root.glob("*/S_star_*.npz"):
-        f.unlink()                                   # targets of earlier contents; data.load_targets recomputes them
+    for split, n in ((sp, n) for sp in splits for n in cfg.anchor_sizes if (root / f"anchors_{n}.npy").exists()):
+        # S*_sim of every anchor (data.anchor_targets), in process: data.load_targets forks a pool, which can hang
+        # after cv2 has started its threads in this process (seen in the tests after stitch_cameras)
+        A = np.load(root / f"anchors_{n}.npy")
+        S = [scorer.score(s.metric_cache, A, cfg.ep_mode) for s in tqdm(scenes[split], desc=f"S_star {split} N={n}", leave=False)]
+        S = np.stack([np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
+                                r.time_to_collision_within_bound, r.comfort], 1) for r in S]).astype(np.float32)
+        np.savez(root / split / f"S_star_{n}.npz", S_star=S,
+                 meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, n_anchors=n))))
     (root / "meta.json").write_text(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, counts=counts, redraws={},
                                                     time_s={"total": round(time.time() - t0, 1)}, workers=1,
                                                     source=source), indent=1))

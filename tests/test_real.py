@@ -1,0 +1,235 @@
+"""real.py: OpenScene round trip (synthetic scenes exported as OpenScene logs and read back), malformed logs, the
+restricted unpickler, missing-NAVSIM errors, TransFuser camera stitching, and the real logs in ../shared/real (AV2 and
+ScenarioNet nuScenes; skipped when absent): sample counts, frames checked against the raw files, expert NC = DAC = 1."""
+import os
+import pickle
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+import data  # noqa: E402
+import real  # noqa: E402
+import scorer  # noqa: E402
+
+REAL = REPO.parent / "shared" / "real"
+CFG = data.DataConfig(image_hw=None)
+
+
+# ------------------------------------------------------------------------------------------------ OpenScene exporter
+def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0, 0.7), t0_us=1_600_000_000_000_000):
+    """Data.Scenes -> one OpenScene-format log (14 frames per scene, concatenated), following navsim_pdm_v1.md §2.1.
+    Each scene is placed at its own global pose; frames 12, 13 (4.5, 5.0 s) continue the expert at constant
+    velocity; frames 3..13 carry the objects of keyframes 0..10 in their own ego frame. -> (frames, {token: map})."""
+    frames, maps = [], {}
+    for n, s in enumerate(scenes):
+        p0 = np.array([origin[0] + 500.0 * n, origin[1] - 70.0 * n, origin[2] + 0.9 * n])
+        loc = np.concatenate([s.ego_history, s.expert, s.expert[-1] + np.outer([1, 2], s.expert[-1] - s.expert[-2])])
+        world = real.to_global(loc, p0)                                              # (14, 3)
+        c = s.metric_cache
+        for k in range(14):
+            pose, j = world[k], k - 3
+            m = np.flatnonzero(c.obj_present[:, j]) if 0 <= j < 11 else np.zeros(0, int)
+            b = c.obj_boxes[m, j] if len(m) else np.zeros((0, 7))
+            lb = data.to_local(real.to_global(b[:, :3], p0), pose)                  # -> this frame's ego frame
+            frames.append(dict(
+                token=s.token if j == 0 else f"{s.token}_f{k}", frame_idx=len(frames), log_name=log_name,
+                timestamp=t0_us + 500_000 * len(frames), log_token=log_name, scene_name=f"scene_{n}",
+                scene_token=f"scene_{n}", map_location="synthetic", roadblock_ids=["rb_0"], vehicle_name="sim",
+                ego2global_translation=np.r_[pose[:2], 0.0], driving_command=np.asarray(s.command, np.float64),
+                ego2global_rotation=np.r_[np.cos(pose[2] / 2), 0.0, 0.0, np.sin(pose[2] / 2)],
+                ego_dynamic_state=np.r_[s.velocity, s.acceleration] if j == 0 else np.zeros(4),
+                anns=dict(gt_boxes=np.c_[lb[:, :2], np.zeros(len(m)), b[:, 3:5], np.full(len(m), 1.5), lb[:, 2]],
+                          gt_names=np.array([c.obj_types[i] for i in m], dtype=object),
+                          gt_velocity_3d=np.c_[real.rotate(real.rotate(b[:, 5:7], p0[2]), -pose[2]), np.zeros(len(m))],
+                          track_tokens=np.array([c.obj_tokens[i] for i in m], dtype=object))))
+        g = lambda p: real.to_global(np.asarray(p, np.float64), p0)
+        maps[s.token] = real._map_dict(
+            drivable=[g(p) for p in c.drivable_polygons], drivable_types=list(c.drivable_types),
+            lanes=[g(p) for p in c.lane_polygons], lane_ids=list(c.lane_ids),
+            lane_centers=[g(np.c_[p, np.zeros(len(p))]) for p in c.lane_polygons], centerline=g(c.centerline),
+            route_lane_ids=list(c.route_lane_ids), speed_limit=c.speed_limit,
+            red_lights=[g(p) for p in c.red_light_polygons])
+    return frames, maps
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    scenes = [data.build_scene(CFG, np.random.default_rng([7, i]), f"tok{i:02d}") for i in range(3)]
+    frames, maps = export_log(scenes)
+    return scenes, frames, maps
+
+
+def test_openscene_round_trip(synthetic, tmp_path):
+    scenes, frames, maps = synthetic
+    path = tmp_path / "synthetic_log.pkl"
+    path.write_bytes(pickle.dumps(frames))
+    windows = real.scene_windows(real.read_log(path))
+    assert [t for t, _ in windows] == [s.token for s in scenes]              # SceneFilter: token = frame index 3
+    assert len(real.scene_windows(frames, frame_interval=1)) == len(frames) - 13
+    assert [t for t, _ in real.scene_windows(frames, tokens={"tok01"})] == ["tok01"]
+    for (token, w), s in zip(windows, scenes):
+        got = real.scene_from_window(token, w, CFG, real.static_maps(maps))
+        for field in ("ego_history", "expert", "velocity", "acceleration", "command"):
+            d = np.asarray(getattr(got, field), np.float64) - getattr(s, field)
+            if d.ndim == 2:
+                d[:, 2] = real.wrap(d[:, 2])
+            np.testing.assert_allclose(d, 0, atol=1e-6, err_msg=field)
+        a, b = got.metric_cache, s.metric_cache
+        order = [b.obj_tokens.index(t) for t in a.obj_tokens]
+        assert sorted(a.obj_tokens) == sorted(b.obj_tokens) and [b.obj_types[i] for i in order] == a.obj_types
+        np.testing.assert_array_equal(a.obj_present, b.obj_present[order])
+        d = a.obj_boxes - b.obj_boxes[order]
+        d[..., 2] = real.wrap(d[..., 2])                                      # headings equal modulo 2 pi
+        np.testing.assert_allclose(d, 0, atol=1e-6)
+        np.testing.assert_allclose(a.centerline, b.centerline, atol=1e-6)
+        np.testing.assert_allclose(a.ego, b.ego, atol=1e-9)
+        ref = scorer.pdm_closed(b)
+        np.testing.assert_allclose(a.reference, ref, atol=1e-4)              # same map, objects -> same PDM-Closed
+        ra, rb = (scorer.score(c, np.stack([s.expert, ref])) for c in (a, b))
+        np.testing.assert_allclose(ra.score, rb.score, atol=1e-6)
+        assert got.bev.shape == tuple(CFG.bev_hw) and got.camera is None
+
+
+@pytest.mark.parametrize("breakage, expect", [
+    (lambda f: f[5].pop("ego2global_translation"), "frame 5 (token tok00_f5): missing key 'ego2global_translation'"),
+    (lambda f: f[2].update(ego_dynamic_state=np.zeros(3)), "frame 2 (token tok00_f2): ego_dynamic_state has shape"),
+    (lambda f: f[4]["anns"].update(gt_boxes=np.zeros((len(f[4]["anns"]["gt_names"]), 6))), "frame 4 (token tok00_f4): anns.gt_boxes has shape ("),
+    (lambda f: f[9]["anns"].pop("track_tokens"), "frame 9 (token tok00_f9): missing key 'anns.track_tokens'"),
+    (lambda f: f.pop(7), "frame 7 (token tok00_f8): frame gap of 1.00 s"),
+])
+def test_malformed_logs_name_log_and_frame(synthetic, tmp_path, breakage, expect):
+    frames = [dict(f, anns=dict(f["anns"])) for f in synthetic[1]]
+    breakage(frames)
+    path = tmp_path / "broken_log.pkl"
+    path.write_bytes(pickle.dumps(frames))
+    with pytest.raises(real.LogFormatError) as e:
+        real.read_log(path)
+    assert str(path) in str(e.value) and expect in str(e.value)
+
+
+def test_restricted_unpickler(tmp_path):
+    ok = {"a": np.arange(3.0), "b": [np.float32(1)], "c": "x"}
+    (tmp_path / "ok.pkl").write_bytes(pickle.dumps(ok))
+    np.testing.assert_array_equal(real.safe_load(tmp_path / "ok.pkl", real.OPENSCENE_GLOBALS)["a"], ok["a"])
+    for obj in (os.system, Path("x"), {"inner": pickle.loads}):
+        (tmp_path / "evil.pkl").write_bytes(pickle.dumps(obj))
+        with pytest.raises(pickle.UnpicklingError, match="blocked global"):
+            real.safe_load(tmp_path / "evil.pkl")
+    with pytest.raises(real.LogFormatError, match="not a readable OpenScene log"):
+        real.read_log(tmp_path / "evil.pkl")
+
+
+def test_missing_navsim_gives_one_line_error(tmp_path):
+    try:
+        import navsim  # noqa: F401
+        pytest.skip("navsim is installed")
+    except ImportError:
+        pass
+    calls = (lambda: real.nuplan_maps(str(tmp_path)), lambda: real.metric_cache_maps(tmp_path),
+             lambda: real.write_submission(tmp_path / "s.pkl", ["t"], np.zeros((1, 8, 3)), "team", "a", "e", "i", "c"))
+    for call in calls:
+        with pytest.raises(RuntimeError) as e:
+            call()
+        msg = str(e.value)
+        assert "\n" not in msg and "pip install" in msg and "navsim" in msg and "NUPLAN_MAPS_ROOT" in msg
+
+
+def test_transfuser_camera_stitch(tmp_path):
+    """Crops L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416] (1088 + 1920 + 1088 columns), then resize."""
+    cams = {}
+    for cam, colour in (("CAM_L0", (0, 0, 200)), ("CAM_F0", (0, 200, 0)), ("CAM_R0", (200, 0, 0))):   # BGR
+        img = np.zeros((1080, 1920, 3), np.uint8)
+        img[:, 416:-416] = colour
+        img[:28], img[-28:] = 255, 255                                         # must be cropped away
+        cv2.imwrite(str(tmp_path / f"{cam}.png"), img)
+        cams[cam] = {"data_path": f"{cam}.png"}
+    strip = real.stitch_cameras({"cams": cams, "log_name": "l", "token": "t"}, tmp_path, (64, 256))
+    assert strip.shape == (64, 256, 3) and strip.max() < 255
+    left, front, right = round(256 * 1088 / 4096), round(256 * 1920 / 4096), round(256 * 1088 / 4096)
+    np.testing.assert_array_equal(strip[:, 2:left - 2].reshape(-1, 3).max(0), [200, 0, 0])   # RGB: L0 red
+    assert (strip[:, left + 30:left + front - 30, 1] == 200).all()                       # F0 green in the middle
+    assert (strip[:, left + 2:left + 20] == 0).all()                                     # F0's own dark border
+    np.testing.assert_array_equal(strip[:, -right + 2:-2].reshape(-1, 3).max(0), [0, 0, 200])
+    with pytest.raises(FileNotFoundError, match="sensor blob"):
+        real.stitch_cameras({"cams": {**cams, "CAM_F0": {"data_path": "nope.jpg"}}, "log_name": "l", "token": "t"},
+                            tmp_path, (64, 256))
+
+
+# ------------------------------------------------------------------------------------------------ real logs
+needs_real = pytest.mark.skipif(not (REAL / "av2").is_dir(), reason=f"real logs not found at {REAL}")
+
+
+@pytest.fixture(scope="module")
+def real_scenes():
+    av2 = real.load_av2(next((REAL / "av2").iterdir()), CFG)
+    nus = {n: real.load_scenarionet(REAL / "nuscenes_scenarionet" / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl", CFG)
+           for n in ("0103", "0553")}
+    return av2, nus
+
+
+@needs_real
+def test_real_sample_counts_and_frames(real_scenes):
+    av2, nus = real_scenes
+    # README §5: 19 AV2 samples with a 5 s window; nuScenes 5 s clean: 0103 26, 0553 28 (no fall-back steps reached)
+    assert len(av2) == 19 and len(nus["0103"]) == 26 and len(nus["0553"]) == 28
+    # independent transcription of README §5 (local-frame transform) on the raw ScenarioNet file, sample i = 40
+    sd = real.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
+    st = sd["tracks"]["ego"]["state"]
+    (x0, y0), psi0 = st["position"][40, :2], st["heading"][40]
+    x, y, psi = st["position"][45:81:5, 0], st["position"][45:81:5, 1], st["heading"][45:81:5]
+    dx, dy = x - x0, y - y0
+    want = np.stack([np.cos(psi0) * dx + np.sin(psi0) * dy, -np.sin(psi0) * dx + np.cos(psi0) * dy,
+                     np.arctan2(np.sin(psi - psi0), np.cos(psi - psi0))], 1)
+    s = next(s for s in nus["0103"] if s.token.endswith("-040"))
+    np.testing.assert_allclose(s.expert, want, atol=1e-9)
+    np.testing.assert_allclose(s.ego_history[-1], 0, atol=1e-12)
+    assert np.allclose([s.expert for s in nus["0553"]], 0, atol=0.05)           # parked ego (README quirk 7)
+    for s in av2 + nus["0103"]:
+        c = s.metric_cache
+        assert s.camera is None and s.bev.shape == tuple(CFG.bev_hw) and (s.bev == 1).mean() > 0.05
+        assert c.reference.shape == (8, 3) and len(c.drivable_polygons) and len(c.lane_polygons)
+        assert set(c.obj_types) <= set(scorer.OBJECT_TYPES) and np.abs(np.diff(s.ego_history[:, 0])).max() < 10
+    # AV2 boxes in the city frame: a static bollard keeps its t0-frame position across keyframes to < 0.3 m
+    c = av2[10].metric_cache
+    static = [m for m, t in enumerate(c.obj_types) if t == "barrier" and c.obj_present[m].all()]
+    assert static and max(np.ptp(c.obj_boxes[m, :, :2], axis=0).max() for m in static) < 0.3
+
+
+@needs_real
+def test_real_expert_scores(real_scenes):
+    """Real drivers rarely crash or leave the road. With the recording car the expert footprint is clear in every
+    pose (the README's independent check: 168/168 AV2, 1400/1400 nuScenes); under the scorer (Pacifica, LQR
+    re-simulation) NC = DAC = 1 on >= 98 % of these samples (AV2 + scenes 0103, 0553; the full-set rate, printed
+    by `python real.py`, is lower: see the README), and Constant Velocity scores clearly below the expert."""
+    av2, nus = real_scenes
+    scenes = av2 + nus["0103"] + nus["0553"]
+    assert all(real.footprint_ok(s, "av2" if s.family == "av2" else "nuscenes").all() for s in scenes)
+    cv = lambda s: np.stack([np.arange(1, 9) * 0.5 * np.hypot(*s.velocity), np.zeros(8), np.zeros(8)], 1)
+    res = [scorer.score(s.metric_cache, np.stack([s.expert, cv(s)])) for s in scenes]
+    ok = np.mean([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in res])
+    human, const = np.mean([r.score for r in res], axis=0)
+    assert ok >= 0.98, ok
+    assert human > const + 0.05, (human, const)
+
+
+def test_build_cache_feeds_the_dataset(tmp_path):
+    if not (REAL / "av2").is_dir():
+        pytest.skip(f"real logs not found at {REAL}")
+    anchors = tmp_path / "anchors"
+    anchors.mkdir()
+    np.save(anchors / "anchors_16.npy", data.fan_anchors(16) if hasattr(data, "fan_anchors") else
+            np.stack([np.stack([np.arange(1, 9) * v, np.zeros(8), np.zeros(8)], 1) for v in np.linspace(0, 7, 16)]))
+    cfg = data.DataConfig(root=str(tmp_path / "real"), image_hw=None, anchor_sizes=(16,), n_anchors=16, workers=1)
+    root = real.build_cache("av2", REAL, cfg, anchors_root=anchors)
+    scenes = data.load_scenes(root, "test")
+    assert len(scenes) == 19 and scenes[0].metric_cache.reference is not None
+    ds = data.SceneDataset(root, "test", n_anchors=16)
+    item = ds[3]
+    assert set(item) >= {"bev", "status", "expert", "S_star", "index"} and "camera" not in item
+    assert item["S_star"].shape == (16, 5) and np.allclose(item["expert"].numpy(), scenes[3].expert, atol=1e-6)
+    assert real.build_cache("av2", REAL, cfg, anchors_root=anchors) == root                # cached: no reload
