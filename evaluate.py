@@ -27,7 +27,7 @@ from matplotlib.patches import Polygon  # noqa: E402
 import data  # noqa: E402
 import scorer  # noqa: E402
 from model import arg  # noqa: E402
-from pretrain import (METRIC_FIELDS, load_checkpoint, parse_config, pick_device, predict, score_many,  # noqa: E402
+from pretrain import (load_checkpoint, parse_config, pick_device, predict, score_many,  # noqa: E402
                       summarise, to_device)
 
 
@@ -177,7 +177,7 @@ def figure_qualitative(path, scenes, picks, plans, scores, candidates):
     """Fig. 3 style: map, objects, expert, candidates (EMPlan's refined anchors) and each method's chosen trajectory."""
     styles = {"TransFuser-like": dict(c="tab:purple", ls="--"), "Hydra-MDP-like": dict(c="tab:orange", ls=":"),
               "EMPlan w/o FT": dict(c="tab:blue", ls="-."), "EMPlan": dict(c="tab:red", ls="-")}
-    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 5.6), squeeze=False)
     for ax, i in zip(axes[0], picks):
         draw_scene(ax, scenes[i])
         if candidates is not None:
@@ -188,7 +188,7 @@ def figure_qualitative(path, scenes, picks, plans, scores, candidates):
             if name in plans:
                 line(ax, plans[name][i], lw=1.8, zorder=6, label=f"{name} ({100 * scores[name][i]:.0f})", **st)
         ax.set_title(f"{scenes[i].family}\n{scenes[i].token}", fontsize=9)
-        ax.legend(loc="lower left", fontsize=6.5, framealpha=0.8)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, fontsize=6.5, frameon=False)
     fig.suptitle("Chosen trajectories on challenging test scenes (per-scene PDMS in brackets; grey: EMPlan's "
                  "refined candidates)", fontsize=10)
     fig.tight_layout()
@@ -198,7 +198,7 @@ def figure_qualitative(path, scenes, picks, plans, scores, candidates):
 
 def figure_rewards(path, scenes, picks, V_hat, R, unsafe):
     """Fig. 5 style: candidates coloured by predicted reward R; unsafe ones (scorer NC = 0 or DAC = 0) marked."""
-    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 5.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.6 * len(picks), 5.6), squeeze=False)
     vmin, vmax = np.percentile(R[picks], 5), R[picks].max()
     cmap, norm = plt.get_cmap("viridis"), plt.Normalize(vmin, vmax)
     for ax, i in zip(axes[0], picks):
@@ -212,7 +212,7 @@ def figure_rewards(path, scenes, picks, V_hat, R, unsafe):
         best = int(R[i].argmax())
         line(ax, V_hat[i, best], c="red", lw=2.0, zorder=7, label="chosen (max R)")
         ax.set_title(f"{scenes[i].family}\n{scenes[i].token}", fontsize=9)
-        ax.legend(loc="lower left", fontsize=6.5, framealpha=0.8)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, fontsize=6.5, frameon=False)
     fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[0].tolist(), shrink=0.8,
                  label="predicted reward R (Eq. 6)")
     fig.suptitle("EMPlan: candidates coloured by predicted reward", fontsize=10)

@@ -3,7 +3,7 @@
     python pretrain.py                                   # CPU default (--preset tiny): builds data/synthetic if
                                                          # missing, trains, writes checkpoints/pretrain.pt, runs/pretrain/
     python pretrain.py --preset paper                    # the paper's sizes and 35 epochs (GPU)
-    python pretrain.py --seed 1 --out checkpoints/pretrain_seed1.pt
+    python pretrain.py --seed 1 --out checkpoints/seed1/pretrain.pt        # seeds for evaluate.py --seeds 0 1 2
     python pretrain.py --variant ego_mlp --out checkpoints/ego_mlp.pt       # Table I baselines, same data and budget
     python pretrain.py --variant single --out checkpoints/transfuser.pt
     python pretrain.py --variant dense --out checkpoints/hydra_dense.pt
@@ -17,7 +17,6 @@ shared with finetune.py and evaluate.py, which import them from here.
 import argparse
 import copy
 import csv
-import dataclasses
 import inspect
 import json
 import os
@@ -98,15 +97,6 @@ def _str2bool(s):
     if s.lower() in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
-
-
-def _flat(obj, prefix=""):
-    """{dotted name: value} of a (nested) dataclass instance."""
-    out = {}
-    for f in fields(obj):
-        v = getattr(obj, f.name)
-        out.update(_flat(v, prefix + f.name + ".") if is_dataclass(v) else {prefix + f.name: v})
-    return out
 
 
 def _set(obj, key, value):
