@@ -3,7 +3,6 @@ later stage runs on them unchanged.
 
     python real.py --real-root ../shared/real            # Table I layout on the real logs (Human, PDM-Closed, CV)
     python real.py --real-root ../shared/real --ckpt checkpoints/ego_mlp.pt   # + bev-mode / ego-status checkpoints
-    python real.py --real-root ../shared/real --show 4   # PNGs of the samples where the human fails NC or DAC
 
 Every sample follows NAVSIM's structure (navsim_pdm_v1.md §2): rear-axle frame at the current pose, 4 history poses
 (-1.5..0 s), 8 expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, BEV raster as
@@ -14,7 +13,7 @@ data.render_bev. Sources:
   every 0.5 s where 1.5 s of history and 5 s of future exist. No devkit needed (pyarrow for AV2's feather files).
 build_cache() writes the scenes in data.py's cache format, so data.load_scenes / data.SceneDataset read them as is.
 """
-import argparse, glob, hashlib, json, lzma, os, pickle, sys, time
+import argparse, json, os, pickle, time
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -30,9 +29,10 @@ from data import DataConfig, Scene
 from scorer import MetricCache
 
 # Vehicles (length, width, rear axle -> box centre) for the footprint diagnostic. The scorer always scores the nuPlan
-# Pacifica (5.176 x 2.297 m, centre 1.461 m ahead), as NAVSIM does for every log; these are the recording cars.
+# Pacifica (5.176 x 2.297 m, centre 1.461 m ahead), as NAVSIM does for every log; these are the recording cars. AV2
+# files carry no ego size; ScenarioNet's ego length/width are swapped (1.73 x 4.08), so neither file size is read.
 VEHICLES = {"av2": (4.869, 1.852, 1.339),        # Ford Fusion Hybrid, py123d estimate (shared/real README §2)
-            "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe (README §4 quirk 1: the file's l/w are swapped)
+            "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe, py123d estimate (README §4 quirk 1)
             "pacifica": (data.EGO_L, data.EGO_W, data.EGO_CENTER)}
 AV2_TYPES = {**dict.fromkeys(("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "TRUCK",
                               "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE"), "vehicle"),
@@ -56,8 +56,7 @@ class LogFormatError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------------ geometry
-def wrap(a):
-    return np.arctan2(np.sin(a), np.cos(a))
+wrap = lambda a: np.arctan2(np.sin(a), np.cos(a))
 
 
 def quat_yaw(q):
@@ -83,8 +82,8 @@ def to_global(xyh, pose):
 
 def rotate(v, angle):
     """Vectors (..., 2) rotated by angle (rad)."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+    return np.stack([np.cos(angle) * v[..., 0] - np.sin(angle) * v[..., 1],
+                     np.sin(angle) * v[..., 0] + np.cos(angle) * v[..., 1]], -1)
 
 
 def ego_status(p_prev, p0, p_next, dt=0.5):
@@ -124,49 +123,42 @@ def near(poly, pose, r=RADIUS + 20):
 # ------------------------------------------------------------------------------------------------ one sample
 def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, route_xy=None, reference=None,
                camera=None):
-    """Assemble a data.Scene from world-frame parts.
-    poses: (12, 3) ego rear-axle poses at -1.5..4.0 s (index 3 = now); vel, acc: (2,) body frame; command: (4,)
-    one-hot or None (-> derived from the centerline, NAVSIM's rule); objects: list of (track, type, boxes (11, 7)
-    world x, y, heading, length, width, vx, vy, present (11,)); world: map dict (see _map_dict) in world coordinates;
-    route_xy: (P, 2) the ego's logged path, used as route centerline when world has none; reference: (8, 3) local
-    PDM-Closed poses (e.g. NAVSIM's metric cache), else scorer.pdm_closed."""
+    """Assemble a data.Scene from world-frame parts. poses: (12, 3) ego rear-axle poses at -1.5..4.0 s (index 3 =
+    now); vel, acc: (2,) body frame; command: (4,) one-hot, or None -> NAVSIM's rule on the centerline; objects:
+    [(track, type, boxes (11, 7) world x, y, heading, length, width, vx, vy, present (11,))]; world: map dict
+    (_map_dict); route_xy: (P, 2) the ego's logged path, the route when the map has none; reference: (8, 3) local
+    PDM-Closed poses (NAVSIM's metric cache), else scorer.pdm_closed."""
     p0 = poses[HIST - 1]
     loc = lambda a: data.to_local(np.asarray(a, np.float64), p0)
     tokens, types, boxes, present = [], [], [], []
-    for track, typ, b, pr in objects:
-        if not pr.any() or np.hypot(*(b[pr, :2] - p0[:2]).T).min() > RADIUS:
-            continue
-        lb = b.copy()
-        lb[:, :3], lb[:, 5:7] = loc(b[:, :3]), rotate(b[:, 5:7], -p0[2])
-        lb[~pr] = 0.0
-        tokens.append(str(track)), types.append(typ), boxes.append(lb), present.append(pr)
-    boxes = np.array(boxes, np.float64).reshape(-1, KEY, 7)
-    present = np.array(present, bool).reshape(-1, KEY)
+    for track, typ, b, pr in objects:                               # objects within 100 m at some keyframe
+        if pr.any() and np.hypot(*(b[pr, :2] - p0[:2]).T).min() <= RADIUS:
+            lb = np.c_[loc(b[:, :3]), b[:, 3:5], rotate(b[:, 5:7], -p0[2])] * pr[:, None]
+            tokens.append(str(track)), types.append(typ), boxes.append(lb), present.append(pr)
     keep = lambda polys: [i for i, p in enumerate(polys) if near(np.asarray(p), p0)]
-    di = keep(world["drivable"])
-    if world.get("even_odd"):        # one polygon whose other rings are holes: the crossing parity = even-odd rule
-        drivable, holes, dtypes = ([loc(world["drivable"][di[0]])], [[loc(world["drivable"][i]) for i in di[1:]]],
-                                   [world["drivable_types"][di[0]]]) if di else ([], [], [])
+    di, li = keep(world["drivable"]), keep(world["lanes"])
+    if world["even_odd"] and di:    # one polygon whose other rings are holes: the crossing parity = even-odd rule
+        drivable, holes, dtypes = [loc(world["drivable"][di[0]])], [[loc(world["drivable"][i]) for i in di[1:]]], \
+            [world["drivable_types"][di[0]]]
     else:
-        drivable = [loc(world["drivable"][i]) for i in di]
-        holes = [[loc(h) for h in world["drivable_holes"][i]] for i in di] if world.get("drivable_holes") else []
-        dtypes = [world["drivable_types"][i] for i in di]
-    li = keep(world["lanes"])
-    lanes, lane_ids = [loc(world["lanes"][i]) for i in li], [world["lane_ids"][i] for i in li]
-    if world.get("centerline") is not None:
+        drivable, dtypes = [loc(world["drivable"][i]) for i in di], [world["drivable_types"][i] for i in di]
+        holes = [[loc(h) for h in world["drivable_holes"][i]] for i in di] if world["drivable_holes"] else []
+    lane_ids = [world["lane_ids"][i] for i in li]
+    if world["centerline"] is not None:
         centerline, route_ids = loc(world["centerline"]), set(world["route_lane_ids"])
     else:
         centerline, route_ids = route_centerline(route_xy, p0), route_lanes(world, route_xy, li)
-    cache = MetricCache(ego=np.r_[0.0, 0.0, 0.0, vel, acc], obj_tokens=tokens, obj_types=types, obj_boxes=boxes,
-                        obj_present=present, drivable_polygons=drivable, drivable_types=dtypes,
-                        lane_polygons=lanes, lane_ids=lane_ids, route_lane_ids=[i for i in lane_ids if i in route_ids],
-                        centerline=centerline, speed_limit=world.get("speed_limit") or SPEED_LIMIT, drivable_holes=holes,
+    cache = MetricCache(ego=np.r_[0.0, 0.0, 0.0, vel, acc], obj_tokens=tokens, obj_types=types,
+                        obj_boxes=np.array(boxes, np.float64).reshape(-1, KEY, 7),
+                        obj_present=np.array(present, bool).reshape(-1, KEY), drivable_polygons=drivable,
+                        drivable_types=dtypes, drivable_holes=holes, lane_polygons=[loc(world["lanes"][i]) for i in li],
+                        lane_ids=lane_ids, route_lane_ids=[i for i in lane_ids if i in route_ids], centerline=centerline,
+                        speed_limit=world.get("speed_limit") or SPEED_LIMIT,
                         red_light_polygons=[loc(p) for p in world.get("red_lights", [])]).validate()
     cache.reference = np.asarray(reference, np.float64) if reference is not None else scorer.pdm_closed(cache)
-    bev = render_bev(world, p0, cache, cfg)
     command = np.asarray(command, np.float32) if command is not None else data.driving_command(centerline)
     return Scene(token, family, loc(poses[:HIST]), np.asarray(vel, np.float64), np.asarray(acc, np.float64),
-                 command, loc(poses[HIST:HIST + FUT]), camera, bev, cache, False)
+                 command, loc(poses[HIST:HIST + FUT]), camera, render_bev(world, p0, cache, cfg), cache, False)
 
 
 def route_centerline(route_xy, p0, before=30.0, after=200.0):
@@ -245,50 +237,38 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
         import pyarrow.feather as feather
     except ImportError:
         raise SystemExit("reading Argoverse 2 feather files needs pyarrow: pip install pyarrow") from None
-    log_dir, name = Path(log_dir), Path(log_dir).name
-    ann = feather.read_table(log_dir / "annotations.feather").to_pydict()
-    pose = {k: np.asarray(v) for k, v in feather.read_table(log_dir / "city_SE3_egovehicle.feather").to_pydict().items()}
-    order = np.argsort(pose["timestamp_ns"], kind="stable")
-    pose = {k: v[order] for k, v in pose.items()}
-    # quirk: 245 near-duplicate rows 1-13 ns after their predecessor; keep rows > 1 us after it (README §2)
-    keep = np.r_[True, np.diff(pose["timestamp_ns"]) > 1000]
-    pose = {k: v[keep] for k, v in pose.items()}
-    tp = pose["timestamp_ns"]
-    q_ego, t_ego = np.stack([pose[k] for k in ("qw", "qx", "qy", "qz")], 1), np.stack([pose[k] for k in ("tx_m", "ty_m", "tz_m")], 1)
-    yaw_ego = np.unwrap(quat_yaw(q_ego))
-    at = lambda t: np.stack([np.interp(t, tp, t_ego[:, 0]), np.interp(t, tp, t_ego[:, 1]), wrap(np.interp(t, tp, yaw_ego))], -1)
-    # boxes: ego frame of their own sweep -> city, full SE(3) (README quirk 1); every sweep has an exact pose row
-    ts = np.asarray(ann["timestamp_ns"])
-    row = np.searchsorted(tp, ts)
-    if not np.all(tp[np.minimum(row, len(tp) - 1)] == ts):
+    log_dir = Path(log_dir)
+    read = lambda f: {k: np.asarray(v) for k, v in feather.read_table(log_dir / f).to_pydict().items()}
+    ann, pose = read("annotations.feather"), read("city_SE3_egovehicle.feather")
+    pose = {k: v[np.argsort(pose["timestamp_ns"], kind="stable")] for k, v in pose.items()}
+    keep = np.r_[True, np.diff(pose["timestamp_ns"]) > 1000]     # quirk: near-duplicate rows 1-13 ns apart (README §2)
+    tp, q_ego, t_ego = pose["timestamp_ns"][keep], *(np.stack([pose[k][keep] for k in ks], 1) for ks in
+                                                      (("qw", "qx", "qy", "qz"), ("tx_m", "ty_m", "tz_m")))
+    yaw = np.unwrap(quat_yaw(q_ego))
+    at = lambda t: np.stack([np.interp(t, tp, t_ego[:, 0]), np.interp(t, tp, t_ego[:, 1]), wrap(np.interp(t, tp, yaw))], -1)
+    # boxes: ego frame of their own sweep -> city in full SE(3) (quirk 1: roll/pitch are not 0); exact pose rows
+    ts, cat, uuid = ann["timestamp_ns"], ann["category"], ann["track_uuid"]
+    row = np.minimum(np.searchsorted(tp, ts), len(tp) - 1)
+    if not np.all(tp[row] == ts):
         raise LogFormatError(f"{log_dir}: a sweep timestamp has no exact row in city_SE3_egovehicle.feather")
-    R_ego, cat = quat_matrix(q_ego[row]), np.asarray(ann["category"])
+    R_ego = quat_matrix(q_ego[row])
     p = np.einsum("nij,nj->ni", R_ego, np.stack([ann[k] for k in ("tx_m", "ty_m", "tz_m")], 1)) + t_ego[row]
     R = R_ego @ quat_matrix(np.stack([ann[k] for k in ("qw", "qx", "qy", "qz")], 1))
     box = np.c_[p[:, :2], np.arctan2(R[:, 1, 0], R[:, 0, 0]), ann["length_m"], ann["width_m"], np.zeros((len(ts), 2))]
-    sweeps = np.unique(ts)
-    tracks, uuid = {}, np.asarray(ann["track_uuid"])
-    for uid in dict.fromkeys(uuid):
-        m = np.flatnonzero((uuid == uid) & (cat != "EGO_VEHICLE"))
-        if len(m):
-            m = m[np.argsort(ts[m])]
-            box[m, 5:7] = track_velocity(ts[m] * 1e-9, box[m, :2])
-            tracks[uid] = (AV2_TYPES.get(cat[m[0]], "generic_object"), dict(zip(np.searchsorted(sweeps, ts[m]), box[m])))
+    sweeps, tracks = np.unique(ts), {}
+    for uid in dict.fromkeys(uuid[cat != "EGO_VEHICLE"]):
+        m = np.flatnonzero(uuid == uid)
+        m = m[np.argsort(ts[m])]
+        box[m, 5:7] = track_velocity(ts[m] * 1e-9, box[m, :2])
+        tracks[uid] = (AV2_TYPES.get(cat[m[0]], "generic_object"), dict(zip(np.searchsorted(sweeps, ts[m]), box[m])))
     world = av2_map(next(iter(sorted((log_dir / "map").glob("log_map_archive_*.json")))))
-    route = at(tp[(tp >= sweeps[0]) & (tp <= sweeps[-1])])[:, :2]
-    scenes = []
-    for i in range(3 * 5, len(sweeps) - 10 * 5, 5):
-        t0 = sweeps[i] * 1e-9
-        poses = at(1e9 * (t0 + 0.5 * np.arange(-3, FUT + 1)))
-        vel, acc = ego_status(poses[2], poses[3], poses[4])
-        objects = []
-        for uid, (typ, rows) in tracks.items():
-            b, pr = np.zeros((KEY, 7)), np.zeros(KEY, bool)
-            for j in range(KEY):
-                if i + 5 * j in rows:
-                    b[j], pr[j] = rows[i + 5 * j], True
-            objects.append((uid, typ, b, pr))
-        scenes.append(make_scene(f"av2-{name[:8]}-{i:03d}", "av2", poses, vel, acc, None, objects, world, cfg, route))
+    route, scenes = at(tp[(tp >= sweeps[0]) & (tp <= sweeps[-1])])[:, :2], []
+    for i in range(15, len(sweeps) - 50, 5):
+        poses = at(sweeps[i] + 5e8 * np.arange(-3, FUT + 1))          # exact 0.5 s spacing from the pose table
+        objects = [(uid, typ, np.array([rows.get(i + 5 * j, np.zeros(7)) for j in range(KEY)]),
+                    np.array([i + 5 * j in rows for j in range(KEY)])) for uid, (typ, rows) in tracks.items()]
+        scenes.append(make_scene(f"av2-{log_dir.name[:8]}-{i:03d}", "av2", poses, *ego_status(*poses[2:5]), None,
+                                 objects, world, cfg, route))
     return scenes
 
 
@@ -342,10 +322,6 @@ def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     ego = sd["tracks"][sd["metadata"]["sdc_id"]]["state"]
     T, ts = int(sd["length"]), np.asarray(sd["metadata"]["ts"], np.float64)
     exy, eh = ego["position"][:, :2], ego["heading"]
-    # quirk: l/w swapped for the ego (1.73 x 4.08): detected, not assumed; the scorer uses the Pacifica anyway
-    el, ew = float(ego["length"][0, 0]), float(ego["width"][0, 0])
-    if el < ew:
-        el, ew = ew, el
     # quirk: the last CAN-less steps fall back to keyframe interpolation and jump backwards: cut the log there
     step = np.einsum("ni,ni->n", np.diff(exy, axis=0), np.stack([np.cos(eh[:-1]), np.sin(eh[:-1])], 1))
     back = np.flatnonzero(step < -0.2)
@@ -397,29 +373,25 @@ def scenarionet_map(features) -> dict:
 FRAME_KEYS = {"token": None, "timestamp": None, "log_name": None, "map_location": None, "roadblock_ids": None,
               "ego2global_translation": (3,), "ego2global_rotation": (4,), "ego_dynamic_state": (4,),
               "driving_command": (4,)}
-ANN_KEYS = {"gt_boxes": (None, 7), "gt_names": (None,), "gt_velocity_3d": (None, 3), "track_tokens": (None,)}
+ANN_KEYS = {"gt_names": (None,), "gt_boxes": (None, 7), "gt_velocity_3d": (None, 3), "track_tokens": (None,)}
 NAVSIM_TYPES = set(scorer.OBJECT_TYPES)          # NAVSIM names; "ego" and unknown names are not scored objects
 
 
 def check_log(frames, log) -> List[dict]:
     """Raise LogFormatError naming the log and frame for a missing key, a wrong shape or a frame gap (2 Hz)."""
-    if not isinstance(frames, list) or not frames:
-        raise LogFormatError(f"{log}: expected a non-empty list of per-frame dicts, got {type(frames).__name__}")
+    if not isinstance(frames, list) or not frames or not all(isinstance(f, dict) for f in frames):
+        raise LogFormatError(f"{log}: expected a non-empty list of per-frame dicts")
     for i, f in enumerate(frames):
-        where = f"{log} frame {i} (token {f.get('token', '?') if isinstance(f, dict) else '?'})"
-        if not isinstance(f, dict):
-            raise LogFormatError(f"{where}: not a dict")
-        for key, shape in list(FRAME_KEYS.items()) + [(f"anns.{k}", s) for k, s in ANN_KEYS.items() if "anns" in f]:
-            d = f["anns"] if key.startswith("anns.") else f
-            k = key.split(".")[-1]
-            if not isinstance(d, dict) or k not in d:
+        where = f"{log} frame {i} (token {f.get('token', '?')})"
+        keys = [(k, f, s) for k, s in FRAME_KEYS.items()] + [("anns." + k, f["anns"], s) for k, s in ANN_KEYS.items()
+                                                               if isinstance(f.get("anns"), dict)]
+        for key, d, shape in keys:
+            if key.split(".")[-1] not in d:
                 raise LogFormatError(f"{where}: missing key {key!r}")
-            if shape is not None:
-                a = np.asarray(d[k])
-                n = len(np.asarray(f["anns"]["gt_names"])) if key.startswith("anns.") else None
-                want = tuple(n if s is None else s for s in shape)
-                if a.shape != want or (a.dtype.kind in "fc" and not np.all(np.isfinite(a))):
-                    raise LogFormatError(f"{where}: {key} has shape {a.shape}, expected {want} (finite)")
+            a, n = np.asarray(d[key.split(".")[-1]]), len(f["anns"]["gt_names"]) if key.startswith("anns.") else 0
+            want = shape and tuple(n if x is None else x for x in shape)
+            if shape and (a.shape != want or (a.dtype.kind in "fc" and not np.all(np.isfinite(a)))):
+                raise LogFormatError(f"{where}: {key} has shape {a.shape}, expected {want} (finite)")
         if i and not 0.4e6 <= f["timestamp"] - frames[i - 1]["timestamp"] <= 0.6e6:
             raise LogFormatError(f"{where}: frame gap of {(f['timestamp'] - frames[i - 1]['timestamp']) / 1e6:.2f} s "
                                  f"after the previous frame (OpenScene logs are 2 Hz, 0.5 s)")
@@ -503,9 +475,10 @@ def static_maps(maps: Dict[str, dict]):
 
 
 def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
-    """Map provider through the nuPlan map API (drivable ROADBLOCK / INTERSECTION / CARPARK_AREA, lanes and lane
-    connectors, walkways; route = lanes of the frame's roadblock_ids; centerline = their baseline paths, chained
-    from the lane holding the ego). Needs nuplan-devkit and NUPLAN_MAPS_ROOT. Not testable without them."""
+    """Map provider through the nuPlan map API: drivable ROADBLOCK / INTERSECTION / CARPARK_AREA, the lanes of
+    roadblocks and roadblock connectors, walkways; route = lanes of the frame's roadblock_ids; centerline = their
+    baseline paths chained from the on-route lane nearest the ego; red lights = red lane connectors of the frame.
+    Needs nuplan-devkit and NUPLAN_MAPS_ROOT; untested here (no devkit on this machine)."""
     try:
         from nuplan.common.actor_state.state_representation import Point2D
         from nuplan.common.maps.maps_datatypes import SemanticMapLayer as L
@@ -516,90 +489,73 @@ def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
     if not root:
         raise RuntimeError(f"NUPLAN_MAPS_ROOT is not set: {INSTALL_NAVSIM}")
     names = {"las_vegas": "us-nv-las-vegas-strip", "boston": "us-ma-boston", "pittsburgh": "us-pa-pittsburgh-hazelwood",
-             "singapore": "sg-one-north"}
+             "singapore": "sg-one-north"}                            # OpenScene map_location -> nuPlan map name
+    ring = lambda poly: np.asarray(poly.exterior.coords)[:-1, :2]
 
     def provide(token, window, pose0):
         name = names.get(window[0]["map_location"], window[0]["map_location"])
         api = apis.setdefault(name, get_maps_api(root, version, name))
-        layers = [L.ROADBLOCK, L.ROADBLOCK_CONNECTOR, L.INTERSECTION, L.CARPARK_AREA, L.WALKWAYS]
-        objs = api.get_proximal_map_objects(Point2D(*pose0[:2]), radius, layers)
-        ring = lambda poly: np.asarray(poly.exterior.coords)[:-1, :2]
-        drivable, types, holes = [], [], []
-        for layer in (L.ROADBLOCK, L.INTERSECTION, L.CARPARK_AREA):
-            for o in objs[layer]:
-                drivable.append(ring(o.polygon)), types.append(layer.name)
-                holes.append([np.asarray(h.coords)[:-1, :2] for h in o.polygon.interiors])
-        lanes, ids, centers, route, rb = [], [], [], set(), set(map(str, window[HIST - 1]["roadblock_ids"]))
-        lane_of = {}
-        for block in objs[L.ROADBLOCK] + objs[L.ROADBLOCK_CONNECTOR]:
-            for lane in block.interior_edges:
-                lanes.append(ring(lane.polygon)), ids.append(str(lane.id))
-                centers.append(np.array([[p.x, p.y, p.heading] for p in lane.baseline_path.discrete_path]))
-                lane_of[str(lane.id)] = lane
-                if str(block.id) in rb:
-                    route.add(str(lane.id))
-        # centerline: from the on-route lane closest to the rear axle, follow on-route successors (<= 30 lanes)
-        start = min(route, key=lambda i: np.hypot(*(centers[ids.index(i)][:, :2] - pose0[:2]).T).min(), default=None)
-        path, lane = [], lane_of.get(start)
-        for _ in range(30 if lane else 0):
-            path.append(centers[ids.index(str(lane.id))])
-            nxt = [e for e in lane.outgoing_edges if str(e.id) in route and str(e.id) in lane_of]
-            if not nxt:
-                break
-            lane = nxt[0]
-        centerline = data.resample(np.concatenate(path)) if path else None
+        objs = api.get_proximal_map_objects(Point2D(*pose0[:2]), radius, [L.ROADBLOCK, L.ROADBLOCK_CONNECTOR,
+                                                                         L.INTERSECTION, L.CARPARK_AREA, L.WALKWAYS])
+        drv = [(ring(o.polygon), layer.name, [np.asarray(h.coords)[:-1, :2] for h in o.polygon.interiors])
+               for layer in (L.ROADBLOCK, L.INTERSECTION, L.CARPARK_AREA) for o in objs[layer]]
+        rb = set(map(str, window[HIST - 1]["roadblock_ids"]))
+        lanes = {str(ln.id): (ln, str(b.id) in rb) for b in objs[L.ROADBLOCK] + objs[L.ROADBLOCK_CONNECTOR]
+                 for ln in b.interior_edges}
+        center = {i: np.array([[p.x, p.y, p.heading] for p in ln.baseline_path.discrete_path]) for i, (ln, _) in lanes.items()}
+        route = sorted(i for i, (_, on) in lanes.items() if on)
+        lane, path = lanes[min(route, key=lambda i: np.hypot(*(center[i][:, :2] - pose0[:2]).T).min())][0] if route \
+            else None, []
+        while lane is not None and len(path) < 30:                   # follow on-route successors
+            path.append(center[str(lane.id)])
+            lane = next((e for e in lane.outgoing_edges if str(e.id) in route), None)
         red = {str(i) for i, is_red in window[HIST - 1]["traffic_lights"] if is_red}
-        return _map_dict(red_lights=[lanes[ids.index(i)] for i in red if i in ids],drivable=drivable, drivable_types=types, drivable_holes=holes, lanes=lanes, lane_ids=ids,
-                         lane_centers=centers, walkways=[ring(o.polygon) for o in objs[L.WALKWAYS]],
-                         intersections=[ring(o.polygon) for o in objs[L.INTERSECTION]], centerline=centerline,
-                         route_lane_ids=sorted(route))
+        return _map_dict(drivable=[d[0] for d in drv], drivable_types=[d[1] for d in drv], drivable_holes=[d[2] for d in drv],
+                         lanes=[ring(ln.polygon) for ln, _ in lanes.values()], lane_ids=list(lanes),
+                         lane_centers=list(center.values()), walkways=[ring(o.polygon) for o in objs[L.WALKWAYS]],
+                         intersections=[ring(o.polygon) for o in objs[L.INTERSECTION]], route_lane_ids=route,
+                         centerline=data.resample(np.concatenate(path)) if path else None,
+                         red_lights=[ring(lanes[i][0].polygon) for i in red if i in lanes])
     return provide
 
 
 def metric_cache_maps(cache_root):
-    """Map provider from NAVSIM's own metric cache (lzma pickles, navsim_pdm_v1.md §2.5): its drivable map, route
-    lanes, centerline and PDM-Closed trajectory (the reference NAVSIM scores EP against). Unpickling it needs navsim
-    and nuplan-devkit importable (the pickles hold their classes)."""
+    """Map provider from NAVSIM's own metric cache (navsim_pdm_v1.md §2.5): its drivable map, route lanes, centerline
+    and the PDM-Closed trajectory NAVSIM scores EP against. Unpickling it needs navsim and nuplan-devkit importable
+    (the pickles hold their classes); untested here."""
     try:
         from navsim.common.dataloader import MetricCacheLoader
     except ImportError:
         raise RuntimeError(f"reading a NAVSIM metric cache needs navsim: {INSTALL_NAVSIM}") from None
-    loader = MetricCacheLoader(Path(cache_root))
+    loader, ring = MetricCacheLoader(Path(cache_root)), lambda g: np.asarray(g.exterior.coords)[:-1, :2]
 
     def provide(token, window, pose0):
         mc = loader.get_from_token(token)
-        dm, ring = mc.drivable_area_map, lambda g: np.asarray(g.exterior.coords)[:-1, :2]
-        parts = list(zip(dm._tokens, [t.name for t in dm._map_types], dm._geometries))
+        dm = mc.drivable_area_map
+        parts = list(zip(map(str, dm._tokens), [t.name for t in dm._map_types], dm._geometries))
         drv = [(ring(g), t, [np.asarray(h.coords)[:-1, :2] for h in g.interiors]) for _, t, g in parts
                if t not in ("LANE", "LANE_CONNECTOR")]
-        lanes = [(str(i), ring(g)) for i, t, g in parts if t in ("LANE", "LANE_CONNECTOR")]
-        states = mc.trajectory.get_sampled_trajectory()
-        t_us = np.array([s.time_point.time_us for s in states], np.float64) - mc.ego_state.time_point.time_us
-        xyh = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
-        at = 0.5e6 * np.arange(1, FUT + 1)
-        ref = np.stack([np.interp(at, t_us, xyh[:, 0]), np.interp(at, t_us, xyh[:, 1]),
-                        wrap(np.interp(at, t_us, np.unwrap(xyh[:, 2])))], 1)
+        lanes = [(i, ring(g)) for i, t, g in parts if t in ("LANE", "LANE_CONNECTOR")]
+        states = mc.trajectory.get_sampled_trajectory()             # PDM-Closed, 10 Hz, global rear-axle poses
+        t = np.array([s.time_point.time_us for s in states], np.float64) - mc.ego_state.time_point.time_us
+        xyh, at = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states]), 5e5 * np.arange(1, 9)
+        ref = np.stack([np.interp(at, t, xyh[:, 0]), np.interp(at, t, xyh[:, 1]), np.interp(at, t, np.unwrap(xyh[:, 2]))], 1)
         return dict(_map_dict(drivable=[d[0] for d in drv], drivable_types=[d[1] for d in drv],
-                              drivable_holes=[d[2] for d in drv], lanes=[p for _, p in lanes],
-                              lane_ids=[i for i, _ in lanes], lane_centers=[np.c_[p, np.zeros(len(p))] for _, p in lanes],
-                              centerline=np.array([[s.x, s.y, s.heading] for s in mc.centerline.discrete_path]),
-                              route_lane_ids=[str(i) for i in mc.route_lane_ids]),
+                              drivable_holes=[d[2] for d in drv], lanes=[p for _, p in lanes], lane_ids=[i for i, _ in lanes],
+                              lane_centers=[], route_lane_ids=[str(i) for i in mc.route_lane_ids],   # BEV: no class 3
+                              centerline=np.array([[s.x, s.y, s.heading] for s in mc.centerline.discrete_path])),
                     reference=data.to_local(ref, pose0))
     return provide
 
 
 def read_tokens(path) -> set:
-    """Tokens of a NAVSIM split YAML (navtrain.yaml / navtest.yaml: a `tokens:` list) or a text file (one a line)."""
-    text, out, inside = Path(path).read_text().splitlines(), set(), not str(path).endswith((".yaml", ".yml"))
-    for line in text:
-        s = line.strip()
-        if inside and s.startswith("- "):
-            out.add(s[2:].strip().strip("'\""))
-        elif inside and s and not s.startswith("#") and not str(path).endswith((".yaml", ".yml")):
-            out.add(s)
-        elif s.endswith(":"):
-            inside = s == "tokens:"
-    return out
+    """Tokens of a NAVSIM split YAML (navtrain.yaml / navtest.yaml: the items under `tokens:`) or of a text file."""
+    lines, yaml = [l.strip() for l in Path(path).read_text().splitlines()], str(path).endswith((".yaml", ".yml"))
+    if not yaml:
+        return {l for l in lines if l and not l.startswith("#")}
+    start = lines.index("tokens:") + 1
+    stop = next((i for i in range(start, len(lines)) if lines[i] and not lines[i].startswith(("- ", "#"))), len(lines))
+    return {l[2:].strip("'\" ") for l in lines[start:stop] if l.startswith("- ")}
 
 
 def write_submission(path, tokens, trajectories, team_name, authors, email, institution, country):
@@ -654,53 +610,48 @@ def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, **na
 
 
 def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root="data/synthetic", **navsim) -> Path:
-    """Write the scenes of `splits` into cfg.root in data.py's cache format (meta.json, <split>/shard_*.npz,
-    anchors_*.npy), so data.load_scenes / data.SceneDataset / data.load_targets read them unchanged. Anchors are
-    copied from anchors_root (the planners' vocabulary) when it has them, else fitted on this train split. Skips the
-    work when cfg.root already holds the same source and config."""
+    """Write the scenes of `splits` into cfg.root in data.py's cache format (meta.json, <split>/shard_*.npz with
+    S_star_<N>.npz, anchors_<N>.npy), so data.load_scenes / data.SceneDataset read them unchanged. Anchors are copied
+    from anchors_root (the planners' vocabulary) when it has them, else fitted on this train split. Skips the work
+    when cfg.root already holds the same source and config."""
     root, conf = Path(cfg.root), json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
-    source = dict(kind=kind, root=str(Path(src_root).resolve()), splits=list(splits),
-                  **{k: str(v) for k, v in navsim.items()})
-    if (root / "meta.json").exists():
-        meta = json.loads((root / "meta.json").read_text())
-        if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
-            return root
-    t0, counts, scenes = time.time(), {}, {}
-    for split in splits:
-        scenes[split] = load_source(kind, src_root, split, cfg, **navsim)
+    source = dict(kind=kind, root=str(Path(src_root).resolve()), splits=list(splits), **{k: str(v) for k, v in navsim.items()})
+    meta = json.loads((root / "meta.json").read_text()) if (root / "meta.json").exists() else {}
+    if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
+        return root
+    t0, scenes = time.time(), {sp: load_source(kind, src_root, sp, cfg, **navsim) for sp in splits}
+    save = lambda path, **arrays: np.savez(path, meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf,
+                                                                               **arrays.pop("extra", {})))), **arrays)
+    for n in cfg.anchor_sizes:
+        src = Path(anchors_root) / f"anchors_{n}.npy"
+        if src.exists() or "train" in scenes:
+            root.mkdir(parents=True, exist_ok=True)
+            np.save(root / f"anchors_{n}.npy", np.load(src) if src.exists() else data.fit_anchors(
+                np.stack([s.expert for s in scenes["train"]]), n, cfg.heading_scale, cfg.seed))
+    for split, sc in scenes.items():
         (root / split).mkdir(parents=True, exist_ok=True)
         for f in (root / split).glob("*.npz"):          # shards and S_star of earlier contents
             f.unlink()
-        for j, a in enumerate(range(0, len(scenes[split]), cfg.shard_size)):
-            part = scenes[split][a:a + cfg.shard_size]
-            arrays = dict(bev=np.stack([s.bev for s in part]), expert=np.stack([s.expert for s in part]).astype(np.float32),
-                          status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
-                          family=np.array([s.family for s in part]), sensor_dependent=np.array([s.sensor_dependent for s in part]))
-            if part[0].camera is not None:
-                arrays["camera"] = np.stack([s.camera for s in part])
-            light = [{**s.__dict__, "camera": None, "bev": None} for s in part]
-            arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
-            np.savez(root / split / f"shard_{j:03d}.npz", meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf))), **arrays)
-        counts[split] = len(scenes[split])
-    for n in cfg.anchor_sizes:
-        src = Path(anchors_root) / f"anchors_{n}.npy"
-        if src.exists():
-            np.save(root / f"anchors_{n}.npy", np.load(src))
-        elif "train" in scenes:
-            np.save(root / f"anchors_{n}.npy", data.fit_anchors(np.stack([s.expert for s in scenes["train"]]), n,
-                                                                 cfg.heading_scale, cfg.seed))
-    for split, n in ((sp, n) for sp in splits for n in cfg.anchor_sizes if (root / f"anchors_{n}.npy").exists()):
-        # S*_sim of every anchor (data.anchor_targets), in process: data.load_targets forks a pool, which can hang
-        # after cv2 has started its threads in this process (seen in the tests after stitch_cameras)
-        A = np.load(root / f"anchors_{n}.npy")
-        S = [scorer.score(s.metric_cache, A, cfg.ep_mode) for s in tqdm(scenes[split], desc=f"S_star {split} N={n}", leave=False)]
-        S = np.stack([np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
-                                r.time_to_collision_within_bound, r.comfort], 1) for r in S]).astype(np.float32)
-        np.savez(root / split / f"S_star_{n}.npz", S_star=S,
-                 meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, n_anchors=n))))
-    (root / "meta.json").write_text(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, counts=counts, redraws={},
-                                                    time_s={"total": round(time.time() - t0, 1)}, workers=1,
-                                                    source=source), indent=1))
+        for j, a in enumerate(range(0, len(sc), cfg.shard_size)):
+            part = sc[a:a + cfg.shard_size]
+            cam = dict(camera=np.stack([s.camera for s in part])) if part[0].camera is not None else {}
+            save(root / split / f"shard_{j:03d}.npz", bev=np.stack([s.bev for s in part]), **cam,
+                 expert=np.stack([s.expert for s in part]).astype(np.float32), family=np.array([s.family for s in part]),
+                 status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
+                 sensor_dependent=np.array([s.sensor_dependent for s in part]), scenes=np.frombuffer(pickle.dumps(
+                     [{**s.__dict__, "camera": None, "bev": None} for s in part], pickle.HIGHEST_PROTOCOL), np.uint8))
+        for n in [n for n in cfg.anchor_sizes if (root / f"anchors_{n}.npy").exists()]:
+            # S*_sim of every anchor as data.anchor_targets, in process: data.load_targets forks a pool, which can
+            # hang once cv2 has started its threads in this process (seen in the tests after stitch_cameras)
+            A, res = np.load(root / f"anchors_{n}.npy"), []
+            for s in tqdm(sc, desc=f"S_star {split} N={n}", leave=False):
+                r = scorer.score(s.metric_cache, A, cfg.ep_mode)
+                res.append(np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
+                                     r.time_to_collision_within_bound, r.comfort], 1))
+            save(root / split / f"S_star_{n}.npz", S_star=np.stack(res).astype(np.float32), extra=dict(n_anchors=n))
+    (root / "meta.json").write_text(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, counts={k: len(v) for k, v in
+                                    scenes.items()}, redraws={}, time_s={"total": round(time.time() - t0, 1)},
+                                    workers=1, source=source), indent=1))
     return root
 
 
@@ -714,68 +665,51 @@ class SceneList:
 
     def __getitem__(self, i):
         import torch
-        s = self.scenes[i]
-        out = dict(bev=torch.from_numpy(s.bev.astype(np.int64)), expert=torch.from_numpy(s.expert.astype(np.float32)),
-                   status=torch.from_numpy(np.r_[s.command, s.velocity, s.acceleration].astype(np.float32)),
-                   index=torch.tensor(i))
-        if s.camera is not None:
-            out["camera"] = torch.from_numpy(s.camera).permute(2, 0, 1).float() / 255.0
-        return out
+        s, t = self.scenes[i], lambda a, dt: torch.from_numpy(np.asarray(a).astype(dt))
+        cam = {} if s.camera is None else dict(camera=t(s.camera, np.float32).permute(2, 0, 1) / 255.0)
+        return dict(bev=t(s.bev, np.int64), expert=t(s.expert, np.float32), index=torch.tensor(i), **cam,
+                    status=t(np.r_[s.command, s.velocity, s.acceleration], np.float32))
 
 
 # ------------------------------------------------------------------------------------------------ checks, table
 def footprint_ok(scene, vehicle):
-    """Expert poses 0.5..4 s with a given car (length, width, rear axle -> centre): all corners in the drivable area
-    and no overlap with an object box of the same keyframe (the README's check; no simulation). -> (8,) bool."""
-    L, W, C = VEHICLES[vehicle]
-    c, e = scene.metric_cache, scene.expert
+    """Expert poses 0.5..4 s with a given car (VEHICLES): all corners in the drivable area and no overlap with an
+    object box of the same keyframe (the shared/real README's check; no re-simulation). -> (8,) bool."""
+    (L, W, C), c, e = VEHICLES[vehicle], scene.metric_cache, scene.expert
     corners = data.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
-    pts, inside = corners.reshape(-1, 2), np.zeros(32, int)
+    inside = np.zeros(32, bool)
     for p, holes in zip(c.drivable_polygons, c.drivable_holes or [[]] * len(c.drivable_polygons)):
-        par = sum(MplPath(r).contains_points(pts) for r in [p, *holes]) % 2    # even-odd with the holes
-        inside |= par.astype(int)
+        inside |= sum(MplPath(r).contains_points(corners.reshape(-1, 2)) for r in [p, *holes]) % 2 == 1  # even-odd
     ok = inside.reshape(8, 4).all(1)
-    for m in range(len(c.obj_tokens)):
-        for k in np.flatnonzero(c.obj_present[m, 1:9]):
-            b = c.obj_boxes[m, k + 1]
-            ok[k] &= not boxes_overlap(corners[k], data.box_corners(*b[:5]))
+    for m, k in zip(*np.nonzero(c.obj_present[:, 1:9])):
+        ok[k] &= not boxes_overlap(corners[k], data.box_corners(*c.obj_boxes[m, k + 1, :5]))
     return ok
 
 
 def boxes_overlap(a, b):
     """Separating-axis test of two convex quadrilaterals (4, 2)."""
-    for poly in (a, b):
-        for e in np.diff(np.r_[poly, poly[:1]], axis=0):
-            n = np.array([-e[1], e[0]])
-            if (a @ n).max() < (b @ n).min() or (b @ n).max() < (a @ n).min():
-                return False
-    return True
+    normals = [np.array([-e[1], e[0]]) for q in (a, b) for e in np.diff(np.r_[q, q[:1]], axis=0)]
+    return not any((a @ n).max() < (b @ n).min() or (b @ n).max() < (a @ n).min() for n in normals)
 
 
 def real_table(scenes, ckpts=(), workers=1, device="cpu"):
     """Table I layout (NC, DAC, EP, TTC, C, PDMS in %) on the scenes: Human, PDM-Closed, Constant Velocity and the
-    given checkpoints whose input is ego status or the BEV (cameras do not exist here). Returns (markdown, stats)."""
+    given checkpoints whose input is ego status or the BEV (no cameras here). Returns (text, per-method results)."""
     import evaluate, pretrain                        # lazy: evaluate.py imports this file for --data real
-    caches, rows, per = [s.metric_cache for s in scenes], [], {}
-    plans = {name: evaluate.rule_plans(how, scenes) for name, how in
-             (("Human", "expert"), ("PDM-Closed", "pdm_closed"), ("Constant Velocity", "constant_velocity"))}
-    notes = []
+    plans, notes, rows, res = {n: evaluate.rule_plans(how, scenes) for n, how in (("Human", "expert"), (
+        "PDM-Closed", "pdm_closed"), ("Constant Velocity", "constant_velocity"))}, [], [], {}
     for p in ckpts:
         net, ck = pretrain.load_checkpoint(p, device)
-        if net.cfg.variant != "ego_mlp" and net.cfg.input_mode != "bev":
-            notes.append(f"skipped {p}: input {net.cfg.input_mode} (real logs have no cameras here)")
-            continue
-        if tuple(ck["config"]["data"]["bev_hw"]) != tuple(scenes[0].bev.shape):
-            notes.append(f"skipped {p}: trained on BEV {ck['config']['data']['bev_hw']}, scenes have {scenes[0].bev.shape}")
+        if net.cfg.variant != "ego_mlp" and (net.cfg.input_mode != "bev" or tuple(ck["config"]["data"]["bev_hw"]) !=
+                                             scenes[0].bev.shape):
+            notes.append(f"skipped {p}: input {net.cfg.input_mode}, BEV {ck['config']['data']['bev_hw']} (these "
+                         f"scenes: bev {scenes[0].bev.shape}, no cameras)")
             continue
         plans[f"{Path(p).stem} ({net.cfg.variant}, {net.cfg.input_mode})"] = pretrain.predict(net, SceneList(scenes), device)["plan"]
     for name, pl in plans.items():
-        res = pretrain.score_many(caches, np.asarray(pl)[:, None], workers)
-        per[name] = res
-        summ = pretrain.summarise(res)
-        rows.append([name] + [f"{summ[c]:.1f}" for c in evaluate.COLS])
-    h = per["Human"]
-    ok = np.array([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in h])
+        res[name] = pretrain.score_many([s.metric_cache for s in scenes], np.asarray(pl)[:, None], workers)
+        rows.append([name] + [f"{pretrain.summarise(res[name])[c]:.1f}" for c in evaluate.COLS])
+    ok = np.array([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in res["Human"]])
     fams = sorted({s.family for s in scenes})
     text = [f"Real logs: {len(scenes)} samples ({', '.join(f'{f} {sum(s.family == f for s in scenes)}' for f in fams)});"
             f" NAVSIM v1.1 PDM score (scorer.py, Pacifica ego), in percent.", "",
@@ -783,27 +717,10 @@ def real_table(scenes, ckpts=(), workers=1, device="cpu"):
             f"Human NC = 1 and DAC = 1: {ok.sum()}/{len(ok)} = {100 * ok.mean():.1f}% of samples"]
     for f in fams:
         idx = [i for i, s in enumerate(scenes) if s.family == f]
-        fp = [footprint_ok(scenes[i], "av2" if f == "av2" else "nuscenes" if f == "nuscenes" else "pacifica")
-              for i in idx]
+        fp = sum(footprint_ok(scenes[i], f if f in VEHICLES else "pacifica").sum() for i in idx)
         text.append(f"  {f}: human NC = DAC = 1 in {ok[idx].sum()}/{len(idx)}; expert footprint of the recording car "
-                    f"clear (drivable, no object box) in {int(np.sum(fp))}/{8 * len(idx)} poses")
-    return "\n".join(text + notes), dict(human_ok=ok, results=per, plans=plans)
-
-
-def show_failures(scenes, stats, out, n=4):
-    """PNGs of samples where the human fails NC or DAC (map, objects, expert, PDM-Closed)."""
-    import matplotlib; matplotlib.use("Agg"); import matplotlib.pyplot as plt; import evaluate
-    Path(out).mkdir(parents=True, exist_ok=True)
-    for i in np.flatnonzero(~stats["human_ok"])[:n]:
-        fig, ax = plt.subplots(figsize=(5, 6))
-        evaluate.draw_scene(ax, scenes[i])
-        evaluate.line(ax, scenes[i].expert, c="tab:green", lw=2, label="human")
-        evaluate.line(ax, scenes[i].metric_cache.reference, c="tab:red", lw=1.5, label="PDM-Closed")
-        r = stats["results"]["Human"][i]
-        ax.set_title(f"{scenes[i].token}\nNC {r.no_at_fault_collisions[0]} DAC {r.drivable_area_compliance[0]}", fontsize=9)
-        ax.legend(fontsize=7)
-        fig.savefig(Path(out) / f"{scenes[i].token}.png", dpi=110)
-        plt.close(fig)
+                    f"(no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} poses")
+    return "\n".join(text + notes), res
 
 
 def main(argv=None):
@@ -814,15 +731,11 @@ def main(argv=None):
     ap.add_argument("--bev-hw", type=int, nargs=2, default=DataConfig().bev_hw, help="BEV raster (rows, cols)")
     ap.add_argument("--bev-res", type=float, default=DataConfig().bev_res, help="m per BEV pixel")
     ap.add_argument("--workers", type=int, default=1, help="scoring processes")
-    ap.add_argument("--show", type=int, default=0, help="PNGs of this many human failures into results/real_show")
     a = ap.parse_args(argv)
     cfg, t = replace(DataConfig(), bev_hw=tuple(a.bev_hw), bev_res=a.bev_res, image_hw=None), time.time()
     scenes = load_source(a.source, a.real_root, cfg=cfg)
     print(f"loaded {len(scenes)} samples in {time.time() - t:.1f} s")
-    text, stats = real_table(scenes, a.ckpt, a.workers)
-    print(text)
-    if a.show:
-        show_failures(scenes, stats, "results/real_show", a.show)
+    print(real_table(scenes, a.ckpt, a.workers)[0])
 
 
 if __name__ == "__main__":
