@@ -34,14 +34,13 @@ from scorer import MetricCache
 VEHICLES = {"av2": (4.869, 1.852, 1.339),        # Ford Fusion Hybrid, py123d estimate (shared/real README §2)
             "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe, py123d estimate (README §4 quirk 1)
             "pacifica": (data.EGO_L, data.EGO_W, data.EGO_CENTER)}
-AV2_TYPES = {**dict.fromkeys(("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS", "TRUCK",
-                              "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE"), "vehicle"),
-             **dict.fromkeys(("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER"), "pedestrian"),
-             **dict.fromkeys(("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER"),
-                             "bicycle"),
-             "CONSTRUCTION_CONE": "traffic_cone", "BOLLARD": "barrier", "CONSTRUCTION_BARREL": "barrier",
-             "MESSAGE_BOARD_TRAILER": "czone_sign", "MOBILE_PEDESTRIAN_SIGN": "czone_sign", "TRAFFIC_LIGHT_TRAILER":
-             "czone_sign"}                      # anything else (SIGN, STOP_SIGN, DOG, ANIMAL) -> generic_object
+AV2_TYPES = {**{k: "vehicle" for k in ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS",
+                                         "TRUCK", "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
+             **{k: "pedestrian" for k in ("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER")},
+             **{k: "bicycle" for k in ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER")},
+             **{k: "czone_sign" for k in ("MESSAGE_BOARD_TRAILER", "MOBILE_PEDESTRIAN_SIGN", "TRAFFIC_LIGHT_TRAILER")},
+             "CONSTRUCTION_CONE": "traffic_cone", "BOLLARD": "barrier", "CONSTRUCTION_BARREL": "barrier"}
+# (README §5 mapping; anything else, e.g. SIGN, STOP_SIGN, DOG, ANIMAL -> generic_object)
 SN_TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "bicycle", "TRAFFIC_CONE": "traffic_cone",
             "TRAFFIC_BARRIER": "barrier"}
 SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Closed fallback_target_velocity
@@ -51,8 +50,8 @@ INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com
                   "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache with --navsim-metric-cache")
 
 
-class LogFormatError(ValueError):
-    """A malformed log: the message names the log file and the frame."""
+class LogFormatError(ValueError):   # a malformed log; the message names the log file and the frame
+    pass
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -73,17 +72,16 @@ def quat_matrix(q):
                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
-def to_global(xyh, pose):
-    """Local poses (..., 2|3) in the frame of `pose` (x, y, heading) -> world (inverse of data.to_local)."""
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    out = [pose[0] + c * xyh[..., 0] - s * xyh[..., 1], pose[1] + s * xyh[..., 0] + c * xyh[..., 1]]
-    return np.stack(out + ([wrap(xyh[..., 2] + pose[2])] if xyh.shape[-1] > 2 else []), -1)
-
-
 def rotate(v, angle):
     """Vectors (..., 2) rotated by angle (rad)."""
-    return np.stack([np.cos(angle) * v[..., 0] - np.sin(angle) * v[..., 1],
-                     np.sin(angle) * v[..., 0] + np.cos(angle) * v[..., 1]], -1)
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def to_global(xyh, pose):
+    """Local poses (..., 2|3) in the frame of `pose` (x, y, heading) -> world (inverse of data.to_local)."""
+    xy = pose[:2] + rotate(xyh[..., :2], pose[2])
+    return np.concatenate([xy, wrap(xyh[..., 2:3] + pose[2])], -1) if xyh.shape[-1] > 2 else xy
 
 
 def ego_status(p_prev, p0, p_next, dt=0.5):
@@ -97,12 +95,9 @@ def ego_status(p_prev, p0, p_next, dt=0.5):
 
 def track_velocity(t, xy, span=5):
     """(n, 2) world velocities of a track from central differences over +-span samples (shrunk at the ends)."""
-    n, out = len(t), np.zeros((len(t), 2))
-    for k in range(n):
-        a, b = max(0, k - span), min(n - 1, k + span)
-        if b > a:
-            out[k] = (xy[b] - xy[a]) / (t[b] - t[a])
-    return out
+    k = np.arange(len(t))
+    a, b = np.maximum(k - span, 0), np.minimum(k + span, len(t) - 1)
+    return np.where((b > a)[:, None], (xy[b] - xy[a]) / np.where(b > a, t[b] - t[a], 1.0)[:, None], 0.0)
 
 
 def thin_path(xy, step=0.5):
@@ -175,37 +170,31 @@ def route_centerline(route_xy, p0, before=30.0, after=200.0):
 
 def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
     """On-route lanes: lane polygons holding points of the ego's logged path while heading the same way (< 60 deg)."""
-    xy, out = thin_path(np.asarray(route_xy, np.float64)[:, :2]), set()
+    xy = thin_path(np.asarray(route_xy, np.float64)[:, :2])
     xy = data.resample(xy) if len(xy) > 2 else np.zeros((0, 3))          # a parked ego has no route
-    for i in idx if len(xy) > 2 else []:
-        inside = MplPath(world["lanes"][i][:, :2]).contains_points(xy[:, :2])
-        cl = world["lane_centers"][i]
-        for p in xy[inside]:
-            j = np.argmin(np.hypot(*(cl[:, :2] - p[:2]).T))
-            if abs(wrap(cl[j, 2] - p[2])) < max_angle:
-                out.add(world["lane_ids"][i])
-                break
-    return out
+
+    def on_route(i):
+        p, cl = xy[MplPath(world["lanes"][i][:, :2]).contains_points(xy[:, :2])], world["lane_centers"][i]
+        j = np.argmin(np.hypot(cl[None, :, 0] - p[:, None, 0], cl[None, :, 1] - p[:, None, 1]), axis=1)  # (n,)
+        return bool(np.any(np.abs(wrap(cl[j, 2] - p[:, 2])) < max_angle))
+    return {world["lane_ids"][i] for i in idx if len(xy) and on_route(i)}
 
 
 def render_bev(world, p0, cache, cfg):
-    """data.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections), plus the drivable
-    area where these maps have lanes without polygons (nuScenes lane connectors), painted first (even-odd fill)."""
-    reach = np.hypot(cfg.bev_hw[0], cfg.bev_hw[1] / 2) * cfg.bev_res + 10
-    loc = lambda p: data.to_local(np.asarray(p, np.float64)[:, :2], p0)
-    sel = lambda polys: [loc(p) for p in polys if near(np.asarray(p), p0, reach)]
-    present = cache.obj_present[:, 0]
-    bev = data.render_bev(sel(world["lanes"]), sel(world.get("intersections", [])), sel(world.get("walkways", [])),
-                          sel(world["lane_centers"]), cache.obj_boxes[present, 0],
-                          [t for t, p in zip(cache.obj_types, present) if p], cfg.bev_hw, cfg.bev_res)
-    if world.get("road_from_drivable"):
-        Hb, Wb = cfg.bev_hw
-        px = lambda p: np.round(np.stack([p[:, 1] / cfg.bev_res + Wb / 2, p[:, 0] / cfg.bev_res], 1) * 8).astype(np.int32)
-        rings = [px(np.clip(p, -1e4, 1e4)) for p in sel(world["drivable"])]
-        for h in world.get("drivable_holes", []) or []:
-            rings += [px(np.clip(r, -1e4, 1e4)) for r in sel(h)]
-        mask = np.zeros(cfg.bev_hw, np.uint8)
-        for group in ([rings] if world.get("even_odd") else [[r] for r in rings]) if rings else []:
+    """data.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections) and, where a map has
+    lanes without polygons (nuScenes lane connectors), the drivable area too, painted first (even-odd fill)."""
+    Hb, Wb = cfg.bev_hw
+    sel = lambda polys: [data.to_local(np.asarray(p, np.float64)[:, :2], p0) for p in polys
+                         if near(np.asarray(p), p0, np.hypot(Hb, Wb / 2) * cfg.bev_res + 10)]
+    now = cache.obj_present[:, 0]
+    bev = data.render_bev(sel(world["lanes"]), sel(world["intersections"]), sel(world["walkways"]),
+                          sel(world["lane_centers"]), cache.obj_boxes[now, 0],
+                          [t for t, p in zip(cache.obj_types, now) if p], cfg.bev_hw, cfg.bev_res)
+    if world["road_from_drivable"]:
+        px = lambda p: np.round(np.clip(np.stack([p[:, 1] / cfg.bev_res + Wb / 2, p[:, 0] / cfg.bev_res], 1), -1e4, 1e4)
+                                * 8).astype(np.int32)
+        rings, mask = [px(p) for p in sel(world["drivable"] + sum(world["drivable_holes"], []))], np.zeros((Hb, Wb), np.uint8)
+        for group in ([rings] if world["even_odd"] else [[r] for r in rings]) if rings else []:
             cv2.fillPoly(mask, group, 1, shift=3)       # even-odd: one call over all rings, so holes stay empty
         bev[(bev == 0) & (mask == 1)] = 1
     return bev
@@ -214,9 +203,10 @@ def render_bev(world, p0, cache, cfg):
 def _map_dict(**kw):
     """World map parts: drivable (rings), drivable_types, [drivable_holes], even_odd, lanes (polygons), lane_ids,
     lane_centers ((P, 3) per lane polygon; extra polylines after them are centreline-only lanes), [intersections,
-    walkways], [centerline (C, 3), route_lane_ids] for a given route, road_from_drivable (BEV)."""
-    return dict(dict(drivable_holes=[], even_odd=False, intersections=[], walkways=[], centerline=None,
-                     route_lane_ids=[], road_from_drivable=False), **kw)
+    walkways], [centerline (C, 3), route_lane_ids] for a given route, road_from_drivable (BEV), [speed_limit,
+    red_lights]."""
+    return {**dict(drivable_holes=[], even_odd=False, intersections=[], walkways=[], centerline=None, route_lane_ids=[],
+                   road_from_drivable=False), **kw}
 
 
 def lane_center(left, right, n=None):
@@ -300,9 +290,7 @@ OPENSCENE_GLOBALS = NUMPY_GLOBALS | {("numpy.core.multiarray", "scalar"), ("nump
 
 class RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that resolves only an allow-list of globals (numpy arrays), so a foreign pickle cannot run code."""
-    def __init__(self, f, allowed=NUMPY_GLOBALS):
-        super().__init__(f)
-        self.allowed = allowed
+    allowed = NUMPY_GLOBALS
 
     def find_class(self, module, name):
         if (module, name) not in self.allowed:
@@ -312,41 +300,28 @@ class RestrictedUnpickler(pickle.Unpickler):
 
 def safe_load(path, allowed=NUMPY_GLOBALS):
     with open(path, "rb") as f:
-        return RestrictedUnpickler(f, allowed).load()
+        return type("Unpickler", (RestrictedUnpickler,), dict(allowed=allowed))(f).load()
 
 
 def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     """One ScenarioNet scenario pickle (nuScenes converter of May 2023) -> Scenes at steps 15, 20, ... (keyframes,
     README §5: steps = 0 mod 5 are real annotations) while 5 s of future exist and the ego track is CAN-based."""
     sd = safe_load(path)
-    ego = sd["tracks"][sd["metadata"]["sdc_id"]]["state"]
-    T, ts = int(sd["length"]), np.asarray(sd["metadata"]["ts"], np.float64)
-    exy, eh = ego["position"][:, :2], ego["heading"]
-    # quirk: the last CAN-less steps fall back to keyframe interpolation and jump backwards: cut the log there
-    step = np.einsum("ni,ni->n", np.diff(exy, axis=0), np.stack([np.cos(eh[:-1]), np.sin(eh[:-1])], 1))
-    back = np.flatnonzero(step < -0.2)
-    end = int(back[0]) + 1 if len(back) else T                       # first fall-back step
-    world = scenarionet_map(sd["map_features"])
-    tracks = []
-    for tid, tr in sd["tracks"].items():
-        if tid == sd["metadata"]["sdc_id"]:
-            continue
+    sdc, T, ts = sd["metadata"]["sdc_id"], int(sd["length"]), np.asarray(sd["metadata"]["ts"], np.float64)
+    ego = np.c_[sd["tracks"][sdc]["state"]["position"][:, :2], sd["tracks"][sdc]["state"]["heading"]]
+    # quirk 3: the last CAN-less ego steps fall back to keyframe interpolation and jump backwards: the log ends there
+    back = np.flatnonzero(np.einsum("ni,ni->n", np.diff(ego[:, :2], axis=0), np.c_[np.cos(ego[:-1, 2]), np.sin(ego[:-1, 2])]) < -0.2)
+    end, tracks = int(back[0]) + 1 if len(back) else T, []
+    for tid, tr in ((k, v) for k, v in sd["tracks"].items() if k != sdc):
         st, valid = tr["state"], tr["state"]["valid"] > 0.5            # sizes are 0 where valid = 0 (quirk 4)
-        b = np.zeros((T, 7))
-        b[:, :2], b[:, 2], b[:, 3], b[:, 4] = st["position"][:, :2], st["heading"], st["length"][:, 0], st["width"][:, 0]
-        k = np.flatnonzero(valid)
-        if len(k):
-            b[k, 5:7] = track_velocity(ts[k], b[k, :2])               # the file's velocity is 0 next to gaps
+        b = np.c_[st["position"][:, :2], st["heading"], st["length"][:, 0], st["width"][:, 0], np.zeros((T, 2))]
+        if valid.any():                                                # the file's velocity is 0 next to gaps
+            b[valid, 5:7] = track_velocity(ts[valid], b[valid, :2])
             tracks.append((tid, SN_TYPES.get(tr["type"], "generic_object"), b, valid))
-    poses_all = np.c_[exy, eh]
-    scenes = []
-    for i in range(15, end - 50, 5):
-        poses = poses_all[i - 15: i + 41: 5]
-        vel, acc = ego_status(poses[2], poses[3], poses[4])
-        objects = [(tid, typ, b[i:i + 51:5], valid[i:i + 51:5]) for tid, typ, b, valid in tracks]
-        scenes.append(make_scene(f"nus-{sd['id']}-{i:03d}", "nuscenes", poses, vel, acc, None, objects, world, cfg,
-                                 exy[:end]))
-    return scenes
+    world = scenarionet_map(sd["map_features"])
+    return [make_scene(f"nus-{sd['id']}-{i:03d}", "nuscenes", ego[i - 15:i + 41:5], *ego_status(*ego[i - 5:i + 6:5]),
+                       None, [(tid, typ, b[i:i + 51:5], v[i:i + 51:5]) for tid, typ, b, v in tracks], world, cfg,
+                       ego[:end, :2]) for i in range(15, end - 50, 5)]
 
 
 def scenarionet_map(features) -> dict:
@@ -401,28 +376,21 @@ def check_log(frames, log) -> List[dict]:
 def read_log(path) -> List[dict]:
     """An OpenScene log pickle (list of plain per-frame dicts), with the restricted unpickler (numpy arrays only)."""
     try:
-        frames = safe_load(path, OPENSCENE_GLOBALS)
+        return check_log(safe_load(path, OPENSCENE_GLOBALS), path)
     except (pickle.UnpicklingError, EOFError, OSError) as e:
         raise LogFormatError(f"{path}: not a readable OpenScene log ({e})") from e
-    return check_log(frames, path)
 
 
 def scene_windows(frames, num_history=4, num_future=10, frame_interval=None, has_route=True, tokens=None):
     """NAVSIM SceneFilter (dataloader.filter_scenes): windows frames[i:i+14] every frame_interval (default 14), dropped
     if short, without a route at the current frame (index 3) or not in `tokens`. Returns [(token, window)]."""
-    n, out = num_history + num_future, []
-    for i in range(0, len(frames), frame_interval or n):
-        w = frames[i:i + n]
-        if len(w) < n or (has_route and not w[num_history - 1]["roadblock_ids"]):
-            continue
-        token = w[num_history - 1]["token"]
-        if tokens is None or token in tokens:
-            out.append((token, w))
-    return out
+    n, now = num_history + num_future, num_history - 1
+    wins = [frames[i:i + n] for i in range(0, len(frames), frame_interval or n)]
+    return [(w[now]["token"], w) for w in wins if len(w) == n and (w[now]["roadblock_ids"] or not has_route)
+            and (tokens is None or w[now]["token"] in tokens)]
 
 
-def frame_pose(f):
-    return np.r_[np.asarray(f["ego2global_translation"], np.float64)[:2], quat_yaw(f["ego2global_rotation"])]
+frame_pose = lambda f: np.r_[np.asarray(f["ego2global_translation"], np.float64)[:2], quat_yaw(f["ego2global_rotation"])]
 
 
 def window_objects(window, start=HIST - 1):
@@ -430,16 +398,12 @@ def window_objects(window, start=HIST - 1):
     ego frame (x, y, z, l, w, h, yaw), velocities gt_velocity_3d[:2] in that ego frame (navsim_pdm_v1.md §1.4)."""
     tracks = {}
     for j, f in enumerate(window[start:start + KEY]):
-        a, pose = f.get("anns"), frame_pose(f)
-        if a is None:
-            continue
+        a, pose = f.get("anns") or dict(gt_boxes=[], gt_velocity_3d=[], gt_names=[], track_tokens=[]), frame_pose(f)
         b, v = np.asarray(a["gt_boxes"], np.float64).reshape(-1, 7), np.asarray(a["gt_velocity_3d"], np.float64).reshape(-1, 3)
-        for k, (name, tok) in enumerate(zip(a["gt_names"], a["track_tokens"])):
-            if name not in NAVSIM_TYPES:
-                continue
-            typ, boxes, pr = tracks.setdefault(str(tok), (str(name), np.zeros((KEY, 7)), np.zeros(KEY, bool)))
-            boxes[j] = np.r_[to_global(b[k, [0, 1, 6]], pose), b[k, 3:5], rotate(v[k, :2], pose[2])]
-            pr[j] = True
+        for k in [k for k, name in enumerate(a["gt_names"]) if name in NAVSIM_TYPES]:
+            typ, boxes, pr = tracks.setdefault(str(a["track_tokens"][k]), (str(a["gt_names"][k]), np.zeros((KEY, 7)),
+                                                                          np.zeros(KEY, bool)))
+            boxes[j], pr[j] = np.r_[to_global(b[k, [0, 1, 6]], pose), b[k, 3:5], rotate(v[k, :2], pose[2])], True
     return [(tok, typ, b, pr) for tok, (typ, b, pr) in tracks.items()]
 
 
