@@ -37,8 +37,8 @@ I0, K = int(round(-T0 / DT)), int(round(0.5 / DT))        # index of t = 0; step
 @dataclass
 class DataConfig:
     root: str = "data/synthetic"            # cache folder
-    n_train: int = 2000                     # training scenes (CPU-sized; NAVSIM navtrain has 103k)
-    n_val: int = 200                        # validation scenes
+    n_train: int = 1200                     # training scenes (sized for the 3-min build on 2 cores; navtrain: 103k)
+    n_val: int = 100                        # validation scenes
     n_test: int = 400                       # test scenes (NAVSIM navtest has 12k)
     seed: int = 0                           # master seed; splits use disjoint seed streams
     image_hw: tuple = (64, 256)             # stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)
@@ -521,7 +521,7 @@ def junction_world(rng, fam):
     for L in M.lights:
         L["red"] = (L["group"] in "EW") == red
     opts = [a for a in "ENS" if a in arms]                 # route: E straight, N left, S right
-    p = np.array([dict(E=0.2, N=0.45, S=0.35)[a] for a in opts])
+    p = np.array([dict(E=0.2, N=0.5, S=0.3)[a] for a in opts])
     b = str(rng.choice(opts, p=p / p.sum()))
     i, j = {"E": (int(rng.integers(n_ew)),) * 2, "N": (0, 0), "S": (n_ew - 1, n_ns - 1)}[b]
     ids = [f"W_b{i}", f"c_W{i}_{b}{j}", f"{b}_f{j}"]
@@ -970,8 +970,8 @@ def pdms_table(scenes):
 def stats(root):
     meta, scenes = _root_meta(root), load_scenes(root, "test")
     n = len(scenes)
-    print(f"test split: {n} scenes (train {meta['counts']['train']}, val {meta['counts']['val']}); generation + "
-          f"scoring took {meta['time_s']['total']:.0f} s on {meta['workers']} workers; expert redraws {meta['redraws']}")
+    print(f"test split: {n} scenes (all splits: {meta['counts']}); generation + scoring took "
+          f"{meta['time_s']['total']:.0f} s on {meta['workers']} workers; expert redraws {meta.get('redraws')}")
     fam = {f: sum(s.family == f for s in scenes) for f in FAMILIES}
     print("\n| family | scenes | share |\n|---|---|---|")
     for f, c in fam.items():
