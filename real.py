@@ -47,7 +47,7 @@ SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Clo
 RADIUS = 100.0          # m: objects and map kept around the ego (NAVSIM's metric cache map_radius)
 HIST, FUT, KEY = 4, 8, 11   # history poses (incl. current), expert poses, object keyframes (0..5 s)
 INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com/autonomousvision/navsim) and set "
-                  "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache with --navsim-metric-cache")
+                  "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache (--navsim_metric_cache)")
 
 
 class LogFormatError(ValueError):   # a malformed log; the message names the log file and the frame
@@ -538,14 +538,15 @@ def write_submission(path, tokens, trajectories, team_name, authors, email, inst
 
 
 def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None, tokens=None, sensors=True,
-                frame_interval=None, max_scenes=None) -> List[Scene]:
+                frame_interval=None, max_scenes=None, provider=None) -> List[Scene]:
     """OpenScene logs of `split` (navsim_logs/<split>/*.pkl under root = $OPENSCENE_DATA_ROOT) -> Scenes. tokens: a
-    navtrain/navtest YAML or token file; navtest uses frame_interval 1. Map from metric_cache if given, else nuPlan."""
+    navtrain/navtest YAML or token file; navtest uses frame_interval 1. Map from `provider`, else metric_cache if
+    given, else the nuPlan map API."""
     root = Path(root or os.environ.get("OPENSCENE_DATA_ROOT", ""))
     logs = sorted((root / "navsim_logs" / split).glob("*.pkl"))
     if not logs:
         raise FileNotFoundError(f"no OpenScene logs in {root / 'navsim_logs' / split} (set OPENSCENE_DATA_ROOT)")
-    provider = metric_cache_maps(metric_cache) if metric_cache else nuplan_maps(maps_root)
+    provider = provider or (metric_cache_maps(metric_cache) if metric_cache else nuplan_maps(maps_root))
     keep = read_tokens(tokens) if tokens else None
     sensor_root = root / "sensor_blobs" / split if sensors and cfg.image_hw else None
     out = []
@@ -573,25 +574,34 @@ def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, **na
     return [s for d in logs for s in load_av2(d, cfg)] + [s for p in pkls for s in load_scenarionet(p, cfg)]
 
 
-def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root="data/synthetic", **navsim) -> Path:
-    """Write the scenes of `splits` into cfg.root in data.py's cache format (meta.json, <split>/shard_*.npz with
-    S_star_<N>.npz, anchors_<N>.npy), so data.load_scenes / data.SceneDataset read them unchanged. Anchors are copied
-    from anchors_root (the planners' vocabulary) when it has them, else fitted on this train split. Skips the work
-    when cfg.root already holds the same source and config."""
+def navsim_splits(devkit=None):
+    """NAVSIM v1.1 splits for build_cache: train = navtrain (trainval logs), test = navtest (test logs, every frame),
+    val = the first 500 navtest scenes (validation curves only: the scripts keep the last epoch, nothing selects)."""
+    d = Path(devkit or os.environ.get("NAVSIM_DEVKIT_ROOT", "")) / "navsim/planning/script/config/common/train_test_split/scene_filter"
+    return {"train": dict(split="trainval", tokens=d / "navtrain.yaml"),
+            "val": dict(split="test", tokens=d / "navtest.yaml", frame_interval=1, max_scenes=500),
+            "test": dict(split="test", tokens=d / "navtest.yaml", frame_interval=1)}
+
+
+def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=None, **navsim) -> Path:
+    """Write the scenes of `splits` (names, or {name: load_source keywords}) into cfg.root in data.py's cache format
+    (meta.json, <split>/shard_*.npz with S_star_<N>.npz, anchors_<N>.npy), so data.load_scenes / data.SceneDataset
+    read them unchanged. Anchors are copied from anchors_root (e.g. the synthetic cache the evaluated planners were
+    trained on) when it has them, else fitted on the train split (the first split if there is none). Skips the work when cfg.root already holds the same source and config."""
     root, conf = Path(cfg.root), json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
-    source = dict(kind=kind, root=str(Path(src_root).resolve()), splits=list(splits), **{k: str(v) for k, v in navsim.items()})
+    splits = splits if isinstance(splits, dict) else {sp: dict(split=sp) for sp in splits}
+    source = json.loads(json.dumps(dict(kind=kind, root=str(Path(src_root).resolve()), splits=splits, **navsim), default=str))
     meta = json.loads((root / "meta.json").read_text()) if (root / "meta.json").exists() else {}
     if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
         return root
-    t0, scenes = time.time(), {sp: load_source(kind, src_root, sp, cfg, **navsim) for sp in splits}
+    t0, scenes = time.time(), {sp: load_source(kind, src_root, cfg=cfg, **{**navsim, **kw}) for sp, kw in splits.items()}
     save = lambda path, **arrays: np.savez(path, meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf,
                                                                                **arrays.pop("extra", {})))), **arrays)
+    root.mkdir(parents=True, exist_ok=True)
     for n in cfg.anchor_sizes:
-        src = Path(anchors_root) / f"anchors_{n}.npy"
-        if src.exists() or "train" in scenes:
-            root.mkdir(parents=True, exist_ok=True)
-            np.save(root / f"anchors_{n}.npy", np.load(src) if src.exists() else data.fit_anchors(
-                np.stack([s.expert for s in scenes["train"]]), n, cfg.heading_scale, cfg.seed))
+        src = Path(anchors_root or "/nonexistent") / f"anchors_{n}.npy"
+        np.save(root / f"anchors_{n}.npy", np.load(src) if src.exists() else data.fit_anchors(np.stack(
+            [s.expert for s in scenes.get("train") or next(iter(scenes.values()))]), n, cfg.heading_scale, cfg.seed))
     for split, sc in scenes.items():
         (root / split).mkdir(parents=True, exist_ok=True)
         for f in (root / split).glob("*.npz"):          # shards and S_star of earlier contents
@@ -669,7 +679,8 @@ def real_table(scenes, ckpts=(), workers=1, device="cpu"):
             notes.append(f"skipped {p}: input {net.cfg.input_mode}, BEV {ck['config']['data']['bev_hw']} (these "
                          f"scenes: bev {scenes[0].bev.shape}, no cameras)")
             continue
-        plans[f"{Path(p).stem} ({net.cfg.variant}, {net.cfg.input_mode})"] = pretrain.predict(net, SceneList(scenes), device)["plan"]
+        inp = "ego status" if net.cfg.variant == "ego_mlp" else "BEV GT"
+        plans[f"{Path(p).stem} ({net.cfg.variant}, {inp})"] = pretrain.predict(net, SceneList(scenes), device)["plan"]
     for name, pl in plans.items():
         res[name] = pretrain.score_many([s.metric_cache for s in scenes], np.asarray(pl)[:, None], workers)
         rows.append([name] + [f"{pretrain.summarise(res[name])[c]:.1f}" for c in evaluate.COLS])

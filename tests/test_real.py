@@ -1,6 +1,7 @@
 """real.py: OpenScene round trip (synthetic scenes exported as OpenScene logs and read back), malformed logs, the
 restricted unpickler, missing-NAVSIM errors, TransFuser camera stitching, and the real logs in ../shared/real (AV2 and
 ScenarioNet nuScenes; skipped when absent): sample counts, frames checked against the raw files, expert NC = DAC = 1."""
+import importlib.util
 import os
 import pickle
 import sys
@@ -95,6 +96,27 @@ def test_openscene_round_trip(synthetic, tmp_path):
         assert got.bev.shape == tuple(CFG.bev_hw) and got.camera is None
 
 
+def test_navsim_source_and_token_lists(synthetic, tmp_path):
+    """load_source("navsim") reads navsim_logs/<split>/*.pkl; build_cache writes them for data.SceneDataset."""
+    scenes, frames, maps = synthetic
+    (tmp_path / "navsim_logs" / "test").mkdir(parents=True)
+    (tmp_path / "navsim_logs" / "test" / "log.pkl").write_bytes(pickle.dumps(frames))
+    (tmp_path / "navtest.yaml").write_text("_target_: x\nframe_interval: 1\ntokens:\n  - tok02\n  - 'tok00'\n"
+                                           "log_names:\n  - log\n")
+    assert real.read_tokens(tmp_path / "navtest.yaml") == {"tok00", "tok02"}
+    got = real.load_source("navsim", tmp_path, "test", CFG, tokens=tmp_path / "navtest.yaml", frame_interval=1,
+                           provider=real.static_maps(maps))
+    assert [s.token for s in got] == ["tok00", "tok02"] and all(s.family == "navsim-synthetic" for s in got)
+    cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,), n_anchors=4)
+    root = real.build_cache("navsim", tmp_path, cfg, {"train": dict(split="test"), "test": dict(split="test", tokens=
+                            tmp_path / "navtest.yaml")}, provider=real.static_maps(maps))
+    assert len(data.SceneDataset(root, "train", 4)) == 3 and len(data.load_scenes(root, "test")) == 2
+    np.testing.assert_allclose(np.load(root / "anchors_4.npy").shape, (4, 8, 3))      # fitted on the train split
+    if importlib.util.find_spec("nuplan") is None:
+        with pytest.raises(RuntimeError, match="pip install"):
+            real.load_source("navsim", tmp_path, "test", CFG)                          # no nuPlan: one-line error
+
+
 @pytest.mark.parametrize("breakage, expect", [
     (lambda f: f[5].pop("ego2global_translation"), "frame 5 (token tok00_f5): missing key 'ego2global_translation'"),
     (lambda f: f[2].update(ego_dynamic_state=np.zeros(3)), "frame 2 (token tok00_f2): ego_dynamic_state has shape"),
@@ -125,11 +147,8 @@ def test_restricted_unpickler(tmp_path):
 
 
 def test_missing_navsim_gives_one_line_error(tmp_path):
-    try:
-        import navsim  # noqa: F401
+    if importlib.util.find_spec("navsim") is not None:
         pytest.skip("navsim is installed")
-    except ImportError:
-        pass
     calls = (lambda: real.nuplan_maps(str(tmp_path)), lambda: real.metric_cache_maps(tmp_path),
              lambda: real.write_submission(tmp_path / "s.pkl", ["t"], np.zeros((1, 8, 3)), "team", "a", "e", "i", "c"))
     for call in calls:
