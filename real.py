@@ -4,16 +4,15 @@ later stage runs on them unchanged.
     python real.py --real-root ../shared/real            # Table I layout on the real logs (Human, PDM-Closed, CV)
     python real.py --real-root ../shared/real --ckpt checkpoints/ego_mlp.pt   # + bev-mode / ego-status checkpoints
 
-Every sample follows NAVSIM's structure (navsim_pdm_v1.md §2): rear-axle frame at the current pose, 4 history poses
-(-1.5..0 s), 8 expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, BEV raster as
-data.render_bev. Sources:
-- "navsim": OpenScene log pickles (lists of per-frame dicts), 14-frame SceneFilter windows, token = frame 3. The map
-  comes from the nuPlan map API or from NAVSIM's metric cache; both need the devkits installed (never a fallback).
-- "av2", "nuscenes", "real" (both): the logs in ../shared/real (see its README), bev input (camera None), samples
-  every 0.5 s where 1.5 s of history and 5 s of future exist. No devkit needed (pyarrow for AV2's feather files).
-build_cache() writes the scenes in data.py's cache format, so data.load_scenes / data.SceneDataset read them as is.
+Samples follow NAVSIM (navsim_pdm_v1.md §2): rear-axle frame at the current pose, 4 history poses (-1.5..0 s), 8
+expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, data.render_bev's BEV raster.
+- "navsim": OpenScene log pickles, 14-frame SceneFilter windows, token = frame 3; the map from the nuPlan map API or
+  NAVSIM's metric cache, both needing the devkits (never a silent fallback).
+- "av2", "nuscenes", "real" (both): ../shared/real (see its README), bev input only, a sample every 0.5 s where 1.5 s
+  of history and 5 s of future exist; no devkit (pyarrow for AV2's feather files).
+build_cache() writes scenes in data.py's cache format: data.load_scenes / data.SceneDataset read them unchanged.
 """
-import argparse, json, os, pickle, time
+import argparse, contextlib, json, multiprocessing, os, pickle, time
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -50,8 +49,8 @@ INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com
                   "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache (--navsim_metric_cache)")
 
 
-class LogFormatError(ValueError):   # a malformed log; the message names the log file and the frame
-    pass
+class LogFormatError(ValueError):
+    """A malformed log; the message names the log file and the frame."""
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -226,7 +225,7 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
     try:
         import pyarrow.feather as feather
     except ImportError:
-        raise SystemExit("reading Argoverse 2 feather files needs pyarrow: pip install pyarrow") from None
+        raise RuntimeError("reading Argoverse 2 feather files needs pyarrow: pip install pyarrow") from None
     log_dir = Path(log_dir)
     read = lambda f: {k: np.asarray(v) for k, v in feather.read_table(log_dir / f).to_pydict().items()}
     ann, pose = read("annotations.feather"), read("city_SE3_egovehicle.feather")
@@ -411,25 +410,22 @@ def scene_from_window(token, window, cfg: DataConfig, map_provider, sensor_root=
     """One NAVSIM scene: ego status of frame 3 (pose, ego_dynamic_state, driving_command), history frames 0..3,
     expert frames 4..11 relative to frame 3, objects of frames 3..13, map (and optionally the PDM-Closed reference)
     from map_provider(token, window, pose0), cameras L0/F0/R0 of frame 3 when sensor_root is given."""
-    poses = np.stack([frame_pose(f) for f in window[:HIST + FUT]])
-    f0 = window[HIST - 1]
-    dyn = np.asarray(f0["ego_dynamic_state"], np.float64)
-    world = map_provider(token, window, poses[HIST - 1])
-    camera = stitch_cameras(f0, sensor_root, cfg.image_hw) if sensor_root and cfg.image_hw else None
+    poses, f0 = np.stack([frame_pose(f) for f in window[:HIST + FUT]]), window[HIST - 1]
+    dyn, world = np.asarray(f0["ego_dynamic_state"], np.float64), map_provider(token, window, poses[HIST - 1])
     return make_scene(token, f"navsim-{f0['map_location']}", poses, dyn[:2], dyn[2:4], f0["driving_command"],
-                      window_objects(window), world, cfg, reference=world.get("reference"), camera=camera)
+                      window_objects(window), world, cfg, reference=world.get("reference"),
+                      camera=stitch_cameras(f0, sensor_root, cfg.image_hw) if sensor_root and cfg.image_hw else None)
 
 
 def stitch_cameras(frame, sensor_root, hw):
     """TransFuser's camera feature: L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416], resized to (W, H)."""
     imgs = []
-    for cam, crop in (("CAM_L0", True), ("CAM_F0", False), ("CAM_R0", True)):
-        path = Path(sensor_root) / frame["cams"][cam]["data_path"]
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    for cam, cols in (("CAM_L0", slice(416, -416)), ("CAM_F0", slice(None)), ("CAM_R0", slice(416, -416))):
+        img = cv2.imread(str(Path(sensor_root) / frame["cams"][cam]["data_path"]), cv2.IMREAD_COLOR)
         if img is None:
-            raise FileNotFoundError(f"{frame['log_name']} token {frame['token']}: sensor blob {path} missing or unreadable")
-        img = img[28:-28, 416:-416] if crop else img[28:-28]
-        imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+            raise FileNotFoundError(f"{frame['log_name']} token {frame['token']}: sensor blob "
+                                    f"{Path(sensor_root) / frame['cams'][cam]['data_path']} missing or unreadable")
+        imgs.append(cv2.cvtColor(img[28:-28, cols], cv2.COLOR_BGR2RGB))
     return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
@@ -458,8 +454,9 @@ def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
 
     def provide(token, window, pose0):
         name = names.get(window[0]["map_location"], window[0]["map_location"])
-        api = apis.setdefault(name, get_maps_api(root, version, name))
-        objs = api.get_proximal_map_objects(Point2D(*pose0[:2]), radius, [L.ROADBLOCK, L.ROADBLOCK_CONNECTOR,
+        if name not in apis:
+            apis[name] = get_maps_api(root, version, name)
+        objs = apis[name].get_proximal_map_objects(Point2D(*pose0[:2]), radius, [L.ROADBLOCK, L.ROADBLOCK_CONNECTOR,
                                                                          L.INTERSECTION, L.CARPARK_AREA, L.WALKWAYS])
         drv = [(ring(o.polygon), layer.name, [np.asarray(h.coords)[:-1, :2] for h in o.polygon.interiors])
                for layer in (L.ROADBLOCK, L.INTERSECTION, L.CARPARK_AREA) for o in objs[layer]]
@@ -587,20 +584,22 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
     """Write the scenes of `splits` (names, or {name: load_source keywords}) into cfg.root in data.py's cache format
     (meta.json, <split>/shard_*.npz with S_star_<N>.npz, anchors_<N>.npy), so data.load_scenes / data.SceneDataset
     read them unchanged. Anchors are copied from anchors_root (e.g. the synthetic cache the evaluated planners were
-    trained on) when it has them, else fitted on the train split (the first split if there is none). Skips the work when cfg.root already holds the same source and config."""
+    trained on) when it has them, else fitted on the train split (else the first split); anchor targets S_star for
+    cfg.n_anchors on cfg.workers processes (0 = all cores). Skips the work when cfg.root holds this source and config."""
     root, conf = Path(cfg.root), json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
     splits = splits if isinstance(splits, dict) else {sp: dict(split=sp) for sp in splits}
     source = json.loads(json.dumps(dict(kind=kind, root=str(Path(src_root).resolve()), splits=splits, **navsim), default=str))
     meta = json.loads((root / "meta.json").read_text()) if (root / "meta.json").exists() else {}
     if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
         return root
+    (root / "meta.json").unlink(missing_ok=True)                  # written last: a partial cache is never valid
     t0, scenes = time.time(), {sp: load_source(kind, src_root, cfg=cfg, **{**navsim, **kw}) for sp, kw in splits.items()}
     save = lambda path, **arrays: np.savez(path, meta=np.array(json.dumps(dict(format=data.FORMAT_VERSION, config=conf,
                                                                                **arrays.pop("extra", {})))), **arrays)
     root.mkdir(parents=True, exist_ok=True)
     for n in cfg.anchor_sizes:
-        src = Path(anchors_root or "/nonexistent") / f"anchors_{n}.npy"
-        np.save(root / f"anchors_{n}.npy", np.load(src) if src.exists() else data.fit_anchors(np.stack(
+        src = Path(anchors_root) / f"anchors_{n}.npy" if anchors_root else None
+        np.save(root / f"anchors_{n}.npy", np.load(src) if src and src.exists() else data.fit_anchors(np.stack(
             [s.expert for s in scenes.get("train") or next(iter(scenes.values()))]), n, cfg.heading_scale, cfg.seed))
     for split, sc in scenes.items():
         (root / split).mkdir(parents=True, exist_ok=True)
@@ -614,19 +613,24 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
                  status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
                  sensor_dependent=np.array([s.sensor_dependent for s in part]), scenes=np.frombuffer(pickle.dumps(
                      [{**s.__dict__, "camera": None, "bev": None} for s in part], pickle.HIGHEST_PROTOCOL), np.uint8))
-        for n in [n for n in cfg.anchor_sizes if (root / f"anchors_{n}.npy").exists()]:
-            # S*_sim of every anchor as data.anchor_targets, in process: data.load_targets forks a pool, which can
-            # hang once cv2 has started its threads in this process (seen in the tests after stitch_cameras)
-            A, res = np.load(root / f"anchors_{n}.npy"), []
-            for s in tqdm(sc, desc=f"S_star {split} N={n}", leave=False):
-                r = scorer.score(s.metric_cache, A, cfg.ep_mode)
-                res.append(np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
-                                     r.time_to_collision_within_bound, r.comfort], 1))
-            save(root / split / f"S_star_{n}.npz", S_star=np.stack(res).astype(np.float32), extra=dict(n_anchors=n))
+        # S*_sim as data.anchor_targets; forkserver, not fork: a fork once cv2 runs threads here can hang (seen)
+        n, A = cfg.workers or os.cpu_count() or 1, np.load(root / f"anchors_{cfg.n_anchors}.npy")
+        with multiprocessing.get_context("forkserver").Pool(n) if n > 1 else contextlib.nullcontext() as pool:
+            jobs = [(s.metric_cache, A, cfg.ep_mode) for s in sc]
+            S = list(tqdm(pool.imap(anchor_targets, jobs, 8) if pool else map(anchor_targets, jobs), total=len(sc),
+                          desc=f"S_star {split} N={cfg.n_anchors}", leave=False))
+        save(root / split / f"S_star_{cfg.n_anchors}.npz", S_star=np.stack(S), extra=dict(n_anchors=cfg.n_anchors))
     (root / "meta.json").write_text(json.dumps(dict(format=data.FORMAT_VERSION, config=conf, counts={k: len(v) for k, v in
                                     scenes.items()}, redraws={}, time_s={"total": round(time.time() - t0, 1)},
                                     workers=1, source=source), indent=1))
     return root
+
+
+def anchor_targets(job):
+    """S*_sim (N, 5) float32: NC, DAC, EP, TTC, C of every anchor, scored like a NAVSIM token (data.anchor_targets)."""
+    r = scorer.score(*job)
+    return np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
+                     r.time_to_collision_within_bound, r.comfort], 1).astype(np.float32)
 
 
 class SceneList:
@@ -706,9 +710,9 @@ def main(argv=None):
     ap.add_argument("--bev-hw", type=int, nargs=2, default=DataConfig().bev_hw, help="BEV raster (rows, cols)")
     ap.add_argument("--bev-res", type=float, default=DataConfig().bev_res, help="m per BEV pixel")
     ap.add_argument("--workers", type=int, default=1, help="scoring processes")
-    a = ap.parse_args(argv)
-    cfg, t = replace(DataConfig(), bev_hw=tuple(a.bev_hw), bev_res=a.bev_res, image_hw=None), time.time()
-    scenes = load_source(a.source, a.real_root, cfg=cfg)
+    a, t = ap.parse_args(argv), time.time()
+    scenes = load_source(a.source, a.real_root, cfg=replace(DataConfig(), bev_hw=tuple(a.bev_hw), bev_res=a.bev_res,
+                                                            image_hw=None))
     print(f"loaded {len(scenes)} samples in {time.time() - t:.1f} s")
     print(real_table(scenes, a.ckpt, a.workers)[0])
 

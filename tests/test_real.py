@@ -158,6 +158,12 @@ def test_missing_navsim_gives_one_line_error(tmp_path):
         assert "\n" not in msg and "pip install" in msg and "navsim" in msg and "NUPLAN_MAPS_ROOT" in msg
 
 
+def test_missing_pyarrow_gives_install_hint(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyarrow.feather", None)                 # import -> ImportError
+    with pytest.raises(RuntimeError, match="^reading Argoverse 2 feather files needs pyarrow: pip install pyarrow$"):
+        real.load_av2(REAL / "av2" / "any", CFG)
+
+
 def test_transfuser_camera_stitch(tmp_path):
     """Crops L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416] (1088 + 1920 + 1088 columns), then resize."""
     cams = {}
