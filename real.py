@@ -48,7 +48,6 @@ HIST, FUT, KEY = 4, 8, 11   # history poses (incl. current), expert poses, objec
 INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com/autonomousvision/navsim) and set "
                   "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache (--navsim_metric_cache)")
 
-
 class LogFormatError(ValueError):
     """A malformed log; the message names the log file and the frame."""
 
@@ -56,12 +55,10 @@ class LogFormatError(ValueError):
 # ------------------------------------------------------------------------------------------------ geometry
 wrap = lambda a: np.arctan2(np.sin(a), np.cos(a))
 
-
 def quat_yaw(q):
     """Yaw of unit quaternions (..., 4) scalar first (w, x, y, z): pyquaternion yaw_pitch_roll[0]."""
     w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
 
 def quat_matrix(q):
     """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) scalar first."""
@@ -70,18 +67,15 @@ def quat_matrix(q):
                      np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
-
 def rotate(v, angle):
     """Vectors (..., 2) rotated by angle (rad)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
 
-
 def to_global(xyh, pose):
     """Local poses (..., 2|3) in the frame of `pose` (x, y, heading) -> world (inverse of data.to_local)."""
     xy = pose[:2] + rotate(xyh[..., :2], pose[2])
     return np.concatenate([xy, wrap(xyh[..., 2:3] + pose[2])], -1) if xyh.shape[-1] > 2 else xy
-
 
 def ego_status(p_prev, p0, p_next, dt=0.5):
     """Body-frame velocity and acceleration at p0 from central differences of world poses 0.5 s apart. The real
@@ -91,13 +85,11 @@ def ego_status(p_prev, p0, p_next, dt=0.5):
     a = (p_next[:2] - 2 * p0[:2] + p_prev[:2]) / dt ** 2
     return rotate(v, -p0[2]), rotate(a, -p0[2])
 
-
 def track_velocity(t, xy, span=5):
     """(n, 2) world velocities of a track from central differences over +-span samples (shrunk at the ends)."""
     k = np.arange(len(t))
     a, b = np.maximum(k - span, 0), np.minimum(k + span, len(t) - 1)
     return np.where((b > a)[:, None], (xy[b] - xy[a]) / np.where(b > a, t[b] - t[a], 1.0)[:, None], 0.0)
-
 
 def thin_path(xy, step=0.5):
     """Keep points at least `step` apart (removes the standstill jitter that would zig-zag a resampled path)."""
@@ -106,7 +98,6 @@ def thin_path(xy, step=0.5):
         if np.hypot(*(xy[k] - xy[keep[-1]])) >= step:
             keep.append(k)
     return xy[keep]
-
 
 def near(poly, pose, r=RADIUS + 20):
     """True if the bounding box of a polygon/polyline (P, 2+) comes within r of the pose."""
@@ -154,7 +145,6 @@ def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, rou
     return Scene(token, family, loc(poses[:HIST]), np.asarray(vel, np.float64), np.asarray(acc, np.float64),
                  command, loc(poses[HIST:HIST + FUT]), camera, render_bev(world, p0, cache, cfg), cache, False)
 
-
 def route_centerline(route_xy, p0, before=30.0, after=200.0):
     """Route centerline (C, 3) at 1 m in the local frame: the ego's logged path (the logs have no route), extended
     straight at both ends and cut to [-before, +after] m of arc around the ego. A parked ego gets a straight line."""
@@ -166,7 +156,6 @@ def route_centerline(route_xy, p0, before=30.0, after=200.0):
     s0 = arc[np.argmin(np.hypot(*(path[:, :2] - p0[:2]).T))]
     return data.to_local(path[(arc >= s0 - before) & (arc <= s0 + after)], p0)
 
-
 def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
     """On-route lanes: lane polygons holding points of the ego's logged path while heading the same way (< 60 deg)."""
     xy = thin_path(np.asarray(route_xy, np.float64)[:, :2])
@@ -177,7 +166,6 @@ def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
         j = np.argmin(np.hypot(cl[None, :, 0] - p[:, None, 0], cl[None, :, 1] - p[:, None, 1]), axis=1)  # (n,)
         return bool(np.any(np.abs(wrap(cl[j, 2] - p[:, 2])) < max_angle))
     return {world["lane_ids"][i] for i in idx if len(xy) and on_route(i)}
-
 
 def render_bev(world, p0, cache, cfg):
     """data.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections) and, where a map has
@@ -198,7 +186,6 @@ def render_bev(world, p0, cache, cfg):
         bev[(bev == 0) & (mask == 1)] = 1
     return bev
 
-
 def _map_dict(**kw):
     """World map parts: drivable (rings), drivable_types, [drivable_holes], even_odd, lanes (polygons), lane_ids,
     lane_centers ((P, 3) per lane polygon; extra polylines after them are centreline-only lanes), [intersections,
@@ -206,7 +193,6 @@ def _map_dict(**kw):
     red_lights]."""
     return {**dict(drivable_holes=[], even_odd=False, intersections=[], walkways=[], centerline=None, route_lane_ids=[],
                    road_from_drivable=False), **kw}
-
 
 def lane_center(left, right, n=None):
     """Centreline (n, 3) of a lane from its two boundaries resampled by arc length (what av2.map does)."""
@@ -260,7 +246,6 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
                                  objects, world, cfg, route))
     return scenes
 
-
 def av2_map(path) -> dict:
     """AV2 map archive (city frame): drivable areas (open rings -> polygons), lane segments (left + reversed right
     boundary; BIKE lanes left out, nuPlan has none), intersection lanes also as INTERSECTION polygons (TTC's junction
@@ -286,7 +271,6 @@ NUMPY_GLOBALS = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multia
                  ("numpy", "ndarray"), ("numpy", "dtype")}
 OPENSCENE_GLOBALS = NUMPY_GLOBALS | {("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar")}
 
-
 class RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that resolves only an allow-list of globals (numpy arrays), so a foreign pickle cannot run code."""
     allowed = NUMPY_GLOBALS
@@ -296,11 +280,9 @@ class RestrictedUnpickler(pickle.Unpickler):
             raise pickle.UnpicklingError(f"blocked global {module}.{name} (allowed: numpy arrays only)")
         return getattr(__import__(module, fromlist=[name]), name)
 
-
 def safe_load(path, allowed=NUMPY_GLOBALS):
     with open(path, "rb") as f:
         return type("Unpickler", (RestrictedUnpickler,), dict(allowed=allowed))(f).load()
-
 
 def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     """One ScenarioNet scenario pickle (nuScenes converter of May 2023) -> Scenes at steps 15, 20, ... (keyframes,
@@ -321,7 +303,6 @@ def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     return [make_scene(f"nus-{sd['id']}-{i:03d}", "nuscenes", ego[i - 15:i + 41:5], *ego_status(*ego[i - 5:i + 6:5]),
                        None, [(tid, typ, b[i:i + 51:5], v[i:i + 51:5]) for tid, typ, b, v in tracks], world, cfg,
                        ego[:end, :2]) for i in range(15, end - 50, 5)]
-
 
 def scenarionet_map(features) -> dict:
     """ScenarioNet map features: drivable = even-odd area of the `boundary_*` rings (road_segment + road_block; the
@@ -350,7 +331,6 @@ FRAME_KEYS = {"token": None, "timestamp": None, "log_name": None, "map_location"
 ANN_KEYS = {"gt_names": (None,), "gt_boxes": (None, 7), "gt_velocity_3d": (None, 3), "track_tokens": (None,)}
 NAVSIM_TYPES = set(scorer.OBJECT_TYPES)          # NAVSIM names; "ego" and unknown names are not scored objects
 
-
 def check_log(frames, log) -> List[dict]:
     """Raise LogFormatError naming the log and frame for a missing key, a wrong shape or a frame gap (2 Hz)."""
     if not isinstance(frames, list) or not frames or not all(isinstance(f, dict) for f in frames):
@@ -371,14 +351,12 @@ def check_log(frames, log) -> List[dict]:
                                  f"after the previous frame (OpenScene logs are 2 Hz, 0.5 s)")
     return frames
 
-
 def read_log(path) -> List[dict]:
     """An OpenScene log pickle (list of plain per-frame dicts), with the restricted unpickler (numpy arrays only)."""
     try:
         return check_log(safe_load(path, OPENSCENE_GLOBALS), path)
     except (pickle.UnpicklingError, EOFError, OSError) as e:
         raise LogFormatError(f"{path}: not a readable OpenScene log ({e})") from e
-
 
 def scene_windows(frames, num_history=4, num_future=10, frame_interval=None, has_route=True, tokens=None):
     """NAVSIM SceneFilter (dataloader.filter_scenes): windows frames[i:i+14] every frame_interval (default 14), dropped
@@ -388,9 +366,7 @@ def scene_windows(frames, num_history=4, num_future=10, frame_interval=None, has
     return [(w[now]["token"], w) for w in wins if len(w) == n and (w[now]["roadblock_ids"] or not has_route)
             and (tokens is None or w[now]["token"] in tokens)]
 
-
 frame_pose = lambda f: np.r_[np.asarray(f["ego2global_translation"], np.float64)[:2], quat_yaw(f["ego2global_rotation"])]
-
 
 def window_objects(window, start=HIST - 1):
     """Annotations of frames 3..13 -> [(track, type, boxes (11, 7) world, present (11,))]: boxes are in each frame's
@@ -405,7 +381,6 @@ def window_objects(window, start=HIST - 1):
             boxes[j], pr[j] = np.r_[to_global(b[k, [0, 1, 6]], pose), b[k, 3:5], rotate(v[k, :2], pose[2])], True
     return [(tok, typ, b, pr) for tok, (typ, b, pr) in tracks.items()]
 
-
 def scene_from_window(token, window, cfg: DataConfig, map_provider, sensor_root=None) -> Scene:
     """One NAVSIM scene: ego status of frame 3 (pose, ego_dynamic_state, driving_command), history frames 0..3,
     expert frames 4..11 relative to frame 3, objects of frames 3..13, map (and optionally the PDM-Closed reference)
@@ -415,7 +390,6 @@ def scene_from_window(token, window, cfg: DataConfig, map_provider, sensor_root=
     return make_scene(token, f"navsim-{f0['map_location']}", poses, dyn[:2], dyn[2:4], f0["driving_command"],
                       window_objects(window), world, cfg, reference=world.get("reference"),
                       camera=stitch_cameras(f0, sensor_root, cfg.image_hw) if sensor_root and cfg.image_hw else None)
-
 
 def stitch_cameras(frame, sensor_root, hw):
     """TransFuser's camera feature: L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416], resized to (W, H)."""
@@ -428,11 +402,9 @@ def stitch_cameras(frame, sensor_root, hw):
         imgs.append(cv2.cvtColor(img[28:-28, cols], cv2.COLOR_BGR2RGB))
     return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
-
 def static_maps(maps: Dict[str, dict]):
     """Map provider from world map dicts keyed by token (export_log's output; also any user-made map)."""
     return lambda token, window, pose0: maps[token]
-
 
 def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
     """Map provider through the nuPlan map API: drivable ROADBLOCK / INTERSECTION / CARPARK_AREA, the lanes of
@@ -479,7 +451,6 @@ def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
                          red_lights=[ring(lanes[i][0].polygon) for i in red if i in lanes])
     return provide
 
-
 def metric_cache_maps(cache_root):
     """Map provider from NAVSIM's own metric cache (navsim_pdm_v1.md §2.5): its drivable map, route lanes, centerline
     and the PDM-Closed trajectory NAVSIM scores EP against. Unpickling it needs navsim and nuplan-devkit importable
@@ -508,7 +479,6 @@ def metric_cache_maps(cache_root):
                     reference=data.to_local(ref, pose0))
     return provide
 
-
 def read_tokens(path) -> set:
     """Tokens of a NAVSIM split YAML (navtrain.yaml / navtest.yaml: the items under `tokens:`) or of a text file."""
     lines, yaml = [l.strip() for l in Path(path).read_text().splitlines()], str(path).endswith((".yaml", ".yml"))
@@ -517,7 +487,6 @@ def read_tokens(path) -> set:
     start = lines.index("tokens:") + 1
     stop = next((i for i in range(start, len(lines)) if lines[i] and not lines[i].startswith(("- ", "#"))), len(lines))
     return {l[2:].strip("'\" ") for l in lines[start:stop] if l.startswith("- ")}
-
 
 def write_submission(path, tokens, trajectories, team_name, authors, email, institution, country):
     """NAVSIM v1.1 submission pickle {team_name, authors, email, institution, country / region, predictions:
@@ -532,7 +501,6 @@ def write_submission(path, tokens, trajectories, team_name, authors, email, inst
     with open(path, "wb") as f:
         pickle.dump(sub, f)
     return path
-
 
 def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None, tokens=None, sensors=True,
                 frame_interval=None, max_scenes=None, provider=None) -> List[Scene]:
@@ -570,7 +538,6 @@ def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, **na
         raise FileNotFoundError(f"no {kind} logs under {root} (expected av2/<log>/ and nuscenes_scenarionet/*.pkl)")
     return [s for d in logs for s in load_av2(d, cfg)] + [s for p in pkls for s in load_scenarionet(p, cfg)]
 
-
 def navsim_splits(devkit=None):
     """NAVSIM v1.1 splits for build_cache: train = navtrain (trainval logs), test = navtest (test logs, every frame),
     val = the first 500 navtest scenes (validation curves only: the scripts keep the last epoch, nothing selects)."""
@@ -578,7 +545,6 @@ def navsim_splits(devkit=None):
     return {"train": dict(split="trainval", tokens=d / "navtrain.yaml"),
             "val": dict(split="test", tokens=d / "navtest.yaml", frame_interval=1, max_scenes=500),
             "test": dict(split="test", tokens=d / "navtest.yaml", frame_interval=1)}
-
 
 def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=None, **navsim) -> Path:
     """Write the scenes of `splits` (names, or {name: load_source keywords}) into cfg.root in data.py's cache format
@@ -625,13 +591,11 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
                                     workers=1, source=source), indent=1))
     return root
 
-
 def anchor_targets(job):
     """S*_sim (N, 5) float32: NC, DAC, EP, TTC, C of every anchor, scored like a NAVSIM token (data.anchor_targets)."""
     r = scorer.score(*job)
     return np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
                      r.time_to_collision_within_bound, r.comfort], 1).astype(np.float32)
-
 
 class SceneList:
     """In-memory SceneDataset-like items of a list of Scenes (bev, status, expert, index; camera when present)."""
@@ -663,12 +627,10 @@ def footprint_ok(scene, vehicle):
         ok[k] &= not boxes_overlap(corners[k], data.box_corners(*c.obj_boxes[m, k + 1, :5]))
     return ok
 
-
 def boxes_overlap(a, b):
     """Separating-axis test of two convex quadrilaterals (4, 2)."""
     normals = [np.array([-e[1], e[0]]) for q in (a, b) for e in np.diff(np.r_[q, q[:1]], axis=0)]
     return not any((a @ n).max() < (b @ n).min() or (b @ n).max() < (a @ n).min() for n in normals)
-
 
 def real_table(scenes, ckpts=(), workers=1, device="cpu"):
     """Table I layout (NC, DAC, EP, TTC, C, PDMS in %) on the scenes: Human, PDM-Closed, Constant Velocity and the
@@ -701,7 +663,6 @@ def real_table(scenes, ckpts=(), workers=1, device="cpu"):
                     f"(no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} poses")
     return "\n".join(text + notes), res
 
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--real-root", default="../shared/real", help="folder with av2/ and nuscenes_scenarionet/")
@@ -715,7 +676,6 @@ def main(argv=None):
                                                             image_hw=None))
     print(f"loaded {len(scenes)} samples in {time.time() - t:.1f} s")
     print(real_table(scenes, a.ckpt, a.workers)[0])
-
 
 if __name__ == "__main__":
     main()
