@@ -635,7 +635,7 @@ def boxes_overlap(a, b):
 def real_table(scenes, ckpts=(), workers=1, device="cpu"):
     """Table I layout (NC, DAC, EP, TTC, C, PDMS in %) on the scenes: Human, PDM-Closed, Constant Velocity and the
     given checkpoints whose input is ego status or the BEV (no cameras here). Returns (text, per-method results)."""
-    import evaluate, pretrain                        # lazy: evaluate.py imports this file for --data real
+    import evaluate, pretrain                        # lazy: evaluate.py imports this file (--source real)
     plans, notes, rows, res = {n: evaluate.rule_plans(how, scenes) for n, how in (("Human", "expert"), (
         "PDM-Closed", "pdm_closed"), ("Constant Velocity", "constant_velocity"))}, [], [], {}
     for p in ckpts:
