@@ -3,6 +3,7 @@ later stage runs on them unchanged.
 
     python real.py --real-root ../shared/real            # Table I layout on the real logs (Human, PDM-Closed, CV)
     python real.py --real-root ../shared/real --ckpt checkpoints/ego_mlp.pt   # + bev-mode / ego-status checkpoints
+    python real.py --real-root ../shared/real --show 12   # + PNGs of the samples where the human fails NC or DAC
 
 Samples follow NAVSIM (navsim_pdm_v1.md §2): rear-axle frame at the current pose, 4 history poses (-1.5..0 s), 8
 expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, data.render_bev's BEV raster.
@@ -95,14 +96,11 @@ def thin_path(xy, step=0.5):
     """Keep points at least `step` apart (removes the standstill jitter that would zig-zag a resampled path)."""
     keep = [0]
     for k in range(1, len(xy)):
-        if np.hypot(*(xy[k] - xy[keep[-1]])) >= step:
-            keep.append(k)
+        keep += [k] if np.hypot(*(xy[k] - xy[keep[-1]])) >= step else []
     return xy[keep]
 
-def near(poly, pose, r=RADIUS + 20):
-    """True if the bounding box of a polygon/polyline (P, 2+) comes within r of the pose."""
-    lo, hi = poly[:, :2].min(0), poly[:, :2].max(0)
-    return np.hypot(*np.maximum(0, np.maximum(lo - pose[:2], pose[:2] - hi))) < r
+def near(poly, pose, r=RADIUS + 20):   # the bounding box of a polygon / polyline (P, 2+) comes within r of the pose
+    return np.hypot(*np.maximum(0, np.maximum(poly[:, :2].min(0) - pose[:2], pose[:2] - poly[:, :2].max(0)))) < r
 
 
 # ------------------------------------------------------------------------------------------------ one sample
@@ -187,10 +185,9 @@ def render_bev(world, p0, cache, cfg):
     return bev
 
 def _map_dict(**kw):
-    """World map parts: drivable (rings), drivable_types, [drivable_holes], even_odd, lanes (polygons), lane_ids,
-    lane_centers ((P, 3) per lane polygon; extra polylines after them are centreline-only lanes), [intersections,
-    walkways], [centerline (C, 3), route_lane_ids] for a given route, road_from_drivable (BEV), [speed_limit,
-    red_lights]."""
+    """World map parts: drivable rings + drivable_types [+ drivable_holes | even_odd], lanes (polygons) + lane_ids +
+    lane_centers ((P, 3) per lane; extra ones after them: centreline-only lanes), [intersections, walkways, a given
+    route's centerline (C, 3) + route_lane_ids, speed_limit, red_lights], road_from_drivable (BEV road class)."""
     return {**dict(drivable_holes=[], even_odd=False, intersections=[], walkways=[], centerline=None, route_lane_ids=[],
                    road_from_drivable=False), **kw}
 
@@ -402,8 +399,7 @@ def stitch_cameras(frame, sensor_root, hw):
         imgs.append(cv2.cvtColor(img[28:-28, cols], cv2.COLOR_BGR2RGB))
     return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
-def static_maps(maps: Dict[str, dict]):
-    """Map provider from world map dicts keyed by token (export_log's output; also any user-made map)."""
+def static_maps(maps: Dict[str, dict]):   # map provider from world map dicts keyed by token (tests, user maps)
     return lambda token, window, pose0: maps[token]
 
 def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
@@ -659,9 +655,30 @@ def real_table(scenes, ckpts=(), workers=1, device="cpu"):
     for f in fams:
         idx = [i for i, s in enumerate(scenes) if s.family == f]
         fp = sum(footprint_ok(scenes[i], f if f in VEHICLES else "pacifica").sum() for i in idx)
+        pdms = ", ".join(f"{n} {100 * np.nanmean([res[n][i].score[0] for i in idx]):.1f}" for n in res)
         text.append(f"  {f}: human NC = DAC = 1 in {ok[idx].sum()}/{len(idx)}; expert footprint of the recording car "
-                    f"(no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} poses")
+                    f"(no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} poses; "
+                    f"PDMS {pdms}")
     return "\n".join(text + notes), res
+
+def show_failures(scenes, res, out, n):
+    """PNGs of the first n samples where the human fails NC or DAC: map, objects at t = 0, the logged expert and the
+    scorer's re-simulated human (LQR + bicycle) with its Pacifica box every 0.4 s. Returns the failing indices."""
+    import matplotlib; matplotlib.use("Agg"); import matplotlib.pyplot as plt; import evaluate
+    Path(out).mkdir(parents=True, exist_ok=True)
+    bad = [i for i, r in enumerate(res["Human"]) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
+    for i, s, r in ((i, scenes[i], res["Human"][i]) for i in bad[:n]):
+        sim, (fig, ax) = scorer.simulate(s.metric_cache, s.expert[None])[0][::4], plt.subplots(figsize=(5, 6))
+        evaluate.draw_scene(ax, s)
+        evaluate.line(ax, s.expert, c="tab:green", marker="o", ms=3, label="logged expert")
+        for k, b in enumerate(data.box_corners(*(sim[:, :2] + data.EGO_CENTER * np.c_[np.cos(sim[:, 2]), np.sin(sim[:, 2])]).T,
+                                               sim[:, 2], data.EGO_L, data.EGO_W)):
+            ax.fill(-b[:, 1], b[:, 0], fc="none", ec="tab:red", lw=0.6, label=None if k else "re-simulated (scored)")
+        ax.set_title(f"{s.token}: NC {r.no_at_fault_collisions[0]:g}, DAC {r.drivable_area_compliance[0]:g}", fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
+        fig.savefig(Path(out) / f"{s.token}.png", dpi=110)
+        plt.close(fig)
+    return bad
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -671,11 +688,14 @@ def main(argv=None):
     ap.add_argument("--bev-hw", type=int, nargs=2, default=DataConfig().bev_hw, help="BEV raster (rows, cols)")
     ap.add_argument("--bev-res", type=float, default=DataConfig().bev_res, help="m per BEV pixel")
     ap.add_argument("--workers", type=int, default=1, help="scoring processes")
+    ap.add_argument("--show", type=int, default=0, help="PNGs of this many human NC/DAC failures (results/real_show)")
     a, t = ap.parse_args(argv), time.time()
     scenes = load_source(a.source, a.real_root, cfg=replace(DataConfig(), bev_hw=tuple(a.bev_hw), bev_res=a.bev_res,
                                                             image_hw=None))
     print(f"loaded {len(scenes)} samples in {time.time() - t:.1f} s")
-    print(real_table(scenes, a.ckpt, a.workers)[0])
+    print((out := real_table(scenes, a.ckpt, a.workers))[0])
+    if a.show:
+        print("human failures:", ", ".join(scenes[i].token for i in show_failures(scenes, out[1], "results/real_show", a.show)))
 
 if __name__ == "__main__":
     main()
