@@ -34,13 +34,13 @@ from scorer import MetricCache
 VEHICLES = {"av2": (4.869, 1.852, 1.339),        # Ford Fusion Hybrid, py123d estimate (shared/real README §2)
             "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe, py123d estimate (README §4 quirk 1)
             "pacifica": (data.EGO_L, data.EGO_W, data.EGO_CENTER)}
+# README §5 type mapping; other AV2 classes (SIGN, STOP_SIGN, DOG, ANIMAL, ...) become generic_object
 AV2_TYPES = {**{k: "vehicle" for k in ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS",
                                          "TRUCK", "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
              **{k: "pedestrian" for k in ("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER")},
              **{k: "bicycle" for k in ("BICYCLE", "BICYCLIST", "MOTORCYCLE", "MOTORCYCLIST", "WHEELED_DEVICE", "WHEELED_RIDER")},
              **{k: "czone_sign" for k in ("MESSAGE_BOARD_TRAILER", "MOBILE_PEDESTRIAN_SIGN", "TRAFFIC_LIGHT_TRAILER")},
              "CONSTRUCTION_CONE": "traffic_cone", "BOLLARD": "barrier", "CONSTRUCTION_BARREL": "barrier"}
-# (README §5 mapping; anything else, e.g. SIGN, STOP_SIGN, DOG, ANIMAL -> generic_object)
 SN_TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "bicycle", "TRAFFIC_CONE": "traffic_cone",
             "TRAFFIC_BARRIER": "barrier"}
 SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Closed fallback_target_velocity
@@ -277,7 +277,7 @@ class RestrictedUnpickler(pickle.Unpickler):
             raise pickle.UnpicklingError(f"blocked global {module}.{name} (allowed: numpy arrays only)")
         return getattr(__import__(module, fromlist=[name]), name)
 
-def safe_load(path, allowed=NUMPY_GLOBALS):
+def safe_load(path, allowed=NUMPY_GLOBALS):   # pickle.load with RestrictedUnpickler and this allow-list
     with open(path, "rb") as f:
         return type("Unpickler", (RestrictedUnpickler,), dict(allowed=allowed))(f).load()
 
@@ -598,8 +598,7 @@ class SceneList:
     def __init__(self, scenes):
         self.scenes = scenes
 
-    def __len__(self):
-        return len(self.scenes)
+    __len__ = lambda self: len(self.scenes)
 
     def __getitem__(self, i):
         import torch
