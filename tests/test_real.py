@@ -247,8 +247,8 @@ def test_build_cache_feeds_the_dataset(tmp_path):
         pytest.skip(f"real logs not found at {REAL}")
     anchors = tmp_path / "anchors"
     anchors.mkdir()
-    np.save(anchors / "anchors_16.npy", data.fan_anchors(16) if hasattr(data, "fan_anchors") else
-            np.stack([np.stack([np.arange(1, 9) * v, np.zeros(8), np.zeros(8)], 1) for v in np.linspace(0, 7, 16)]))
+    straight = np.stack([np.stack([np.arange(1, 9) * v, np.zeros(8), np.zeros(8)], 1) for v in np.linspace(0, 7, 16)])
+    np.save(anchors / "anchors_16.npy", straight)                             # 16 straight anchors, 0..14 m/s
     cfg = data.DataConfig(root=str(tmp_path / "real"), image_hw=None, anchor_sizes=(16,), n_anchors=16, workers=1)
     root = real.build_cache("av2", REAL, cfg, anchors_root=anchors)
     scenes = data.load_scenes(root, "test")
@@ -257,4 +257,7 @@ def test_build_cache_feeds_the_dataset(tmp_path):
     item = ds[3]
     assert set(item) >= {"bev", "status", "expert", "S_star", "index"} and "camera" not in item
     assert item["S_star"].shape == (16, 5) and np.allclose(item["expert"].numpy(), scenes[3].expert, atol=1e-6)
+    r = scorer.score(scenes[3].metric_cache, straight)                        # targets = the scorer on those anchors
+    np.testing.assert_allclose(item["S_star"][:, 0].numpy(), r.no_at_fault_collisions, atol=1e-6)
+    np.testing.assert_allclose(item["S_star"][:, 2].numpy(), r.ego_progress, atol=1e-6)
     assert real.build_cache("av2", REAL, cfg, anchors_root=anchors) == root                # cached: no reload
