@@ -49,8 +49,7 @@ HIST, FUT, KEY = 4, 8, 11   # history poses (incl. current), expert poses, objec
 INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com/autonomousvision/navsim) and set "
                   "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache (--navsim_metric_cache)")
 
-class LogFormatError(ValueError):
-    """A malformed log; the message names the log file and the frame."""
+class LogFormatError(ValueError): """A malformed log; the message names the log file and the frame."""
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -271,7 +270,6 @@ OPENSCENE_GLOBALS = NUMPY_GLOBALS | {("numpy.core.multiarray", "scalar"), ("nump
 class RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that resolves only an allow-list of globals (numpy arrays), so a foreign pickle cannot run code."""
     allowed = NUMPY_GLOBALS
-
     def find_class(self, module, name):
         if (module, name) not in self.allowed:
             raise pickle.UnpicklingError(f"blocked global {module}.{name} (allowed: numpy arrays only)")
@@ -503,7 +501,7 @@ def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None,
     """OpenScene logs of `split` (navsim_logs/<split>/*.pkl under root = $OPENSCENE_DATA_ROOT) -> Scenes. tokens: a
     navtrain/navtest YAML or token file; navtest uses frame_interval 1. Map from `provider`, else metric_cache if
     given, else the nuPlan map API."""
-    root = Path(root or os.environ.get("OPENSCENE_DATA_ROOT", ""))
+    root = Path(str(root or "") or os.environ.get("OPENSCENE_DATA_ROOT", ""))
     logs = sorted((root / "navsim_logs" / split).glob("*.pkl"))
     if not logs:
         raise FileNotFoundError(f"no OpenScene logs in {root / 'navsim_logs' / split} (set OPENSCENE_DATA_ROOT)")
@@ -523,9 +521,10 @@ def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None,
 def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, **navsim) -> List[Scene]:
     """Scenes of a real source. kind: navsim (root = OPENSCENE_DATA_ROOT, split = navsim_logs/<split>; keyword
     arguments of load_navsim) | av2 | nuscenes | real (= av2 + nuscenes from ../shared/real; split ignored)."""
-    cfg, root = cfg or DataConfig(), Path(root)
+    cfg = cfg or DataConfig()
     if kind == "navsim":
         return load_navsim(root, split, cfg, **navsim)
+    root = Path(root)
     if kind not in ("av2", "nuscenes", "real"):
         raise ValueError(f"unknown source {kind!r}: navsim | av2 | nuscenes | real")
     logs = (sorted(d for d in (root / "av2").glob("*") if (d / "annotations.feather").exists()) if kind != "nuscenes" else [])
@@ -549,6 +548,7 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
     trained on) when it has them, else fitted on the train split (else the first split); anchor targets S_star for
     cfg.n_anchors on cfg.workers processes (0 = all cores). Skips the work when cfg.root holds this source and config."""
     root, conf = Path(cfg.root), json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
+    src_root = src_root or (os.environ.get("OPENSCENE_DATA_ROOT", "") if kind == "navsim" else "")
     splits = splits if isinstance(splits, dict) else {sp: dict(split=sp) for sp in splits}
     source = json.loads(json.dumps(dict(kind=kind, root=str(Path(src_root).resolve()), splits=splits, **navsim), default=str))
     meta = json.loads((root / "meta.json").read_text()) if (root / "meta.json").exists() else {}
