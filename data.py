@@ -25,7 +25,7 @@ from tqdm import tqdm
 import scorer
 from scorer import MetricCache
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 SPLITS = {"train": 1, "val": 2, "test": 3}               # disjoint seed streams
 EGO_L, EGO_W, EGO_FRONT, EGO_CENTER = 5.176, 2.297, 4.049, 1.461   # Pacifica (navsim_pdm_v1.md §1.2)
 BEV_CLASSES = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")
@@ -521,7 +521,7 @@ def junction_world(rng, fam):
     for L in M.lights:
         L["red"] = (L["group"] in "EW") == red
     opts = [a for a in "ENS" if a in arms]                 # route: E straight, N left, S right
-    p = np.array([dict(E=0.2, N=0.5, S=0.3)[a] for a in opts])
+    p = np.array([dict(E=0.12, N=0.46, S=0.42)[a] for a in opts])
     b = str(rng.choice(opts, p=p / p.sum()))
     i, j = {"E": (int(rng.integers(n_ew)),) * 2, "N": (0, 0), "S": (n_ew - 1, n_ns - 1)}[b]
     ids = [f"W_b{i}", f"c_W{i}_{b}{j}", f"{b}_f{j}"]
@@ -567,8 +567,9 @@ def junction_world(rng, fam):
     return M, ego, ents, limit, red
 
 
-FAMILIES = {"cruise": 0.5, "curve": 1.5, "lead_brake": 1.0, "queue": 1.0, "obstacle": 1.0, "pedestrian": 1.0,
-            "cut_in": 0.9, "junction": 1.8, "t_junction": 1.2, "red_light": 1.4}          # relative frequencies
+FAMILIES = {"cruise": 0.5, "curve": 2.4, "lead_brake": 1.0, "queue": 1.0, "obstacle": 1.0, "pedestrian": 1.0,
+            "cut_in": 0.9, "junction": 2.4, "t_junction": 2.4, "red_light": 1.4}          # relative frequencies
+# junctions and curves carry the left/right commands: with these weights each is ~19% of scenes in expectation
 
 
 # ----------------------------------------------------------------------------------------------------------------
