@@ -10,10 +10,9 @@ The world is a small lane graph (roads = a reference line with parallel lanes; j
 connectors); other agents are non-reactive IDM path followers (as in NAVSIM's log replay) and the expert is a
 privileged IDM driver that sees the agents' true futures.
 """
-import argparse, hashlib, json, os, pickle, sys, time, zipfile
+import argparse, contextlib, ctypes, hashlib, json, multiprocessing, os, pickle, sys, time, zipfile
 from math import comb
 from dataclasses import asdict, dataclass, field, fields
-from multiprocessing import Pool
 from pathlib import Path
 from typing import List, Optional
 
@@ -763,52 +762,86 @@ def _token(cfg, split, i):
 
 
 def make_scene(job):
-    """Worker: scene i of a split, with its PDM-Closed reference. Like navtest's filtering, a draw whose expert
-    does not score NC = DAC = 1 is replaced by the next sub-seed (the count is reported)."""
-    cfg, split, i = job
-    cv2.setNumThreads(1)
+    """Worker: scene i of a split with its PDM-Closed reference and, when anchors are given, its anchor targets
+    S*_sim (scored here, where the scorer's per-scene precomputation from the expert check is still warm). Like
+    navtest's filtering, a draw whose expert does not score NC = DAC = 1 is replaced by the next sub-seed."""
+    cfg, split, i, anchors = job
     for attempt in range(50):
         sc = build_scene(cfg, np.random.default_rng([cfg.seed, SPLITS[split], i, attempt]), _token(cfg, split, i))
         sc.metric_cache.reference = scorer.pdm_closed(sc.metric_cache)
         r = scorer.score(sc.metric_cache, sc.expert[None])
         if r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1:
-            return sc, attempt
+            return sc, attempt, None if anchors is None else anchor_targets(sc.metric_cache, anchors, cfg.ep_mode)
     raise RuntimeError(f"scene {split}/{i}: no valid expert in 50 draws")
 
 
-def _init(anchors, ep_mode):
-    global _ANCHORS, _EP
-    _ANCHORS, _EP = anchors, ep_mode
-    cv2.setNumThreads(1)
-
-
-def anchor_targets(cache):
+def anchor_targets(cache, anchors, ep_mode="pairwise"):
     """S*_sim (N, 5): NC, DAC, EP, TTC, C of every anchor, scored like a NAVSIM token (scorer.score)."""
-    r = scorer.score(cache, _ANCHORS, _EP)
+    r = scorer.score(cache, anchors, ep_mode)
     return np.stack([r.no_at_fault_collisions, r.drivable_area_compliance, r.ego_progress,
                      r.time_to_collision_within_bound, r.comfort], 1).astype(np.float32)
 
 
-def _pool(cfg, fn, jobs, desc, init=None):
+def _anchor_job(job):
+    return anchor_targets(*job)
+
+
+def _init_worker():
+    """One cv2 and one BLAS thread per worker process. The scorer's many tiny least-squares fits (scipy savgol_filter
+    edges) run ~3-4x slower when OpenBLAS spreads them over threads competing for the same cores. Sets every loaded
+    OpenBLAS copy (numpy's, scipy's) through its C API, as threadpoolctl does; Linux only (/proc/self/maps)."""
+    cv2.setNumThreads(1)
+    try:
+        libs = {ln.split()[-1] for ln in open("/proc/self/maps") if "openblas" in ln.lower() and ln.split()[-1][0] == "/"}
+    except OSError:
+        return
+    for path in sorted(libs):
+        lib = ctypes.CDLL(path)
+        for name in ("openblas_set_num_threads", "scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_"):
+            if hasattr(lib, name):
+                getattr(lib, name)(1)
+
+
+@contextlib.contextmanager
+def _workers(cfg):
+    """One process pool for a whole build (None for one worker: everything runs in this process)."""
     n = cfg.workers or os.cpu_count() or 1
     if n == 1:
-        if init:
-            _init(*init)
-        return [fn(j) for j in tqdm(jobs, desc=desc, leave=False)]
-    with Pool(n, initializer=_init if init else None, initargs=init or ()) as p:
-        return list(tqdm(p.imap(fn, jobs, chunksize=4), total=len(jobs), desc=desc, leave=False))
+        yield None
+        return
+    with multiprocessing.Pool(n, initializer=_init_worker) as pool:
+        yield pool
 
 
-def _targets(cfg, root, split, scenes, n):
-    anchors = load_anchors(root, n)
-    t = time.time()
-    S = np.stack(_pool(cfg, anchor_targets, [s.metric_cache for s in scenes], f"S_star {split} N={n}", (anchors, cfg.ep_mode)))
-    _write(root / split / f"S_star_{n}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg), n_anchors=n), S_star=S)
-    return S, time.time() - t
+def _map(pool, fn, jobs, desc):
+    it = pool.imap(fn, jobs, chunksize=4) if pool else map(fn, jobs)
+    return list(tqdm(it, total=len(jobs), desc=desc, leave=False))
+
+
+def _write_scenes(cfg, root, split, scenes):
+    (root / split).mkdir(exist_ok=True)
+    for f in (root / split).glob("*.npz"):
+        f.unlink()
+    for j, a in enumerate(range(0, len(scenes), cfg.shard_size)):
+        part = scenes[a:a + cfg.shard_size]
+        arrays = dict(bev=np.stack([s.bev for s in part]), expert=np.stack([s.expert for s in part]).astype(np.float32),
+                      status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
+                      family=np.array([s.family for s in part]), sensor_dependent=np.array([s.sensor_dependent for s in part]))
+        if part[0].camera is not None:
+            arrays["camera"] = np.stack([s.camera for s in part])
+        light = [{**s.__dict__, "camera": None, "bev": None} for s in part]      # plain dicts: no __main__ classes
+        arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
+        _write(root / split / f"shard_{j:03d}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg)), **arrays)
+
+
+def _write_targets(cfg, root, split, S, n):
+    _write(root / split / f"S_star_{n}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg), n_anchors=n), S_star=np.stack(S))
 
 
 def build_cache(cfg: DataConfig) -> Path:
-    """Generate the splits into cfg.root unless a complete cache with the same config exists; returns the root."""
+    """Generate the splits into cfg.root unless a complete cache with the same config exists; returns the root.
+    Train scenes first (the anchors are fitted on their experts), then train S_star, then val and test scenes with
+    their S_star in the same worker call, all on one pool."""
     root = Path(cfg.root)
     if (root / "meta.json").exists():
         meta = json.loads((root / "meta.json").read_text())
@@ -817,37 +850,30 @@ def build_cache(cfg: DataConfig) -> Path:
         print(f"{root}: config or format changed, regenerating")
     root.mkdir(parents=True, exist_ok=True)
     (root / "meta.json").unlink(missing_ok=True)
-    t0, times, counts, redraws, scenes = time.time(), {}, {}, {}, {}
+    t0, times, redraws = time.time(), {}, {}
     sizes = {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test}
-    for split, n in sizes.items():
+    with _workers(cfg) as pool:
         t = time.time()
-        res = _pool(cfg, make_scene, [(cfg, split, i) for i in range(n)], f"scenes {split}")
-        scenes[split] = [s for s, _ in res]
-        redraws[split] = int(sum(a for _, a in res))
-        (root / split).mkdir(exist_ok=True)
-        for f in (root / split).glob("*.npz"):
-            f.unlink()
-        for j, a in enumerate(range(0, n, cfg.shard_size)):
-            part = scenes[split][a:a + cfg.shard_size]
-            arrays = dict(bev=np.stack([s.bev for s in part]), expert=np.stack([s.expert for s in part]).astype(np.float32),
-                          status=np.stack([np.r_[s.command, s.velocity, s.acceleration] for s in part]).astype(np.float32),
-                          family=np.array([s.family for s in part]), sensor_dependent=np.array([s.sensor_dependent for s in part]))
-            if part[0].camera is not None:
-                arrays["camera"] = np.stack([s.camera for s in part])
-            light = [{**s.__dict__, "camera": None, "bev": None} for s in part]      # plain dicts: no __main__ classes
-            arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
-            _write(root / split / f"shard_{j:03d}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg)), **arrays)
-        times[f"scenes_{split}"] = round(time.time() - t, 1)
-        counts[split] = n
-    t = time.time()
-    experts = np.stack([s.expert for s in scenes["train"]])
-    for n in cfg.anchor_sizes:
-        np.save(root / f"anchors_{n}.npy", fit_anchors(experts, n, cfg.heading_scale, cfg.seed))
-    times["anchors"] = round(time.time() - t, 1)
-    for split in sizes:
-        times[f"S_star_{split}"] = round(_targets(cfg, root, split, scenes[split], cfg.n_anchors)[1], 1)
+        res = _map(pool, make_scene, [(cfg, "train", i, None) for i in range(cfg.n_train)], "scenes train")
+        train, redraws["train"] = [s for s, _, _ in res], int(sum(a for _, a, _ in res))
+        _write_scenes(cfg, root, "train", train)
+        times["scenes_train"], t = round(time.time() - t, 1), time.time()
+        experts = np.stack([s.expert for s in train])
+        for n in sorted(set(cfg.anchor_sizes) | {cfg.n_anchors}):
+            np.save(root / f"anchors_{n}.npy", fit_anchors(experts, n, cfg.heading_scale, cfg.seed))
+        A = np.load(root / f"anchors_{cfg.n_anchors}.npy")
+        times["anchors"], t = round(time.time() - t, 1), time.time()
+        S = _map(pool, _anchor_job, [(s.metric_cache, A, cfg.ep_mode) for s in train], f"S_star train N={cfg.n_anchors}")
+        _write_targets(cfg, root, "train", S, cfg.n_anchors)
+        times["S_star_train"] = round(time.time() - t, 1)
+        for split in ("val", "test"):
+            t = time.time()
+            res = _map(pool, make_scene, [(cfg, split, i, A) for i in range(sizes[split])], f"scenes + S_star {split}")
+            _write_scenes(cfg, root, split, [s for s, _, _ in res])
+            _write_targets(cfg, root, split, [S for _, _, S in res], cfg.n_anchors)
+            redraws[split], times[f"scenes_S_star_{split}"] = int(sum(a for _, a, _ in res)), round(time.time() - t, 1)
     times["total"] = round(time.time() - t0, 1)
-    meta = dict(format=FORMAT_VERSION, config=_cfg(cfg), counts=counts, redraws=redraws, time_s=times,
+    meta = dict(format=FORMAT_VERSION, config=_cfg(cfg), counts=sizes, redraws=redraws, time_s=times,
                 workers=cfg.workers or os.cpu_count())
     (root / "meta.json").write_text(json.dumps(meta, indent=1))
     return root
@@ -902,7 +928,11 @@ def load_targets(root, split, n_anchors=256) -> np.ndarray:
     if not p.exists():
         cfg = DataConfig(**{**meta["config"], "image_hw": tuple(meta["config"]["image_hw"] or ()) or None})
         print(f"{p}: computing anchor targets for N={n_anchors} (once)")
-        return _targets(cfg, root, split, load_scenes(root, split), n_anchors)[0]
+        A, jobs = load_anchors(root, n_anchors), [s.metric_cache for s in load_scenes(root, split)]
+        with _workers(cfg) as pool:
+            S = _map(pool, _anchor_job, [(c, A, cfg.ep_mode) for c in jobs], f"S_star {split} N={n_anchors}")
+        _write_targets(cfg, root, split, S, n_anchors)
+        return np.stack(S)
     return _read(p, meta)["S_star"]
 
 
