@@ -1,4 +1,4 @@
-"""tests for data.py: determinism, NAVSIM conventions, sensors, metric caches, anchors, cache integrity.
+"""tests for data.py and world.py: determinism, NAVSIM conventions, sensors, metric caches, anchors, cache integrity.
 
     python -m pytest -q tests/test_data.py
 """
@@ -13,6 +13,7 @@ from shapely.geometry import Point, Polygon
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
 import scorer  # noqa: E402
+import world  # noqa: E402
 
 TINY = dict(n_train=24, n_val=4, n_test=8, anchor_sizes=(8, 16), n_anchors=16, shard_size=10)
 
@@ -70,28 +71,28 @@ def test_navsim_conventions(tiny):
 @pytest.mark.parametrize("arm,expected", [("N", 0), ("E", 1), ("S", 2)])
 def test_command_follows_route_turn(arm, expected):
     """A route that turns left at a junction 5 m ahead gives 'left' (NAVSIM: y >= 2 m at 20 m), right gives 'right'."""
-    M = data.Map()
-    data.junction(M, "ENWS", 1, 1, 3.5, 8.0, {})
+    M = world.Map()
+    world.junction(M, "ENWS", 1, 1, 3.5, 8.0, {})
     j = 0 if arm != "S" else 0
-    path = data.route(M, [f"W_b0", f"c_W0_{arm}{j}", f"{arm}_f{j}"])
+    path = world.route(M, [f"W_b0", f"c_W0_{arm}{j}", f"{arm}_f{j}"])
     L_in = len(M.lanes["W_b0"]["pts"]) - 1
     pose = path[L_in - 5]
-    cmd = data.driving_command(data.to_local(path, pose))
+    cmd = world.driving_command(world.to_local(path, pose))
     assert cmd.argmax() == expected
 
 
 def test_driving_command_hand_computed():
     s = np.arange(0, 60.0)
     straight = np.stack([s - 10, np.zeros_like(s), np.zeros_like(s)], 1)
-    assert data.driving_command(straight).argmax() == 1
+    assert world.driving_command(straight).argmax() == 1
     R = 30.0                                              # left arc: y(20 m) = R (1 - cos(20/R)) = 6.4 m
     arc = np.stack([R * np.sin(s / R), R * (1 - np.cos(s / R)), s / R], 1)
-    assert data.driving_command(arc).argmax() == 0
-    assert data.driving_command(arc * np.array([1, -1, -1])).argmax() == 2
+    assert world.driving_command(arc).argmax() == 0
+    assert world.driving_command(arc * np.array([1, -1, -1])).argmax() == 2
 
 
 def _render(objs, hw=(64, 256)):
-    return data.render_cameras([], objs, hw).astype(int)
+    return world.render_cameras([], objs, hw).astype(int)
 
 
 def test_camera_vehicle_ahead_centered_and_larger_when_nearer():
@@ -119,7 +120,7 @@ def test_camera_red_light_changes_expected_pixels():
     assert len(rows) > 0 and rows.max() < H // 2 and ws <= cols.min() and cols.max() < ws + wf
     # projected position of the light's centre: u = cx - f * y / x, v = cy - f * (z - 1.6) / x
     fx = 1545.0 * W / 4096
-    u = ws + wf / 2 - fx * 1.0 / (35.0 - data.CAM_XYZ[0])
+    u = ws + wf / 2 - fx * 1.0 / (35.0 - world.CAM_XYZ[0])
     assert abs(cols.mean() - u) < 2
     assert red[rows, cols, 0].mean() > red[rows, cols, 1].mean() + 100
 
@@ -134,7 +135,7 @@ def test_bev_agrees_with_object_boxes(tiny):
         for t, b in zip(c.obj_types, c.obj_boxes[:, 0]):
             cls = {"vehicle": 5, "pedestrian": 6}.get(t)
             if cls:
-                polys[cls].append(Polygon(data.box_corners(b[0], b[1], b[2], b[3], b[4])))
+                polys[cls].append(Polygon(world.box_corners(b[0], b[1], b[2], b[3], b[4])))
             if cls == 5 and 2 < b[0] < Hb * res - 3 and abs(b[1]) < Wb / 2 * res - 3:
                 assert s.bev[int(round(b[0] / res)), int(round(b[1] / res + Wb / 2))] in (5, 6)
                 checked += 1
@@ -195,3 +196,13 @@ def test_config_change_regenerates(tiny, tmp_path):
     changed = data.DataConfig(**{**small.__dict__, "n_test": 3})
     data.build_cache(changed)
     assert len(data.load_scenes(changed.root, "test")) == 3
+
+
+def test_world_never_imports_data_and_data_reexports_its_names():
+    """Data flows one way (world.py never imports data.py); the world's names other files use as data.X stay."""
+    import subprocess
+    code = "import sys, world; sys.exit(int('data' in sys.modules))"
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1]).returncode == 0
+    for name in ("EGO_L", "EGO_W", "EGO_CENTER", "FAMILIES", "box_corners", "driving_command", "extend", "render_bev",
+                 "resample", "to_local"):
+        assert getattr(data, name) is getattr(world, name), name
