@@ -10,7 +10,7 @@ The scenes come from world.py (a lane graph with ten scenario families, IDM agen
 and BEV); this file samples them into train/val/test, fits the anchors, scores them (scorer.py) and caches it all.
 """
 import argparse, contextlib, ctypes, hashlib, json, multiprocessing, os, pickle, time, zipfile
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import List, Optional
 
@@ -31,22 +31,27 @@ SPLITS = {"train": 1, "val": 2, "test": 3}               # disjoint seed streams
 BEV_CLASSES = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")
 
 
+def arg(default, help):
+    """A dataclass field with a one-line help string (the same helper as model.arg; data.py does not import model)."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class DataConfig:
-    root: str = "data/synthetic"            # cache folder
-    n_train: int = 1200                     # training scenes (sized for the 3-min build on 2 cores; navtrain: 103k)
-    n_val: int = 100                        # validation scenes
-    n_test: int = 400                       # test scenes (NAVSIM navtest has 12k)
-    seed: int = 0                           # master seed; splits use disjoint seed streams
-    image_hw: tuple = (64, 256)             # stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)
-    bev_hw: tuple = (64, 128)               # BEV rows (forward) x cols (left); TransFuser: 128 x 256
-    bev_res: float = 0.5                    # m per BEV pixel (TransFuser: 0.25)
-    n_anchors: int = 256                    # anchors whose targets S_star are computed eagerly (paper: 256)
-    anchor_sizes: tuple = (128, 256, 512)   # anchor vocabularies saved with the data (8192 on demand)
-    heading_scale: float = 1.0              # k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE
-    ep_mode: str = "pairwise"               # EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token
-    shard_size: int = 256                   # scenes per shard file
-    workers: int = 0                        # processes (0 = all cores); does not change the data
+    root: str = arg("data/synthetic", "cache folder")
+    n_train: int = arg(1200, "training scenes (sized for the 3-min build on 2 cores; navtrain: 103k)")
+    n_val: int = arg(100, "validation scenes")
+    n_test: int = arg(400, "test scenes (NAVSIM navtest has 12k)")
+    seed: int = arg(0, "master seed; splits use disjoint seed streams")
+    image_hw: tuple = arg((64, 256), "stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)")
+    bev_hw: tuple = arg((64, 128), "BEV rows (forward) x cols (left); TransFuser: 128 x 256")
+    bev_res: float = arg(0.5, "m per BEV pixel (TransFuser: 0.25)")
+    n_anchors: int = arg(256, "anchors whose targets S_star are computed eagerly (paper: 256)")
+    anchor_sizes: tuple = arg((128, 256, 512), "anchor vocabularies saved with the data (8192 on demand)")
+    heading_scale: float = arg(1.0, "k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE")
+    ep_mode: str = arg("pairwise", "EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token")
+    shard_size: int = arg(256, "scenes per shard file")
+    workers: int = arg(0, "processes (0 = all cores); does not change the data")
 
 
 @dataclass
@@ -397,7 +402,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in fields(DataConfig):
         tup = isinstance(f.default, tuple)
-        ap.add_argument(f"--{f.name}", type=type(f.default[0] if tup else f.default), nargs="+" if tup else None, default=f.default)
+        ap.add_argument(f"--{f.name}", type=type(f.default[0] if tup else f.default), nargs="+" if tup else None, default=f.default,
+                        help=f"{f.metadata['help']} [default {f.default}]")
     ap.add_argument("--stats", action="store_true", help="print the test-split statistics and PDMS table")
     ap.add_argument("--show", type=int, default=0, help="write PNGs of this many test scenes")
     a = ap.parse_args()
