@@ -15,6 +15,8 @@ import numpy as np
 
 from scorer import MetricCache
 
+cv2.setNumThreads(1)  # tiny images: threads buy nothing, and a fork after cv2 started its pool can hang (seen)
+
 EGO_L, EGO_W, EGO_FRONT, EGO_CENTER = 5.176, 2.297, 4.049, 1.461   # Pacifica (navsim_pdm_v1.md §1.2)
 DT, T0, T1 = 0.25, -2.0, 5.0                              # simulation step and span (s); t = 0 is the current frame
 TT = np.round(np.arange(T0, T1 + 1e-9, DT), 3)
