@@ -191,8 +191,8 @@ def figure_qualitative(path, scenes, picks, plans, scores, candidates):
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, fontsize=6.5, frameon=False)
     fig.suptitle("Chosen trajectories on challenging test scenes (per-scene PDMS in brackets; grey: EMPlan's "
                  "refined candidates)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -216,7 +216,7 @@ def figure_rewards(path, scenes, picks, V_hat, R, unsafe):
     fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[0].tolist(), shrink=0.8,
                  label="predicted reward R (Eq. 6)")
     fig.suptitle("EMPlan: candidates coloured by predicted reward", fontsize=10)
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
 
 
