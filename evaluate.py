@@ -11,6 +11,8 @@ A method whose checkpoint is missing is listed with the command that trains it.
 Outputs: results/table1.md (+ table2.md, ablations.md), results/csv/, results/figures/{fig3_qualitative,
 fig5_rewards,training_curves}.png.
 """
+import dataclasses
+import json
 import statistics
 import time
 from dataclasses import dataclass
@@ -25,6 +27,7 @@ import torch  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 import data  # noqa: E402
+import real  # noqa: E402
 import scorer  # noqa: E402
 from model import arg  # noqa: E402
 from pretrain import (load_checkpoint, parse_config, pick_device, predict, score_many,  # noqa: E402
@@ -44,6 +47,12 @@ class Config:
     latency_repeats: int = arg(30, "timed batch-1 forward passes per model (median reported)")
     device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda")
     workers: int = arg(2, "processes that run scorer.py")
+    source: str = arg("synthetic", "synthetic | navsim (the cache pretrain.py --source navsim built) | real (AV2 + "
+                                   "nuScenes logs in --source_root; BEV-input and ego-status planners only)")
+    source_root: str = arg("../shared/real", "--source real: folder holding av2/ and nuscenes_scenarionet/")
+    submission: str = arg("", "also write NAVSIM's submission pickle of EMPlan's plans here (needs navsim)")
+    submission_meta: str = arg("team,authors,email,institution,country",
+                               "team_name, authors, email, institution, country / region of the submission")
 
 
 # Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it
@@ -267,6 +276,13 @@ def main(argv=None):
                 root = torch.load(ckdir / name, map_location="cpu", weights_only=False)["config"]["data"]["root"]
                 break
         root = root or data.DataConfig().root
+    if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
+        meta = Path(root) / "meta.json"
+        dcfg = data.DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in
+                                  json.loads(meta.read_text())["config"].items()}) if meta.exists() else data.DataConfig()
+        root = real.build_cache("real", cfg.source_root, dataclasses.replace(
+            dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
+        cfg.figures, cfg.ablations = False, False
     scenes = data.load_scenes(root, cfg.split)
     dataset = data.SceneDataset(root, cfg.split)
     caches, tokens = [s.metric_cache for s in scenes], [s.token for s in scenes]
@@ -304,6 +320,11 @@ def main(argv=None):
             if not all(p.is_file() for p in paths):
                 missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
                 continue
+            mc = torch.load(paths[0], map_location="cpu", weights_only=False)["config"]["model"]
+            if cfg.source == "real" and mc["input_mode"] == "camera" and mc["variant"] != "ego_mlp":
+                missing.append((name, [f"{paths[0]} has camera input (none in the real logs)"],
+                                f"{cmd} --model.input_mode bev"))
+                continue
             got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
             summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
             lat[name] = latency_ms(net, dataset, device, cfg.latency_repeats)
@@ -322,6 +343,8 @@ def main(argv=None):
     text = "Table I (our benchmark)\n\n" + table1 + "\n\n" + "\n".join(notes) + "\n"
     (out / "table1.md").write_text(text)
     print("\n" + text)
+    if cfg.submission and "EMPlan" in plans_all:
+        print("wrote", real.write_submission(cfg.submission, tokens, plans_all["EMPlan"], *cfg.submission_meta.split(",")))
 
     # ---- Table II: efficiency of the anchor-based methods
     rows2 = [[n, rows[[r[0] for r in rows].index(n)][-1], f"{lat[n]:.1f} ms"] for n in

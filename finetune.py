@@ -25,8 +25,9 @@ import losses
 from data import DataConfig
 from losses import LossConfig
 from model import ModelConfig, arg
-from pretrain import (METRIC_FIELDS, load_checkpoint, parse_config, pick_device, predict, save_checkpoint,
-                      score_many, seed_everything, to_device, val_pdms, write_config, write_logs, default_run_dir)
+from pretrain import (METRIC_FIELDS, build_source, load_checkpoint, parse_config, pick_device, predict,
+                      save_checkpoint, score_many, seed_everything, to_device, val_pdms, write_config, write_logs,
+                      default_run_dir)
 
 
 @dataclass
@@ -81,7 +82,7 @@ def main(argv=None):
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     write_config(cfg.run_dir, cfg)
 
-    root = data.build_cache(cfg.data)
+    root = build_source(ckpt["config"], cfg.data)                            # the data source of Stage I
     train_set = data.SceneDataset(root, "train", n_anchors=cfg.model.n_anchors)
     val_set = data.SceneDataset(root, "val", n_anchors=cfg.model.n_anchors)
     train_caches = [s.metric_cache for s in data.load_scenes(root, "train")]

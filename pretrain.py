@@ -33,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 import data
+import real
 import losses
 import model as model_lib
 import scorer
@@ -65,6 +66,12 @@ class Config:
     # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
     dense_n: int = arg(8192, "anchors of the dense baseline (Hydra-MDP 8192)")
     dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)")
+    # --- data source (real.py): the synthetic world by default, real NAVSIM through the OpenScene adapter
+    source: str = arg("synthetic", "synthetic (data.py) | navsim (OpenScene logs + nuPlan maps or a metric cache)")
+    navsim_root: str = arg("", "--source navsim: OpenScene root with navsim_logs/ and sensor_blobs/ (default $OPENSCENE_DATA_ROOT)")
+    navsim_maps: str = arg("", "--source navsim: nuPlan maps root (default $NUPLAN_MAPS_ROOT)")
+    navsim_metric_cache: str = arg("", "--source navsim: NAVSIM metric cache folder (map and PDM-Closed from NAVSIM itself)")
+    navsim_devkit: str = arg("", "--source navsim: navsim repository with navtrain/navtest token lists (default $NAVSIM_DEVKIT_ROOT)")
     # --- nested configs of the other stage files
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -156,6 +163,8 @@ def resolve(cfg):
     else:
         raise SystemExit(f"--variant must be emplan, single, ego_mlp or dense, got {cfg.variant!r}")
     cfg.loss.w, cfg.loss.eps = tuple(m.w), m.eps
+    if cfg.source != "synthetic" and cfg.data.root == DataConfig().root:
+        cfg.data.root = f"data/{cfg.source}"                                  # never write into the synthetic cache
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
 
@@ -360,6 +369,21 @@ class anchor_block:
 
 # ----------------------------------------------------------------------------- main
 
+def build_source(c, data_cfg):
+    """The dataset cache of the run's source: data.build_cache (synthetic world) or real.build_cache (NAVSIM logs).
+    `c` is the run config, or its dict in a Stage I checkpoint (finetune.py)."""
+    g = (lambda k, d="": c.get(k, d)) if isinstance(c, dict) else (lambda k, d="": getattr(c, k, d))
+    if g("source", "synthetic") == "synthetic":
+        return data.build_cache(data_cfg)
+    if g("source") != "navsim":
+        raise SystemExit(f"--source must be synthetic or navsim, got {g('source')!r}")
+    try:
+        return real.build_cache("navsim", g("navsim_root"), data_cfg, real.navsim_splits(g("navsim_devkit") or None),
+                                maps_root=g("navsim_maps") or None, metric_cache=g("navsim_metric_cache") or None)
+    except (FileNotFoundError, ImportError, real.LogFormatError) as e:  # one line saying what to install or point to
+        raise SystemExit(f"--source navsim: {e}")
+
+
 def main(argv=None):
     cfg = resolve(parse_config(Config, PRESETS, argv))
     t_start = time.time()
@@ -368,7 +392,7 @@ def main(argv=None):
     write_config(cfg.run_dir, cfg)
 
     # data: generated once (data.build_cache), then read from disk
-    root = data.build_cache(cfg.data)
+    root = build_source(cfg, cfg.data)
     n_anchors = cfg.model.n_anchors if cfg.variant == "emplan" else cfg.data.n_anchors
     train_set = data.SceneDataset(root, "train", n_anchors=n_anchors)
     val_set = data.SceneDataset(root, "val", n_anchors=n_anchors)
