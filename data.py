@@ -22,7 +22,7 @@ from tqdm import tqdm
 import scorer
 import world
 from scorer import MetricCache
-# the world's names that other files use as data.X (real.py, evaluate.py; real.py may import them from world directly)
+# the world's names, kept reachable as data.X for code written against the earlier single-file data.py
 from world import (EGO_CENTER, EGO_L, EGO_W, FAMILIES, box_corners, driving_command, extend,  # noqa: F401
                    render_bev, resample, to_local)
 
@@ -169,7 +169,7 @@ def _anchor_job(job):
     return anchor_targets(*job)
 
 
-def _init_worker():
+def init_worker():
     """One cv2 and one BLAS thread per worker process. The scorer's many tiny least-squares fits (scipy savgol_filter
     edges) run ~3-4x slower when OpenBLAS spreads them over threads competing for the same cores. Sets every loaded
     OpenBLAS copy (numpy's, scipy's) through its C API, as threadpoolctl does; Linux only (/proc/self/maps)."""
@@ -192,7 +192,7 @@ def _workers(cfg):
     if n == 1:
         yield None
         return
-    with multiprocessing.Pool(n, initializer=_init_worker) as pool:
+    with multiprocessing.Pool(n, initializer=init_worker) as pool:
         yield pool
 
 

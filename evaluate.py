@@ -29,6 +29,7 @@ from matplotlib.patches import Polygon  # noqa: E402
 import data  # noqa: E402
 import real  # noqa: E402
 import scorer  # noqa: E402
+import world  # noqa: E402
 from model import arg  # noqa: E402
 from pretrain import (load_checkpoint, parse_config, pick_device, predict, score_many,  # noqa: E402
                       summarise, to_device)
@@ -160,7 +161,7 @@ def draw_scene(ax, scene, extent=(-10.0, 50.0, -22.0, 22.0)):
                              zorder=3))
         fut = c.obj_boxes[m, 1:9][c.obj_present[m, 1:9]]                     # positions 0.5..4 s
         ax.plot(-fut[:, 1], fut[:, 0], ".", c=col, ms=2, alpha=0.6, zorder=3)
-    ego = scorer_box(data.EGO_CENTER, 0.0, 0.0, data.EGO_L, data.EGO_W)
+    ego = scorer_box(world.EGO_CENTER, 0.0, 0.0, world.EGO_L, world.EGO_W)
     ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="w", ec="k", lw=1.0, zorder=4))
     x0, x1, y0, y1 = extent
     ax.set_xlim(-y1, -y0)

@@ -264,9 +264,9 @@ def score_many(caches, trajs, workers=1, desc=None):
     bar = dict(total=len(jobs), desc=desc, leave=False, disable=desc is None)
     if workers <= 1 or len(jobs) < 8:
         return [_score_one(j) for j in tqdm(jobs, **bar)]
-    # data._init_worker: one BLAS thread per worker (the scorer's tiny least-squares fits are ~3x slower otherwise)
+    # data.init_worker: one BLAS thread per worker (the scorer's tiny least-squares fits are ~3x slower otherwise)
     with ProcessPoolExecutor(workers, mp_context=torch.multiprocessing.get_context("fork"),
-                             initializer=getattr(data, "_init_worker", None)) as ex:
+                             initializer=data.init_worker) as ex:
         return list(tqdm(ex.map(_score_one, jobs, chunksize=4), **bar))
 
 

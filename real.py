@@ -6,7 +6,7 @@ later stage runs on them unchanged.
     python real.py --real-root ../shared/real --show 12   # + PNGs of the samples where the human fails NC or DAC
 
 Samples follow NAVSIM (navsim_pdm_v1.md §2): rear-axle frame at the current pose, 4 history poses (-1.5..0 s), 8
-expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, data.render_bev's BEV raster.
+expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for scorer.MetricCache, world.render_bev's BEV raster.
 - "navsim": OpenScene log pickles, 14-frame SceneFilter windows, token = frame 3; the map from the nuPlan map API or
   NAVSIM's metric cache, both needing the devkits (never a silent fallback).
 - "av2", "nuscenes", "real" (both): ../shared/real (see its README), bev input only, a sample every 0.5 s where 1.5 s
@@ -24,6 +24,7 @@ from tqdm import tqdm
 from matplotlib.path import Path as MplPath
 
 import data
+import world as world_lib  # 'world' names the map dicts below
 import scorer
 from data import DataConfig, Scene
 from scorer import MetricCache
@@ -33,7 +34,7 @@ from scorer import MetricCache
 # files carry no ego size; ScenarioNet's ego length/width are swapped (1.73 x 4.08), so neither file size is read.
 VEHICLES = {"av2": (4.869, 1.852, 1.339),        # Ford Fusion Hybrid, py123d estimate (shared/real README §2)
             "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe, py123d estimate (README §4 quirk 1)
-            "pacifica": (data.EGO_L, data.EGO_W, data.EGO_CENTER)}
+            "pacifica": (world_lib.EGO_L, world_lib.EGO_W, world_lib.EGO_CENTER)}
 # README §5 type mapping; other AV2 classes (SIGN, STOP_SIGN, DOG, ANIMAL, ...) become generic_object
 AV2_TYPES = {**{k: "vehicle" for k in ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS",
                                          "TRUCK", "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
@@ -73,7 +74,7 @@ def rotate(v, angle):
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
 
 def to_global(xyh, pose):
-    """Local poses (..., 2|3) in the frame of `pose` (x, y, heading) -> world (inverse of data.to_local)."""
+    """Local poses (..., 2|3) in the frame of `pose` (x, y, heading) -> world (inverse of world_lib.to_local)."""
     xy = pose[:2] + rotate(xyh[..., :2], pose[2])
     return np.concatenate([xy, wrap(xyh[..., 2:3] + pose[2])], -1) if xyh.shape[-1] > 2 else xy
 
@@ -111,7 +112,7 @@ def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, rou
     (_map_dict); route_xy: (P, 2) the ego's logged path, the route when the map has none; reference: (8, 3) local
     PDM-Closed poses (NAVSIM's metric cache), else scorer.pdm_closed."""
     p0 = poses[HIST - 1]
-    loc = lambda a: data.to_local(np.asarray(a, np.float64), p0)
+    loc = lambda a: world_lib.to_local(np.asarray(a, np.float64), p0)
     tokens, types, boxes, present = [], [], [], []
     for track, typ, b, pr in objects:                               # objects within 100 m at some keyframe
         if pr.any() and np.hypot(*(b[pr, :2] - p0[:2]).T).min() <= RADIUS:
@@ -138,7 +139,7 @@ def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, rou
                         speed_limit=world.get("speed_limit") or SPEED_LIMIT,
                         red_light_polygons=[loc(p) for p in world.get("red_lights", [])]).validate()
     cache.reference = np.asarray(reference, np.float64) if reference is not None else scorer.pdm_closed(cache)
-    command = np.asarray(command, np.float32) if command is not None else data.driving_command(centerline)
+    command = np.asarray(command, np.float32) if command is not None else world_lib.driving_command(centerline)
     return Scene(token, family, loc(poses[:HIST]), np.asarray(vel, np.float64), np.asarray(acc, np.float64),
                  command, loc(poses[HIST:HIST + FUT]), camera, render_bev(world, p0, cache, cfg), cache, False)
 
@@ -148,15 +149,15 @@ def route_centerline(route_xy, p0, before=30.0, after=200.0):
     xy = thin_path(np.asarray(route_xy, np.float64)[:, :2])
     if len(xy) < 3:
         xy = p0[:2] + np.outer(np.arange(-1.0, 2.0), [np.cos(p0[2]), np.sin(p0[2])])
-    path = data.extend(data.resample(xy), int(before) + 50, int(after) + 50)
+    path = world_lib.extend(world_lib.resample(xy), int(before) + 50, int(after) + 50)
     arc = np.r_[0, np.cumsum(np.hypot(*np.diff(path[:, :2], axis=0).T))]
     s0 = arc[np.argmin(np.hypot(*(path[:, :2] - p0[:2]).T))]
-    return data.to_local(path[(arc >= s0 - before) & (arc <= s0 + after)], p0)
+    return world_lib.to_local(path[(arc >= s0 - before) & (arc <= s0 + after)], p0)
 
 def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
     """On-route lanes: lane polygons holding points of the ego's logged path while heading the same way (< 60 deg)."""
     xy = thin_path(np.asarray(route_xy, np.float64)[:, :2])
-    xy = data.resample(xy) if len(xy) > 2 else np.zeros((0, 3))          # a parked ego has no route
+    xy = world_lib.resample(xy) if len(xy) > 2 else np.zeros((0, 3))          # a parked ego has no route
 
     def on_route(i):
         p, cl = xy[MplPath(world["lanes"][i][:, :2]).contains_points(xy[:, :2])], world["lane_centers"][i]
@@ -165,13 +166,13 @@ def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
     return {world["lane_ids"][i] for i in idx if len(xy) and on_route(i)}
 
 def render_bev(world, p0, cache, cfg):
-    """data.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections) and, where a map has
+    """world_lib.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections) and, where a map has
     lanes without polygons (nuScenes lane connectors), the drivable area too, painted first (even-odd fill)."""
     Hb, Wb = cfg.bev_hw
-    sel = lambda polys: [data.to_local(np.asarray(p, np.float64)[:, :2], p0) for p in polys
+    sel = lambda polys: [world_lib.to_local(np.asarray(p, np.float64)[:, :2], p0) for p in polys
                          if near(np.asarray(p), p0, np.hypot(Hb, Wb / 2) * cfg.bev_res + 10)]
     now = cache.obj_present[:, 0]
-    bev = data.render_bev(sel(world["lanes"]), sel(world["intersections"]), sel(world["walkways"]),
+    bev = world_lib.render_bev(sel(world["lanes"]), sel(world["intersections"]), sel(world["walkways"]),
                           sel(world["lane_centers"]), cache.obj_boxes[now, 0],
                           [t for t, p in zip(cache.obj_types, now) if p], cfg.bev_hw, cfg.bev_res)
     if world["road_from_drivable"]:
@@ -441,7 +442,7 @@ def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
                          lanes=[ring(ln.polygon) for ln, _ in lanes.values()], lane_ids=list(lanes),
                          lane_centers=list(center.values()), walkways=[ring(o.polygon) for o in objs[L.WALKWAYS]],
                          intersections=[ring(o.polygon) for o in objs[L.INTERSECTION]], route_lane_ids=route,
-                         centerline=data.resample(np.concatenate(path)) if path else None,
+                         centerline=world_lib.resample(np.concatenate(path)) if path else None,
                          red_lights=[ring(lanes[i][0].polygon) for i in red if i in lanes])
     return provide
 
@@ -470,7 +471,7 @@ def metric_cache_maps(cache_root):
                               drivable_holes=[d[2] for d in drv], lanes=[p for _, p in lanes], lane_ids=[i for i, _ in lanes],
                               lane_centers=[], route_lane_ids=[str(i) for i in mc.route_lane_ids],   # BEV: no class 3
                               centerline=np.array([[s.x, s.y, s.heading] for s in mc.centerline.discrete_path])),
-                    reference=data.to_local(ref, pose0))
+                    reference=world_lib.to_local(ref, pose0))
     return provide
 
 def read_tokens(path) -> set:
@@ -613,13 +614,13 @@ def footprint_ok(scene, vehicle):
     """Expert poses 0.5..4 s with a given car (VEHICLES): all corners in the drivable area and no overlap with an
     object box of the same keyframe (the shared/real README's check; no re-simulation). -> (8,) bool."""
     (L, W, C), c, e = VEHICLES[vehicle], scene.metric_cache, scene.expert
-    corners = data.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
+    corners = world_lib.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
     inside = np.zeros(32, bool)
     for p, holes in zip(c.drivable_polygons, c.drivable_holes or [[]] * len(c.drivable_polygons)):
         inside |= sum(MplPath(r).contains_points(corners.reshape(-1, 2)) for r in [p, *holes]) % 2 == 1  # even-odd
     ok = inside.reshape(8, 4).all(1)
     for m, k in zip(*np.nonzero(c.obj_present[:, 1:9])):
-        ok[k] &= not boxes_overlap(corners[k], data.box_corners(*c.obj_boxes[m, k + 1, :5]))
+        ok[k] &= not boxes_overlap(corners[k], world_lib.box_corners(*c.obj_boxes[m, k + 1, :5]))
     return ok
 
 def boxes_overlap(a, b):
@@ -670,8 +671,8 @@ def show_failures(scenes, res, out, n):
         sim, (fig, ax) = scorer.simulate(s.metric_cache, s.expert[None])[0][::4], plt.subplots(figsize=(5, 6))
         evaluate.draw_scene(ax, s)
         evaluate.line(ax, s.expert, c="tab:green", marker="o", ms=3, label="logged expert")
-        for k, b in enumerate(data.box_corners(*(sim[:, :2] + data.EGO_CENTER * np.c_[np.cos(sim[:, 2]), np.sin(sim[:, 2])]).T,
-                                               sim[:, 2], data.EGO_L, data.EGO_W)):
+        for k, b in enumerate(world_lib.box_corners(*(sim[:, :2] + world_lib.EGO_CENTER * np.c_[np.cos(sim[:, 2]), np.sin(sim[:, 2])]).T,
+                                               sim[:, 2], world_lib.EGO_L, world_lib.EGO_W)):
             ax.fill(-b[:, 1], b[:, 0], fc="none", ec="tab:red", lw=0.6, label=None if k else "re-simulated (scored)")
         ax.set_title(f"{s.token}: NC {r.no_at_fault_collisions[0]:g}, DAC {r.drivable_area_compliance[0]:g}", fontsize=9)
         ax.legend(fontsize=7, loc="lower left")

@@ -14,6 +14,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 import data  # noqa: E402
+import world as world_lib  # noqa: E402
 import real  # noqa: E402
 import scorer  # noqa: E402
 
@@ -36,7 +37,7 @@ def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0,
             pose, j = world[k], k - 3
             m = np.flatnonzero(c.obj_present[:, j]) if 0 <= j < 11 else np.zeros(0, int)
             b = c.obj_boxes[m, j] if len(m) else np.zeros((0, 7))
-            lb = data.to_local(real.to_global(b[:, :3], p0), pose)                  # -> this frame's ego frame
+            lb = world_lib.to_local(real.to_global(b[:, :3], p0), pose)                  # -> this frame's ego frame
             frames.append(dict(
                 token=s.token if j == 0 else f"{s.token}_f{k}", frame_idx=len(frames), log_name=log_name,
                 timestamp=t0_us + 500_000 * len(frames), log_token=log_name, scene_name=f"scene_{n}",
