@@ -166,8 +166,7 @@ def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
     return {world["lane_ids"][i] for i in idx if len(xy) and on_route(i)}
 
 def render_bev(world, p0, cache, cfg):
-    """world_lib.render_bev on the local map. Road = lane polygons (TransFuser: lanes + intersections) and, where a map has
-    lanes without polygons (nuScenes lane connectors), the drivable area too, painted first (even-odd fill)."""
+    """world.render_bev on the local map: road = lane polygons, plus (maps with polygon-less lanes) the drivable area."""
     Hb, Wb = cfg.bev_hw
     sel = lambda polys: [world_lib.to_local(np.asarray(p, np.float64)[:, :2], p0) for p in polys
                          if near(np.asarray(p), p0, np.hypot(Hb, Wb / 2) * cfg.bev_res + 10)]
