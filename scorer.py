@@ -29,8 +29,8 @@ from scipy.signal import savgol_filter
 OBJECT_TYPES = ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier", "czone_sign", "generic_object")
 AGENT_TYPES = ("vehicle", "pedestrian", "bicycle")
 DRIVABLE_TYPES = ("ROADBLOCK", "INTERSECTION", "CARPARK_AREA", "DRIVABLE_AREA")
-# Chrysler Pacifica (nuPlan get_pacifica_parameters, spec §1.2); all poses are rear-axle poses.
-HALF_LENGTH, HALF_WIDTH, REAR_AXLE_TO_CENTER, FRONT_LENGTH, WHEEL_BASE = 5.176 / 2, 1.1485, 1.461, 4.049, 3.089
+# Chrysler Pacifica (nuPlan get_pacifica_parameters, spec §1.2): MetricCache's default ego; poses are rear-axle poses.
+EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, WHEEL_BASE = 5.176, 2.297, 1.461, 3.089
 DT, N_STATES, N_FRAMES = 0.1, 41, 51          # 10 Hz; 41 simulated states (0..4 s); 51 observation frames (0..5 s)
 X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, YAW_RATE, YAW_ACC = range(11)   # NAVSIM StateIndex
 
@@ -74,6 +74,11 @@ class MetricCache:
     red_light_polygons: List[np.ndarray] = field(default_factory=list)  # PDM-Closed only (v1.1 scoring ignores them)
     drivable_holes: List[List[np.ndarray]] = field(default_factory=list)  # optional holes per drivable polygon
     lane_holes: List[List[np.ndarray]] = field(default_factory=list)      # optional holes per lane polygon
+    # the ego car (nuPlan VehicleParameters): NAVSIM's Pacifica by default; real.py sets the car that recorded a log
+    ego_length: float = EGO_LENGTH       # m, box length (NC, DAC, TTC, DDC, EP and PDM-Closed use the ego box)
+    ego_width: float = EGO_WIDTH         # m, box width
+    ego_rear_axle_to_center: float = REAR_AXLE_TO_CENTER   # m, box centre ahead of the rear axle
+    ego_wheel_base: float = WHEEL_BASE   # m, of the LQR tracker and the kinematic bicycle model
 
     def validate(self) -> "MetricCache":
         """Raise ValueError naming the first malformed field (shape, finiteness, type names, id consistency)."""
@@ -105,7 +110,8 @@ class MetricCache:
         check(len(arr("centerline", (None, 3))) >= 2, "centerline", "needs >= 2 points")
         if self.reference is not None:
             arr("reference", (8, 3))
-        check(np.isfinite(self.speed_limit) and self.speed_limit > 0, "speed_limit", "must be a positive number")
+        for name in ("speed_limit", "ego_length", "ego_width", "ego_rear_axle_to_center", "ego_wheel_base"):
+            check(np.isfinite(getattr(self, name)) and getattr(self, name) > 0, name, "must be a positive number")
         return self
 
     def __getstate__(self):                      # never pickle the per-scene precomputation
@@ -172,6 +178,7 @@ class _Scene:
         self.seg_len, self.seg_inv_len2 = np.sqrt(len2), np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
         self.seg_start = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
         self.ref_key, self.ref_metrics, self.pdm_closed = None, None, None
+        self.ego_hl, self.ego_hw, self.ego_c = c.ego_length / 2, c.ego_width / 2, c.ego_rear_axle_to_center
 
 def _prepare(c: MetricCache) -> _Scene:
     """Validate, then return the per-scene precomputation memoised on the cache (rebuilt if any input changed)."""
@@ -231,13 +238,13 @@ def _relative_angle(rx, ry, h, ox, oy):
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.arccos(np.cos(h) * (vx / n) + np.sin(h) * (vy / n))
 
-def _ego_geometry(states):
-    """Spec §1.2: centre = rear axle + 1.461 m along heading; corners FL, RL, RR, FR (K, T, 4, 2), centre (K, T, 2)."""
+def _ego_geometry(states, hl=EGO_LENGTH / 2, hw=EGO_WIDTH / 2, c=REAR_AXLE_TO_CENTER):
+    """Spec §1.2: centre (K, T, 2) = rear axle + c along heading; corners FL, RL, RR, FR (K, T, 4, 2) at +-hl, +-hw."""
     cos, sin = np.cos(states[..., HEADING]), np.sin(states[..., HEADING])
-    cx, cy = states[..., X] + REAR_AXLE_TO_CENTER * cos, states[..., Y] + REAR_AXLE_TO_CENTER * sin
+    cx, cy = states[..., X] + c * cos, states[..., Y] + c * sin
     corners = np.empty(states.shape[:-1] + (4, 2))
     for i, (lon, lat) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
-        lon, lat = lon * HALF_LENGTH, lat * HALF_WIDTH
+        lon, lat = lon * hl, lat * hw
         corners[..., i, 0], corners[..., i, 1] = cx + lon * cos - lat * sin, cy + lon * sin + lat * cos
     return corners, np.stack([cx, cy], axis=-1), cos, sin
 
@@ -308,8 +315,8 @@ def _fit_profiles(poses):
         kappa[:, i] = dp[:, i] - cp[:, i] * kappa[:, i + 1]
     return v, kappa
 
-def _simulate_poses(ego, ref):
-    """Spec §1.3: batch LQR tracker + kinematic bicycle, 40 steps of 0.1 s from the logged state. ref (K, 41, 3)."""
+def _simulate_poses(ego, ref, L=WHEEL_BASE):
+    """Spec §1.3: batch LQR tracker + kinematic bicycle (wheel base L), 40 steps of 0.1 s from the logged state."""
     k, hz, (q0, q1, _, r_lat), (q_lon, r_lon) = len(ref), CFG.horizon, CFG.lqr_lat, CFG.lqr_lon
     v_prof, kappa = _fit_profiles(ref)
     kappa = np.concatenate([kappa, np.repeat(kappa[:, -1:], hz, axis=1)], axis=1)
@@ -330,20 +337,20 @@ def _simulate_poses(ego, ref):
         ks = kappa[:, t:t + hz] @ _LAT_KAPPA                                     # (K, 5) weighted curvature sums
         vv, va, aa = v * v, v * al, al * al
         a01 = DT * (_LAT["a01"][0] * v + _LAT["a01"][1] * al)
-        a02 = DT * DT / WHEEL_BASE * (_LAT["a02"][0] * vv + _LAT["a02"][1] * va + _LAT["a02"][2] * aa)
-        b0 = DT ** 3 / WHEEL_BASE * (_LAT["b0"][0] * vv + _LAT["b0"][1] * va + _LAT["b0"][2] * aa)
-        b1 = DT * DT / WHEEL_BASE * (_LAT["b1"][0] * v + _LAT["b1"][1] * al)
+        a02 = DT * DT / L * (_LAT["a02"][0] * vv + _LAT["a02"][1] * va + _LAT["a02"][2] * aa)
+        b0 = DT ** 3 / L * (_LAT["b0"][0] * vv + _LAT["b0"][1] * va + _LAT["b0"][2] * aa)
+        b1 = DT * DT / L * (_LAT["b1"][0] * v + _LAT["b1"][1] * al)
         err0 = e_lat + a01 * e_head + a02 * d - DT * DT * (vv * ks[:, 2] + va * ks[:, 3] + aa * ks[:, 4])
-        err1 = _wrap(e_head + a01 / WHEEL_BASE * d - DT * (v * ks[:, 0] + al * ks[:, 1]))
+        err1 = _wrap(e_head + a01 / L * d - DT * (v * ks[:, 0] + al * ks[:, 1]))
         rate_cmd = np.where(stop, 0.0, -(b0 * q0 * err0 + b1 * q1 * err1) / (b0 * b0 * q0 + b1 * b1 * q1 + r_lat))
         # kinematic bicycle with first-order command delays; derivatives use the current v and steering
         a_new = DT / (DT + CFG.tau[0]) * (acc_cmd - a) + a
         rate = (DT / (DT + CFG.tau[1]) * ((DT * rate_cmd + d) - d) + d - d) / DT
         x, y = x + v * np.cos(h) * DT, y + v * np.sin(h) * DT
-        h = _principal(h + v * np.tan(d) / WHEEL_BASE * DT)
+        h = _principal(h + v * np.tan(d) / L * DT)
         v = v + a_new * DT
         d = np.clip(d + rate * DT, -CFG.max_steering, CFG.max_steering)
-        w_new = v * np.tan(d) / WHEEL_BASE
+        w_new = v * np.tan(d) / L
         st = s[:, t + 1]
         st[:, X], st[:, Y], st[:, HEADING], st[:, VX], st[:, AX] = x, y, h, v, a_new
         st[:, STEER], st[:, STEER_RATE], st[:, YAW_RATE], st[:, YAW_ACC] = d, rate, w_new, (w_new - w) / DT
@@ -357,7 +364,7 @@ def simulate(cache: MetricCache, trajectories) -> np.ndarray:
     if traj.ndim != 3 or traj.shape[1:] != (8, 3):
         raise ValueError(f"trajectories: expected (K, 8, 3), got {traj.shape}")
     with np.errstate(all="ignore"):
-        return _simulate_poses(ego, interpolate_poses(ego, traj))
+        return _simulate_poses(ego, interpolate_poses(ego, traj), float(cache.ego_wheel_base))
 
 
 # ------------------------------------------------------------------------------------------------ metrics
@@ -390,7 +397,7 @@ def _contacts(sc, center, cos, sin, shift, f_idx):
     cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)       # (K, T*F)
     frame = (np.arange(t_n)[:, None] + f_idx[None, :]).ravel()                    # (T*F,)
     ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]               # (M, T*F), absent = far away
-    rad, hits = math.hypot(HALF_LENGTH, HALF_WIDTH) + sc.obj_radius + 1e-6, []
+    rad, hits = math.hypot(sc.ego_hl, sc.ego_hw) + sc.obj_radius + 1e-6, []
     x_lo, x_hi, y_lo, y_hi = np.fmin.reduce(cx), np.fmax.reduce(cx), np.fmin.reduce(cy), np.fmax.reduce(cy)  # NaN-safe
     for mm, r in enumerate(rad):
         cols = np.flatnonzero((ox[mm] >= x_lo - r) & (ox[mm] <= x_hi + r) & (oy[mm] >= y_lo - r) & (oy[mm] <= y_hi + r))
@@ -400,7 +407,7 @@ def _contacts(sc, center, cos, sin, shift, f_idx):
     ki, ji, mi = (np.concatenate(z) for z in zip(*hits)) if hits else (np.zeros(0, int),) * 3
     ti, fi, fr = ji // f_n, ji % f_n, frame[ji]                                  # step, projection, frame
     d = np.stack([sc.obj_xy[mi, fr, 0] - cx[ki, ji], sc.obj_xy[mi, fr, 1] - cy[ki, ji]], -1)
-    ok = _boxes_overlap(d, cos[ki, ti], sin[ki, ti], HALF_LENGTH, HALF_WIDTH, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
+    ok = _boxes_overlap(d, cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
                         sc.obj_hl[mi], sc.obj_hw[mi])
     return ki[ok], ti[ok], fi[ok], mi[ok]
 
@@ -422,8 +429,8 @@ def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
     ego_stopped = np.hypot(st[:, VX], st[:, VY]) <= CFG.stopped_speed
     behind = _relative_angle(st[:, X], st[:, Y], st[:, HEADING], obj[:, 0], obj[:, 1]) > np.deg2rad(150)
     ca, sa = cos[ki, ti], sin[ki, ti]
-    front_mid = center[ki, ti] + HALF_LENGTH * np.stack([ca, sa], -1)            # front edge = zero-length box
-    front = _boxes_overlap(obj - front_mid, ca, sa, 0.0, HALF_WIDTH, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
+    front_mid = center[ki, ti] + sc.ego_hl * np.stack([ca, sa], -1)              # front edge = zero-length box
+    front = _boxes_overlap(obj - front_mid, ca, sa, 0.0, sc.ego_hw, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
                            sc.obj_hl[mi], sc.obj_hw[mi])
     stopped_track = sc.obj_stopped[mi]                                           # lateral = none of the others
     fault = ~ego_stopped & (stopped_track | (~behind & front) | (~stopped_track & ~behind & ~front & at_risk[ki, ti]))
@@ -462,9 +469,8 @@ def driving_direction_compliance(center, oncoming):
     return np.where(worst < lo, 1.0, np.where(worst < hi, 0.5, 0.0))
 
 def progress_raw(sc, center):
-    """EP raw progress (spec §1.10): arc length of the box centre at t=40 minus t=0, projected on the centerline
-    polyline (shapely LineString.project: nearest point, first segment on ties), clipped at 0. All rows share the
-    logged t=0 state, so the start is projected once."""
+    """EP raw progress (spec §1.10): arc length of the box centre at t=40 minus t=0 (the shared logged start, projected
+    once) along the centerline (shapely LineString.project: nearest point, first segment on ties), clipped at 0."""
     pts = np.concatenate([center[:1, 0], center[:, -1]])                          # (1 + K, 2)
     rx, ry = pts[:, :1] - sc.seg_a[:, 0], pts[:, 1:] - sc.seg_a[:, 1]             # (2K, S)
     frac = np.clip((rx * sc.seg_d[:, 0] + ry * sc.seg_d[:, 1]) * sc.seg_inv_len2, 0.0, 1.0)
@@ -482,8 +488,7 @@ def comfort(states):
     heading phase-unwrapped, |yaw rate| (window 5, poly 2) < 0.95 and |yaw acc| (window 5, poly 3, 2nd deriv) < 1.93.
     Signals that share filter parameters are stacked into one savgol_filter call (rows are filtered independently)."""
     ax, ay, hd, n = states[..., AX], states[..., AY], states[..., HEADING], states.shape[1]
-    sg = lambda sig, win, poly, **kw: np.round(savgol_filter(sig, window_length=min(win, n), polyorder=poly,
-                                                             axis=-1, **kw), 8)
+    sg = lambda sig, win, poly, **kw: np.round(savgol_filter(sig, min(win, n), poly, axis=-1, **kw), 8)
     lon, lat = np.split(sg(np.concatenate([ax, ay]), n, 2), 2)
     acc = sg(np.concatenate([np.hypot(ax, ay), ax]), 8, 2)
     jerk, lon_jerk = np.split(sg(acc, n, 2, deriv=1, delta=_DX), 2)
@@ -496,7 +501,7 @@ def comfort(states):
 
 def _score_states(sc: _Scene, states):
     """All per-proposal metrics of simulated states (K, 41, 11); EP normalisation is left to the caller."""
-    corners, center, cos, sin = _ego_geometry(states)
+    corners, center, cos, sin = _ego_geometry(states, sc.ego_hl, sc.ego_hw, sc.ego_c)
     multiple, non_drivable, oncoming, junction = _ego_areas(sc, corners, center, states[..., :2])
     at_risk = multiple | non_drivable
     return dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk), c=comfort(states),
@@ -529,17 +534,12 @@ def _check_rows(trajectories):
     return np.where(valid[:, None, None], arr.reshape(-1, 8, 3), 0.0), valid
 
 def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise") -> PDMResults:
-    """PDM sub-scores of K candidates (K, 8, 3) (rear-axle poses at 0.5..4.0 s relative to the ego).
-
-    ep_mode="pairwise": each candidate's EP is normalised against the PDM-Closed reference alone, exactly as
-        NAVSIM's evaluation `pdm_score` (one scorer call per candidate). Every benchmark number uses this.
-    ep_mode="batch": normalised against the best of the reference and all K candidates, as one `score_proposals`
-        call (what anchor-label scripts such as WoTE's effectively do).
-    Training targets (S*_sim, Stage II rewards) should use "pairwise": it is the quantity the planner is evaluated
-    on, and an anchor's label then does not depend on which other anchors happen to be scored with it.
-    The reference is `cache.reference`, or `pdm_closed(cache)` (memoised) when it is None.
-    Invalid rows (wrong shape, NaN/inf) get NaN scores and valid=False; they never affect the other rows.
-    """
+    """PDM sub-scores of K candidates (K, 8, 3) (rear-axle poses at 0.5..4.0 s relative to the ego). ep_mode="pairwise"
+    (every benchmark number and training target: S*_sim, Stage II rewards): each candidate's EP is normalised against
+    the PDM-Closed reference alone, exactly as NAVSIM's `pdm_score`, so a label does not depend on the other candidates
+    scored with it; "batch": against the best of the reference and all K candidates, as one `score_proposals` call (what
+    WoTE-style anchor labels do). The reference is `cache.reference`, or `pdm_closed(cache)` (memoised) when it is None.
+    Invalid rows (wrong shape, NaN/inf) get NaN scores and valid=False; they never affect the other rows."""
     if ep_mode not in ("pairwise", "batch"):
         raise ValueError(f"ep_mode must be 'pairwise' or 'batch', got {ep_mode!r}")
     sc, (traj, valid) = _prepare(cache), _check_rows(trajectories)
@@ -568,6 +568,7 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
     sc = _prepare(cache)
     if sc.pdm_closed is None:
         ego, cl = np.asarray(cache.ego, np.float64), np.asarray(cache.centerline, np.float64)
+        front_length = cache.ego_rear_axle_to_center + cache.ego_length / 2      # rear axle -> front bumper
         b0 = _forecast_cache(cache).obj_boxes[:, 0]                          # (N, 7) objects at t=0
         obs = np.concatenate([np.c_[b0[:, :2], np.maximum(b0[:, 3], b0[:, 4]) / 2, b0[:, 5:7]],  # x, y, r, vx, vy
                               [[1e9, 1e9, 0.0, 0.0, 0.0]]] +                  # sentinel: never on the path
@@ -579,14 +580,14 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
             arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
             s_ego = _project(path, arc, ego[None, :2])[0][0]
             s_obs, lat, tangent = _project(path, arc, obs[:, :2])
-            v_obs, on_path = (obs[:, 3:5] * tangent).sum(-1), np.abs(lat) < HALF_WIDTH + obs[:, 2]
+            v_obs, on_path = (obs[:, 3:5] * tangent).sum(-1), np.abs(lat) < cache.ego_width / 2 + obs[:, 2]
             s, v, traj_s = np.full((5, 1), s_ego), np.full((5, 1), math.hypot(ego[3], ego[4])), []
             for step in range(40):                                           # IDM at 10 Hz, vectorised over speeds
                 rear = s_obs + v_obs * step * DT - obs[:, 2]                 # obstacle rear along the path
                 ahead = on_path & (rear > s)                                 # (5, N)
                 j = np.argmin(np.where(ahead, rear, np.inf), axis=1)
                 has = ahead[np.arange(5), j][:, None]                        # a lead exists
-                gap = np.where(has, rear[j][:, None] - s - FRONT_LENGTH, np.inf)
+                gap = np.where(has, rear[j][:, None] - s - front_length, np.inf)
                 v_lead = np.where(has, np.maximum(v_obs[j][:, None], 0.0), v)
                 s_star = 1.0 + v * 1.5 + v * (v - v_lead) / (2 * math.sqrt(1.5 * 3.0))
                 acc = 1.5 * (1 - (v / (frac * cache.speed_limit)) ** 4 - (s_star / np.maximum(gap, 1e-3)) ** 2)

@@ -4,6 +4,7 @@ sub-scores derived by hand from the rules (spec §1), shapely cross-checks of th
     python -m pytest -q tests/test_scorer.py
 """
 import csv
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -399,6 +400,38 @@ def test_points_on_axis_aligned_edges_are_outside():
     np.testing.assert_array_equal(scorer._crossing_inside(px, py, edges), [False, False, False, False, True, True])
 
 
+
+def test_ego_geometry_fields_take_effect():
+    """MetricCache's ego car. Default = nuPlan's Pacifica (spec §1.2: width 2 * 1.1485, front 4.049 and rear 1.127 m
+    from the rear axle, wheel base 3.089), so NAVSIM's scores stay as they are. A smaller car (the Renault Zoe of the
+    nuScenes logs: 4.084 x 1.730 m, centre 1.385 m ahead, wheel base 2.588) clears a cone beside its path, a cone
+    just ahead of where it stops and a narrow road that the Pacifica touches or leaves."""
+    c = road()
+    assert (c.ego_length, c.ego_width, c.ego_rear_axle_to_center, c.ego_wheel_base) == (4.049 + 1.127, 2 * 1.1485,
+                                                                                      (4.049 + 1.127) / 2 - 1.127, 3.089)
+    zoe = dict(ego_length=4.084, ego_width=1.730, ego_rear_axle_to_center=1.385, ego_wheel_base=2.588)
+    small = lambda cache: dataclasses.replace(cache, **zoe)
+    side = obj("cone", "traffic_cone", 20.0, 1.1485 + 0.25 - 0.1, length=0.5, width=0.5)   # 0.1 m into the Pacifica
+    cache = road(objects=[side], reference=const(10.0))
+    assert one(cache, const(10.0))["no_at_fault_collisions"] == 0.5
+    assert one(small(cache), const(10.0))["no_at_fault_collisions"] == 1.0           # 0.865 m half width: 0.185 m gap
+    plan = braking(10.0, 2.5)                                                       # straight: the same simulation
+    stop = scorer.simulate(road(reference=plan), plan[None])[0, -1, 0]
+    ahead = obj("cone", "traffic_cone", stop + 3.8 + 0.25, 0.0, length=0.5, width=0.5)   # front 4.049 vs 3.427 m
+    cache = road(objects=[ahead], reference=plan)
+    assert one(cache, plan)["no_at_fault_collisions"] == 0.5 and one(small(cache), plan)["no_at_fault_collisions"] == 1
+    narrow = road(lanes=((-1.0, 1.0),), shoulder=0.0, reference=const(10.0))          # 2.0 m wide roadblock
+    assert one(narrow, const(10.0))["drivable_area_compliance"] == 0.0
+    assert one(small(narrow), const(10.0))["drivable_area_compliance"] == 1.0
+    # wheel base: the bicycle model's yaw rate is v tan(delta) / L with the cache's L (spec §1.3), on a 30 m arc
+    s = 6.0 * T8
+    arc = np.stack([30 * np.sin(s / 30), 30 * (1 - np.cos(s / 30)), s / 30], -1)[None]
+    for cache, L in ((road(v0=6.0), 3.089), (small(road(v0=6.0)), 2.588)):
+        sim = scorer.simulate(cache, arc)[0, 1:]
+        np.testing.assert_allclose(sim[:, 9], sim[:, 3] * np.tan(sim[:, 7]) / L, rtol=1e-12)
+        assert np.abs(sim[:, 7]).max() > 0.05                                         # it does steer
+
+
 # ------------------------------------------------------------------------------------------------ simulation
 def test_lqr_tracking_accuracy():
     """Constant speed on a straight line is tracked exactly. NAVSIM's LQR (1 s look-ahead on velocity, steering
@@ -454,7 +487,7 @@ def test_nan_trajectory_in_batch_of_256():
 @pytest.mark.parametrize("field,value", [
     ("obj_boxes", np.zeros((1, 10, 7))), ("obj_types", ["vehicle", "spaceship"]), ("ego", np.array([0, 0, np.nan, 1, 0, 0, 0.0])),
     ("centerline", np.zeros((5, 2))), ("drivable_types", ["ROADBLOCK", "PARKING"]), ("reference", np.zeros((7, 3))),
-    ("obj_present", np.ones((2, 12), bool)), ("lane_ids", ["a"])])
+    ("obj_present", np.ones((2, 12), bool)), ("lane_ids", ["a"]), ("ego_width", 0.0), ("ego_wheel_base", np.nan)])
 def test_malformed_cache_raises_value_error_naming_field(field, value):
     cache = road(objects=[obj("a", "vehicle", 20, 0), obj("b", "pedestrian", 30, 4)], reference=const(10.0))
     cache.drivable_polygons = cache.drivable_polygons * 2
