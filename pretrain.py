@@ -8,6 +8,8 @@
     python pretrain.py --variant single --out checkpoints/transfuser.pt
     python pretrain.py --variant dense --out checkpoints/hydra_dense.pt
     python pretrain.py --model.use_offset false --loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt  # Table IV
+    python pretrain.py --resume true                     # continue an interrupted run from its --out checkpoint
+    torchrun --nproc_per_node=2 pretrain.py              # K processes (DDP; NCCL on GPUs, gloo on CPU); same global batch
     python pretrain.py --help                            # every field, with the paper's value and the preset's
 
 Nested configs are flags with a dot: --data.* (data.DataConfig), --model.* (model.ModelConfig), --loss.*
@@ -18,10 +20,15 @@ import argparse
 import copy
 import csv
 import inspect
+import io
 import json
 import os
 import random
+import math
 import re
+import signal
+import sys
+import tempfile
 import time
 import typing
 from concurrent.futures import ProcessPoolExecutor
@@ -63,6 +70,8 @@ class Config:
     weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)")
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)")
     workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)")
+    resume: bool = arg(False, "continue the run in --out: weights, optimiser, epoch and step, data order, RNG states")
+    debug_nan_step: int = arg(0, "testing only: make the loss of this global step (1-based) NaN (0 = off)")
     # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
     dense_n: int = arg(8192, "anchors of the dense baseline (Hydra-MDP 8192)")
     dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)")
@@ -203,46 +212,218 @@ def rng_state():
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
 
 
-def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, data_rng=None):
+def set_rng_state(rng):
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    torch.set_rng_state(rng["torch"])
+    if rng["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+
+
+def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, data_rng=None, **extra):
     """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states (incl. the data-order generator),
-    anchors, resolved config and the log. Written to a temporary file, then renamed, so a kill never leaves a
-    half-written checkpoint."""
+    anchors, resolved config and the log; `extra`: e.g. step and partial sums of an interrupted epoch. Written to a
+    temporary file, flushed to disk, then renamed (atomic), so a kill leaves the old checkpoint or the new one."""
     rng = {**rng_state(), "data": None if data_rng is None else data_rng.get_state()}
     ckpt = {"stage": stage, "model": net.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch,
             "rng": rng, "anchors": None if anchors is None else torch.as_tensor(anchors),
-            "config": asdict(cfg), "history": history}
+            "config": asdict(cfg), "history": history, **extra}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     tmp = f"{path}.tmp"
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(ckpt, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def read_checkpoint(path):
+    """The checkpoint dict; a missing, truncated or foreign file -> a one-line error naming it."""
+    if not Path(path).is_file():
+        raise SystemExit(f"checkpoint {path} not found (train it first; see the README)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file: RNG states and the config
+        ckpt["config"]["model"], ckpt["model"]                           # noqa: B018 (the keys every reader needs)
+    except Exception as e:  # noqa: BLE001 (unpickling a damaged file can raise almost anything)
+        raise SystemExit(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e}); retrain it "
+                         "(or --resume from an intact copy)") from None
+    return ckpt
 
 
 def load_checkpoint(path, device="cpu"):
     """-> (model in eval mode, checkpoint dict). The model is rebuilt from the checkpoint's own config and anchors."""
-    if not Path(path).is_file():
-        raise SystemExit(f"checkpoint {path} not found (train it first; see the README)")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file: holds RNG states and the config
+    ckpt = read_checkpoint(path)
     mcfg = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"]["model"].items()})
     net = model_lib.build_model(mcfg, ckpt["anchors"])
-    net.load_state_dict(ckpt["model"])
+    try:
+        net.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise SystemExit(f"checkpoint {path}: weights do not fit its own model config ({str(e).splitlines()[0]})")
     return net.to(device).eval(), ckpt
+
+
+# fields that may change between a run and its --resume (they do not change the numbers of the training)
+RUN_ONLY = ("resume", "epochs", "workers", "device", "run_dir", "eval_every", "debug_nan_step")
+
+
+def config_diff(saved, cfg):
+    """'model.d_model 32 -> 64' for every field of a checkpoint's config that differs from the requested one."""
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+    a, b = flat(json.loads(json.dumps(saved))), flat(json.loads(json.dumps(asdict(cfg))))
+    return [f"{k} {a.get(k)} -> {b.get(k)}" for k in sorted(set(a) | set(b))
+            if k.split(".")[-1] not in RUN_ONLY and a.get(k) != b.get(k)]
+
+
+def check_resume(cfg, stage):
+    """--resume: the checkpoint in cfg.out, which must hold the same stage and configuration as the requested run
+    (checked before any work)."""
+    ckpt = read_checkpoint(cfg.out)
+    diff = config_diff(ckpt["config"], cfg)
+    if ckpt.get("stage") != stage or diff:
+        raise SystemExit(f"--resume: {cfg.out} is a {ckpt.get('stage')} checkpoint with another configuration "
+                         f"({'; '.join(diff[:4]) or 'stage'}); pass the same flags, or another --out for a new run")
+    return ckpt
+
+
+def restore(ckpt, net, optimizer, gen, anchors=None):
+    """--resume: weights, optimiser, RNG states and the data-order generator from the checkpoint."""
+    if anchors is not None and not torch.equal(ckpt["anchors"].float(), torch.as_tensor(anchors).float()):
+        raise SystemExit("--resume: the checkpoint's anchors differ from those of its data folder (the data was "
+                         "rebuilt?); resume with the data it was trained on, or start a new run")
+    net.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    set_rng_state(ckpt["rng"])
+    gen.set_state(ckpt["rng"]["data"])
+
+
+def check_writable(*folders):
+    """Fail before any work when a checkpoint or run folder cannot be written."""
+    for d in folders:
+        try:
+            Path(d).mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=d).close()
+        except OSError as e:
+            raise SystemExit(f"cannot write to {d} ({e.strerror or e}); choose another --out / --run_dir") from None
+
+
+def check_finite(terms, where, ckpt_path):
+    """A non-finite loss term stops the run before the update, naming the step and the term; the last checkpoint
+    (written only at the end of an epoch or on a signal, from finite weights) is kept as it is."""
+    bad = [f"{k} = {v}" for k, v in terms.items() if (k == "loss" or k.startswith("L_")) and not math.isfinite(v)]
+    if bad:
+        kept = f"the last good checkpoint {ckpt_path} is kept" if Path(ckpt_path).is_file() else "no checkpoint yet"
+        raise SystemExit(f"non-finite loss at {where}: {', '.join(bad)}; stopped before the update, {kept} "
+                         "(lower --lr or check the data; --resume true continues from the checkpoint)")
+
+
+# SIGINT / SIGTERM during training: finish the current step, write a checkpoint, exit 128 + signal (a second: now)
+STOP = {"signal": 0, "pid": None}
+
+
+def catch_stop_signals():
+    def handler(signum, frame):
+        if os.getpid() != STOP["pid"]:                                        # a forked scoring worker: parent decides
+            return
+        if STOP["signal"]:
+            raise SystemExit(128 + signum)
+        STOP["signal"] = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (checkpoint, then exit; again to stop now)",
+              file=sys.stderr, flush=True)
+    STOP["pid"] = os.getpid()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, handler)
+
+
+def stopped(where, path):
+    """-> SystemExit(128 + signal), the shell's status of a process the signal ended, after a one-line message."""
+    print(f"stopped by {signal.Signals(STOP['signal']).name} {where}; checkpoint {path}; continue with the same "
+          "flags and --resume true", file=sys.stderr, flush=True)
+    return SystemExit(128 + STOP["signal"])
+
+
+# ----------------------------------------------------------------------------- several processes (torchrun)
+
+def init_distributed(device_name):
+    """-> (rank, world size, device). torchrun sets WORLD_SIZE / RANK / LOCAL_RANK: one process per GPU (NCCL) or
+    per CPU share (gloo). Every process holds the whole model and the same data-order generator; each takes its share
+    of every global batch, DistributedDataParallel averages the gradients, and only rank 0 writes files."""
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    device = pick_device(device_name)
+    if world == 1:
+        return 0, 1, device
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(device)
+    torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return torch.distributed.get_rank(), world, device
+
+
+def wrap_ddp(net, device, world):
+    """DistributedDataParallel around net (net itself in one process). On GPUs BatchNorm is synchronised over the
+    processes (SyncBatchNorm); on CPU (gloo) each process normalises over its own share of the batch."""
+    if world == 1:
+        return net
+    if device.type == "cuda":
+        net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
+    return torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def epoch_batches(n, batch_size, gen):
+    """This epoch's global batches (lists of scene indices), drawn from `gen` exactly as DataLoader(shuffle=True,
+    generator=gen) draws them, so one process, K processes and a resumed run all see the same batches."""
+    order = torch.utils.data.DataLoader(range(n), batch_size=batch_size, shuffle=True, generator=gen,
+                                        drop_last=n > batch_size)
+    return [b.tolist() for b in order]
+
+
+def my_share(idx, rank, world):
+    """This process's share of a global batch: torch's DistributedSampler over the batch (rank r takes positions
+    r, r + K, ...; a batch that K does not divide is padded by repetition, as the sampler does)."""
+    if world == 1:
+        return idx
+    return [idx[j] for j in torch.utils.data.DistributedSampler(idx, world, rank, shuffle=False)]
+
+
+def all_sum(values, device, world):
+    """Sum of a list of floats over the processes (the values themselves in one process)."""
+    if world == 1:
+        return list(values)
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    torch.distributed.all_reduce(t)
+    return t.tolist()
+
+
+def barrier(world):
+    if world > 1:
+        torch.distributed.barrier()
+
+
+def write_text(path, text):
+    """Atomic text file (temporary file, then rename): a kill never leaves half a log."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(f"{path}.tmp").write_text(text)
+    os.replace(f"{path}.tmp", path)
 
 
 def write_logs(run_dir, history):
     """The curves as JSON (one dict per epoch) and CSV (one row per epoch)."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "log.json").write_text(json.dumps(history, indent=1))
-    keys = list(dict.fromkeys(k for row in history for k in row))
-    with open(run_dir / "log.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, keys)
-        w.writeheader()
-        w.writerows(history)
+    keys, buf = list(dict.fromkeys(k for row in history for k in row)), io.StringIO()
+    w = csv.DictWriter(buf, keys)
+    w.writeheader()
+    w.writerows(history)
+    write_text(Path(run_dir) / "log.json", json.dumps(history, indent=1))
+    write_text(Path(run_dir) / "log.csv", buf.getvalue())
 
 
 def write_config(run_dir, cfg):
-    Path(run_dir).mkdir(parents=True, exist_ok=True)
-    (Path(run_dir) / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    write_text(Path(run_dir) / "config.json", json.dumps(asdict(cfg), indent=1))
 
 
 # ----------------------------------------------------------------------------- scoring with scorer.py
@@ -387,68 +568,116 @@ def build_source(c, data_cfg):
 def main(argv=None):
     cfg = resolve(parse_config(Config, PRESETS, argv))
     t_start = time.time()
-    seed_everything(cfg.seed)
-    device = pick_device(cfg.device)
-    write_config(cfg.run_dir, cfg)
+    rank, world, device = init_distributed(cfg.device)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        train(cfg, rank, world, device)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        STOP["signal"] = 0
+        if world > 1:
+            torch.distributed.destroy_process_group()
+    if rank == 0:
+        print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
 
-    # data: generated once (data.build_cache), then read from disk
-    root = build_source(cfg, cfg.data)
-    n_anchors = cfg.model.n_anchors if cfg.variant == "emplan" else cfg.data.n_anchors
-    train_set = data.SceneDataset(root, "train", n_anchors=n_anchors)
-    val_set = data.SceneDataset(root, "val", n_anchors=n_anchors)
-    val_scenes = data.load_scenes(root, "val")
-    anchors = torch.as_tensor(data.load_anchors(root, cfg.model.n_anchors)).float() \
-        if cfg.model.variant == "emplan" else None
+
+def train(cfg, rank, world, device):
+    log = print if rank == 0 else (lambda *a, **k: None)                      # only rank 0 prints and writes files
+    if cfg.batch_size % world:
+        raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
+    if rank == 0:
+        check_writable(Path(cfg.out).parent, cfg.run_dir)
+    ckpt = check_resume(cfg, "pretrain") if cfg.resume else None
+    seed_everything(cfg.seed)
+
+    # data: generated once (data.build_cache), then read from disk; rank 0 first, the others read what it wrote
+    barrier(world) if rank > 0 else None
+    try:
+        root = build_source(cfg, cfg.data)
+        n_anchors = cfg.model.n_anchors if cfg.variant == "emplan" else cfg.data.n_anchors
+        train_set = data.SceneDataset(root, "train", n_anchors=n_anchors)
+        val_set = data.SceneDataset(root, "val", n_anchors=n_anchors)
+        val_scenes = data.load_scenes(root, "val") if rank == 0 else None
+        anchors = torch.as_tensor(data.load_anchors(root, cfg.model.n_anchors)).float() \
+            if cfg.model.variant == "emplan" else None
+        if cfg.variant == "dense":
+            train_set = DenseTargets(train_set, [s.metric_cache for s in data.load_scenes(root, "train")],
+                                     anchors.numpy(), cfg.dense_block, cfg.seed,
+                                     Path(root) / f"dense_targets_{cfg.dense_n}_b{cfg.dense_block}_s{cfg.seed}.npz",
+                                     cfg.workers)
+    except data.CacheError as e:
+        raise SystemExit(str(e)) from None
+    barrier(world) if rank == 0 else None
     gen = torch.Generator().manual_seed(cfg.seed)                              # data order
-    if cfg.variant == "dense":
-        train_set = DenseTargets(train_set, [s.metric_cache for s in data.load_scenes(root, "train")],
-                                 anchors.numpy(), cfg.dense_block, cfg.seed,
-                                 Path(root) / f"dense_targets_{cfg.dense_n}_b{cfg.dense_block}_s{cfg.seed}.npz",
-                                 cfg.workers)
-    print(f"data {root}: {len(train_set)} train / {len(val_set)} val scenes; device {device}; "
-          f"variant {cfg.variant}; run folder {cfg.run_dir}")
+    log(f"data {root}: {len(train_set)} train / {len(val_set)} val scenes; device {device}"
+        f"{f' x {world} processes' if world > 1 else ''}; variant {cfg.variant}; run folder {cfg.run_dir}")
 
     net = model_lib.build_model(cfg.model, anchors).to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    print(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
-          f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
+    history, start_epoch, start_step, partial = [], 1, 0, ({}, 0)
+    if ckpt:
+        restore(ckpt, net, optimizer, gen, anchors)
+        history, start_epoch, start_step = ckpt["history"], ckpt["epoch"] + 1, ckpt.get("step", 0)
+        partial = ckpt.get("partial") or partial
+        log(f"resumed {cfg.out}: epoch {ckpt['epoch']} done" + (f", {start_step} steps of the next" * bool(start_step)))
+    model = wrap_ddp(net, device, world)
+    log(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
+        f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
+    if rank == 0:
+        write_config(cfg.run_dir, cfg)
+    catch_stop_signals()
 
-    history = []
-    for epoch in range(1, cfg.epochs + 1):
+    for epoch in range(start_epoch, cfg.epochs + 1):
         t0 = time.time()
         net.train()
+        gen_epoch = gen.get_state()                                            # replays this epoch's order on resume
         if cfg.variant == "dense":
-            loader = torch.utils.data.DataLoader(train_set, batch_sampler=train_set.batches(cfg.batch_size, gen))
+            batches = train_set.batches(cfg.batch_size, gen)
         else:
-            loader = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen,
-                                                 drop_last=len(train_set) > cfg.batch_size)
-        sums, n = {}, 0
-        for batch in tqdm(loader, desc=f"epoch {epoch}/{cfg.epochs}", leave=False):
-            batch = to_device(batch, device)
+            batches = epoch_batches(len(train_set), cfg.batch_size, gen)
+        (sums, n), partial = partial, ({}, 0)
+        for step in tqdm(range(start_step, len(batches)), desc=f"epoch {epoch}/{cfg.epochs}", leave=False,
+                         disable=rank > 0):
+            idx = my_share(batches[step], rank, world)
+            batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
+            if cfg.debug_nan_step == (epoch - 1) * len(batches) + step + 1:
+                batch["expert"] = batch["expert"] * float("nan")             # testing: a NaN target
             if cfg.variant == "dense":
                 with anchor_block(net, torch.as_tensor(train_set.blocks[int(batch["block"][0])], device=device)):
-                    out = net(batch)
+                    out = model(batch)
             else:
-                out = net(batch)
+                out = model(batch)
             loss, terms = losses.L_total(out, batch, cfg.loss)                 # Eq. (5)
+            *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
+            terms = dict(zip(terms, (v / world for v in vals)))              # mean over processes = global batch
+            check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v
             n += 1
+            if stop and step + 1 < len(batches):                              # a signal: checkpoint inside the epoch
+                if rank == 0:                                                  # data state: this epoch's start
+                    save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch - 1, anchors, cfg, history,
+                                    torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, n))
+                raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
         row = {"epoch": epoch, **{k: v / max(n, 1) for k, v in sums.items()}, "train_s": time.time() - t0}
-        if epoch % cfg.eval_every == 0 or epoch == cfg.epochs:
+        if rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
             val = val_pdms(net, val_set, val_scenes, device, cfg.workers)
             row.update({f"val_{k}": v for k, v in val.items() if k != "n_invalid"})
         row["time_s"] = time.time() - t0
         history.append(row)
         terms_txt = " ".join(f"{k} {row[k]:.3f}" for k in ("L_map", "L_traj", "L_im", "L_sim") if k in row)
         val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
-        print(f"epoch {epoch:3d}/{cfg.epochs} | loss {row['loss']:.4f} ({terms_txt}){val_txt} | {row['time_s']:.0f} s")
-        save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen)
-        write_logs(cfg.run_dir, history)
-    print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
+        log(f"epoch {epoch:3d}/{cfg.epochs} | loss {row['loss']:.4f} ({terms_txt}){val_txt} | {row['time_s']:.0f} s")
+        if rank == 0:
+            save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen)
+            write_logs(cfg.run_dir, history)
+        start_step = 0
+        if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
+            raise stopped(f"after epoch {epoch}", cfg.out)
 
 
 if __name__ == "__main__":
