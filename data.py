@@ -127,10 +127,13 @@ def _read(path, root_meta=None):
             out = {k: z[k] for k in z.files}
         meta = json.loads(str(out.pop("meta")))
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise CacheError(f"{path}: corrupt or truncated cache file ({type(e).__name__}: {e}); delete it and run "
-                         f"`python data.py` to regenerate") from e
+        raise CacheError(f"{path}: corrupt or truncated cache file ({type(e).__name__}: {e}); delete the folder "
+                         f"{Path(path).parent.parent} and rebuild it with `python data.py`") from None
     if meta.get("format") != FORMAT_VERSION or (root_meta is not None and meta.get("config") != root_meta["config"]):
         raise CacheError(f"{path}: written by another format/config than {Path(path).parent.parent}/meta.json; regenerate")
+    if len({len(v) for k, v in out.items() if k != "scenes"}) > 1:                # one row per scene in every array
+        raise CacheError(f"{path}: arrays of different lengths (damaged file); delete the folder "
+                         f"{Path(path).parent.parent} and rebuild it with `python data.py`")
     return out
 
 
@@ -221,15 +224,21 @@ def _write_targets(cfg, root, split, S, n):
     _write(root / split / f"S_star_{n}.npz", dict(format=FORMAT_VERSION, config=_cfg(cfg), n_anchors=n), S_star=np.stack(S))
 
 
-def build_cache(cfg: DataConfig) -> Path:
+def build_cache(cfg: DataConfig, rebuild=True) -> Path:
     """Generate the splits into cfg.root unless a complete cache with the same config exists; returns the root.
+    rebuild=False: a cache built with another config is an error (CacheError) instead, and nothing is written.
     Train scenes first (the anchors are fitted on their experts), then train S_star, then val and test scenes with
     their S_star in the same worker call, all on one pool."""
     root = Path(cfg.root)
     if (root / "meta.json").exists():
-        meta = json.loads((root / "meta.json").read_text())
+        meta = read_meta(root)
         if meta.get("format") == FORMAT_VERSION and meta.get("config") == _cfg(cfg):
             return root
+        if not rebuild:
+            old, new = meta.get("config") or {}, _cfg(cfg)
+            diff = [f"{k} {old.get(k)} -> {new[k]}" for k in new if old.get(k) != new[k]] or ["format"]
+            raise CacheError(f"{root} was built with another config ({'; '.join(diff[:4])}); nothing was changed: "
+                             "pass the flags it was built with, another --root, or delete the folder to rebuild it")
         print(f"{root}: config or format changed, regenerating")
     root.mkdir(parents=True, exist_ok=True)
     (root / "meta.json").unlink(missing_ok=True)
@@ -262,18 +271,23 @@ def build_cache(cfg: DataConfig) -> Path:
     return root
 
 
-def _root_meta(root):
+def read_meta(root):
+    """meta.json of a cache (format, config, counts); a missing or damaged one raises CacheError."""
     p = Path(root) / "meta.json"
     if not p.exists():
-        raise CacheError(f"{p} missing: run `python data.py` (or build_cache) first")
-    return json.loads(p.read_text())
+        raise CacheError(f"{root}: missing or empty data folder (no meta.json); build it with `python data.py --root "
+                         f"{root}` (or `python pretrain.py`)")
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise CacheError(f"{p}: corrupt ({e}); delete the folder {root} and rebuild it with `python data.py`") from None
 
 
 def load_anchors(root, n_anchors=256) -> np.ndarray:
     """(N, 8, 3) anchors saved with the data; other sizes (e.g. 8192) are fitted on first use and saved."""
     p = Path(root) / f"anchors_{n_anchors}.npy"
     if not p.exists():
-        meta = _root_meta(root)
+        meta = read_meta(root)
         experts = np.concatenate([_read(f, meta)["expert"] for f in sorted((Path(root) / "train").glob("shard_*.npz"))])
         np.save(p, fit_anchors(experts, n_anchors, meta["config"]["heading_scale"], meta["config"]["seed"]))
     try:
@@ -285,28 +299,33 @@ def load_anchors(root, n_anchors=256) -> np.ndarray:
     return A
 
 
-def _shards(root, split):
+def _shards(root, split, files=False):
     if split not in SPLITS:
         raise ValueError(f"split must be one of {tuple(SPLITS)}, got {split!r}")
-    meta = _root_meta(root)
-    files = sorted((Path(root) / split).glob("shard_*.npz"))
-    if not files:
+    meta = read_meta(root)
+    paths = sorted((Path(root) / split).glob("shard_*.npz"))
+    if not paths:
         raise CacheError(f"{Path(root) / split}: no shards; regenerate with `python data.py`")
-    return meta, [_read(f, meta) for f in files]
+    return (meta, paths, [_read(f, meta) for f in paths]) if files else (meta, [_read(f, meta) for f in paths])
 
 
 def load_scenes(root, split) -> List[Scene]:
     """Full Scene objects (metric caches included) of a split, in order."""
     out = []
-    for z in _shards(root, split)[1]:
-        for j, d in enumerate(pickle.loads(z["scenes"].tobytes())):
+    for f, z in zip(*_shards(root, split, files=True)[1:]):
+        try:
+            light = pickle.loads(z["scenes"].tobytes())
+        except Exception as e:  # noqa: BLE001 (a damaged pickle raises almost anything)
+            raise CacheError(f"{f}: corrupt scene records ({type(e).__name__}); delete the folder {root} and rebuild "
+                             "it with `python data.py`") from None
+        for j, d in enumerate(light):
             out.append(Scene(**{**d, "camera": z["camera"][j] if "camera" in z else None, "bev": z["bev"][j]}))
     return out
 
 
 def load_targets(root, split, n_anchors=256) -> np.ndarray:
     """S_star (n, N, 5) of a split; computed (scorer over every anchor of every scene) and saved on first use."""
-    root, meta = Path(root), _root_meta(root)
+    root, meta = Path(root), read_meta(root)
     p = root / split / f"S_star_{n_anchors}.npz"
     if not p.exists():
         cfg = DataConfig(**{**meta["config"], "image_hw": tuple(meta["config"]["image_hw"] or ()) or None})
@@ -328,8 +347,9 @@ class SceneDataset(torch.utils.data.Dataset):
         self.camera, self.bev, self.status, self.expert = cat("camera"), cat("bev"), cat("status"), cat("expert")
         self.family = cat("family")
         self.S_star = load_targets(root, split, n_anchors)
-        if len(self.S_star) != len(self.bev):
-            raise CacheError(f"{root}/{split}: {len(self.S_star)} targets for {len(self.bev)} scenes; regenerate")
+        if self.S_star.shape != (len(self.bev), n_anchors, 5):
+            raise CacheError(f"{root}/{split}: targets of shape {self.S_star.shape} for {len(self.bev)} scenes x "
+                             f"{n_anchors} anchors; delete the folder and rebuild it with `python data.py`")
 
     def __len__(self):
         return len(self.bev)
@@ -382,7 +402,7 @@ def pdms_table(scenes):
 
 
 def stats(root):
-    meta, scenes = _root_meta(root), load_scenes(root, "test")
+    meta, scenes = read_meta(root), load_scenes(root, "test")
     n = len(scenes)
     print(f"test split: {n} scenes (all splits: {meta['counts']}); generation + scoring took "
           f"{meta['time_s']['total']:.0f} s on {meta['workers']} workers; expert redraws {meta.get('redraws')}")
@@ -409,8 +429,11 @@ def main():
     a = ap.parse_args()
     cfg = DataConfig(**{f.name: tuple(getattr(a, f.name)) if isinstance(f.default, tuple) else getattr(a, f.name) for f in fields(DataConfig)})
     t = time.time()
-    root = build_cache(cfg)
-    meta = _root_meta(root)
+    try:  # --stats / --show only read: a cache built with another config is an error, never deleted
+        root = build_cache(cfg, rebuild=not (a.stats or a.show))
+        meta = read_meta(root)
+    except CacheError as e:
+        raise SystemExit(str(e)) from None
     print(f"{root}: {meta['counts']} scenes, anchors {list(cfg.anchor_sizes)}, S_star N={cfg.n_anchors} "
           f"({time.time() - t:.1f} s now; generation took {meta['time_s']})")
     if a.stats:

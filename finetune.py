@@ -4,6 +4,8 @@
     python finetune.py --preset paper                    # the paper's 10 epochs (GPU)
     python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt     # Table VI 'KTO + Score Sup.'
     python finetune.py --seed 1 --init checkpoints/seed1/pretrain.pt --out checkpoints/seed1/finetune.pt
+    python finetune.py --resume true                     # continue an interrupted run from its --out checkpoint
+    torchrun --nproc_per_node=2 finetune.py              # K processes (DDP; NCCL on GPUs, gloo on CPU); same global batch
 
 The Stage I checkpoint becomes pi_theta (trained) and a frozen copy pi_ref. Each round ("iterative manner"):
   1. run the current policy over the training scenes -> its N refined candidates V_hat per scene,
@@ -13,8 +15,10 @@ The Stage I checkpoint becomes pi_theta (trained) and a frozen copy pi_ref. Each
 The data and model configs come from the Stage I checkpoint; --loss.* flags set Stage II's losses.
 """
 import copy
+import signal
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,9 +29,10 @@ import losses
 from data import DataConfig
 from losses import LossConfig
 from model import ModelConfig, arg
-from pretrain import (METRIC_FIELDS, build_source, load_checkpoint, parse_config, pick_device, predict,
-                      save_checkpoint, score_many, seed_everything, to_device, val_pdms, write_config, write_logs,
-                      default_run_dir)
+from pretrain import (METRIC_FIELDS, STOP, all_sum, build_source, catch_stop_signals, check_finite, check_resume,
+                      check_writable, default_run_dir, epoch_batches, init_distributed, load_checkpoint, my_share,
+                      parse_config, predict, restore, save_checkpoint, score_many, seed_everything, stopped,
+                      to_device, val_pdms, wrap_ddp, write_config, write_logs)
 
 
 @dataclass
@@ -47,6 +52,9 @@ class Config:
                               "(paper: 'iterative manner', k not given)")
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last")
     workers: int = arg(2, "processes that score candidates with scorer.py (1 = in process)")
+    resume: bool = arg(False, "continue the run in --out (weights, optimiser, pi_ref, the round's policy, epoch and "
+                              "step, data order, RNG states)")
+    debug_nan_step: int = arg(0, "testing only: make the loss of this global step (1-based) NaN (0 = off)")
     # --- losses of Stage II; data and model are copied from the Stage I checkpoint (computed in runtime)
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig, metadata={"cli": False})
@@ -68,78 +76,140 @@ def collect_candidates(net, train_set, caches, device, workers):
 def main(argv=None):
     cfg = parse_config(Config, PRESETS, argv, __doc__)
     t_start = time.time()
+    rank, world, device = init_distributed(cfg.device)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        train(cfg, rank, world, device)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        STOP["signal"] = 0
+        if world > 1:
+            torch.distributed.destroy_process_group()
+    if rank == 0:
+        print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
+
+
+def train(cfg, rank, world, device):
+    log = print if rank == 0 else (lambda *a, **k: None)                      # only rank 0 prints and writes files
+    if cfg.batch_size % world:
+        raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
+    if not Path(cfg.init).is_file():
+        raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `python pretrain.py` first (or pass --init)")
+    cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
+    if rank == 0:
+        check_writable(Path(cfg.out).parent, cfg.run_dir)
     seed_everything(cfg.seed)
-    device = pick_device(cfg.device)
 
     # pi_theta and pi_ref from the Stage I checkpoint
     pi_theta, ckpt = load_checkpoint(cfg.init, device)
     if ckpt["config"]["model"]["variant"] != "emplan":
         raise SystemExit(f"{cfg.init} is a {ckpt['config']['model']['variant']!r} model; Stage II needs an EMPlan one")
+    if ckpt.get("stage") != "pretrain":
+        raise SystemExit(f"{cfg.init} is a {ckpt.get('stage')} checkpoint; --init takes a Stage I (pretrain.py) one")
     pi_ref = copy.deepcopy(pi_theta).eval().requires_grad_(False)
     cfg.data = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"]["data"].items()})
     cfg.model = pi_theta.cfg
     cfg.loss.w, cfg.loss.eps = tuple(cfg.model.w), cfg.model.eps              # one Eq. (6) for R and R*
-    cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
-    write_config(cfg.run_dir, cfg)
+    resumed = check_resume(cfg, "finetune") if cfg.resume else None
 
-    root = build_source(ckpt["config"], cfg.data)                            # the data source of Stage I
-    train_set = data.SceneDataset(root, "train", n_anchors=cfg.model.n_anchors)
-    val_set = data.SceneDataset(root, "val", n_anchors=cfg.model.n_anchors)
-    train_caches = [s.metric_cache for s in data.load_scenes(root, "train")]
-    val_scenes = data.load_scenes(root, "val")
+    try:  # the data Stage I was trained on: read as it is, never rebuilt (a missing or changed cache is an error)
+        root = build_source(ckpt["config"], cfg.data, rebuild=False)
+        train_set = data.SceneDataset(root, "train", n_anchors=cfg.model.n_anchors)
+        val_set = data.SceneDataset(root, "val", n_anchors=cfg.model.n_anchors)
+        train_caches = [s.metric_cache for s in data.load_scenes(root, "train")]
+        val_scenes = data.load_scenes(root, "val") if rank == 0 else None
+    except data.CacheError as e:
+        raise SystemExit(f"{e} (the data of Stage I checkpoint {cfg.init})") from None
     anchors = pi_theta.V.detach().cpu()
     gen = torch.Generator().manual_seed(cfg.seed)
     optimizer = torch.optim.AdamW(pi_theta.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    print(f"Stage II from {cfg.init}: {len(train_set)} train scenes x {cfg.model.n_anchors} candidates; device "
-          f"{device}; {cfg.epochs} epochs, lr {cfg.lr}, new candidates every {cfg.round_every} epoch(s), sup "
-          f"{cfg.loss.sup}")
+    log(f"Stage II from {cfg.init}: {len(train_set)} train scenes x {cfg.model.n_anchors} candidates; device "
+        f"{device}{f' x {world} processes' if world > 1 else ''}; {cfg.epochs} epochs, lr {cfg.lr}, new candidates "
+        f"every {cfg.round_every} epoch(s), sup {cfg.loss.sup}")
 
-    val0 = val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers)
-    history = [{"epoch": 0, **{f"val_{k}": v for k, v in val0.items() if k != "n_invalid"}}]
-    print(f"epoch   0/{cfg.epochs} | val PDMS {val0['PDMS']:.1f} (Stage I policy)")
-    for epoch in range(1, cfg.epochs + 1):
-        t0 = time.time()
-        if (epoch - 1) % cfg.round_every == 0:  # a new round: candidates of the current policy, scored offline
+    start_epoch, start_step, partial = 1, 0, ({}, {}, 0)
+    if resumed:
+        # pi_ref and the policy that generated the current round's candidates come from the checkpoint itself
+        pi_ref.load_state_dict(resumed["ref_model"])
+        restore(resumed, pi_theta, optimizer, gen)
+        history, start_epoch, start_step = resumed["history"], resumed["epoch"] + 1, resumed.get("step", 0)
+        partial = resumed.get("partial") or partial
+        log(f"resumed {cfg.out}: epoch {resumed['epoch']} done" + f", {start_step} steps of the next" * bool(start_step))
+    else:
+        val0 = val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers) if rank == 0 else {"PDMS": 0.0}
+        history = [{"epoch": 0, **{f"val_{k}": v for k, v in val0.items() if k != "n_invalid"}}]
+        log(f"epoch   0/{cfg.epochs} | val PDMS {val0['PDMS']:.1f} (Stage I policy)")
+    model = wrap_ddp(pi_theta, device, world)
+    if rank == 0:
+        write_config(cfg.run_dir, cfg)
+    catch_stop_signals()
+    for epoch in range(start_epoch, cfg.epochs + 1):
+        t0, t_round = time.time(), 0.0
+        if (epoch - 1) % cfg.round_every == 0 and not (epoch == start_epoch and start_step):
+            # a new round: the candidates of the current policy, scored offline
+            round_model = copy.deepcopy(pi_theta.state_dict())
             V_hat, S_eval = collect_candidates(pi_theta, train_set, train_caches, device, cfg.workers)
             t_round = time.time() - t0
+        elif epoch == start_epoch:
+            # resumed inside a round: its candidates again, from the round's policy kept in the checkpoint (the same
+            # candidates, bit for bit on CPU)
+            round_model, gen_net = resumed["round_model"], copy.deepcopy(pi_theta)
+            gen_net.load_state_dict(round_model)
+            V_hat, S_eval = collect_candidates(gen_net, train_set, train_caches, device, cfg.workers)
         # BatchNorm keeps its Stage I statistics (eval mode) so that pi_theta = pi_ref exactly at the start (r = 0);
         # the model has no dropout, so eval mode changes nothing else and gradients flow as usual.
         pi_theta.eval()
-        loader = torch.utils.data.DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen,
-                                             drop_last=len(train_set) > cfg.batch_size)
-        sums, means, n = {}, {}, 0
-        for batch in tqdm(loader, desc=f"epoch {epoch}/{cfg.epochs}", leave=False):
-            batch = to_device(batch, device)
-            idx = batch["index"].cpu()
-            out = pi_theta(batch)
+        gen_epoch = gen.get_state()                                            # replays this epoch's order on resume
+        batches = epoch_batches(len(train_set), cfg.batch_size, gen)
+        (sums, means, n), partial = partial, ({}, {}, 0)
+        for step in tqdm(range(start_step, len(batches)), desc=f"epoch {epoch}/{cfg.epochs}", leave=False,
+                         disable=rank > 0):
+            idx = my_share(batches[step], rank, world)
+            batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
+            if cfg.debug_nan_step == (epoch - 1) * len(batches) + step + 1:
+                batch["expert"] = batch["expert"] * float("nan")             # testing: a NaN target
+            out = model(batch)
             with torch.no_grad():
                 R_ref = pi_ref(batch)["R"]                                     # (B, N) frozen reference policy
             loss, terms = losses.L_finetune(out, R_ref, V_hat[idx].to(device), S_eval[idx].to(device),
                                             batch["expert"], cfg.loss)
+            *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
+            terms = {k: v if k.startswith("n_") else v / world for k, v in zip(terms, vals)}  # set sizes: totals
+            check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             for k, v in terms.items():
                 if k.startswith("n_"):
-                    sums[k] = sums.get(k, 0) + v                              # set sizes: totals over the epoch
+                    sums[k] = sums.get(k, 0) + int(v)                         # set sizes: totals over the epoch
                 elif not np.isnan(v):
                     means.setdefault(k, []).append(v)                         # the rest: mean over batches
             n += 1
-        row = {"epoch": epoch, **{k: float(np.mean(v)) for k, v in means.items()}, **sums,
-               "round_s": t_round if (epoch - 1) % cfg.round_every == 0 else 0.0}
-        if epoch % cfg.eval_every == 0 or epoch == cfg.epochs:
+            if stop and step + 1 < len(batches):                              # a signal: checkpoint inside the epoch
+                if rank == 0:                                                  # data state: this epoch's start
+                    save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch - 1, anchors, cfg, history,
+                                    torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, means, n),
+                                    ref_model=pi_ref.state_dict(), round_model=round_model)
+                raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
+        start_step = 0
+        row = {"epoch": epoch, **{k: float(np.mean(v)) for k, v in means.items()}, **sums, "round_s": t_round}
+        if rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
             val = val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers)
             row.update({f"val_{k}": v for k, v in val.items() if k != "n_invalid"})
         row["time_s"] = time.time() - t0
         history.append(row)
         g = lambda k: row.get(k, float("nan"))  # noqa: E731
         val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
-        print(f"epoch {epoch:3d}/{cfg.epochs} | loss {g('loss'):.4f} (L_KTO {g('L_KTO'):.4f} L_sup {g('L_sup'):.4f}) "
-              f"| z0 {g('z0'):+.4f} | D+ {row.get('n_pos', 0)} R* {g('R_star_pos'):+.2f} | D- {row.get('n_neg', 0)} "
-              f"R* {g('R_star_neg'):+.2f} | D_ref {row.get('n_ref', 0)}{val_txt} | {row['time_s']:.0f} s")
-        save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch, anchors, cfg, history, gen)
-        write_logs(cfg.run_dir, history)
-    print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
+        log(f"epoch {epoch:3d}/{cfg.epochs} | loss {g('loss'):.4f} (L_KTO {g('L_KTO'):.4f} L_sup {g('L_sup'):.4f}) "
+            f"| z0 {g('z0'):+.4f} | D+ {row.get('n_pos', 0)} R* {g('R_star_pos'):+.2f} | D- {row.get('n_neg', 0)} "
+            f"R* {g('R_star_neg'):+.2f} | D_ref {row.get('n_ref', 0)}{val_txt} | {row['time_s']:.0f} s")
+        if rank == 0:
+            save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch, anchors, cfg, history, gen,
+                            ref_model=pi_ref.state_dict(), round_model=round_model)
+            write_logs(cfg.run_dir, history)
+        if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
+            raise stopped(f"after epoch {epoch}", cfg.out)
 
 
 if __name__ == "__main__":

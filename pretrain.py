@@ -550,12 +550,15 @@ class anchor_block:
 
 # ----------------------------------------------------------------------------- main
 
-def build_source(c, data_cfg):
+def build_source(c, data_cfg, rebuild=True):
     """The dataset cache of the run's source: data.build_cache (synthetic world) or real.build_cache (NAVSIM logs).
-    `c` is the run config, or its dict in a Stage I checkpoint (finetune.py)."""
+    `c` is the run config, or its dict in a Stage I checkpoint (finetune.py: rebuild=False, only reads the cache;
+    missing or built with another config -> data.CacheError)."""
     g = (lambda k, d="": c.get(k, d)) if isinstance(c, dict) else (lambda k, d="": getattr(c, k, d))
+    if not rebuild:
+        data.read_meta(data_cfg.root)
     if g("source", "synthetic") == "synthetic":
-        return data.build_cache(data_cfg)
+        return data.build_cache(data_cfg, rebuild)
     if g("source") != "navsim":
         raise SystemExit(f"--source must be synthetic or navsim, got {g('source')!r}")
     try:
