@@ -31,8 +31,8 @@ import real  # noqa: E402
 import scorer  # noqa: E402
 import world  # noqa: E402
 from model import arg  # noqa: E402
-from pretrain import (load_checkpoint, parse_config, pick_device, predict, score_many,  # noqa: E402
-                      summarise, to_device)
+from pretrain import (check_writable, load_checkpoint, parse_config, pick_device, predict,  # noqa: E402
+                      read_checkpoint, score_many, summarise, to_device)
 
 
 @dataclass
@@ -95,15 +95,37 @@ def constant_velocity(scene):
     return np.stack([(np.arange(1, 9) * 0.5 * speed), np.zeros(8), np.zeros(8)], -1)   # (8, 3)
 
 
-def rule_plans(rule, scenes):
+def rule_plan(rule, s):
     if rule == "expert":
-        return np.stack([s.expert for s in scenes])
+        return s.expert
     if rule == "pdm_closed":  # privileged: PDM-Closed on the ground-truth objects and map
-        return np.stack([s.metric_cache.reference if s.metric_cache.reference is not None
-                         else scorer.pdm_closed(s.metric_cache) for s in scenes])
+        return s.metric_cache.reference if s.metric_cache.reference is not None else scorer.pdm_closed(s.metric_cache)
     if rule == "constant_velocity":
-        return np.stack([constant_velocity(s) for s in scenes])
+        return constant_velocity(s)
     raise ValueError(rule)
+
+
+def rule_plans(rule, scenes):
+    """(n, 8, 3) plans and {scene index: reason} of the scenes whose planner failed (their plan is NaN)."""
+    plans, failed = [], {}
+    for i, s in enumerate(scenes):
+        try:
+            plans.append(np.asarray(rule_plan(rule, s), np.float64).reshape(8, 3))
+        except Exception as e:  # noqa: BLE001 (one scene's failure is that scene's row, valid=False)
+            plans.append(np.full((8, 3), np.nan))
+            failed[i] = f"planner failed: {type(e).__name__}: {e}"
+    return np.stack(plans), failed
+
+
+def report_invalid(name, tokens, plans, res, failed, log):
+    """NAVSIM's treatment of a failed scene: valid=False in the CSV, left out of the averages, the reason logged."""
+    why = [(t, failed.get(i) or getattr(r, "reason", None) or ("non-finite planner output" if not
+            np.isfinite(plans[i]).all() else "scorer: valid=False")) for i, (t, r) in enumerate(zip(tokens, res))
+           if not r.valid[0]]
+    if why:
+        log.writelines(f"{name}\t{t}\t{reason}\n" for t, reason in why)
+        print(f"  {name}: {len(why)} of {len(res)} scenes invalid (valid=False, not in the averages), e.g. "
+              f"{why[0][0]}: {why[0][1]}")
 
 
 @torch.no_grad()
@@ -266,15 +288,14 @@ def main(argv=None):
     t_start = time.time()
     device = pick_device(cfg.device)
     ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
-    (out / "csv").mkdir(parents=True, exist_ok=True)
-    (out / "figures").mkdir(parents=True, exist_ok=True)
+    check_writable(out / "csv", out / "figures")
     torch.manual_seed(0)
 
     root = cfg.data_root
     if not root:
         for name in ("finetune.pt", "pretrain.pt"):
             if (ckdir / name).is_file():
-                root = torch.load(ckdir / name, map_location="cpu", weights_only=False)["config"]["data"]["root"]
+                root = read_checkpoint(ckdir / name)["config"]["data"]["root"]
                 break
         root = root or data.DataConfig().root
     if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
@@ -284,10 +305,14 @@ def main(argv=None):
         root = real.build_cache("real", cfg.source_root, dataclasses.replace(
             dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
         cfg.figures, cfg.ablations = False, False
-    scenes = data.load_scenes(root, cfg.split)
-    dataset = data.SceneDataset(root, cfg.split)
+    try:
+        scenes = data.load_scenes(root, cfg.split)
+        dataset = data.SceneDataset(root, cfg.split)
+    except data.CacheError as e:
+        raise SystemExit(f"{e} (or pass --data_root)") from None
     caches, tokens = [s.metric_cache for s in scenes], [s.token for s in scenes]
     print(f"evaluating on {root} / {cfg.split}: {len(scenes)} scenes; device {device}")
+    invalid_log = open(out / "invalid_scenes.tsv", "w")  # method, token, reason of every scene with valid=False
 
     cache = {}  # checkpoint path -> (summary, per-scene scores, plans, net)
 
@@ -297,7 +322,8 @@ def main(argv=None):
             return cache[ckpt_path]
         net, ckpt = load_checkpoint(ckpt_path, device)
         plans = predict(net, dataset, device)["plan"]                         # (n, 8, 3)
-        res = score_many(caches, plans[:, None], cfg.workers)
+        res = score_many(caches, plans[:, None], cfg.workers, robust=True)
+        report_invalid(csv_name, tokens, plans, res, {}, invalid_log)
         scorer.write_csv(out / "csv" / f"{csv_name}.csv", tokens, res)
         cache[ckpt_path] = (summarise(res), np.array([float(r.score[0]) for r in res]), plans, net)
         return cache[ckpt_path]
@@ -307,12 +333,13 @@ def main(argv=None):
 
     # ---- Table I: every method on the same split
     rows, plans_all, scores_all, missing = [], {}, {}, []
-    lat = {}
+    lat, n_invalid = {}, {}
     for name, inp, sup, anc, how, cmd in METHODS:
         t0 = time.time()
         if not how.endswith(".pt"):
-            plans = rule_plans(how, scenes)
-            res = score_many(caches, plans[:, None], cfg.workers)
+            plans, failed = rule_plans(how, scenes)
+            res = score_many(caches, plans[:, None], cfg.workers, robust=True)
+            report_invalid(slug(name), tokens, plans, res, failed, invalid_log)
             scorer.write_csv(out / "csv" / f"{slug(name)}.csv", tokens, res)
             summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
         else:
@@ -321,7 +348,7 @@ def main(argv=None):
             if not all(p.is_file() for p in paths):
                 missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
                 continue
-            mc = torch.load(paths[0], map_location="cpu", weights_only=False)["config"]["model"]
+            mc = read_checkpoint(paths[0])["config"]["model"]
             if cfg.source == "real" and mc["input_mode"] == "camera" and mc["variant"] != "ego_mlp":
                 missing.append((name, [f"{paths[0]} has camera input (none in the real logs)"],
                                 f"{cmd} --model.input_mode bev"))
@@ -332,6 +359,7 @@ def main(argv=None):
             if not seeded:
                 inp = {"camera": "C", "bev": "BEV GT"}.get(net.cfg.input_mode, inp) if inp == "C" else inp
         plans_all[name], scores_all[name] = plans, per_scene
+        n_invalid[name] = sum(s["n_invalid"] for s in summ)
         rows.append([name, inp, sup, anc] + [fmt([s[c] for s in summ]) for c in COLS])
         print(f"  {name:20s} PDMS {rows[-1][-1]:>12s}  ({time.time() - t0:.1f} s)")
     header = ["Method", "Input", "Supervision", "Anchor"] + [c + " ↑" for c in COLS]
@@ -339,6 +367,8 @@ def main(argv=None):
     notes = [f"Split {cfg.split} of {root}: {len(scenes)} scenes; NAVSIM v1.1 PDM score (scorer.py), in percent."]
     if cfg.seeds:
         notes.append(f"EMPlan rows: mean ± std over seeds {list(cfg.seeds)}.")
+    notes += [f"{name}: {k} invalid scene(s) (valid=False, left out of the averages; reasons in "
+              f"{out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
     for name, paths, cmd in missing:
         notes.append(f"missing {name}: {', '.join(paths)} (train with `{cmd}`)")
     text = "Table I (our benchmark)\n\n" + table1 + "\n\n" + "\n".join(notes) + "\n"
@@ -380,7 +410,7 @@ def main(argv=None):
     # ---- figures
     if cfg.figures:
         emplan = ckdir / "finetune.pt" if (ckdir / "finetune.pt").is_file() else ckdir / "pretrain.pt"
-        hist = {n: torch.load(ckdir / n, map_location="cpu", weights_only=False)["history"]
+        hist = {n: read_checkpoint(ckdir / n)["history"]
                 for n in ("pretrain.pt", "finetune.pt") if (ckdir / n).is_file()}
         figure_curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
         if emplan.is_file():
@@ -408,6 +438,7 @@ def main(argv=None):
             figure_qualitative(out / "figures" / "fig3_qualitative.png", scenes, picks, plans_all, scores_all, V_hat)
             figure_rewards(out / "figures" / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
         print(f"figures in {out / 'figures'}")
+    invalid_log.close()
     print(f"evaluate.py: {time.time() - t_start:.0f} s")
 
 

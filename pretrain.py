@@ -432,16 +432,25 @@ _CACHES = None  # metric caches of the split being scored, inherited by forked w
 
 
 def _score_one(args):
-    i, trajs = args
-    return scorer.score(_CACHES[i], trajs)
+    i, trajs, robust = args
+    try:
+        return scorer.score(_CACHES[i], trajs)
+    except Exception as e:  # noqa: BLE001 (robust: one scene's failure is that scene's row, as NAVSIM logs it)
+        if not robust:
+            raise
+        nan = np.full(len(trajs), np.nan)
+        res = scorer.PDMResults(nan, nan, nan, nan, nan, nan, nan, np.zeros(len(trajs), bool))
+        res.reason = f"scorer failed: {type(e).__name__}: {e}"
+        return res
 
 
-def score_many(caches, trajs, workers=1, desc=None):
+def score_many(caches, trajs, workers=1, desc=None, robust=False):
     """scorer.score for every scene: trajs[i] (K, 8, 3) against caches[i] (all K candidates of a scene in one call)
-    -> list of PDMResults. `workers` > 1 forks processes (the scorer is NumPy, one core each)."""
+    -> list of PDMResults. `workers` > 1 forks processes (the scorer is NumPy, one core each). robust=True
+    (evaluation): a scene whose scoring raises gets valid=False and the reason in its result's `.reason`."""
     global _CACHES
     _CACHES = caches
-    jobs = [(i, np.asarray(t, np.float64)) for i, t in enumerate(trajs)]
+    jobs = [(i, np.asarray(t, np.float64), robust) for i, t in enumerate(trajs)]
     bar = dict(total=len(jobs), desc=desc, leave=False, disable=desc is None)
     if workers <= 1 or len(jobs) < 8:
         return [_score_one(j) for j in tqdm(jobs, **bar)]
