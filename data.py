@@ -232,13 +232,14 @@ def build_cache(cfg: DataConfig, rebuild=True) -> Path:
     root = Path(cfg.root)
     if (root / "meta.json").exists():
         meta = read_meta(root)
-        if meta.get("format") == FORMAT_VERSION and meta.get("config") == _cfg(cfg):
+        old, new = meta.get("config") or {}, _cfg(cfg)
+        diff = [f"{k} {old.get(k)} -> {new.get(k)}" for k in sorted(set(old) | set(new))
+                if k != "root" and old.get(k) != new.get(k)]                  # a cache may be moved or copied
+        if meta.get("format") == FORMAT_VERSION and not diff:
             return root
         if not rebuild:
-            old, new = meta.get("config") or {}, _cfg(cfg)
-            diff = [f"{k} {old.get(k)} -> {new[k]}" for k in new if old.get(k) != new[k]] or ["format"]
-            raise CacheError(f"{root} was built with another config ({'; '.join(diff[:4])}); nothing was changed: "
-                             "pass the flags it was built with, another --root, or delete the folder to rebuild it")
+            raise CacheError(f"{root} was built with another config ({'; '.join(diff[:4]) or 'format'}); nothing "
+                             "was changed: pass the flags it was built with, another --root, or delete the folder")
         print(f"{root}: config or format changed, regenerating")
     root.mkdir(parents=True, exist_ok=True)
     (root / "meta.json").unlink(missing_ok=True)

@@ -136,6 +136,8 @@ def train(cfg, rank, world, device):
         history, start_epoch, start_step = resumed["history"], resumed["epoch"] + 1, resumed.get("step", 0)
         partial = resumed.get("partial") or partial
         log(f"resumed {cfg.out}: epoch {resumed['epoch']} done" + f", {start_step} steps of the next" * bool(start_step))
+        if start_epoch > cfg.epochs:
+            return log(f"{cfg.out} has finished its {cfg.epochs} epochs; nothing to resume (raise --epochs to go on)")
     else:
         val0 = val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers) if rank == 0 else {"PDMS": 0.0}
         history = [{"epoch": 0, **{f"val_{k}": v for k, v in val0.items() if k != "n_invalid"}}]

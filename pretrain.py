@@ -265,8 +265,9 @@ def load_checkpoint(path, device="cpu"):
     return net.to(device).eval(), ckpt
 
 
-# fields that may change between a run and its --resume (they do not change the numbers of the training)
-RUN_ONLY = ("resume", "epochs", "workers", "device", "run_dir", "eval_every", "debug_nan_step")
+# fields that may change between a run and its --resume: they do not change its numbers (the data may move: its
+# config must match and the anchors are compared)
+RUN_ONLY = ("resume", "epochs", "workers", "device", "run_dir", "eval_every", "debug_nan_step", "root")
 
 
 def config_diff(saved, cfg):
@@ -367,12 +368,14 @@ def init_distributed(device_name):
 
 def wrap_ddp(net, device, world):
     """DistributedDataParallel around net (net itself in one process). On GPUs BatchNorm is synchronised over the
-    processes (SyncBatchNorm); on CPU (gloo) each process normalises over its own share of the batch."""
+    processes (SyncBatchNorm); on CPU (gloo) each process normalises over its own share of the batch. Some parameters
+    get no gradient from a stage's loss (Stage II never trains the offset or BEV heads), hence find_unused_parameters."""
     if world == 1:
         return net
     if device.type == "cuda":
         net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
-    return torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    return torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None,
+                                                     find_unused_parameters=True)
 
 
 def epoch_batches(n, batch_size, gen):
@@ -633,6 +636,8 @@ def train(cfg, rank, world, device):
         history, start_epoch, start_step = ckpt["history"], ckpt["epoch"] + 1, ckpt.get("step", 0)
         partial = ckpt.get("partial") or partial
         log(f"resumed {cfg.out}: epoch {ckpt['epoch']} done" + (f", {start_step} steps of the next" * bool(start_step)))
+        if start_epoch > cfg.epochs:
+            return log(f"{cfg.out} has finished its {cfg.epochs} epochs; nothing to resume (raise --epochs to go on)")
     model = wrap_ddp(net, device, world)
     log(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
         f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
