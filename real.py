@@ -29,12 +29,12 @@ import scorer
 from data import DataConfig, Scene
 from scorer import MetricCache
 
-# Vehicles (length, width, rear axle -> box centre) for the footprint diagnostic. The scorer always scores the nuPlan
-# Pacifica (5.176 x 2.297 m, centre 1.461 m ahead), as NAVSIM does for every log; these are the recording cars. AV2
-# files carry no ego size; ScenarioNet's ego length/width are swapped (1.73 x 4.08), so neither file size is read.
-VEHICLES = {"av2": (4.869, 1.852, 1.339),        # Ford Fusion Hybrid, py123d estimate (shared/real README §2)
-            "nuscenes": (4.084, 1.730, 1.385),   # Renault Zoe, py123d estimate (README §4 quirk 1)
-            "pacifica": (world_lib.EGO_L, world_lib.EGO_W, world_lib.EGO_CENTER)}
+# The car that recorded each source, scored as the ego (MetricCache.ego_*): length, width, rear axle -> box centre,
+# wheel base (m). AV2 files have no ego size and ScenarioNet swaps the ego's length and width, so neither is read.
+ego_car = lambda L, W, C, wb: dict(ego_length=L, ego_width=W, ego_rear_axle_to_center=C, ego_wheel_base=wb)
+VEHICLES = {"av2": ego_car(4.869, 1.852, 1.339, 2.850),       # Ford Fusion Hybrid, py123d estimate (README §2)
+            "nuscenes": ego_car(4.084, 1.730, 1.385, 2.588),  # Renault Zoe, py123d estimate (README §4 quirk 1)
+            "navsim": {}}                                     # nuPlan's Pacifica: the MetricCache defaults
 # README §5 type mapping; other AV2 classes (SIGN, STOP_SIGN, DOG, ANIMAL, ...) become generic_object
 AV2_TYPES = {**{k: "vehicle" for k in ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS",
                                          "TRUCK", "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
@@ -46,7 +46,7 @@ SN_TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "bicycl
             "TRAFFIC_BARRIER": "barrier"}
 SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Closed fallback_target_velocity
 RADIUS = 100.0          # m: objects and map kept around the ego (NAVSIM's metric cache map_radius)
-HIST, FUT, KEY = 4, 8, 11   # history poses (incl. current), expert poses, object keyframes (0..5 s)
+HIST, FUT, KEY, CONVERSION = 4, 8, 11, 2   # history poses (incl. now), expert poses, object keyframes, reader version
 INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com/autonomousvision/navsim) and set "
                   "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache (--navsim_metric_cache)")
 
@@ -79,9 +79,8 @@ def to_global(xyh, pose):
     return np.concatenate([xy, wrap(xyh[..., 2:3] + pose[2])], -1) if xyh.shape[-1] > 2 else xy
 
 def ego_status(p_prev, p0, p_next, dt=0.5):
-    """Body-frame velocity and acceleration at p0 from central differences of world poses 0.5 s apart. The real
-    logs have no measured ego dynamics (NAVSIM logs do: ego_dynamic_state); the central difference is the unbiased
-    estimate of the instantaneous value, and uses the pose 0.5 s ahead (the expert's first pose)."""
+    """Body-frame velocity and acceleration at p0 from central differences of world poses 0.5 s apart: the real logs
+    have no measured ego dynamics (NAVSIM's have ego_dynamic_state); central = the unbiased instantaneous estimate."""
     v = (p_next[:2] - p_prev[:2]) / (2 * dt)
     a = (p_next[:2] - 2 * p0[:2] + p_prev[:2]) / dt ** 2
     return rotate(v, -p0[2]), rotate(a, -p0[2])
@@ -105,12 +104,12 @@ def near(poly, pose, r=RADIUS + 20):   # the bounding box of a polygon / polylin
 
 # ------------------------------------------------------------------------------------------------ one sample
 def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, route_xy=None, reference=None,
-               camera=None):
+               camera=None, vehicle="navsim"):
     """Assemble a data.Scene from world-frame parts. poses: (12, 3) ego rear-axle poses at -1.5..4.0 s (index 3 =
     now); vel, acc: (2,) body frame; command: (4,) one-hot, or None -> NAVSIM's rule on the centerline; objects:
     [(track, type, boxes (11, 7) world x, y, heading, length, width, vx, vy, present (11,))]; world: map dict
     (_map_dict); route_xy: (P, 2) the ego's logged path, the route when the map has none; reference: (8, 3) local
-    PDM-Closed poses (NAVSIM's metric cache), else scorer.pdm_closed."""
+    PDM-Closed poses (NAVSIM's metric cache), else scorer.pdm_closed; vehicle: the ego car (VEHICLES key)."""
     p0 = poses[HIST - 1]
     loc = lambda a: world_lib.to_local(np.asarray(a, np.float64), p0)
     tokens, types, boxes, present = [], [], [], []
@@ -136,7 +135,7 @@ def make_scene(token, family, poses, vel, acc, command, objects, world, cfg, rou
                         obj_present=np.array(present, bool).reshape(-1, KEY), drivable_polygons=drivable,
                         drivable_types=dtypes, drivable_holes=holes, lane_polygons=[loc(world["lanes"][i]) for i in li],
                         lane_ids=lane_ids, route_lane_ids=[i for i in lane_ids if i in route_ids], centerline=centerline,
-                        speed_limit=world.get("speed_limit") or SPEED_LIMIT,
+                        speed_limit=world.get("speed_limit") or SPEED_LIMIT, **VEHICLES[vehicle],
                         red_light_polygons=[loc(p) for p in world.get("red_lights", [])]).validate()
     cache.reference = np.asarray(reference, np.float64) if reference is not None else scorer.pdm_closed(cache)
     command = np.asarray(command, np.float32) if command is not None else world_lib.driving_command(centerline)
@@ -158,7 +157,6 @@ def route_lanes(world, route_xy, idx, max_angle=np.pi / 3):
     """On-route lanes: lane polygons holding points of the ego's logged path while heading the same way (< 60 deg)."""
     xy = thin_path(np.asarray(route_xy, np.float64)[:, :2])
     xy = world_lib.resample(xy) if len(xy) > 2 else np.zeros((0, 3))          # a parked ego has no route
-
     def on_route(i):
         p, cl = xy[MplPath(world["lanes"][i][:, :2]).contains_points(xy[:, :2])], world["lane_centers"][i]
         j = np.argmin(np.hypot(cl[None, :, 0] - p[:, None, 0], cl[None, :, 1] - p[:, None, 1]), axis=1)  # (n,)
@@ -239,7 +237,7 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
         objects = [(uid, typ, np.array([rows.get(i + 5 * j, np.zeros(7)) for j in range(KEY)]),
                     np.array([i + 5 * j in rows for j in range(KEY)])) for uid, (typ, rows) in tracks.items()]
         scenes.append(make_scene(f"av2-{log_dir.name[:8]}-{i:03d}", "av2", poses, *ego_status(*poses[2:5]), None,
-                                 objects, world, cfg, route))
+                                 objects, world, cfg, route, vehicle="av2"))
     return scenes
 
 def av2_map(path) -> dict:
@@ -297,7 +295,7 @@ def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     world = scenarionet_map(sd["map_features"])
     return [make_scene(f"nus-{sd['id']}-{i:03d}", "nuscenes", ego[i - 15:i + 41:5], *ego_status(*ego[i - 5:i + 6:5]),
                        None, [(tid, typ, b[i:i + 51:5], v[i:i + 51:5]) for tid, typ, b, v in tracks], world, cfg,
-                       ego[:end, :2]) for i in range(15, end - 50, 5)]
+                       ego[:end, :2], vehicle="nuscenes") for i in range(15, end - 50, 5)]
 
 def scenarionet_map(features) -> dict:
     """ScenarioNet map features: drivable = even-odd area of the `boundary_*` rings (road_segment + road_block; the
@@ -492,8 +490,7 @@ def write_submission(path, tokens, trajectories, team_name, authors, email, inst
     preds = {str(t): Trajectory(np.asarray(p, np.float32)) for t, p in zip(tokens, trajectories)}
     sub = {"team_name": team_name, "authors": authors, "email": email, "institution": institution,
            "country / region": country, "predictions": [preds]}
-    with open(path, "wb") as f:
-        pickle.dump(sub, f)
+    Path(path).write_bytes(pickle.dumps(sub))
     return path
 
 def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None, tokens=None, sensors=True,
@@ -543,14 +540,15 @@ def navsim_splits(devkit=None):
 
 def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=None, **navsim) -> Path:
     """Write the scenes of `splits` (names, or {name: load_source keywords}) into cfg.root in data.py's cache format
-    (meta.json, <split>/shard_*.npz with S_star_<N>.npz, anchors_<N>.npy), so data.load_scenes / data.SceneDataset
-    read them unchanged. Anchors are copied from anchors_root (e.g. the synthetic cache the evaluated planners were
-    trained on) when it has them, else fitted on the train split (else the first split); anchor targets S_star for
-    cfg.n_anchors on cfg.workers processes (0 = all cores). Skips the work when cfg.root holds this source and config."""
+    (meta.json, <split>/shard_*.npz with S_star_<N>.npz, anchors_<N>.npy), so data.load_scenes / data.SceneDataset read
+    them unchanged. Anchors are copied from anchors_root (e.g. the synthetic cache the planners were trained on) when it
+    has them, else fitted on the train split (else the first split); anchor targets S_star for cfg.n_anchors on
+    cfg.workers processes (0 = all cores). Skips the work when cfg.root holds this source, CONVERSION and config."""
     root, conf = Path(cfg.root), json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
     src_root = src_root or (os.environ.get("OPENSCENE_DATA_ROOT", "") if kind == "navsim" else "")
     splits = splits if isinstance(splits, dict) else {sp: dict(split=sp) for sp in splits}
-    source = json.loads(json.dumps(dict(kind=kind, root=str(Path(src_root).resolve()), splits=splits, **navsim), default=str))
+    source = json.loads(json.dumps(dict(kind=kind, root=str(Path(src_root).resolve()), splits=splits, conversion=CONVERSION,
+                                        **navsim), default=str))
     meta = json.loads((root / "meta.json").read_text()) if (root / "meta.json").exists() else {}
     if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
         return root
@@ -609,10 +607,11 @@ class SceneList:
 
 
 # ------------------------------------------------------------------------------------------------ checks, table
-def footprint_ok(scene, vehicle):
-    """Expert poses 0.5..4 s with a given car (VEHICLES): all corners in the drivable area and no overlap with an
+def footprint_ok(scene):
+    """Expert poses 0.5..4 s with the scene's ego car: all corners in the drivable area and no overlap with an
     object box of the same keyframe (the shared/real README's check; no re-simulation). -> (8,) bool."""
-    (L, W, C), c, e = VEHICLES[vehicle], scene.metric_cache, scene.expert
+    c, e = scene.metric_cache, scene.expert
+    L, W, C = c.ego_length, c.ego_width, c.ego_rear_axle_to_center
     corners = world_lib.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
     inside = np.zeros(32, bool)
     for p, holes in zip(c.drivable_polygons, c.drivable_holes or [[]] * len(c.drivable_polygons)):
@@ -648,21 +647,21 @@ def real_table(scenes, ckpts=(), workers=1, device="cpu"):
     ok = np.array([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in res["Human"]])
     fams = sorted({s.family for s in scenes})
     text = [f"Real logs: {len(scenes)} samples ({', '.join(f'{f} {sum(s.family == f for s in scenes)}' for f in fams)});"
-            f" NAVSIM v1.1 PDM score (scorer.py, Pacifica ego), in percent.", "",
+            f" NAVSIM v1.1 PDM score (scorer.py, the recording car as the ego), in percent.", "",
             evaluate.markdown(["Method"] + [c + " ↑" for c in evaluate.COLS], rows), "",
             f"Human NC = 1 and DAC = 1: {ok.sum()}/{len(ok)} = {100 * ok.mean():.1f}% of samples"]
     for f in fams:
         idx = [i for i, s in enumerate(scenes) if s.family == f]
-        fp = sum(footprint_ok(scenes[i], f if f in VEHICLES else "pacifica").sum() for i in idx)
+        fp, c = sum(footprint_ok(scenes[i]).sum() for i in idx), scenes[idx[0]].metric_cache
         pdms = ", ".join(f"{n} {100 * np.nanmean([res[n][i].score[0] for i in idx]):.1f}" for n in res)
-        text.append(f"  {f}: human NC = DAC = 1 in {ok[idx].sum()}/{len(idx)}; expert footprint of the recording car "
-                    f"(no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} poses; "
-                    f"PDMS {pdms}")
+        text.append(f"  {f} (ego {c.ego_length:.3f} x {c.ego_width:.3f} m, wheel base {c.ego_wheel_base:.3f} m): human "
+                    f"NC = DAC = 1 in {ok[idx].sum()}/{len(idx)}; logged expert footprint (no re-simulation) in the "
+                    f"drivable area and clear of objects in {fp}/{8 * len(idx)} poses; PDMS {pdms}")
     return "\n".join(text + notes), res
 
 def show_failures(scenes, res, out, n):
     """PNGs of the first n samples where the human fails NC or DAC: map, objects at t = 0, the logged expert and the
-    scorer's re-simulated human (LQR + bicycle) with its Pacifica box every 0.4 s. Returns the failing indices."""
+    scorer's re-simulated human (LQR + bicycle) with its ego box every 0.4 s. Returns the failing indices."""
     import matplotlib; matplotlib.use("Agg"); import matplotlib.pyplot as plt; import evaluate
     Path(out).mkdir(parents=True, exist_ok=True)
     bad = [i for i, r in enumerate(res["Human"]) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
@@ -670,8 +669,9 @@ def show_failures(scenes, res, out, n):
         sim, (fig, ax) = scorer.simulate(s.metric_cache, s.expert[None])[0][::4], plt.subplots(figsize=(5, 6))
         evaluate.draw_scene(ax, s)
         evaluate.line(ax, s.expert, c="tab:green", marker="o", ms=3, label="logged expert")
-        for k, b in enumerate(world_lib.box_corners(*(sim[:, :2] + world_lib.EGO_CENTER * np.c_[np.cos(sim[:, 2]), np.sin(sim[:, 2])]).T,
-                                               sim[:, 2], world_lib.EGO_L, world_lib.EGO_W)):
+        c, h = s.metric_cache, sim[:, 2]
+        for k, b in enumerate(world_lib.box_corners(*(sim[:, :2] + c.ego_rear_axle_to_center * np.c_[np.cos(h), np.sin(h)]).T,
+                                                    h, c.ego_length, c.ego_width)):
             ax.fill(-b[:, 1], b[:, 0], fc="none", ec="tab:red", lw=0.6, label=None if k else "re-simulated (scored)")
         ax.set_title(f"{s.token}: NC {r.no_at_fault_collisions[0]:g}, DAC {r.drivable_area_compliance[0]:g}", fontsize=9)
         ax.legend(fontsize=7, loc="lower left")

@@ -1,6 +1,8 @@
 """real.py: OpenScene round trip (synthetic scenes exported as OpenScene logs and read back), malformed logs, the
 restricted unpickler, missing-NAVSIM errors, TransFuser camera stitching, and the real logs in ../shared/real (AV2 and
-ScenarioNet nuScenes; skipped when absent): sample counts, frames checked against the raw files, expert NC = DAC = 1."""
+ScenarioNet nuScenes; skipped when absent): sample counts, frames checked against the raw files, the recording car as the
+ego, expert NC = DAC = 1."""
+import dataclasses
 import importlib.util
 import os
 import pickle
@@ -228,18 +230,33 @@ def test_real_sample_counts_and_frames(real_scenes):
 
 @needs_real
 def test_real_expert_scores(real_scenes):
-    """Real drivers rarely crash or leave the road. With the recording car the expert footprint is clear in every
-    pose (the README's independent check: 168/168 AV2, 1400/1400 nuScenes); under the scorer (Pacifica, LQR
-    re-simulation) NC = DAC = 1 on >= 98 % of these samples (AV2 + scenes 0103, 0553; the full-set rate, printed
-    by `python real.py`, is lower: see the README), and Constant Velocity scores clearly below the expert."""
+    """Real drivers rarely crash or leave the road. The ego is the car that recorded the log (README §2 and §4 quirk 1:
+    AV2 Ford Fusion 4.869 x 1.852 m; nuScenes Renault Zoe 4.084 x 1.730 m, whose length and width ScenarioNet swaps).
+    The logged expert footprint is clear in every pose (the README's independent check); under the scorer (LQR
+    re-simulation) the expert scores NC = DAC = 1 on every sample of AV2 + scenes 0103, 0553 but one: 0103-130, where a
+    car's annotation ends at t = 0 and NAVSIM freezes such a single-keyframe track in all frames (spec §1.4). The
+    full-set rate is printed by `python real.py`. Constant Velocity scores clearly below the expert where the ego
+    moves (parked, both plans stand still)."""
     av2, nus = real_scenes
     scenes = av2 + nus["0103"] + nus["0553"]
-    assert all(real.footprint_ok(s, "av2" if s.family == "av2" else "nuscenes").all() for s in scenes)
+    sd = real.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
+    size = sd["tracks"]["ego"]["state"]["length"][0, 0], sd["tracks"]["ego"]["state"]["width"][0, 0]
+    assert np.allclose(size, (1.73, 4.08), atol=0.01)                              # the swap is in the file
+    for s in scenes:
+        c = s.metric_cache
+        want = (4.869, 1.852, 1.339, 2.850) if s.family == "av2" else (4.084, 1.730, 1.385, 2.588)
+        assert (c.ego_length, c.ego_width, c.ego_rear_axle_to_center, c.ego_wheel_base) == want
+        assert real.footprint_ok(s).all()
     cv = lambda s: np.stack([np.arange(1, 9) * 0.5 * np.hypot(*s.velocity), np.zeros(8), np.zeros(8)], 1)
     res = [scorer.score(s.metric_cache, np.stack([s.expert, cv(s)])) for s in scenes]
-    ok = np.mean([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in res])
-    human, const = np.mean([r.score for r in res], axis=0)
-    assert ok >= 0.98, ok
+    bad = [s.token for s, r in zip(scenes, res) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
+    assert bad == ["nus-scene-0103-130"], bad
+    s = scenes[[s.token for s in scenes].index(bad[0])]
+    many = s.metric_cache.obj_present.sum(1) > 1                                   # without single-keyframe tracks
+    clean = dataclasses.replace(s.metric_cache, obj_present=s.metric_cache.obj_present & many[:, None])
+    assert scorer.score(clean, s.expert[None]).no_at_fault_collisions[0] == 1
+    moving = [r.score for s, r in zip(scenes, res) if "0553" not in s.token]      # 0553's ego is parked (quirk 7)
+    human, const = np.mean(moving, axis=0)
     assert human > const + 0.05, (human, const)
 
 
