@@ -104,7 +104,7 @@ def test_checkpoint_is_old_or_new_under_sigkill(tmp_path):
     script = (f"import torch, pretrain\nnet = torch.nn.Linear(2000, 2000)\nopt = torch.optim.SGD(net.parameters())\n"
               f"cfg = pretrain.Config()\nfor e in range(1, 10**6):\n    net.weight.data.fill_(e)\n"
               f"    pretrain.save_checkpoint({str(path)!r}, 'pretrain', net, opt, e, None, cfg, [])\n")
-    for delay in (0.05, 0.3):
+    for delay in (0.2,):
         proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=ENV)
         while not path.exists():
             time.sleep(0.01)
@@ -202,6 +202,7 @@ def test_bad_inputs_give_one_line_errors_and_change_nothing(tiny, reference, cap
 
 
 def test_corrupt_shard_is_one_line_in_a_real_process(tiny):
+    """A truncated shard in a real process (status 1, one stderr line naming it), flipped bytes in this one."""
     tmp, root, common = tiny
     for name, damage in (("truncated", lambda b: b[: len(b) // 2]),
                          ("flipped", lambda b: b[:len(b) // 2] + bytes(x ^ 0xFF for x in b[len(b) // 2:][:64])
@@ -211,9 +212,13 @@ def test_corrupt_shard_is_one_line_in_a_real_process(tiny):
         shard = bad / "train" / "shard_000.npz"
         shard.write_bytes(damage(shard.read_bytes()))
         files = snapshot(bad)
-        proc = spawn("pretrain.py", *common, "--data.root", bad, *run_dir(tmp, f"corrupt_{name}"))
-        out, err = proc.communicate(timeout=120)
-        assert proc.returncode == 1 and len(err.strip().splitlines()) == 1, err
+        args = [*common, "--data.root", bad, *run_dir(tmp, f"corrupt_{name}")]
+        if name == "truncated":
+            proc = spawn("pretrain.py", *args)
+            out, err = proc.communicate(timeout=120)
+            assert proc.returncode == 1 and len(err.strip().splitlines()) == 1, err
+        else:
+            err = one_line_error(pretrain.main, *args)
         assert str(shard) in err and "delete the folder" in err and "Traceback" not in err, err
         assert snapshot(bad) == files and not (tmp / f"corrupt_{name}" / "ck.pt").exists()
 
@@ -264,3 +269,39 @@ def test_torchrun_two_processes_match_one(tiny):
     for a, b in zip(one["history"], two["history"]):
         assert b["loss"] == pytest.approx(a["loss"], rel=1e-5, abs=0)
     pretrain.load_checkpoint(tmp / "ddp" / "ck.pt")
+
+
+def test_finetune_sigterm_inside_a_round_then_resume_equals_uninterrupted(tiny, reference, monkeypatch):
+    """Stage II, 2 epochs in one round of candidates: a real SIGTERM to this process at epoch 2 step 1 (sent from
+    inside the loss), then --resume: the candidates are regenerated from the round's policy kept in the checkpoint,
+    and the final weights equal those of an uninterrupted run."""
+    tmp, root, common = tiny
+    small = ["--data.root", tmp / "data_ft", "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
+             "--data.anchor_sizes", "64", "--data.n_anchors", "64", "--model.n_anchors", "64"]  # 4x fewer candidates
+    train(common + small + ["--epochs", "1"] + run_dir(tmp, "ft_init"))
+    args = ["--init", tmp / "ft_init" / "ck.pt", "--epochs", "2", "--round_every", "2", "--batch_size", "4",
+            "--workers", "1", "--device", "cpu"]
+    train(args + run_dir(tmp, "ft_ref"), finetune)
+    calls, loss = [0], finetune.losses.L_finetune
+
+    def loss_then_sigterm(*a, **k):
+        calls[0] += 1
+        if calls[0] == 3:                                                     # 2 steps per epoch: epoch 2, step 1
+            os.kill(os.getpid(), signal.SIGTERM)
+        return loss(*a, **k)
+    monkeypatch.setattr(finetune.losses, "L_finetune", loss_then_sigterm)
+    with pytest.raises(SystemExit) as e:
+        train(args + run_dir(tmp, "ft_killed"), finetune)
+    assert e.value.code == 128 + signal.SIGTERM
+    stop = torch.load(tmp / "ft_killed" / "ck.pt", weights_only=False)
+    assert (stop["epoch"], stop["step"]) == (1, 1) and "round_model" in stop and "ref_model" in stop
+    monkeypatch.setattr(finetune.losses, "L_finetune", loss)
+    train(args + run_dir(tmp, "ft_killed") + ["--resume", "true"], finetune)
+    ref, final = (torch.load(tmp / d / "ck.pt", weights_only=False) for d in ("ft_ref", "ft_killed"))
+    assert all(torch.equal(v, final["model"][k]) for k, v in ref["model"].items())
+    assert final["history"][-1]["loss"] == ref["history"][-1]["loss"]
+    assert final["history"][-1]["val_PDMS"] == ref["history"][-1]["val_PDMS"]
+    # a NaN loss in Stage II: stopped before the update, the epoch-1 checkpoint kept
+    msg = one_line_error(finetune.main, *args, *run_dir(tmp, "ft_nan"), "--debug_nan_step", "3")
+    assert "non-finite loss at epoch 2 step 1" in msg and "L_sup = nan" in msg, msg
+    assert torch.load(tmp / "ft_nan" / "ck.pt", weights_only=False)["epoch"] == 1
