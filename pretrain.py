@@ -224,6 +224,8 @@ def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, d
     """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states (incl. the data-order generator),
     anchors, resolved config and the log; `extra`: e.g. step and partial sums of an interrupted epoch. Written to a
     temporary file, flushed to disk, then renamed (atomic), so a kill leaves the old checkpoint or the new one."""
+    if not all(torch.isfinite(v).all() for v in net.state_dict().values() if v.is_floating_point()):
+        raise SystemExit(f"non-finite weights at epoch {epoch} (an exploding update?); {path} was not overwritten")
     rng = {**rng_state(), "data": None if data_rng is None else data_rng.get_state()}
     ckpt = {"stage": stage, "model": net.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch,
             "rng": rng, "anchors": None if anchors is None else torch.as_tensor(anchors),
@@ -265,8 +267,7 @@ def load_checkpoint(path, device="cpu"):
     return net.to(device).eval(), ckpt
 
 
-# fields that may change between a run and its --resume: they do not change its numbers (the data may move: its
-# config must match and the anchors are compared)
+# fields that may differ at --resume: they do not change the numbers (a moved data folder: its anchors are compared)
 RUN_ONLY = ("resume", "epochs", "workers", "device", "run_dir", "eval_every", "debug_nan_step", "root")
 
 
@@ -283,8 +284,7 @@ def config_diff(saved, cfg):
 
 
 def check_resume(cfg, stage):
-    """--resume: the checkpoint in cfg.out, which must hold the same stage and configuration as the requested run
-    (checked before any work)."""
+    """--resume: the checkpoint in cfg.out; same stage and configuration as the requested run (before any work)."""
     ckpt = read_checkpoint(cfg.out)
     diff = config_diff(ckpt["config"], cfg)
     if ckpt.get("stage") != stage or diff:
@@ -329,7 +329,7 @@ STOP = {"signal": 0, "pid": None}
 
 
 def catch_stop_signals():
-    def handler(signum, frame):
+    def handler(signum, frame):  # noqa: ARG001
         if os.getpid() != STOP["pid"]:                                        # a forked scoring worker: parent decides
             return
         if STOP["signal"]:
@@ -401,11 +401,6 @@ def all_sum(values, device, world):
     t = torch.tensor(values, dtype=torch.float64, device=device)
     torch.distributed.all_reduce(t)
     return t.tolist()
-
-
-def barrier(world):
-    if world > 1:
-        torch.distributed.barrier()
 
 
 def write_text(path, text):
@@ -607,7 +602,7 @@ def train(cfg, rank, world, device):
     seed_everything(cfg.seed)
 
     # data: generated once (data.build_cache), then read from disk; rank 0 first, the others read what it wrote
-    barrier(world) if rank > 0 else None
+    torch.distributed.barrier() if rank > 0 else None
     try:
         root = build_source(cfg, cfg.data)
         n_anchors = cfg.model.n_anchors if cfg.variant == "emplan" else cfg.data.n_anchors
@@ -623,7 +618,7 @@ def train(cfg, rank, world, device):
                                      cfg.workers)
     except data.CacheError as e:
         raise SystemExit(str(e)) from None
-    barrier(world) if rank == 0 else None
+    torch.distributed.barrier() if rank == 0 and world > 1 else None
     gen = torch.Generator().manual_seed(cfg.seed)                              # data order
     log(f"data {root}: {len(train_set)} train / {len(val_set)} val scenes; device {device}"
         f"{f' x {world} processes' if world > 1 else ''}; variant {cfg.variant}; run folder {cfg.run_dir}")
