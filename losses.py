@@ -53,7 +53,8 @@ class LossConfig:
     z0_clamp: bool = arg(False, "clamp z0 >= 0 as TRL / HALOs do for their KL estimate (paper: no clamp)")
     lambda_kto: float = arg(1.0, "weight of L_KTO (paper silent)")
     lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)")
-    sup: str = arg("reward", "reward (paper, Table VI best) | score (Table VI 'KTO + Score Sup.') | none")
+    sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table VI "
+                             "'KTO + Score Sup.') | none")
 
 
 # ----------------------------------------------------------------------------- Stage I
@@ -236,8 +237,18 @@ def L_KTO(r: Tensor, z0: Tensor, D_pos: Tensor, D_neg: Tensor, cfg: LossConfig) 
 
 
 def L_reward_sup(R: Tensor, R_star: Tensor) -> Tensor:
-    """Reward supervision over all candidates: mean squared error between the predicted R (B, K) and the evaluator's
-    R* (B, K) of the same refined candidates (paper: 'reward supervision'; the form is ours)."""
+    """Reward supervision (paper: 'reward supervision'; the form is ours): cross-entropy from the evaluator's policy
+    pi* = softmax_y R* to pi_theta = softmax_y R (Eq. 7) over all K candidates, mean over scenes. R, R_star (B, K).
+    It is invariant to a per-scene shift of R, so it teaches the ranking of the candidates without forcing the heads
+    to reproduce R*'s absolute level (log 1e-3 = -6.9 for every failed metric), which Stage I's focal loss never
+    calibrated them to. Minimised (for fixed R*) at R = R* + c."""
+    return -(R_star.detach().softmax(-1) * R.log_softmax(-1)).sum(-1).mean()
+
+
+def L_reward_mse(R: Tensor, R_star: Tensor) -> Tensor:
+    """Our first form of reward supervision (--loss.sup reward_mse): mean squared error between R (B, K) and R* (B, K).
+    It starts near 24 against L_KTO ~0.5 and drags every head toward R*'s clipped scale; on our benchmark it made
+    Stage II lower PDMS (README, Table VI), so it is kept only as an ablation."""
     return F.mse_loss(R, R_star.detach())
 
 
@@ -267,12 +278,14 @@ def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval
     l_kto = L_KTO(r, z0, D_pos, D_neg, cfg)                                    # Eq. (10)
     if cfg.sup == "reward":
         l_sup = L_reward_sup(out["R"], R_star)
+    elif cfg.sup == "reward_mse":
+        l_sup = L_reward_mse(out["R"], R_star)
     elif cfg.sup == "score":
         l_sup = L_score_sup(out, S_eval, log_S_im_star, cfg)
     elif cfg.sup == "none":
         l_sup = torch.zeros((), device=r.device)
     else:
-        raise ValueError(f"sup must be 'reward', 'score' or 'none', got {cfg.sup!r}")
+        raise ValueError(f"sup must be 'reward', 'reward_mse', 'score' or 'none', got {cfg.sup!r}")
     loss = cfg.lambda_kto * l_kto + cfg.lambda_sup * l_sup
 
     def masked_mean(x, m):

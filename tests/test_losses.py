@@ -322,7 +322,7 @@ def make_stage2(K=16, B=3, seed=6):
     return out, R_ref, cand, S_eval, expert
 
 
-@pytest.mark.parametrize("sup", ["reward", "score", "none"])
+@pytest.mark.parametrize("sup", ["reward", "reward_mse", "score", "none"])
 def test_finetune_pi_ref_gets_no_gradient_and_terms_are_logged(sup):
     out, R_ref, cand, S_eval, expert = make_stage2()
     cfg = kto_cfg(top_frac=1.0, tau_high=-0.9, tau_low=-2.0, sup=sup)
@@ -339,11 +339,30 @@ def test_finetune_pi_ref_gets_no_gradient_and_terms_are_logged(sup):
     assert t["R_star_pos"] > -0.9 > -2.0 > t["R_star_neg"]
 
 
-def test_reward_supervision_pulls_R_toward_the_evaluator():
+def test_reward_mse_pulls_R_toward_the_evaluator():
     R = torch.zeros(1, 3, dtype=D64, requires_grad=True)
     R_star = torch.tensor([[-1.0, 0.0, 1.0]], dtype=D64, requires_grad=True)
-    Lo.L_reward_sup(R, R_star).backward()
+    Lo.L_reward_mse(R, R_star).backward()
     assert R.grad[0, 0] > 0 and R.grad[0, 1] == 0 and R.grad[0, 2] < 0 and R_star.grad is None
+
+
+def test_reward_supervision_is_cross_entropy_to_softmax_R_star():
+    # hand computation: R = 0 (uniform pi_theta over 3), R* = (-1, 0, 1): pi* = e^(R*) / (e^-1 + 1 + e)
+    R = torch.zeros(1, 3, dtype=D64, requires_grad=True)
+    R_star = torch.tensor([[-1.0, 0.0, 1.0]], dtype=D64, requires_grad=True)
+    loss = Lo.L_reward_sup(R, R_star)
+    loss.backward()
+    Z = math.exp(-1) + 1 + math.e
+    p_star = [math.exp(-1) / Z, 1 / Z, math.e / Z]
+    assert loss.item() == pytest.approx(math.log(3))              # -sum p* log(1/3)
+    for k in range(3):                                              # d/dR_k = pi_theta_k - pi*_k
+        assert R.grad[0, k].item() == pytest.approx(1 / 3 - p_star[k], abs=1e-12)
+    assert R_star.grad is None
+    # invariant to a per-scene shift of R; minimised at R = R* + c with the entropy of pi* as its value
+    shifted = Lo.L_reward_sup(R_star.detach() - 7.0, R_star)
+    assert shifted.item() == pytest.approx(-sum(p * math.log(p) for p in p_star), abs=1e-12)
+    assert shifted.item() < loss.item()
+    assert Lo.L_reward_sup(torch.tensor([[1.0, 2.0, 3.0]], dtype=D64), R_star).item() == pytest.approx(shifted.item())
 
 
 @pytest.mark.parametrize("case", ["no_pos", "no_neg", "no_ref", "none_kept_split", "all_empty"])
