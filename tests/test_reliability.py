@@ -6,6 +6,7 @@ single-process run with the same global batch."""
 import dataclasses
 import hashlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -165,7 +166,7 @@ def test_bad_inputs_give_one_line_errors_and_change_nothing(tiny, reference, cap
     torch.save(moved, tmp / "moved.pt")                                       # its data folder is gone
     (tmp / "cut.pt").write_bytes(ck.read_bytes()[:5000])                     # a truncated checkpoint
     other = tmp / "other_anchors"                                             # the same data with other anchors
-    os.system(f"cp -r {root} {other}")
+    shutil.copytree(root, other)
     np.save(other / "anchors_256.npy", np.load(other / "anchors_256.npy") * 1.01)
     files = snapshot(tmp)
     # a missing or empty data folder (evaluate reads what pretrain built; finetune reads the data of its checkpoint)
@@ -208,7 +209,7 @@ def test_corrupt_shard_is_one_line_in_a_real_process(tiny):
                          ("flipped", lambda b: b[:len(b) // 2] + bytes(x ^ 0xFF for x in b[len(b) // 2:][:64])
                           + b[len(b) // 2 + 64:])):
         bad = tmp / f"data_{name}"
-        os.system(f"cp -r {root} {bad}")
+        shutil.copytree(root, bad)
         shard = bad / "train" / "shard_000.npz"
         shard.write_bytes(damage(shard.read_bytes()))
         files = snapshot(bad)
