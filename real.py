@@ -630,8 +630,8 @@ def real_table(scenes, ckpts=(), workers=1, device="cpu"):
     """Table I layout (NC, DAC, EP, TTC, C, PDMS in %) on the scenes: Human, PDM-Closed, Constant Velocity and the
     given checkpoints whose input is ego status or the BEV (no cameras here). Returns (text, per-method results)."""
     import evaluate, pretrain                        # lazy: evaluate.py imports this file (--source real)
-    plans, notes, rows, res = {n: evaluate.rule_plans(how, scenes) for n, how in (("Human", "expert"), (
-        "PDM-Closed", "pdm_closed"), ("Constant Velocity", "constant_velocity"))}, [], [], {}
+    plans, notes, rows, res = {n: evaluate.rule_plans(how, scenes)[0] for n, how in (("Human", "expert"), (
+        "PDM-Closed", "pdm_closed"), ("Constant Velocity", "constant_velocity"))}, [], [], {}   # (plans, failures)[0]
     for p in ckpts:
         net, ck = pretrain.load_checkpoint(p, device)
         if net.cfg.variant != "ego_mlp" and (net.cfg.input_mode != "bev" or tuple(ck["config"]["data"]["bev_hw"]) !=

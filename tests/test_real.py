@@ -260,6 +260,13 @@ def test_real_expert_scores(real_scenes):
     assert human > const + 0.05, (human, const)
 
 
+@needs_real
+def test_real_table_rows(real_scenes):
+    """real.py's table (the rule rows through evaluate.rule_plans and pretrain.score_many) on a few AV2 samples."""
+    text, res = real.real_table(real_scenes[0][:3])
+    assert all(f"| {n} |" in text for n in ("Human", "PDM-Closed", "Constant Velocity")) and len(res["Human"]) == 3
+    assert "Human NC = 1 and DAC = 1: 3/3" in text and "ego 4.869 x 1.852 m" in text
+
 def test_build_cache_feeds_the_dataset(tmp_path):
     if not (REAL / "av2").is_dir():
         pytest.skip(f"real logs not found at {REAL}")
