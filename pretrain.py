@@ -517,7 +517,8 @@ class DenseTargets(torch.utils.data.Dataset):
             res = score_many(caches, [anchors[self.blocks[b]] for b in self.block_of], workers, "dense targets")
             self.S = np.stack([np.stack([getattr(r, k) for k in METRIC_FIELDS], -1) for r in res])  # (n, block, 5)
             self.S = np.nan_to_num(self.S).astype(np.float32)
-            np.savez(cache_path, S_star=self.S)
+            np.savez(f"{cache_path}.tmp.npz", S_star=self.S)                  # atomic: a kill leaves no torn file
+            os.replace(f"{cache_path}.tmp.npz", cache_path)
             print(f"dense targets: {len(base)} scenes x {block} anchors scored in {time.time() - t0:.0f} s "
                   f"-> {cache_path}")
 
