@@ -9,7 +9,7 @@ forward, y left, heading CCW in radians; 4 history poses (-1.5..0 s) and 8 futur
 The scenes come from world.py (a lane graph with ten scenario families, IDM agents, a privileged expert, cameras
 and BEV); this file samples them into train/val/test, fits the anchors, scores them (scorer.py) and caches it all.
 """
-import argparse, contextlib, ctypes, hashlib, json, multiprocessing, os, pickle, time, zipfile
+import argparse, contextlib, ctypes, hashlib, json, multiprocessing, os, pickle, shutil, time, zipfile
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import List, Optional
@@ -240,9 +240,10 @@ def build_cache(cfg: DataConfig, rebuild=True) -> Path:
         if not rebuild:
             raise CacheError(f"{root} was built with another config ({'; '.join(diff[:4]) or 'format'}); nothing "
                              "was changed: pass the flags it was built with, another --root, or delete the folder")
-        print(f"{root}: config or format changed, regenerating")
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "meta.json").unlink(missing_ok=True)
+        print(f"{root}: config or format changed, regenerating (the old cache stays until the new one is complete)")
+    final, root = root, root.with_name(root.name + ".building")               # built aside, swapped in at the end,
+    shutil.rmtree(root, ignore_errors=True)                                   # so a failing build deletes nothing
+    root.mkdir(parents=True)
     t0, times, redraws = time.time(), {}, {}
     sizes = {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test}
     with _workers(cfg) as pool:
@@ -269,7 +270,16 @@ def build_cache(cfg: DataConfig, rebuild=True) -> Path:
     meta = dict(format=FORMAT_VERSION, config=_cfg(cfg), counts=sizes, redraws=redraws, time_s=times,
                 workers=cfg.workers or os.cpu_count())
     (root / "meta.json").write_text(json.dumps(meta, indent=1))
-    return root
+    if final.exists():
+        old = final.with_name(final.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+        root.rename(final)
+        shutil.rmtree(old)
+    else:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        root.rename(final)
+    return final
 
 
 def read_meta(root):

@@ -198,6 +198,25 @@ def test_config_change_regenerates(tiny, tmp_path):
     assert len(data.load_scenes(changed.root, "test")) == 3
 
 
+def test_failing_rebuild_leaves_the_old_cache_intact(tiny, tmp_path, monkeypatch):
+    cfg, _ = tiny
+    small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 12, "n_val": 2, "n_test": 2,
+                               "workers": 1})
+    root = data.build_cache(small)
+    before = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    make_scene = data.make_scene
+
+    def dies_on_test(args):
+        if args[1] == "test":
+            raise RuntimeError("killed mid-build")
+        return make_scene(args)
+    monkeypatch.setattr(data, "make_scene", dies_on_test)
+    with pytest.raises(RuntimeError, match="killed mid-build"):
+        data.build_cache(data.DataConfig(**{**small.__dict__, "n_test": 3}))
+    after = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    assert after == before and len(data.load_scenes(root, "test")) == 2
+
+
 def test_world_never_imports_data_and_data_reexports_its_names():
     """Data flows one way (world.py never imports data.py); the world's names other files use as data.X stay."""
     import subprocess
