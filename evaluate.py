@@ -82,7 +82,9 @@ ABLATIONS = {  # Table: (row label, checkpoint, command); the Stage I checkpoint
     "VI": [("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
            ("KTO + Score Sup.", "finetune_scoresup.pt",
             "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
-           ("KTO + Reward Sup.", "finetune.pt", "python finetune.py")],
+           ("KTO + Reward Sup.", "finetune.pt", "python finetune.py"),
+           ("KTO + Reward Sup., MSE form", "finetune_mse.pt",
+            "python finetune.py --loss.sup reward_mse --out checkpoints/finetune_mse.pt")],
 }
 COLS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
@@ -401,6 +403,12 @@ def main(argv=None):
                     extra = [f"{latency_ms(net, dataset, device, cfg.latency_repeats):.1f} ms",
                              f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M"]
                 rows_a.append([label] + [f"{summ[c]:.1f}" for c in COLS] + extra)
+            if tab == "IV" and (ckdir / "pretrain.pt").is_file():  # the offset's own effect, within one model:
+                net, _ = load_checkpoint(ckdir / "pretrain.pt", device)  # its choice with the offsets taken away
+                R = predict(net, dataset, device, keys=("R",))["R"]                 # (n, N)
+                raw = net.V.detach().cpu().numpy()[R.argmax(-1)]                   # (n, 8, 3) the chosen raw anchors
+                summ = summarise(score_many(caches, raw[:, None], cfg.workers, robust=True))
+                rows_a.append(["offset on, SFLoss on; offsets removed at test"] + [f"{summ[c]:.1f}" for c in COLS])
             head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
             parts.append(f"Table {tab}\n\n" + markdown(head, rows_a) + ("\n\n" + "\n".join(miss) if miss else ""))
         text3 = "\n\n".join(parts) + "\n"

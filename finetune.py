@@ -3,6 +3,7 @@
     python finetune.py                                   # checkpoints/pretrain.pt -> checkpoints/finetune.pt, runs/finetune/
     python finetune.py --preset paper                    # the paper's 10 epochs (GPU)
     python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt     # Table VI 'KTO + Score Sup.'
+    python finetune.py --loss.sup reward_mse --out checkpoints/finetune_mse.pt     # Table VI, our first (MSE) form
     python finetune.py --seed 1 --init checkpoints/seed1/pretrain.pt --out checkpoints/seed1/finetune.pt
     python finetune.py --resume true                     # continue an interrupted run from its --out checkpoint
     torchrun --nproc_per_node=2 finetune.py              # K processes (DDP; NCCL on GPUs, gloo on CPU); same global batch
