@@ -29,7 +29,6 @@ from matplotlib.patches import Polygon  # noqa: E402
 import data  # noqa: E402
 import real  # noqa: E402
 import scorer  # noqa: E402
-import world  # noqa: E402
 from model import arg  # noqa: E402
 from pretrain import (check_writable, load_checkpoint, parse_config, pick_device, predict,  # noqa: E402
                       read_checkpoint, score_many, summarise, to_device)
@@ -185,7 +184,7 @@ def draw_scene(ax, scene, extent=(-10.0, 50.0, -22.0, 22.0)):
                              zorder=3))
         fut = c.obj_boxes[m, 1:9][c.obj_present[m, 1:9]]                     # positions 0.5..4 s
         ax.plot(-fut[:, 1], fut[:, 0], ".", c=col, ms=2, alpha=0.6, zorder=3)
-    ego = scorer_box(world.EGO_CENTER, 0.0, 0.0, world.EGO_L, world.EGO_W)
+    ego = scorer_box(c.ego_rear_axle_to_center, 0.0, 0.0, c.ego_length, c.ego_width)   # the scored car
     ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="w", ec="k", lw=1.0, zorder=4))
     x0, x1, y0, y1 = extent
     ax.set_xlim(-y1, -y0)
@@ -290,6 +289,10 @@ def main(argv=None):
     t_start = time.time()
     device = pick_device(cfg.device)
     ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
+    if cfg.source == "real":  # never overwrite the synthetic tables; the bev checkpoints of checkpoints/real by default
+        out = out / "real" if cfg.out_dir == Config().out_dir else out
+        if cfg.ckpt_dir == Config().ckpt_dir and Path("checkpoints/real").is_dir():
+            ckdir = Path("checkpoints/real")
     check_writable(out / "csv", out / "figures")
     torch.manual_seed(0)
 
@@ -352,8 +355,11 @@ def main(argv=None):
                 continue
             mc = read_checkpoint(paths[0])["config"]["model"]
             if cfg.source == "real" and mc["input_mode"] == "camera" and mc["variant"] != "ego_mlp":
+                bev = (f"python finetune.py --init checkpoints/real/pretrain.pt --out checkpoints/real/{how}"
+                       if how.startswith("finetune") else
+                       f"{cmd.split(' --out ')[0]} --model.input_mode bev --out checkpoints/real/{how}")
                 missing.append((name, [f"{paths[0]} has camera input (none in the real logs)"],
-                                f"{cmd} --model.input_mode bev"))
+                                f"{bev}; then --ckpt_dir checkpoints/real"))
                 continue
             got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
             summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
@@ -373,7 +379,7 @@ def main(argv=None):
               f"{out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
     for name, paths, cmd in missing:
         notes.append(f"missing {name}: {', '.join(paths)} (train with `{cmd}`)")
-    text = "Table I (our benchmark)\n\n" + table1 + "\n\n" + "\n".join(notes) + "\n"
+    text = ("Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)") + "\n\n" + table1 + "\n\n" + "\n".join(notes) + "\n"
     (out / "table1.md").write_text(text)
     print("\n" + text)
     if cfg.submission and "EMPlan" in plans_all:
