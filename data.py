@@ -23,8 +23,7 @@ import scorer
 import world
 from scorer import MetricCache
 # the world's names, kept reachable as data.X for code written against the earlier single-file data.py
-from world import (EGO_CENTER, EGO_L, EGO_W, FAMILIES, box_corners, driving_command, extend,  # noqa: F401
-                   render_bev, resample, to_local)
+from world import FAMILIES
 
 FORMAT_VERSION = 2
 SPLITS = {"train": 1, "val": 2, "test": 3}               # disjoint seed streams

@@ -217,11 +217,8 @@ def test_failing_rebuild_leaves_the_old_cache_intact(tiny, tmp_path, monkeypatch
     assert after == before and len(data.load_scenes(root, "test")) == 2
 
 
-def test_world_never_imports_data_and_data_reexports_its_names():
-    """Data flows one way (world.py never imports data.py); the world's names other files use as data.X stay."""
+def test_world_never_imports_data():
+    """Data flows one way: world.py never imports data.py."""
     import subprocess
     code = "import sys, world; sys.exit(int('data' in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1]).returncode == 0
-    for name in ("EGO_L", "EGO_W", "EGO_CENTER", "FAMILIES", "box_corners", "driving_command", "extend", "render_bev",
-                 "resample", "to_local"):
-        assert getattr(data, name) is getattr(world, name), name
