@@ -22,9 +22,9 @@ import csv
 import inspect
 import io
 import json
+import math
 import os
 import random
-import math
 import re
 import signal
 import sys
