@@ -82,6 +82,8 @@ ABLATIONS = {  # Table: (row label, checkpoint, command); the Stage I checkpoint
            ("KTO + Score Sup.", "finetune_scoresup.pt",
             "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
            ("KTO + Reward Sup.", "finetune.pt", "python finetune.py"),
+           ("KTO + Reward Sup., 10 epochs (paper)", "finetune_e10.pt",
+            "python finetune.py --epochs 10 --out checkpoints/finetune_e10.pt"),
            ("KTO + Reward Sup., MSE form", "finetune_mse.pt",
             "python finetune.py --loss.sup reward_mse --out checkpoints/finetune_mse.pt")],
 }
