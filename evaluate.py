@@ -79,13 +79,13 @@ ABLATIONS = {  # Table: (row label, checkpoint, command); the Stage I checkpoint
           ("N = 256", "pretrain.pt", "python pretrain.py"),
           ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
     "VI": [("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
-           ("KTO + Score Sup.", "finetune_scoresup.pt",
-            "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
-           ("KTO + Reward Sup.", "finetune.pt", "python finetune.py"),
-           ("KTO + Reward Sup., 10 epochs (paper)", "finetune_e10.pt",
-            "python finetune.py --epochs 10 --out checkpoints/finetune_e10.pt"),
-           ("KTO + Reward Sup., MSE form", "finetune_mse.pt",
-            "python finetune.py --loss.sup reward_mse --out checkpoints/finetune_mse.pt")],
+           ("KTO + Score Sup., 4 epochs", "finetune_scoresup.pt",
+            "python finetune.py --epochs 4 --loss.sup score --out checkpoints/finetune_scoresup.pt"),
+           ("KTO + Reward Sup., 4 epochs", "finetune_e4.pt",
+            "python finetune.py --epochs 4 --out checkpoints/finetune_e4.pt"),
+           ("KTO + Reward Sup., MSE form, 4 epochs", "finetune_mse.pt",
+            "python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt"),
+           ("KTO + Reward Sup., 10 epochs (paper; default)", "finetune.pt", "python finetune.py")],
 }
 COLS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 

@@ -1,9 +1,9 @@
 """Stage II of EMPlan (paper Sec. III-C): reward-guided fine-tuning, reward supervision + L_KTO (Eq. 6-10).
 
     python finetune.py                                   # checkpoints/pretrain.pt -> checkpoints/finetune.pt, runs/finetune/
-    python finetune.py --preset paper                    # the paper's 10 epochs (GPU)
-    python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt     # Table VI 'KTO + Score Sup.'
-    python finetune.py --loss.sup reward_mse --out checkpoints/finetune_mse.pt     # Table VI, our first (MSE) form
+    python finetune.py --preset paper                    # new candidates every epoch, 16 scoring workers (GPU)
+    python finetune.py --epochs 4 --loss.sup score --out checkpoints/finetune_scoresup.pt   # Table VI 'KTO + Score Sup.'
+    python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt   # Table VI, our first form
     python finetune.py --seed 1 --init checkpoints/seed1/pretrain.pt --out checkpoints/seed1/finetune.pt
     python finetune.py --resume true                     # continue an interrupted run from its --out checkpoint
     torchrun --nproc_per_node=2 finetune.py              # K processes (DDP; NCCL on GPUs, gloo on CPU); same global batch
@@ -62,7 +62,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig, metadata={"cli": False})
 
 
-PRESETS = {"tiny": {"epochs": 4, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
+PRESETS = {"tiny": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
 
 
 def collect_candidates(net, train_set, caches, device, workers):
