@@ -240,6 +240,9 @@ def build_cache(cfg: DataConfig, rebuild=True) -> Path:
             raise CacheError(f"{root} was built with another config ({'; '.join(diff[:4]) or 'format'}); nothing "
                              "was changed: pass the flags it was built with, another --root, or delete the folder")
         print(f"{root}: config or format changed, regenerating (the old cache stays until the new one is complete)")
+    elif root.is_dir() and any(root.iterdir()):  # the swap below replaces root: never a folder that is not a cache
+        raise CacheError(f"{root} is not empty and holds no dataset cache (no meta.json); nothing was changed: "
+                         "choose another --data.root or empty it")
     final, root = root, root.with_name(root.name + ".building")               # built aside, swapped in at the end,
     shutil.rmtree(root, ignore_errors=True)                                   # so a failing build deletes nothing
     root.mkdir(parents=True)

@@ -412,7 +412,7 @@ def main(argv=None):
                              f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M"]
                 rows_a.append([label] + [f"{summ[c]:.1f}" for c in COLS] + extra)
             if tab == "IV" and (ckdir / "pretrain.pt").is_file():  # the offset's own effect, within one model:
-                net, _ = load_checkpoint(ckdir / "pretrain.pt", device)  # its choice with the offsets taken away
+                net = run(ckdir / "pretrain.pt", "pretrain")[3]       # its choice with the offsets taken away
                 R = predict(net, dataset, device, keys=("R",))["R"]                 # (n, N)
                 raw = net.V.detach().cpu().numpy()[R.argmax(-1)]                   # (n, 8, 3) the chosen raw anchors
                 summ = summarise(score_many(caches, raw[:, None], cfg.workers, robust=True))

@@ -217,6 +217,14 @@ def test_failing_rebuild_leaves_the_old_cache_intact(tiny, tmp_path, monkeypatch
     assert after == before and len(data.load_scenes(root, "test")) == 2
 
 
+def test_a_folder_that_is_not_a_cache_is_never_replaced(tiny, tmp_path):
+    cfg, _ = tiny
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(data.CacheError, match="holds no dataset cache"):
+        data.build_cache(data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path)}))
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"] and (tmp_path / "notes.txt").read_text() == "mine"
+
+
 def test_world_never_imports_data():
     """Data flows one way: world.py never imports data.py."""
     import subprocess
