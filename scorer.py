@@ -117,6 +117,12 @@ class MetricCache:
     def __getstate__(self):                      # never pickle the per-scene precomputation
         return {k: v for k, v in self.__dict__.items() if k != "_prep"}
 
+# The paper's five sub-scores (Eq. 6, Table I) in the project's one order, and the PDMResults field of each. Every
+# (K, 5) array of sub-scores (S*_sim, S_sim, S_eval) has its columns in this order; PDMResults.subscores() builds one.
+METRICS = ("NC", "DAC", "EP", "TTC", "C")
+METRIC_FIELDS = ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "time_to_collision_within_bound",
+                 "comfort")
+
 @dataclass
 class PDMResults:
     """Per-candidate PDM sub-scores, (K,) arrays; NaN where `valid` is False (NAVSIM's PDMResults + valid)."""
@@ -129,6 +135,10 @@ class PDMResults:
     score: np.ndarray
     valid: np.ndarray
     progress_raw: Optional[np.ndarray] = None    # m, centre progress along the centerline (before NC*DAC masking)
+
+    def subscores(self) -> np.ndarray:
+        """(K, 5) float array of NC, DAC, EP, TTC, C (METRICS order)."""
+        return np.stack([getattr(self, k) for k in METRIC_FIELDS], -1)
 
 
 # ------------------------------------------------------------------------------------------------ per-scene prep
@@ -633,16 +643,27 @@ def _forecast_cache(cache: MetricCache) -> MetricCache:
 CSV_COLUMNS = ("token", "valid", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
                "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score")
 
-def write_csv(path, tokens, results) -> float:
-    """NAVSIM's CSV (spec §4): an unnamed index column, one row per scene, then the `average` row = mean over valid
-    rows of each column (per-scene scores averaged, never recombined). `results`: one PDMResults with (N,) arrays
-    (one row per scene) or a list of per-scene PDMResults of length 1. Returns the average score."""
+def _columns(results):
+    """{CSV column: (N,) array} of one PDMResults with (N,) arrays or a list of per-scene PDMResults of length 1."""
     results = [results] if isinstance(results, PDMResults) else results
-    cols = {c: np.concatenate([np.atleast_1d(getattr(r, c)) for r in results]) for c in CSV_COLUMNS[1:]}  # (N,)
+    return {c: np.concatenate([np.atleast_1d(getattr(r, c)) for r in results]) for c in CSV_COLUMNS[1:]}
+
+def average(results) -> dict:
+    """NAVSIM's `average` row: {metric column: mean over the valid rows} (per-scene scores averaged, never
+    recombined; NaN if no row is valid), plus "n_invalid". `results` as for write_csv."""
+    cols = _columns(results)
+    avg = {m: float(np.nanmean(cols[m])) if np.any(~np.isnan(cols[m])) else float("nan") for m in CSV_COLUMNS[2:]}
+    return {**avg, "n_invalid": int((~cols["valid"].astype(bool)).sum())}
+
+def write_csv(path, tokens, results) -> float:
+    """NAVSIM's CSV (spec §4): an unnamed index column, one row per scene, then the `average` row (see `average`).
+    `results`: one PDMResults with (N,) arrays (one row per scene) or a list of per-scene PDMResults of length 1.
+    Returns the average score."""
+    cols = _columns(results)
     if len(cols["score"]) != len(tokens):
         raise ValueError(f"write_csv: {len(tokens)} tokens for {len(cols['score'])} result rows")
     metrics, fmt = CSV_COLUMNS[2:], lambda x: "" if np.isnan(x) else repr(float(x))
-    avg = [float(np.nanmean(cols[m])) if np.any(~np.isnan(cols[m])) else float("nan") for m in metrics]
+    avg = [average(results)[m] for m in metrics]
     with open(path, "w", newline="") as fh:
         rows = [[i, tok, bool(cols["valid"][i])] + [fmt(cols[m][i]) for m in metrics] for i, tok in enumerate(tokens)]
         csv.writer(fh).writerows([[""] + list(CSV_COLUMNS)] + rows +
