@@ -2,17 +2,19 @@
 
     python evaluate.py                      # Table I + Table II + figures, for every method whose checkpoint exists
     python evaluate.py --seeds 0 1 2        # EMPlan rows as mean +- std over checkpoints/seed{s}/{pretrain,finetune}.pt
-    python evaluate.py --ablations true     # also Tables IV (offset, SFLoss), V (N, latency), VI (fine-tuning objective)
+    python evaluate.py --ablations          # also Tables IV (offset, SFLoss), V (N, latency), VI (fine-tuning objective)
+    python evaluate.py --source real        # the real logs of ../shared/real (BEV-input planners of checkpoints/real)
+    python evaluate.py --source real --show 12   # + PNGs of the real-log samples where the human fails NC or DAC
 
 Every method is scored by scorer.py (NAVSIM v1.1 PDM score) on the same split and writes one NAVSIM-format CSV,
 results/csv/<method>.csv (a row per scene and the `average` row). Table columns are NAVSIM's average row in percent:
 the mean over valid scenes of each sub-score, and PDMS = the mean of the per-scene scores (never recombined).
 A method whose checkpoint is missing is listed with the command that trains it.
 Outputs: results/table1.md (+ table2.md, ablations.md), results/csv/, results/figures/{fig3_qualitative,
-fig5_rewards,training_curves}.png.
+fig5_rewards,training_curves}.png; with --source real: results/real/ (and results/real/show/ with --show).
 """
 import dataclasses
-import json
+import pickle
 import statistics
 import time
 from dataclasses import dataclass
@@ -25,13 +27,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
+from matplotlib.path import Path as MplPath  # noqa: E402
 
 import data  # noqa: E402
 import real  # noqa: E402
 import scorer  # noqa: E402
-from model import arg  # noqa: E402
-from pretrain import (check_writable, load_checkpoint, parse_config, pick_device, predict,  # noqa: E402
-                      read_checkpoint, score_many, summarise, to_device)
+import world  # noqa: E402
+from common import (check_writable, load_checkpoint, pick_device, predict, read_checkpoint,  # noqa: E402
+                    score_many, summarise, to_device)
+from config import arg, from_dict, parse_config  # noqa: E402
 
 
 @dataclass
@@ -39,17 +43,19 @@ class Config:
     ckpt_dir: str = arg("checkpoints", "folder holding the checkpoints named in METHODS and ABLATIONS")
     out_dir: str = arg("results", "tables, CSVs and figures are written here")
     data_root: str = arg("", "dataset folder (default: the one stored in the EMPlan checkpoint)")
-    split: str = arg("test", "split to evaluate (test | val)")
+    split: str = arg("test", "split to evaluate", choices=("test", "val"))
     seeds: Tuple[int, ...] = arg((), "EMPlan rows over checkpoints/seed{s}/pretrain.pt and finetune.pt (mean +- std)")
     ablations: bool = arg(False, "also Tables IV, V, VI from the ablation checkpoints")
     figures: bool = arg(True, "write the figures")
-    n_scenes: int = arg(4, "test scenes per figure")
-    latency_repeats: int = arg(30, "timed batch-1 forward passes per model (median reported)")
-    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda")
-    workers: int = arg(2, "processes that run scorer.py")
+    n_scenes: int = arg(4, "test scenes per figure", lo=1)
+    latency_repeats: int = arg(30, "timed batch-1 forward passes per model (median reported)", lo=1)
+    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda", choices=("auto", "cpu", "cuda"))
+    workers: int = arg(2, "processes that run scorer.py", lo=1)
     source: str = arg("synthetic", "synthetic | navsim (the cache pretrain.py --source navsim built) | real (AV2 + "
-                                   "nuScenes logs in --source_root; BEV-input and ego-status planners only)")
+                                   "nuScenes logs in --source_root; BEV-input and ego-status planners only)",
+                      choices=("synthetic", "navsim", "real"))
     source_root: str = arg("../shared/real", "--source real: folder holding av2/ and nuscenes_scenarionet/")
+    show: int = arg(0, "--source real: PNGs of this many samples where the human fails NC or DAC (<out>/show)", lo=0)
     submission: str = arg("", "also write NAVSIM's submission pickle of EMPlan's plans here (needs navsim)")
     submission_meta: str = arg("team,authors,email,institution,country",
                                "team_name, authors, email, institution, country / region of the submission")
@@ -87,7 +93,7 @@ ABLATIONS = {  # Table: (row label, checkpoint, command); the Stage I checkpoint
             "python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt"),
            ("KTO + Reward Sup., 10 epochs (paper; default)", "finetune.pt", "python finetune.py")],
 }
-COLS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
+COLS = scorer.METRICS + ("PDMS",)
 
 
 # ----------------------------------------------------------------------------- planners
@@ -180,13 +186,14 @@ def draw_scene(ax, scene, extent=(-10.0, 50.0, -22.0, 22.0)):
         if not c.obj_present[m, 0]:
             continue
         x, y, h, length, width = c.obj_boxes[m, 0, :5]
-        corners = scorer_box(x, y, h, length, width)
+        corners = world.box_corners(np.asarray(x), np.asarray(y), np.asarray(h), length, width)
         col = OBJ_COLORS.get(typ, "0.35")
         ax.add_patch(Polygon(np.c_[-corners[:, 1], corners[:, 0]], closed=True, fc=col, ec="k", lw=0.4, alpha=0.8,
                              zorder=3))
         fut = c.obj_boxes[m, 1:9][c.obj_present[m, 1:9]]                     # positions 0.5..4 s
         ax.plot(-fut[:, 1], fut[:, 0], ".", c=col, ms=2, alpha=0.6, zorder=3)
-    ego = scorer_box(c.ego_rear_axle_to_center, 0.0, 0.0, c.ego_length, c.ego_width)   # the scored car
+    ego = world.box_corners(np.asarray(c.ego_rear_axle_to_center), np.asarray(0.0), np.asarray(0.0), c.ego_length,
+                             c.ego_width)                          # the scored car
     ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="w", ec="k", lw=1.0, zorder=4))
     x0, x1, y0, y1 = extent
     ax.set_xlim(-y1, -y0)
@@ -194,13 +201,6 @@ def draw_scene(ax, scene, extent=(-10.0, 50.0, -22.0, 22.0)):
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-
-
-def scorer_box(x, y, h, length, width):
-    """(4, 2) corners of a box centred at (x, y) with heading h."""
-    c, s = np.cos(h), np.sin(h)
-    d = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [length / 2, width / 2]
-    return np.c_[x + c * d[:, 0] - s * d[:, 1], y + s * d[:, 0] + c * d[:, 1]]
 
 
 def line(ax, traj, **kw):
@@ -284,10 +284,88 @@ def figure_curves(path, hist1, hist2):
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------- the real logs (--source real)
+
+def boxes_overlap(a, b):
+    """Separating-axis test of two convex quadrilaterals (4, 2)."""
+    normals = [np.array([-e[1], e[0]]) for q in (a, b) for e in np.diff(np.r_[q, q[:1]], axis=0)]
+    return not any((a @ n).max() < (b @ n).min() or (b @ n).max() < (a @ n).min() for n in normals)
+
+
+def footprint_ok(scene):
+    """Expert poses 0.5..4 s with the scene's ego car: all corners in the drivable area and no overlap with an
+    object box of the same keyframe (../shared/real/README.md's check; no re-simulation). -> (8,) bool."""
+    c, e = scene.metric_cache, scene.expert
+    L, W, C = c.ego_length, c.ego_width, c.ego_rear_axle_to_center
+    corners = world.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
+    inside = np.zeros(32, bool)
+    for p, holes in zip(c.drivable_polygons, c.drivable_holes or [[]] * len(c.drivable_polygons)):
+        crossings = sum(MplPath(r).contains_points(corners.reshape(-1, 2)) for r in [p, *holes])
+        inside |= crossings % 2 == 1                                          # even-odd rule
+    ok = inside.reshape(8, 4).all(1)
+    for m, k in zip(*np.nonzero(c.obj_present[:, 1:9])):
+        ok[k] &= not boxes_overlap(corners[k], world.box_corners(*c.obj_boxes[m, k + 1, :5]))
+    return ok
+
+
+def real_log_notes(scenes, human, scores):
+    """Lines under the real-log table: how often the logged human scores NC = DAC = 1 and, per source, the recording
+    car, the logged footprint check and each method's PDMS. human: per-scene PDMResults; scores: {method: (n,)}."""
+    ok = np.array([r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1 for r in human])
+    lines = [f"Human NC = 1 and DAC = 1: {ok.sum()}/{len(ok)} = {100 * ok.mean():.1f}% of samples"]
+    for fam in sorted({s.family for s in scenes}):
+        idx = [i for i, s in enumerate(scenes) if s.family == fam]
+        fp, c = sum(footprint_ok(scenes[i]).sum() for i in idx), scenes[idx[0]].metric_cache
+        pdms = ", ".join(f"{n} {100 * np.nanmean(v[idx]):.1f}" for n, v in scores.items())
+        lines.append(f"  {fam} ({len(idx)} samples; ego {c.ego_length:.3f} x {c.ego_width:.3f} m, wheel base "
+                     f"{c.ego_wheel_base:.3f} m): human NC = DAC = 1 in {ok[idx].sum()}/{len(idx)}; logged expert "
+                     f"footprint (no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} "
+                     f"poses; PDMS {pdms}")
+    return lines
+
+
+def figure_human_failures(out, scenes, human, n):
+    """PNGs of the first n samples where the human fails NC or DAC: map, objects at t = 0, the logged expert and the
+    scorer's re-simulated human (LQR + bicycle) with its ego box every 0.4 s. Returns the failing indices."""
+    out.mkdir(parents=True, exist_ok=True)
+    bad = [i for i, r in enumerate(human) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
+    for i in bad[:n]:
+        s, r = scenes[i], human[i]
+        sim = scorer.simulate(s.metric_cache, s.expert[None])[0][::4]         # (11, 11) states every 0.4 s
+        fig, ax = plt.subplots(figsize=(5, 6))
+        draw_scene(ax, s)
+        line(ax, s.expert, c="tab:green", marker="o", ms=3, label="logged expert")
+        c, h = s.metric_cache, sim[:, 2]
+        centre = sim[:, :2] + c.ego_rear_axle_to_center * np.c_[np.cos(h), np.sin(h)]
+        for k, b in enumerate(world.box_corners(*centre.T, h, c.ego_length, c.ego_width)):
+            ax.fill(-b[:, 1], b[:, 0], fc="none", ec="tab:red", lw=0.6, label=None if k else "re-simulated (scored)")
+        ax.set_title(f"{s.token}: NC {r.no_at_fault_collisions[0]:g}, DAC {r.drivable_area_compliance[0]:g}",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
+        fig.savefig(out / f"{s.token}.png", dpi=110)
+        plt.close(fig)
+    return bad
+
+
+def write_submission(path, tokens, trajectories, team_name, authors, email, institution, country):
+    """NAVSIM v1.1 submission pickle {team_name, authors, email, institution, country / region, predictions:
+    [{token: Trajectory}]} (navsim/planning/script/run_create_submission_pickle.py). Needs navsim for its
+    Trajectory class."""
+    try:
+        from navsim.common.dataclasses import Trajectory
+    except ImportError:
+        raise SystemExit(f"writing a NAVSIM submission needs navsim's Trajectory class: {real.INSTALL_NAVSIM}") from None
+    preds = {str(t): Trajectory(np.asarray(p, np.float32)) for t, p in zip(tokens, trajectories)}
+    sub = {"team_name": team_name, "authors": authors, "email": email, "institution": institution,
+           "country / region": country, "predictions": [preds]}
+    Path(path).write_bytes(pickle.dumps(sub))
+    return path
+
+
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
-    cfg = parse_config(Config, None, argv, __doc__)
+    cfg = parse_config(Config, argv, __doc__)
     t_start = time.time()
     device = pick_device(cfg.device)
     ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
@@ -305,14 +383,16 @@ def main(argv=None):
                 root = read_checkpoint(ckdir / name)["config"]["data"]["root"]
                 break
         root = root or data.DataConfig().root
-    if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
-        meta = Path(root) / "meta.json"
-        dcfg = data.DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in
-                                  json.loads(meta.read_text())["config"].items()}) if meta.exists() else data.DataConfig()
-        root = real.build_cache("real", cfg.source_root, dataclasses.replace(
-            dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
-        cfg.figures, cfg.ablations = False, False
     try:
+        if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
+            dcfg = from_dict(data.DataConfig, data.read_meta(root)["config"]) if data.is_cache(root) \
+                else data.DataConfig()
+            try:
+                root = real.build_cache("real", cfg.source_root, dataclasses.replace(
+                    dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
+            except (FileNotFoundError, RuntimeError, real.LogFormatError) as e:
+                raise SystemExit(f"--source real: {e}") from None
+            cfg.figures, cfg.ablations = False, False
         scenes = data.load_scenes(root, cfg.split)
         dataset = data.SceneDataset(root, cfg.split)
     except data.CacheError as e:
@@ -339,7 +419,7 @@ def main(argv=None):
         return name.lower().replace(" ", "_").replace("/", "").replace("-", "_")
 
     # ---- Table I: every method on the same split
-    rows, plans_all, scores_all, missing = [], {}, {}, []
+    rows, plans_all, scores_all, results_all, missing = [], {}, {}, {}, []
     lat, n_invalid = {}, {}
     for name, inp, sup, anc, how, cmd in METHODS:
         t0 = time.time()
@@ -349,6 +429,7 @@ def main(argv=None):
             report_invalid(slug(name), tokens, plans, res, failed, invalid_log)
             scorer.write_csv(out / "csv" / f"{slug(name)}.csv", tokens, res)
             summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
+            results_all[name] = res
         else:
             seeded = cfg.seeds and how in ("pretrain.pt", "finetune.pt")
             paths = [ckdir / f"seed{s}" / how for s in cfg.seeds] if seeded else [ckdir / how]
@@ -381,11 +462,18 @@ def main(argv=None):
               f"{out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
     for name, paths, cmd in missing:
         notes.append(f"missing {name}: {', '.join(paths)} (train with `{cmd}`)")
-    text = ("Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)") + "\n\n" + table1 + "\n\n" + "\n".join(notes) + "\n"
+    if cfg.source == "real":
+        notes += real_log_notes(scenes, results_all["Human"], scores_all)
+    title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
+    text = f"{title}\n\n{table1}\n\n" + "\n".join(notes) + "\n"
     (out / "table1.md").write_text(text)
     print("\n" + text)
+    if cfg.source == "real" and cfg.show:
+        bad = figure_human_failures(out / "show", scenes, results_all["Human"], cfg.show)
+        print(f"human NC or DAC failures ({len(bad)}): {', '.join(scenes[i].token for i in bad)}; PNGs of the first "
+              f"{min(cfg.show, len(bad))} in {out / 'show'}")
     if cfg.submission and "EMPlan" in plans_all:
-        print("wrote", real.write_submission(cfg.submission, tokens, plans_all["EMPlan"], *cfg.submission_meta.split(",")))
+        print("wrote", write_submission(cfg.submission, tokens, plans_all["EMPlan"], *cfg.submission_meta.split(",")))
 
     # ---- Table II: efficiency of the anchor-based methods
     rows2 = [[n, rows[[r[0] for r in rows].index(n)][-1], f"{lat[n]:.1f} ms"] for n in

@@ -5,7 +5,8 @@
     python finetune.py --epochs 4 --loss.sup score --out checkpoints/finetune_scoresup.pt   # Table VI 'KTO + Score Sup.'
     python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt   # Table VI, our first form
     python finetune.py --seed 1 --init checkpoints/seed1/pretrain.pt --out checkpoints/seed1/finetune.pt
-    python finetune.py --resume true                     # continue an interrupted run from its --out checkpoint
+    python finetune.py --model.w 0.2 0.5 0.5 1.0         # other reward weights of Eq. (6) for R and R*
+    python finetune.py --resume                          # continue an interrupted run from its --out checkpoint
     torchrun --nproc_per_node=2 finetune.py              # K processes (DDP; NCCL on GPUs, gloo on CPU); same global batch
 
 The Stage I checkpoint becomes pi_theta (trained) and a frozen copy pi_ref. Each round ("iterative manner"):
@@ -13,12 +14,12 @@ The Stage I checkpoint becomes pi_theta (trained) and a frozen copy pi_ref. Each
   2. score every candidate with scorer.py, the offline evaluator (all N of a scene in one call) -> S_eval (N, 5),
   3. then train: losses.L_finetune computes the evaluator reward R* (Eq. 6), the sets D+ / D- / D_ref, r_theta
      (Eq. 7-8), z0 (Eq. 9), L_KTO (Eq. 10) and the reward supervision, batch by batch.
-The data and model configs come from the Stage I checkpoint; --loss.* flags set Stage II's losses.
+The data and model configs come from the Stage I checkpoint (of the model only the reward weights --model.w may be
+changed); --loss.* flags set Stage II's losses.
 """
 import copy
-import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,13 +28,14 @@ from tqdm import tqdm
 
 import data
 import losses
+from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_writable, default_run_dir,
+                    epoch_batches, load_checkpoint, my_share, open_source, predict, read_checkpoint, restore,
+                    run_stage, save_checkpoint, score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp,
+                    write_config, write_logs)
+from config import arg, nested, parse_config
 from data import DataConfig
 from losses import LossConfig
-from model import ModelConfig, arg
-from pretrain import (METRIC_FIELDS, STOP, all_sum, build_source, catch_stop_signals, check_finite, check_resume,
-                      check_writable, default_run_dir, epoch_batches, init_distributed, load_checkpoint, my_share,
-                      parse_config, predict, restore, save_checkpoint, score_many, seed_everything, stopped,
-                      to_device, val_pdms, wrap_ddp, write_config, write_logs)
+from model import ModelConfig
 
 
 @dataclass
@@ -43,26 +45,37 @@ class Config:
     init: str = arg("checkpoints/pretrain.pt", "Stage I checkpoint: pi_theta starts from it, pi_ref is a frozen copy")
     out: str = arg("checkpoints/finetune.pt", "checkpoint path")
     run_dir: str = arg("", "folder for config.json and the log (default runs/<out file stem>)")
-    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda")
+    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda", choices=("auto", "cpu", "cuda"))
     # --- optimisation (paper Sec. IV-A)
-    epochs: int = arg(10, "Stage II epochs (paper 10)")
-    batch_size: int = arg(16, "batch size (paper 16 per GPU, 2 GPUs)")
-    lr: float = arg(5e-5, "AdamW learning rate (paper 5e-5)")
-    weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)")
+    epochs: int = arg(10, "Stage II epochs (paper 10)", lo=1)
+    batch_size: int = arg(16, "batch size (paper 16 per GPU, 2 GPUs)", lo=1)
+    lr: float = arg(5e-5, "AdamW learning rate (paper 5e-5)", positive=True)
+    weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)", lo=0.0)
     round_every: int = arg(1, "regenerate and rescore the candidates with the current policy every k epochs "
-                              "(paper: 'iterative manner', k not given)")
-    eval_every: int = arg(1, "validation PDMS every k epochs and after the last")
-    workers: int = arg(2, "processes that score candidates with scorer.py (1 = in process)")
+                              "(paper: 'iterative manner', k not given)", lo=1)
+    eval_every: int = arg(1, "validation PDMS every k epochs and after the last", lo=1)
+    workers: int = arg(2, "processes that score candidates with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out (weights, optimiser, pi_ref, the round's policy, epoch and "
                               "step, data order, RNG states)")
-    debug_nan_step: int = arg(0, "testing only: make the loss of this global step (1-based) NaN (0 = off)")
-    # --- losses of Stage II; data and model are copied from the Stage I checkpoint (computed in runtime)
-    loss: LossConfig = field(default_factory=LossConfig)
-    data: DataConfig = field(default_factory=DataConfig, metadata={"cli": False})
-    model: ModelConfig = field(default_factory=ModelConfig, metadata={"cli": False})
+    # --- losses of Stage II; the data and model configs come from the Stage I checkpoint (of the model, only the
+    # reward weights w of Eq. 6 are a flag here: R and R* aggregate with them)
+    loss: LossConfig = nested(LossConfig)
+    data: DataConfig = nested(DataConfig, only=())
+    model: ModelConfig = nested(ModelConfig, only=("w",))
 
 
-PRESETS = {"tiny": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
+PRESETS = {"cpu": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
+
+
+def parse(argv=None):
+    """The run's config: flags and preset, over the data and model config of the Stage I checkpoint in --init."""
+    cfg = parse_config(Config, argv, __doc__, PRESETS)
+    if not Path(cfg.init).is_file():
+        raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `python pretrain.py` first (or pass --init)")
+    ckpt = read_checkpoint(cfg.init)
+    cfg = parse_config(Config, argv, __doc__, PRESETS, base={k: ckpt["config"][k] for k in ("data", "model")})
+    cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
+    return cfg
 
 
 def collect_candidates(net, train_set, caches, device, workers):
@@ -70,54 +83,32 @@ def collect_candidates(net, train_set, caches, device, workers):
     sub-scores S_eval (n, N, 5) of every one of them (NC, DAC, EP, TTC, C; a candidate the scorer rejects counts 0)."""
     V_hat = predict(net, train_set, device, keys=("V_hat",))["V_hat"]          # (n, N, 8, 3)
     res = score_many(caches, V_hat, workers, desc="scoring candidates")
-    S_eval = np.stack([np.stack([getattr(r, k) for k in METRIC_FIELDS], -1) for r in res])  # (n, N, 5)
+    S_eval = np.stack([r.subscores() for r in res])                           # (n, N, 5)
     return torch.from_numpy(V_hat).float(), torch.from_numpy(np.nan_to_num(S_eval, nan=0.0)).float()
-
-
-def main(argv=None):
-    cfg = parse_config(Config, PRESETS, argv, __doc__)
-    t_start = time.time()
-    rank, world, device = init_distributed(cfg.device)
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        train(cfg, rank, world, device)
-    finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
-        STOP["signal"] = 0
-        if world > 1:
-            torch.distributed.destroy_process_group()
-    if rank == 0:
-        print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
 
 
 def train(cfg, rank, world, device):
     log = print if rank == 0 else (lambda *a, **k: None)                      # only rank 0 prints and writes files
     if cfg.batch_size % world:
         raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
-    if not Path(cfg.init).is_file():
-        raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `python pretrain.py` first (or pass --init)")
-    cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     if rank == 0:
         check_writable(Path(cfg.out).parent, cfg.run_dir)
     seed_everything(cfg.seed)
 
-    # pi_theta and pi_ref from the Stage I checkpoint
+    # pi_theta and pi_ref from the Stage I checkpoint (with the model config of this run: its reward weights)
     pi_theta, ckpt = load_checkpoint(cfg.init, device)
-    if ckpt["config"]["model"]["variant"] != "emplan":
-        raise SystemExit(f"{cfg.init} is a {ckpt['config']['model']['variant']!r} model; Stage II needs an EMPlan one")
+    if ckpt["config"]["model"]["variant"] != "emplan" or ckpt["config"].get("variant") == "dense":
+        raise SystemExit(f"{cfg.init} is a {ckpt['config'].get('variant')!r} model; Stage II needs an EMPlan one")
     if ckpt.get("stage") != "pretrain":
         raise SystemExit(f"{cfg.init} is a {ckpt.get('stage')} checkpoint; --init takes a Stage I (pretrain.py) one")
+    pi_theta.cfg = cfg.model                                                   # model.w may differ from Stage I's
     pi_ref = copy.deepcopy(pi_theta).eval().requires_grad_(False)
-    cfg.data = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"]["data"].items()})
-    cfg.model = pi_theta.cfg
-    cfg.loss.w, cfg.loss.eps = tuple(cfg.model.w), cfg.model.eps              # one Eq. (6) for R and R*
     resumed = check_resume(cfg, "finetune") if cfg.resume else None
 
     try:  # the data Stage I was trained on: read as it is, never rebuilt (a missing or changed cache is an error)
-        root = build_source(ckpt["config"], cfg.data, rebuild=False)
-        train_set = data.SceneDataset(root, "train", n_anchors=cfg.model.n_anchors)
-        val_set = data.SceneDataset(root, "val", n_anchors=cfg.model.n_anchors)
+        root = open_source(cfg.data)
+        train_set = data.SceneDataset(root, "train")
+        val_set = data.SceneDataset(root, "val")
         train_caches = [s.metric_cache for s in data.load_scenes(root, "train")]
         val_scenes = data.load_scenes(root, "val") if rank == 0 else None
     except data.CacheError as e:
@@ -170,13 +161,11 @@ def train(cfg, rank, world, device):
                          disable=rank > 0):
             idx = my_share(batches[step], rank, world)
             batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
-            if cfg.debug_nan_step == (epoch - 1) * len(batches) + step + 1:
-                batch["expert"] = batch["expert"] * float("nan")             # testing: a NaN target
             out = model(batch)
             with torch.no_grad():
                 R_ref = pi_ref(batch)["R"]                                     # (B, N) frozen reference policy
             loss, terms = losses.L_finetune(out, R_ref, V_hat[idx].to(device), S_eval[idx].to(device),
-                                            batch["expert"], cfg.loss)
+                                            batch["expert"], cfg.model.w, cfg.loss)
             *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
             terms = {k: v if k.startswith("n_") else v / world for k, v in zip(terms, vals)}  # set sizes: totals
             check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
@@ -213,6 +202,10 @@ def train(cfg, rank, world, device):
             write_logs(cfg.run_dir, history)
         if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
             raise stopped(f"after epoch {epoch}", cfg.out)
+
+
+def main(argv=None):
+    run_stage(train, parse(argv))
 
 
 if __name__ == "__main__":

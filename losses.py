@@ -11,50 +11,67 @@ ranks candidates by "L2 similarity to the expert" for the preference sets.
 """
 import math
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from model import arg, clip_log, reward_R
+from config import arg
+from model import clip_log, log_pi_theta, pi_theta, reward_R
+from scorer import METRICS
 
-METRICS = ("NC", "DAC", "EP", "TTC", "C")  # column order of S_sim / S_star / S_eval
-NC, DAC, EP = 0, 1, 2
+NC, DAC, EP = (METRICS.index(m) for m in ("NC", "DAC", "EP"))  # columns of S_sim / S_star / S_eval
 
 
 @dataclass
 class LossConfig:
     # --- Stage I (Eq. 4-5)
-    lambda_map: float = arg(10.0, "weight of L_map (paper Sec. IV-A: 10)")
-    lambda_traj: float = arg(1.0, "weight of L_traj (paper: 1)")
-    lambda_im: float = arg(1.0, "weight of L_im (paper: 1)")
-    lambda_sim: Tuple[float, ...] = arg((5.0, 6.0, 3.0, 3.0, 1.0), "weights of L_sim for NC, DAC, EP, TTC, C (paper)")
-    map_alpha: float = arg(0.5, "softmax focal alpha of L_map (paper silent; WoTE focal_loss_alpha 0.5)")
-    map_gamma: float = arg(2.0, "softmax focal gamma of L_map (paper silent; WoTE 2.0)")
-    sim_alpha: float = arg(0.25, "sigmoid focal alpha of L_sim, <0 disables (paper silent; torchvision/RetinaNet 0.25)")
-    sim_gamma: float = arg(2.0, "sigmoid focal gamma of L_sim (paper silent; torchvision/RetinaNet 2.0)")
+    lambda_map: float = arg(10.0, "weight of L_map (paper Sec. IV-A: 10)", lo=0.0)
+    lambda_traj: float = arg(1.0, "weight of L_traj (paper: 1)", lo=0.0)
+    lambda_im: float = arg(1.0, "weight of L_im (paper: 1)", lo=0.0)
+    lambda_sim: Tuple[float, ...] = arg((5.0, 6.0, 3.0, 3.0, 1.0), "weights of L_sim for NC, DAC, EP, TTC, C (paper)",
+                                        lo=0.0, length=5)
+    map_alpha: float = arg(0.5, "softmax focal alpha of L_map (paper silent; WoTE focal_loss_alpha 0.5)", lo=0.0)
+    map_gamma: float = arg(2.0, "softmax focal gamma of L_map (paper silent; WoTE 2.0)", lo=0.0)
+    sim_alpha: float = arg(0.25, "sigmoid focal alpha of L_sim, <0 disables (paper silent; torchvision/RetinaNet "
+                                 "0.25)", hi=1.0)
+    sim_gamma: float = arg(2.0, "sigmoid focal gamma of L_sim (paper silent; torchvision/RetinaNet 2.0)", lo=0.0)
     sim_focal: bool = arg(True, "SFLoss for L_sim; false = plain BCE (Table IV 'SFLoss off' rows)")
-    tau_im: float = arg(1.0, "temperature (m) of the imitation target softmax(-d/tau) (paper silent; WoTE 1)")
-    # --- Stage II (Eq. 6-10)
-    w: Tuple[float, ...] = arg((0.1, 0.5, 0.5, 1.0), "reward weights w1..w4 of R (paper Sec. IV-A)")
-    eps: float = arg(1e-3, "log clip log(max(S, eps)) of the evaluator's sub-scores in R* (paper silent; = ModelConfig.eps)")
-    im_form: str = arg("softmax", "evaluator imitation score: softmax (over candidates, = L_im target) | exp (exp(-d/tau))")
-    top_frac: float = arg(0.25, "keep the top fraction of candidates by L2 similarity to the expert (paper 25%)")
-    set_rule: str = arg("threshold", "threshold (paper tau_high / tau_low) | quantile (q_high / q_low of kept rewards)")
+    tau_im: float = arg(1.0, "temperature (m) of the imitation target softmax(-d/tau) (paper silent; WoTE 1)",
+                        positive=True)
+    # --- Stage II (Eq. 6-10); the reward weights w1..w4 of Eq. (6) are model.w (one Eq. 6 for R and R*)
+    eps: float = arg(1e-3, "log clip log(max(S, eps)) of the evaluator's sub-scores in R* (paper silent)",
+                     positive=True, hi=1.0)
+    im_form: str = arg("softmax", "evaluator imitation score: softmax (over candidates, = L_im target) | exp "
+                                  "(exp(-d/tau))", choices=("softmax", "exp"))
+    top_frac: float = arg(0.25, "keep the top fraction of candidates by L2 similarity to the expert (paper 25%)",
+                          positive=True, hi=1.0)
+    set_rule: str = arg("threshold", "threshold (paper tau_high / tau_low) | quantile (q_high / q_low of kept "
+                                     "rewards)", choices=("threshold", "quantile"))
     tau_high: float = arg(-0.6, "D+ = kept candidates with evaluator reward > tau_high (paper -0.6)")
     tau_low: float = arg(-1.0, "D- = kept candidates with evaluator reward < tau_low (paper -1.0)")
-    q_high: float = arg(0.75, "quantile rule only: D+ above this per-scene quantile of kept rewards")
-    q_low: float = arg(0.25, "quantile rule only: D- below this per-scene quantile of kept rewards")
-    beta: float = arg(0.1, "KTO beta (paper silent; KTO paper / TRL / HALOs default 0.1)")
-    lambda_D: float = arg(1.0, "KTO desirable weight (paper silent; TRL / HALOs default 1.0)")
-    lambda_U: float = arg(1.0, "KTO undesirable weight (paper silent; TRL / HALOs default 1.0)")
-    z0_scope: str = arg("scene", "z0 per scene x as Eq. (9) writes it | batch (one scalar per batch, as TRL)")
+    q_high: float = arg(0.75, "quantile rule only: D+ above this per-scene quantile of kept rewards", lo=0.0, hi=1.0)
+    q_low: float = arg(0.25, "quantile rule only: D- below this per-scene quantile of kept rewards", lo=0.0, hi=1.0)
+    beta: float = arg(0.1, "KTO beta (paper silent; KTO paper / TRL / HALOs default 0.1)", positive=True)
+    lambda_D: float = arg(1.0, "KTO desirable weight (paper silent; TRL / HALOs default 1.0)", lo=0.0)
+    lambda_U: float = arg(1.0, "KTO undesirable weight (paper silent; TRL / HALOs default 1.0)", lo=0.0)
+    z0_scope: str = arg("scene", "z0 per scene x as Eq. (9) writes it | batch (one scalar per batch, as TRL)",
+                        choices=("scene", "batch"))
     z0_clamp: bool = arg(False, "clamp z0 >= 0 as TRL / HALOs do for their KL estimate (paper: no clamp)")
-    lambda_kto: float = arg(1.0, "weight of L_KTO (paper silent)")
-    lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)")
-    sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table VI "
-                             "'KTO + Score Sup.') | none")
+    lambda_kto: float = arg(1.0, "weight of L_KTO (paper silent)", lo=0.0)
+    lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)", lo=0.0)
+    sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table "
+                             "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
+
+    def check(self) -> List[str]:
+        """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high."""
+        problems = []
+        if not self.tau_low < self.tau_high:
+            problems.append(f"tau_low {self.tau_low} must be below tau_high {self.tau_high}")
+        if not self.q_low < self.q_high:
+            problems.append(f"q_low {self.q_low} must be below q_high {self.q_high}")
+        return problems
 
 
 # ----------------------------------------------------------------------------- Stage I
@@ -169,11 +186,12 @@ def evaluator_imitation_score(candidates: Tensor, expert: Tensor, cfg: LossConfi
     raise ValueError(f"im_form must be 'softmax' or 'exp', got {cfg.im_form!r}")
 
 
-def evaluator_reward(S_eval: Tensor, log_S_im_star: Tensor, cfg: LossConfig) -> Tensor:
-    """R*(x, y): Eq. (6) (model.reward_R) on the evaluator's sub-scores S_eval (B, K, 5) of the refined candidates and
-    their imitation scores log S*_im (B, K). Each sub-score is clipped to [eps, 1] before its log, so log 0 -> log(eps)
-    (a failed NC costs w2 log eps = -3.45 at eps = 1e-3; a zero EP inside the PDMS sum counts as eps)."""
-    return reward_R(log_S_im_star, clip_log(S_eval, cfg.eps), cfg.w)          # (B, K)
+def evaluator_reward(S_eval: Tensor, log_S_im_star: Tensor, w: Tuple[float, ...], cfg: LossConfig) -> Tensor:
+    """R*(x, y): Eq. (6) (model.reward_R, weights w = model.w) on the evaluator's sub-scores S_eval (B, K, 5) of the
+    refined candidates and their imitation scores log S*_im (B, K). Each sub-score is clipped to [eps, 1] before its
+    log, so log 0 -> log(eps) (a failed NC costs w2 log eps = -3.45 at eps = 1e-3; a zero EP inside the PDMS sum
+    counts as eps)."""
+    return reward_R(log_S_im_star, clip_log(S_eval, cfg.eps), w)              # (B, K)
 
 
 def preference_sets(R_star: Tensor, candidates: Tensor, expert: Tensor, cfg: LossConfig
@@ -203,7 +221,7 @@ def preference_sets(R_star: Tensor, candidates: Tensor, expert: Tensor, cfg: Los
 # Eq. (8): r_theta(x, y) = log pi_theta(y|x) - log pi_ref(y|x),   pi = softmax_y R  (Eq. 7)
 def r_theta(R: Tensor, R_ref: Tensor) -> Tensor:
     """R, R_ref (B, K) -> r (B, K). pi_ref is the frozen reference policy: detached here, so it never gets a gradient."""
-    return R.log_softmax(-1) - R_ref.detach().log_softmax(-1)
+    return log_pi_theta(R) - log_pi_theta(R_ref.detach())
 
 
 # Eq. (9): z0 = E_{y' ~ D_ref}[ r_theta(x, y') ]
@@ -242,7 +260,7 @@ def L_reward_sup(R: Tensor, R_star: Tensor) -> Tensor:
     It is invariant to a per-scene shift of R, so it teaches the ranking of the candidates without forcing the heads
     to reproduce R*'s absolute level (log 1e-3 = -6.9 for every failed metric), which Stage I's focal loss never
     calibrated them to. Minimised (for fixed R*) at R = R* + c."""
-    return -(R_star.detach().softmax(-1) * R.log_softmax(-1)).sum(-1).mean()
+    return -(pi_theta(R_star.detach()) * log_pi_theta(R)).sum(-1).mean()
 
 
 def L_reward_mse(R: Tensor, R_star: Tensor) -> Tensor:
@@ -260,18 +278,19 @@ def L_score_sup(out: Dict[str, Tensor], S_eval: Tensor, log_S_im_star: Tensor, c
 
 
 def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval: Tensor, expert: Tensor,
-               cfg: LossConfig) -> Tuple[Tensor, Dict[str, float]]:
+               w: Tuple[float, ...], cfg: LossConfig) -> Tuple[Tensor, Dict[str, float]]:
     """Stage II loss = lambda_kto L_KTO + lambda_sup L_sup.
     out: current policy output with "R" (B, K), "S_im_logits" (B, K), "S_sim_logits" (B, K, 5) (K = N anchors);
     R_ref (B, K): the frozen reference policy's R on the same batch (no gradient flows into it);
     candidates (B, K, T, 3): the refined trajectories the evaluator scored; S_eval (B, K, 5): their sub-scores
-    (NC, DAC, EP, TTC, C from scorer.py); expert (B, T, 3).
+    (NC, DAC, EP, TTC, C from scorer.py); expert (B, T, 3); w: the reward weights of Eq. (6) (the model's, so that
+    R and R* aggregate alike).
     Returns (loss, terms) with terms: loss, L_KTO, L_sup, z0 (mean), n_pos, n_neg, n_ref (batch totals), R_star_pos,
     R_star_neg, R_star_ref (mean evaluator reward of D+ / D- / D_ref, nan if empty), rewards_desirable,
     rewards_undesirable (mean beta * r on D+ / D-, nan if empty), margin, frac_empty_pos / neg / ref (of scenes)."""
     candidates, S_eval = candidates.detach(), S_eval.detach()
     log_S_im_star = evaluator_imitation_score(candidates, expert, cfg)        # (B, K)
-    R_star = evaluator_reward(S_eval, log_S_im_star, cfg)                      # (B, K)
+    R_star = evaluator_reward(S_eval, log_S_im_star, w, cfg)                   # (B, K)
     D_pos, D_neg, D_ref = preference_sets(R_star, candidates, expert, cfg)     # (B, K) each
     r = r_theta(out["R"], R_ref)                                               # (B, K)   Eq. (8)
     z0 = z0_reference_point(r, D_ref, cfg)                                     # (B, 1)   Eq. (9)

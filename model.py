@@ -2,6 +2,7 @@
 
     python model.py --latency                   # latency / parameter table (paper Tables II and V) on this machine
     python model.py --latency --preset paper    # the same with the paper's sizes (d_model 256, 256 x 1024 images)
+    python model.py --model.d_model 64          # parameters of one configuration
 
 Perception: a small ResNet-style CNN on the stitched camera strip (the paper's V2-99 is out of reach offline), then a
 view transform in which one learnable query per coarse BEV cell cross-attends to all image tokens (a BEVFormer-style
@@ -12,50 +13,56 @@ Variants: "emplan" (the paper), "single" (TransFuser-like: same perception, one 
 EgoStatusMLP). The Hydra-MDP-like dense scorer is "emplan" with n_anchors=8192, use_offset=False and
 anchor_self_attn=False (cross-attention only, linear in N: self-attention over 8,192 tokens is quadratic).
 """
-import argparse
 import dataclasses
 import math
 import statistics
 import time
-from dataclasses import dataclass, field
-from typing import Dict, Tuple
+from dataclasses import dataclass
+from typing import Dict, List, Tuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-
-def arg(default, help):
-    """A dataclass field with a one-line help string (used to build argparse)."""
-    return field(default=default, metadata={"help": help})
+from config import arg, nested, parse_config
 
 
 @dataclass
 class ModelConfig:
-    input_mode: str = arg("camera", "camera: stitched camera strip | bev: encode the ground-truth BEV raster (perception GT)")
-    variant: str = arg("emplan", "emplan (paper) | single (TransFuser-like, one trajectory) | ego_mlp (NAVSIM EgoStatusMLP)")
-    n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)")
+    input_mode: str = arg("camera", "camera: stitched camera strip | bev: encode the ground-truth BEV raster "
+                                    "(perception GT)", choices=("camera", "bev"))
+    variant: str = arg("emplan", "emplan (paper) | single (TransFuser-like, one trajectory) | ego_mlp (NAVSIM "
+                                 "EgoStatusMLP)", choices=("emplan", "single", "ego_mlp"))
+    n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)", lo=1)
     use_offset: bool = arg(True, "offset head of Eq. (3) (paper: on; Table IV 'offset off' row)")
     anchor_self_attn: bool = arg(True, "self-attention among planning tokens in the decoder (paper silent; WoTE on)")
-    d_model: int = arg(128, "token width (paper silent; TransFuser/WoTE 256; 128 keeps CPU training cheap)")
-    n_heads: int = arg(4, "attention heads (paper silent; TransFuser 8)")
-    n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)")
-    d_ffn: int = arg(256, "decoder feed-forward width (paper silent; TransFuser 1024)")
-    L: int = arg(6, "Fourier bands of Eq. (1): Gamma in R^(3+6L) per pose (paper silent; Hydra-MDP nerf.py 6)")
-    T: int = arg(8, "poses per trajectory (paper: 8 at 2 Hz, 4 s)")
-    image_hw: Tuple[int, int] = arg((64, 256), "camera strip height, width (paper 256 x 1024; must match the data)")
-    bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256; must match the data)")
-    n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)")
-    cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)")
-    img_tokens_hw: Tuple[int, int] = arg((4, 16), "image token grid the backbone is pooled to (TransFuser 8 x 32)")
-    env_hw: Tuple[int, int] = arg((8, 16), "coarse BEV grid -> scene tokens E_env (TransFuser 8 x 8 = 64 tokens)")
-    bev_fine_up: int = arg(1, "fine BEV grid = env_hw x 2^bev_fine_up, feeds the segmentation head")
-    view_layers: int = arg(1, "cross-attention layers of the BEV queries over the image tokens")
-    w: Tuple[float, ...] = arg((0.1, 0.5, 0.5, 1.0), "reward weights w1..w4 of R (paper Sec. IV-A)")
-    eps: float = arg(1e-3, "Stage II log clip log(max(S, eps)) of the evaluator's sub-scores in R* (paper silent; "
-                           "the model's own R is exact)")
-    ego_hidden: int = arg(512, "ego_mlp hidden width (NAVSIM hidden_layer_dim 512)")
+    d_model: int = arg(128, "token width (paper silent; TransFuser/WoTE 256; 128 keeps CPU training cheap)", lo=1)
+    n_heads: int = arg(4, "attention heads (paper silent; TransFuser 8)", lo=1)
+    n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)", lo=1)
+    d_ffn: int = arg(256, "decoder feed-forward width (paper silent; TransFuser 1024)", lo=1)
+    L: int = arg(6, "Fourier bands of Eq. (1): Gamma in R^(3+6L) per pose (paper silent; Hydra-MDP nerf.py 6)", lo=0)
+    T: int = arg(8, "poses per trajectory (paper: 8 at 2 Hz, 4 s; the data and the scorer fix it)", lo=8, hi=8)
+    image_hw: Tuple[int, int] = arg((64, 256), "camera strip height, width (paper 256 x 1024; must match the data)",
+                                    lo=1)
+    bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256; must "
+                                             "match the data)", lo=1)
+    n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)", lo=1)
+    cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)",
+                                        lo=1, length=4)
+    img_tokens_hw: Tuple[int, int] = arg((4, 16), "image token grid the backbone is pooled to (TransFuser 8 x 32)",
+                                         lo=1)
+    env_hw: Tuple[int, int] = arg((8, 16), "coarse BEV grid -> scene tokens E_env (TransFuser 8 x 8 = 64 tokens)",
+                                  lo=1)
+    bev_fine_up: int = arg(1, "fine BEV grid = env_hw x 2^bev_fine_up, feeds the segmentation head", lo=0)
+    view_layers: int = arg(1, "cross-attention layers of the BEV queries over the image tokens", lo=1)
+    w: Tuple[float, ...] = arg((0.1, 0.5, 0.5, 1.0), "reward weights w1..w4 of Eq. (6), for the model's R and the "
+                                                     "evaluator's R* (paper Sec. IV-A)", lo=0.0, length=4)
+    ego_hidden: int = arg(512, "ego_mlp hidden width (NAVSIM hidden_layer_dim 512)", lo=1)
+
+    def check(self) -> List[str]:
+        return [f"d_model {self.d_model} must be divisible by n_heads {self.n_heads}"] \
+            if self.d_model % self.n_heads else []
 
 
 # "paper": the paper's image size; the widths it does not state follow TransFuser / WoTE (d 256, 8 heads, 3 layers)
@@ -219,7 +226,13 @@ def clip_log(S: Tensor, eps: float) -> Tensor:
 
 # Eq. (7): pi_theta(y|x) = exp R(x,y) / sum_{y' in V} exp R(x,y')
 def pi_theta(R: Tensor) -> Tensor:
-    return R.softmax(dim=-1)                                                   # (B, N)
+    """R (B, N) -> pi_theta (B, N), a distribution over the N candidates of each scene."""
+    return R.softmax(dim=-1)
+
+
+def log_pi_theta(R: Tensor) -> Tensor:
+    """log pi_theta of Eq. (7), computed as log-sum-exp (exact where softmax would underflow). R (B, N) -> (B, N)."""
+    return R.log_softmax(dim=-1)
 
 
 class EMPlan(nn.Module):
@@ -250,8 +263,11 @@ class EMPlan(nn.Module):
             nn.init.zeros_(self.offset_head[-1].bias)
         self.scorer_head = mlp(d, d, 1 + 5)                                  # S_im logit, S_sim logits NC..C
 
-    def decode(self, E_env: Tensor, status: Tensor) -> Dict[str, Tensor]:
-        cfg, V = self.cfg, self.V
+    def decode(self, E_env: Tensor, status: Tensor, anchor_idx: Tensor = None) -> Dict[str, Tensor]:
+        """anchor_idx (n,): decode only these anchors (the dense baseline trains on blocks of its 8,192; without
+        anchor self-attention each anchor's outputs do not depend on the others, so a block is exact)."""
+        cfg = self.cfg
+        V = self.V if anchor_idx is None else self.V[anchor_idx]           # (N, T, 3)
         B, (N, T, _) = E_env.shape[0], V.shape
         gamma = fourier_encode(normalise(V, self.V_lo, self.V_hi), cfg.L)   # (N, T, 3+6L)   Eq. (1)
         a = self.anchor_mlp(gamma.flatten(1))                                # (N, d)
@@ -271,9 +287,9 @@ class EMPlan(nn.Module):
         R = reward_R(S_im_logits.log_softmax(-1), F.logsigmoid(S_sim_logits), cfg.w)  # (B, N)  Eq. (6)
         return {"V_hat": V_hat, "S_im_logits": S_im_logits, "S_sim_logits": S_sim_logits, "R": R, "V": V}
 
-    def forward(self, batch: Dict[str, Tensor]) -> Dict[str, Tensor]:
+    def forward(self, batch: Dict[str, Tensor], anchor_idx: Tensor = None) -> Dict[str, Tensor]:
         E_env, bev_logits = self.perception(batch)
-        out = self.decode(E_env, batch["status"])
+        out = self.decode(E_env, batch["status"], anchor_idx)
         out["bev_logits"] = bev_logits
         return out
 
@@ -349,25 +365,7 @@ def build_model(cfg: ModelConfig, anchors: Tensor = None) -> nn.Module:
     raise ValueError(f"variant must be 'emplan', 'single' or 'ego_mlp', got {cfg.variant!r}")
 
 
-# ----------------------------------------------------------------------------- command line and latency
-
-def add_dataclass_args(parser: argparse.ArgumentParser, cls) -> None:
-    """One --flag per dataclass field (tuples take several values, bools take true/false)."""
-    for f in dataclasses.fields(cls):
-        kw = dict(default=f.default, help=f.metadata.get("help", "") + f" (default {f.default})")
-        if isinstance(f.default, bool):
-            kw["type"] = lambda s: s.lower() in ("1", "true", "yes", "on")
-        elif isinstance(f.default, tuple):
-            kw.update(nargs="+", type=type(f.default[0]))
-        else:
-            kw["type"] = type(f.default)
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kw)
-
-
-def dataclass_from_args(cls, ns: argparse.Namespace):
-    return cls(**{f.name: (tuple(v) if isinstance(f.default, tuple) else v)
-                  for f in dataclasses.fields(cls) for v in [getattr(ns, f.name)]})
-
+# ----------------------------------------------------------------------------- latency (Tables II and V)
 
 def fan_anchors(N: int, T: int = 8) -> Tensor:
     """Placeholder anchors for timing (a fan of constant-speed, constant-curvature arcs); values do not affect latency."""
@@ -405,8 +403,14 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
         envs = {name: m.perception(batch)[0] for name, _, m, _ in models}
         for it in range(warmup + repeats):
             for name, cfg, m, _ in models:
-                sync(); t0 = time.perf_counter(); m(batch); sync(); t1 = time.perf_counter()
-                m.decode(envs[name], batch["status"]); sync(); t2 = time.perf_counter()
+                sync()
+                t0 = time.perf_counter()
+                m(batch)
+                sync()
+                t1 = time.perf_counter()
+                m.decode(envs[name], batch["status"])
+                sync()
+                t2 = time.perf_counter()
                 if it >= warmup:
                     times[name][0].append(1e3 * (t1 - t0))
                     times[name][1].append(1e3 * (t2 - t1))
@@ -432,21 +436,26 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
     return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--latency", action="store_true", help="print the latency table (paper Tables II and V)")
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="size preset applied before the flags")
-    p.add_argument("--repeats", type=int, default=30, help="timed runs per model (median reported)")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda")
-    add_dataclass_args(p, ModelConfig)
-    args = p.parse_args()
-    cfg = dataclass_from_args(ModelConfig, args)
-    # a preset replaces the defaults; flags given explicitly on the command line still win
-    given = {f.name for f in dataclasses.fields(ModelConfig) if getattr(args, f.name) != f.default}
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in PRESETS[args.preset].items() if k not in given})
-    if args.latency:
-        print(latency_table(cfg, args.device, args.repeats))
+# ----------------------------------------------------------------------------- main
+
+@dataclass
+class Config:
+    latency: bool = arg(False, "print the latency table (paper Tables II and V)")
+    repeats: int = arg(30, "timed runs per model (median reported)", lo=1)
+    device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda", choices=("auto", "cpu", "cuda"))
+    model: ModelConfig = nested(ModelConfig)
+
+
+def main(argv=None):
+    cfg = parse_config(Config, argv, __doc__, {k: {"model." + f: v for f, v in p.items()} for k, p in PRESETS.items()})
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
+    if cfg.latency:
+        print(latency_table(cfg.model, device, cfg.repeats))
     else:
-        m = build_model(cfg, fan_anchors(cfg.n_anchors, cfg.T))
-        print(cfg)
-        print(f"{cfg.variant}: {sum(p.numel() for p in m.parameters()) / 1e6:.2f} M parameters")
+        m = build_model(cfg.model, fan_anchors(cfg.model.n_anchors, cfg.model.T))
+        print(cfg.model)
+        print(f"{cfg.model.variant}: {sum(p.numel() for p in m.parameters()) / 1e6:.2f} M parameters")
+
+
+if __name__ == "__main__":
+    main()

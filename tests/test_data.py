@@ -15,7 +15,7 @@ import data  # noqa: E402
 import scorer  # noqa: E402
 import world  # noqa: E402
 
-TINY = dict(n_train=24, n_val=4, n_test=8, anchor_sizes=(8, 16), n_anchors=16, shard_size=10)
+TINY = dict(n_train=24, n_val=4, n_test=8, anchor_sizes=(8, 16), shard_size=10)
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,7 @@ def tiny(tmp_path_factory):
     roots = []
     for w in (1, 2):
         cfg = data.DataConfig(root=str(tmp_path_factory.mktemp(f"w{w}")), workers=w, **TINY)
-        roots.append(data.build_cache(cfg))
+        roots.append(data.build_cache(cfg, n_anchors=16))
     return cfg, roots
 
 
@@ -74,7 +74,7 @@ def test_command_follows_route_turn(arm, expected):
     M = world.Map()
     world.junction(M, "ENWS", 1, 1, 3.5, 8.0, {})
     j = 0 if arm != "S" else 0
-    path = world.route(M, [f"W_b0", f"c_W0_{arm}{j}", f"{arm}_f{j}"])
+    path = world.route(M, ["W_b0", f"c_W0_{arm}{j}", f"{arm}_f{j}"])
     L_in = len(M.lanes["W_b0"]["pts"]) - 1
     pose = path[L_in - 5]
     cmd = world.driving_command(world.to_local(path, pose))
@@ -190,19 +190,42 @@ def test_corrupt_or_truncated_shard_raises_naming_file(tiny, tmp_path):
 def test_config_change_regenerates(tiny, tmp_path):
     cfg, (_, root) = tiny                                 # cfg is the config of the second build
     m0 = (root / "meta.json").stat().st_mtime_ns
-    assert data.build_cache(cfg) == root and (root / "meta.json").stat().st_mtime_ns == m0     # cached: untouched
+    assert data.build_cache(cfg, 16) == root and (root / "meta.json").stat().st_mtime_ns == m0     # cached: untouched
     small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 12, "n_val": 2, "n_test": 2})
-    data.build_cache(small)
+    data.build_cache(small, 16)
     changed = data.DataConfig(**{**small.__dict__, "n_test": 3})
-    data.build_cache(changed)
+    data.build_cache(changed, 16)
     assert len(data.load_scenes(changed.root, "test")) == 3
+
+
+def test_missing_anchors_and_targets_are_added_by_the_writer_only(tiny, tmp_path):
+    """Readers never write: a missing anchor vocabulary or target file is an error naming the command; build_cache
+    (the writer) adds exactly those files, with the values a fresh build gives."""
+    import shutil
+    cfg, (root, _) = tiny
+    c = tmp_path / "copy"
+    shutil.copytree(root, c)
+    with pytest.raises(data.CacheError, match="anchors_4.npy is missing.*--model.n_anchors 4"):
+        data.load_anchors(c, 4)
+    with pytest.raises(data.CacheError, match="no anchor targets for N = 8"):
+        data.SceneDataset(c, "val", 8)
+    before = sorted(p.name for p in c.rglob("*"))
+    data.build_cache(data.DataConfig(**{**cfg.__dict__, "root": str(c)}), n_anchors=8)
+    assert sorted(p.name for p in c.rglob("*")) == sorted(before + ["S_star_8.npz"] * 3)
+    S = data.SceneDataset(c, "val", 8).S_star
+    A = data.load_anchors(c, 8)
+    want = np.stack([data.anchor_targets(s.metric_cache, A) for s in data.load_scenes(c, "val")])
+    assert np.array_equal(S, want)
+    (c / "anchors_8.npy").unlink()                        # targets without their anchors: never refitted silently
+    with pytest.raises(data.CacheError, match="anchors_8.npy is missing"):
+        data.build_cache(data.DataConfig(**{**cfg.__dict__, "root": str(c)}), n_anchors=8)
 
 
 def test_failing_rebuild_leaves_the_old_cache_intact(tiny, tmp_path, monkeypatch):
     cfg, _ = tiny
     small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 12, "n_val": 2, "n_test": 2,
                                "workers": 1})
-    root = data.build_cache(small)
+    root = data.build_cache(small, 16)
     before = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
     make_scene = data.make_scene
 
@@ -212,7 +235,7 @@ def test_failing_rebuild_leaves_the_old_cache_intact(tiny, tmp_path, monkeypatch
         return make_scene(args)
     monkeypatch.setattr(data, "make_scene", dies_on_test)
     with pytest.raises(RuntimeError, match="killed mid-build"):
-        data.build_cache(data.DataConfig(**{**small.__dict__, "n_test": 3}))
+        data.build_cache(data.DataConfig(**{**small.__dict__, "n_test": 3}), 16)
     after = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
     assert after == before and len(data.load_scenes(root, "test")) == 2
 
@@ -221,7 +244,7 @@ def test_a_folder_that_is_not_a_cache_is_never_replaced(tiny, tmp_path):
     cfg, _ = tiny
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(data.CacheError, match="holds no dataset cache"):
-        data.build_cache(data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path)}))
+        data.build_cache(data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path)}), 16)
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"] and (tmp_path / "notes.txt").read_text() == "mine"
 
 

@@ -21,6 +21,7 @@ import losses as Lo  # noqa: E402
 import model as M  # noqa: E402
 
 D64 = torch.float64
+W = (0.1, 0.5, 0.5, 1.0)                                 # reward weights w1..w4 (paper Sec. IV-A)
 
 
 def trl_kto_loss(policy_chosen_logps, policy_rejected_logps, policy_KL_logps, reference_chosen_logps,
@@ -277,12 +278,12 @@ def test_evaluator_reward_and_clip():
     cfg = Lo.LossConfig()
     S = torch.tensor([[[1.0, 1.0, 1.0, 1.0, 1.0], [0.0, 1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0, 0.0]]], dtype=D64)
     log_im = torch.log(torch.tensor([[0.5, 0.3, 0.2]], dtype=D64))
-    R = Lo.evaluator_reward(S, log_im, cfg)[0]
+    R = Lo.evaluator_reward(S, log_im, W, cfg)[0]
     eps = cfg.eps
     assert torch.allclose(R, torch.tensor([0.1 * math.log(0.5), 0.1 * math.log(0.3) + 0.5 * math.log(eps),
                                            0.1 * math.log(0.2) + math.log(eps)], dtype=D64), atol=1e-12)
     S = torch.tensor([[[1.0, 1.0, 0.0, 1.0, 1.0]]], dtype=D64)                # EP = 0 counts as eps in the sum
-    R = Lo.evaluator_reward(S, torch.zeros(1, 1, dtype=D64), cfg)
+    R = Lo.evaluator_reward(S, torch.zeros(1, 1, dtype=D64), W, cfg)
     assert abs(R.item() - math.log((5 * eps + 5 + 2) / 12)) < 1e-12
     V, expert = anchors_and_expert()
     cand = V.expand(2, -1, -1, -1)
@@ -326,7 +327,7 @@ def make_stage2(K=16, B=3, seed=6):
 def test_finetune_pi_ref_gets_no_gradient_and_terms_are_logged(sup):
     out, R_ref, cand, S_eval, expert = make_stage2()
     cfg = kto_cfg(top_frac=1.0, tau_high=-0.9, tau_low=-2.0, sup=sup)
-    loss, t = Lo.L_finetune(out, R_ref, cand, S_eval, expert, cfg)
+    loss, t = Lo.L_finetune(out, R_ref, cand, S_eval, expert, W, cfg)
     loss.backward()
     assert R_ref.grad is None
     assert out["R"].grad is not None and out["R"].grad.abs().sum() > 0
@@ -381,7 +382,7 @@ def test_every_loss_is_finite_with_empty_sets(case):
     elif case == "all_empty":
         cfg = kto_cfg(top_frac=1e-9, tau_high=50.0, tau_low=-50.0, z0_scope="batch")
         S_eval[:] = 1.0
-    loss, t = Lo.L_finetune(out, R_ref, cand, S_eval, expert, cfg)
+    loss, t = Lo.L_finetune(out, R_ref, cand, S_eval, expert, W, cfg)
     loss.backward()
     assert math.isfinite(loss.item()) and math.isfinite(t["z0"]) and math.isfinite(t["L_KTO"])
     for k in ["R", "S_im_logits", "S_sim_logits"]:
@@ -411,7 +412,7 @@ def test_finetune_on_model_output_end_to_end():
         R_ref = ref(batch)["R"]
     S_eval = torch.ones(2, 32, 5)
     S_eval[:, ::3, 0] = 0.0
-    loss, t = Lo.L_finetune(out, R_ref, out["V_hat"], S_eval, V[[0, 5]], Lo.LossConfig())
+    loss, t = Lo.L_finetune(out, R_ref, out["V_hat"], S_eval, V[[0, 5]], cfg.w, Lo.LossConfig())
     loss.backward()
     assert abs(t["z0"]) < 1e-6                     # pi_theta = pi_ref at the start: r = 0
     assert pol.scorer_head[-1].weight.grad.abs().sum() > 0

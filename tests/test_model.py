@@ -1,5 +1,4 @@
 """model.py against hand-computed values and invariants (random tensors; no data.py).   python -m pytest -q tests/test_model.py"""
-import argparse
 import dataclasses
 import math
 import os
@@ -203,10 +202,8 @@ def test_gradients_reach_every_part():
 
 
 def test_cli_round_trip_and_latency_smoke():
-    p = argparse.ArgumentParser()
-    M.add_dataclass_args(p, M.ModelConfig)
-    ns = p.parse_args(["--n-anchors", "128", "--use-offset", "false", "--image-hw", "32", "128", "--input-mode", "bev"])
-    cfg = M.dataclass_from_args(M.ModelConfig, ns)
+    cfg = M.parse_config(M.Config, ["--model.n_anchors", "128", "--model.use_offset", "false", "--model.image_hw",
+                                    "32", "128", "--model.input_mode", "bev", "--latency"]).model
     assert (cfg.n_anchors, cfg.use_offset, cfg.image_hw, cfg.input_mode) == (128, False, (32, 128), "bev")
     table = M.latency_table(M.ModelConfig(), "cpu", repeats=1, warmup=0)
     rows = [line for line in table.splitlines() if line.startswith("| EMPlan") or line.startswith("| Dense")]

@@ -36,7 +36,7 @@ def test_pretrain_finetune_evaluate(tmp_path):
 
     # checkpoints: resolved config, anchors, RNG states, history; the file alone rebuilds the model
     sys.path.insert(0, str(REPO))
-    from pretrain import load_checkpoint
+    from common import load_checkpoint
     for name, stage in (("pretrain.pt", "pretrain"), ("finetune.pt", "finetune")):
         net, ckpt = load_checkpoint(ck / name)
         assert ckpt["stage"] == stage and ckpt["epoch"] == 1

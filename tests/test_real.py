@@ -16,6 +16,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 import data  # noqa: E402
+import evaluate  # noqa: E402
 import world as world_lib  # noqa: E402
 import real  # noqa: E402
 import scorer  # noqa: E402
@@ -110,9 +111,9 @@ def test_navsim_source_and_token_lists(synthetic, tmp_path):
     got = real.load_source("navsim", tmp_path, "test", CFG, tokens=tmp_path / "navtest.yaml", frame_interval=1,
                            provider=real.static_maps(maps))
     assert [s.token for s in got] == ["tok00", "tok02"] and all(s.family == "navsim-synthetic" for s in got)
-    cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,), n_anchors=4)
+    cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,))
     root = real.build_cache("navsim", tmp_path, cfg, {"train": dict(split="test"), "test": dict(split="test", tokens=
-                            tmp_path / "navtest.yaml")}, provider=real.static_maps(maps))
+                            tmp_path / "navtest.yaml")}, n_anchors=4, provider=real.static_maps(maps))
     assert len(data.SceneDataset(root, "train", 4)) == 3 and len(data.load_scenes(root, "test")) == 2
     np.testing.assert_allclose(np.load(root / "anchors_4.npy").shape, (4, 8, 3))      # fitted on the train split
     if importlib.util.find_spec("nuplan") is None:
@@ -153,9 +154,9 @@ def test_missing_navsim_gives_one_line_error(tmp_path):
     if importlib.util.find_spec("navsim") is not None:
         pytest.skip("navsim is installed")
     calls = (lambda: real.nuplan_maps(str(tmp_path)), lambda: real.metric_cache_maps(tmp_path),
-             lambda: real.write_submission(tmp_path / "s.pkl", ["t"], np.zeros((1, 8, 3)), "team", "a", "e", "i", "c"))
+             lambda: evaluate.write_submission(tmp_path / "s.pkl", ["t"], np.zeros((1, 8, 3)), "t", "a", "e", "i", "c"))
     for call in calls:
-        with pytest.raises(RuntimeError) as e:
+        with pytest.raises((RuntimeError, SystemExit)) as e:
             call()
         msg = str(e.value)
         assert "\n" not in msg and "pip install" in msg and "navsim" in msg and "NUPLAN_MAPS_ROOT" in msg
@@ -235,7 +236,7 @@ def test_real_expert_scores(real_scenes):
     The logged expert footprint is clear in every pose (the README's independent check); under the scorer (LQR
     re-simulation) the expert scores NC = DAC = 1 on every sample of AV2 + scenes 0103, 0553 but one: 0103-130, where a
     car's annotation ends at t = 0 and NAVSIM freezes such a single-keyframe track in all frames (spec §1.4). The
-    full-set rate is printed by `python real.py`. Constant Velocity scores clearly below the expert where the ego
+    full-set rate is printed by `python evaluate.py --source real`. Constant Velocity scores clearly below the expert where the ego
     moves (parked, both plans stand still)."""
     av2, nus = real_scenes
     scenes = av2 + nus["0103"] + nus["0553"]
@@ -246,7 +247,7 @@ def test_real_expert_scores(real_scenes):
         c = s.metric_cache
         want = (4.869, 1.852, 1.339, 2.850) if s.family == "av2" else (4.084, 1.730, 1.385, 2.588)
         assert (c.ego_length, c.ego_width, c.ego_rear_axle_to_center, c.ego_wheel_base) == want
-        assert real.footprint_ok(s).all()
+        assert evaluate.footprint_ok(s).all()
     cv = lambda s: np.stack([np.arange(1, 9) * 0.5 * np.hypot(*s.velocity), np.zeros(8), np.zeros(8)], 1)
     res = [scorer.score(s.metric_cache, np.stack([s.expert, cv(s)])) for s in scenes]
     bad = [s.token for s, r in zip(scenes, res) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
@@ -261,11 +262,15 @@ def test_real_expert_scores(real_scenes):
 
 
 @needs_real
-def test_real_table_rows(real_scenes):
-    """real.py's table (the rule rows through evaluate.rule_plans and pretrain.score_many) on a few AV2 samples."""
-    text, res = real.real_table(real_scenes[0][:3])
-    assert all(f"| {n} |" in text for n in ("Human", "PDM-Closed", "Constant Velocity")) and len(res["Human"]) == 3
-    assert "Human NC = 1 and DAC = 1: 3/3" in text and "ego 4.869 x 1.852 m" in text
+def test_real_log_notes(real_scenes):
+    """The lines under evaluate.py's real-log table, on a few AV2 samples: the human's NC = DAC = 1 rate, the
+    recording car and the logged footprint check per source."""
+    scenes = real_scenes[0][:3]
+    human = [scorer.score(s.metric_cache, s.expert[None]) for s in scenes]
+    lines = evaluate.real_log_notes(scenes, human, {"Human": np.array([r.score[0] for r in human])})
+    assert lines[0] == "Human NC = 1 and DAC = 1: 3/3 = 100.0% of samples"
+    assert "av2 (3 samples; ego 4.869 x 1.852 m" in lines[1] and "clear of objects in 24/24 poses" in lines[1]
+
 
 def test_build_cache_feeds_the_dataset(tmp_path):
     if not (REAL / "av2").is_dir():
@@ -274,8 +279,8 @@ def test_build_cache_feeds_the_dataset(tmp_path):
     anchors.mkdir()
     straight = np.stack([np.stack([np.arange(1, 9) * v, np.zeros(8), np.zeros(8)], 1) for v in np.linspace(0, 7, 16)])
     np.save(anchors / "anchors_16.npy", straight)                             # 16 straight anchors, 0..14 m/s
-    cfg = data.DataConfig(root=str(tmp_path / "real"), image_hw=None, anchor_sizes=(16,), n_anchors=16, workers=1)
-    root = real.build_cache("av2", REAL, cfg, anchors_root=anchors)
+    cfg = data.DataConfig(root=str(tmp_path / "real"), image_hw=None, anchor_sizes=(16,), workers=1)
+    root = real.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16)
     scenes = data.load_scenes(root, "test")
     assert len(scenes) == 19 and scenes[0].metric_cache.reference is not None
     ds = data.SceneDataset(root, "test", n_anchors=16)
@@ -285,4 +290,4 @@ def test_build_cache_feeds_the_dataset(tmp_path):
     r = scorer.score(scenes[3].metric_cache, straight)                        # targets = the scorer on those anchors
     np.testing.assert_allclose(item["S_star"][:, 0].numpy(), r.no_at_fault_collisions, atol=1e-6)
     np.testing.assert_allclose(item["S_star"][:, 2].numpy(), r.ego_progress, atol=1e-6)
-    assert real.build_cache("av2", REAL, cfg, anchors_root=anchors) == root                # cached: no reload
+    assert real.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16) == root   # cached: no reload

@@ -19,6 +19,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+import common  # noqa: E402
 import data  # noqa: E402
 import evaluate  # noqa: E402
 import finetune  # noqa: E402
@@ -40,9 +41,9 @@ def tiny(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rel")
     root = tmp / "data"
     data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=6, n_test=6, anchor_sizes=(256,), workers=2))
-    common = ["--data.root", str(root), *TINY_DATA, *TINY_MODEL, "--epochs", "2", "--batch_size", "8",
+    flags = ["--data.root", str(root), *TINY_DATA, *TINY_MODEL, "--epochs", "2", "--batch_size", "8",
               "--workers", "1", "--device", "cpu"]
-    yield tmp, root, common
+    yield tmp, root, flags
     torch.set_num_threads(threads)
 
 
@@ -68,15 +69,15 @@ def run_dir(tmp, name):
 @pytest.fixture(scope="module")
 def reference(tiny):
     """An uninterrupted 2-epoch Stage I run: its checkpoint."""
-    tmp, root, common = tiny
-    train(common + run_dir(tmp, "ref"))
+    tmp, root, flags = tiny
+    train(flags + run_dir(tmp, "ref"))
     return torch.load(tmp / "ref" / "ck.pt", weights_only=False)
 
 
 def test_sigterm_then_resume_equals_uninterrupted(tiny, reference):
-    tmp, root, common = tiny
+    tmp, root, flags = tiny
     ck = tmp / "killed" / "ck.pt"
-    proc = spawn("pretrain.py", *common, *run_dir(tmp, "killed"))
+    proc = spawn("pretrain.py", *flags, *run_dir(tmp, "killed"))
     t0 = time.time()
     while not ck.exists():                                                    # the epoch-1 checkpoint
         assert proc.poll() is None and time.time() - t0 < 120, proc.communicate()
@@ -88,7 +89,7 @@ def test_sigterm_then_resume_equals_uninterrupted(tiny, reference):
     stop = torch.load(ck, weights_only=False)
     where = f"epoch {stop['epoch']} step {stop.get('step', 0)}"              # inside epoch 2 or right after epoch 1
     assert stop["epoch"] == 1, where
-    train(common + run_dir(tmp, "killed") + ["--resume", "true"])
+    train(flags + run_dir(tmp, "killed") + ["--resume", "true"])
     final = torch.load(ck, weights_only=False)
     assert final["epoch"] == 2 and final.keys() >= {"model", "optimizer", "rng"}
     for k, v in reference["model"].items():
@@ -102,12 +103,14 @@ def test_sigterm_then_resume_equals_uninterrupted(tiny, reference):
 def test_checkpoint_is_old_or_new_under_sigkill(tmp_path):
     """A real SIGKILL while checkpoints of ~16 MB are being written in a loop: the file always loads, whole."""
     path = tmp_path / "ck.pt"
-    script = (f"import torch, pretrain\nnet = torch.nn.Linear(2000, 2000)\nopt = torch.optim.SGD(net.parameters())\n"
-              f"cfg = pretrain.Config()\nfor e in range(1, 10**6):\n    net.weight.data.fill_(e)\n"
-              f"    pretrain.save_checkpoint({str(path)!r}, 'pretrain', net, opt, e, None, cfg, [])\n")
+    script = (f"import torch, common, pretrain\nnet = torch.nn.Linear(2000, 2000)\n"
+              f"opt = torch.optim.SGD(net.parameters())\ncfg = pretrain.Config()\nfor e in range(1, 10**6):\n"
+              f"    net.weight.data.fill_(e)\n"
+              f"    common.save_checkpoint({str(path)!r}, 'pretrain', net, opt, e, None, cfg, [])\n")
     for delay in (0.2,):
         proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=ENV)
         while not path.exists():
+            assert proc.poll() is None, "the writer died before its first checkpoint"
             time.sleep(0.01)
         time.sleep(delay)
         proc.kill()                                                           # SIGKILL: no handler, no cleanup
@@ -120,29 +123,47 @@ def test_interrupted_save_keeps_the_old_checkpoint(tmp_path, monkeypatch):
     net = torch.nn.Linear(3, 3)
     opt = torch.optim.SGD(net.parameters())
     path = tmp_path / "ck.pt"
-    pretrain.save_checkpoint(path, "pretrain", net, opt, 1, None, pretrain.Config(), [])
+    common.save_checkpoint(path, "pretrain", net, opt, 1, None, pretrain.Config(), [])
     before = path.read_bytes()
 
     def dies_midway(obj, fh):
         fh.write(b"half a checkpoint")
         raise KeyboardInterrupt
-    monkeypatch.setattr(pretrain.torch, "save", dies_midway)
+    monkeypatch.setattr(common.torch, "save", dies_midway)
     with pytest.raises(KeyboardInterrupt):
-        pretrain.save_checkpoint(path, "pretrain", net, opt, 2, None, pretrain.Config(), [])
+        common.save_checkpoint(path, "pretrain", net, opt, 2, None, pretrain.Config(), [])
     assert path.read_bytes() == before and not Path(f"{path}.tmp").exists()
 
 
-def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny):
-    tmp, root, common = tiny
-    args = common + run_dir(tmp, "nan") + ["--debug_nan_step", "5"]           # 3 steps per epoch: epoch 2, step 2
+def nan_target_at(module, name, call, arg):
+    """Patch module.<name> (a loss) so that its `call`-th call gets a NaN in positional argument `arg` (the expert
+    trajectory, or the batch holding it)."""
+    loss, calls = getattr(module, name), [0]
+
+    def patched(*a, **k):
+        calls[0] += 1
+        if calls[0] == call:
+            a = list(a)
+            a[arg] = dict(a[arg], expert=a[arg]["expert"] * float("nan")) if isinstance(a[arg], dict) \
+                else a[arg] * float("nan")
+        return loss(*a, **k)
+    return patched
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny, monkeypatch):
+    tmp, root, flags = tiny
+    args = flags + run_dir(tmp, "nan")
+    monkeypatch.setattr(pretrain.losses, "L_total", nan_target_at(pretrain.losses, "L_total", 5, 1))  # epoch 2 step 2
     with pytest.raises(SystemExit) as e:
         train(args)
     msg = str(e.value.code)
     assert "\n" not in msg and "epoch 2 step 2" in msg and "L_traj = nan" in msg and "kept" in msg
     ck = tmp / "nan" / "ck.pt"
     good = ck.read_bytes()
-    net, ckpt = pretrain.load_checkpoint(ck)
+    net, ckpt = common.load_checkpoint(ck)
     assert ckpt["epoch"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    monkeypatch.undo()
+    monkeypatch.setattr(pretrain.losses, "L_total", nan_target_at(pretrain.losses, "L_total", 2, 1))  # the same step
     with pytest.raises(SystemExit, match="non-finite loss at epoch 2 step 2"):  # resumed into the same NaN again
         train(args + ["--resume", "true"])
     assert ck.read_bytes() == good                                            # never overwritten
@@ -157,7 +178,7 @@ def one_line_error(fn, *args):
 
 
 def test_bad_inputs_give_one_line_errors_and_change_nothing(tiny, reference, capsys, monkeypatch):
-    tmp, root, common = tiny
+    tmp, root, flags = tiny
     ck = tmp / "ref" / "ck.pt"
     (tmp / "empty").mkdir(exist_ok=True)
     (tmp / "a_file").write_text("x")
@@ -182,29 +203,30 @@ def test_bad_inputs_give_one_line_errors_and_change_nothing(tiny, reference, cap
     for flag, value, name in (("--model.d_model", 64, "model.d_model 32 -> 64"),
                               ("--model.n_anchors", 128, "model.n_anchors 256 -> 128"),
                               ("--model.input_mode", "bev", "model.input_mode camera -> bev")):
-        msg = one_line_error(pretrain.main, *common, *run_dir(tmp, "ref"), "--resume", "true", flag, value)
+        msg = one_line_error(pretrain.main, *flags, *run_dir(tmp, "ref"), "--resume", "true", flag, value)
         assert name in msg and "another configuration" in msg, msg
-    assert "anchors" in one_line_error(pretrain.main, *common, *run_dir(tmp, "ref"), "--resume", "true",
+    assert "anchors" in one_line_error(pretrain.main, *flags, *run_dir(tmp, "ref"), "--resume", "true",
                                        "--data.root", other)
     # an output folder that cannot be written (a file where the folder should be; the tests run as root, so a
     # read-only folder would not stop them)
-    assert "cannot write to" in one_line_error(pretrain.main, *common, "--out", tmp / "a_file" / "ck.pt")
-    # unknown and ill-typed options: argparse's usage line and one "error:" line, status 2
+    assert "cannot write to" in one_line_error(pretrain.main, *flags, "--out", tmp / "a_file" / "ck.pt")
+    # unknown, ill-typed and impossible options: one "error:" line, status 2
     for bad, says in ((["--bogus", "1"], "unrecognized arguments: --bogus 1"),
-                      (["--epochs", "two"], "argument --epochs: invalid int value: 'two'")):
+                      (["--epochs", "two"], "argument --epochs: invalid int value: 'two'"),
+                      (["--epochs", "-3"], "--epochs must be >= 1, got -3"),
+                      (["--loss.tau_low", "0"], "--loss.tau_low 0.0 must be below tau_high -0.6")):
         with pytest.raises(SystemExit) as e:
             pretrain.main(bad)
         err = capsys.readouterr().err.strip().splitlines()
-        assert e.value.code == 2 and err[-1].endswith(says) and "error:" in err[-1] and len(err) <= 3, err
+        assert e.value.code == 2 and len(err) == 1 and "error:" in err[0] and says in err[0], err
     # data.py --stats on a cache built with another config refuses; it never rebuilds (deletes) it
-    monkeypatch.setattr(sys, "argv", ["data.py", "--root", str(root), "--stats"])
-    assert "built with another config" in one_line_error(lambda argv: data.main())
+    assert "built with another data config" in one_line_error(data.main, "--data.root", root, "--stats")
     assert snapshot(tmp) == files
 
 
 def test_corrupt_shard_is_one_line_in_a_real_process(tiny):
     """A truncated shard in a real process (status 1, one stderr line naming it), flipped bytes in this one."""
-    tmp, root, common = tiny
+    tmp, root, flags = tiny
     for name, damage in (("truncated", lambda b: b[: len(b) // 2]),
                          ("flipped", lambda b: b[:len(b) // 2] + bytes(x ^ 0xFF for x in b[len(b) // 2:][:64])
                           + b[len(b) // 2 + 64:])):
@@ -213,7 +235,7 @@ def test_corrupt_shard_is_one_line_in_a_real_process(tiny):
         shard = bad / "train" / "shard_000.npz"
         shard.write_bytes(damage(shard.read_bytes()))
         files = snapshot(bad)
-        args = [*common, "--data.root", bad, *run_dir(tmp, f"corrupt_{name}")]
+        args = [*flags, "--data.root", bad, *run_dir(tmp, f"corrupt_{name}")]
         if name == "truncated":
             proc = spawn("pretrain.py", *args)
             out, err = proc.communicate(timeout=120)
@@ -225,20 +247,20 @@ def test_corrupt_shard_is_one_line_in_a_real_process(tiny):
 
 
 def test_evaluation_marks_failing_scenes_invalid(tiny, capsys):
-    tmp, root, common = tiny
+    tmp, root, flags = tiny
     scenes = data.load_scenes(root, "test")
     caches = [s.metric_cache for s in scenes]
     broken = dataclasses.replace(caches[1], obj_boxes=np.zeros((len(caches[1].obj_tokens), 2, 7)))  # wrong shape
     plans = np.stack([s.expert for s in scenes])                              # (6, 8, 3)
     plans[0, 3, 1] = np.nan                                                   # a non-finite planner output
     with pytest.raises(Exception):
-        pretrain.score_many([caches[0], broken] + caches[2:], plans[:, None])  # training: a scorer error is raised
-    res = pretrain.score_many([caches[0], broken] + caches[2:], plans[:, None], robust=True)
+        common.score_many([caches[0], broken] + caches[2:], plans[:, None])  # training: a scorer error is raised
+    res = common.score_many([caches[0], broken] + caches[2:], plans[:, None], robust=True)
     assert [bool(r.valid[0]) for r in res] == [False, False, True, True, True, True]
     assert "scorer failed" in res[1].reason
-    summary = pretrain.summarise(res)
+    summary = common.summarise(res)
     assert summary["n_invalid"] == 2
-    assert summary["PDMS"] == pytest.approx(100 * np.mean([pretrain.scorer.score(c, p[None]).score[0]
+    assert summary["PDMS"] == pytest.approx(100 * np.mean([common.scorer.score(c, p[None]).score[0]
                                                            for c, p in zip(caches[2:], plans[2:])]))
     with open(tmp / "invalid.tsv", "w") as log:
         evaluate.report_invalid("emplan", [s.token for s in scenes], plans, res, {}, log)
@@ -254,7 +276,7 @@ def test_torchrun_two_processes_match_one(tiny):
     worst-case float32 rounding of a mean over ~200 values (200 x 2^-24 = 1.2e-5). The Ego-status MLP has no
     BatchNorm and a per-sample L1 loss, so the split is exact in real numbers; EMPlan's BatchNorm and masked means
     are per process on CPU (see the README)."""
-    tmp, root, common = tiny
+    tmp, root, flags = tiny
     args = ["--data.root", root, *TINY_DATA, "--epochs", "2", "--batch_size", "8", "--workers", "1", "--device",
             "cpu", "--variant", "ego_mlp"]
     dist = spawn("-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "pretrain.py", *args,
@@ -269,17 +291,17 @@ def test_torchrun_two_processes_match_one(tiny):
     assert len(one["history"]) == len(two["history"]) == 2
     for a, b in zip(one["history"], two["history"]):
         assert b["loss"] == pytest.approx(a["loss"], rel=1e-5, abs=0)
-    pretrain.load_checkpoint(tmp / "ddp" / "ck.pt")
+    common.load_checkpoint(tmp / "ddp" / "ck.pt")
 
 
 def test_finetune_sigterm_inside_a_round_then_resume_equals_uninterrupted(tiny, reference, monkeypatch):
     """Stage II, 2 epochs in one round of candidates: a real SIGTERM to this process at epoch 2 step 1 (sent from
     inside the loss), then --resume: the candidates are regenerated from the round's policy kept in the checkpoint,
     and the final weights equal those of an uninterrupted run."""
-    tmp, root, common = tiny
+    tmp, root, flags = tiny
     small = ["--data.root", tmp / "data_ft", "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
-             "--data.anchor_sizes", "64", "--data.n_anchors", "64", "--model.n_anchors", "64"]  # 4x fewer candidates
-    train(common + small + ["--epochs", "1"] + run_dir(tmp, "ft_init"))
+             "--data.anchor_sizes", "64", "--model.n_anchors", "64"]                # 4x fewer candidates
+    train(flags + small + ["--epochs", "1"] + run_dir(tmp, "ft_init"))
     args = ["--init", tmp / "ft_init" / "ck.pt", "--epochs", "2", "--round_every", "2", "--batch_size", "4",
             "--workers", "1", "--device", "cpu"]
     train(args + run_dir(tmp, "ft_ref"), finetune)
@@ -303,6 +325,7 @@ def test_finetune_sigterm_inside_a_round_then_resume_equals_uninterrupted(tiny, 
     assert final["history"][-1]["loss"] == ref["history"][-1]["loss"]
     assert final["history"][-1]["val_PDMS"] == ref["history"][-1]["val_PDMS"]
     # a NaN loss in Stage II: stopped before the update, the epoch-1 checkpoint kept
-    msg = one_line_error(finetune.main, *args, *run_dir(tmp, "ft_nan"), "--debug_nan_step", "3")
+    monkeypatch.setattr(finetune.losses, "L_finetune", nan_target_at(finetune.losses, "L_finetune", 3, 4))
+    msg = one_line_error(finetune.main, *args, *run_dir(tmp, "ft_nan"))
     assert "non-finite loss at epoch 2 step 1" in msg and "L_sup = nan" in msg, msg
     assert torch.load(tmp / "ft_nan" / "ck.pt", weights_only=False)["epoch"] == 1

@@ -1,0 +1,393 @@
+"""The run machinery that pretrain.py, finetune.py and evaluate.py share, so that each of them holds only its stage.
+
+    from common import load_checkpoint, predict, score_many, summarise   # e.g. scoring a checkpoint on a split
+
+Seeding and devices; checkpoints (atomic writes, resume, config checks); SIGINT / SIGTERM handling; torchrun
+(DistributedDataParallel) helpers; run logs; scoring a split with scorer.py on worker processes; running a model
+over a split (`predict`); opening the dataset cache of a run's source (`build_source`, `open_source`); and the
+`main()` both stages share (`run_stage`). The training loops themselves, with their `loss.backward()` and
+`optimizer.step()`, stay in the stage files.
+"""
+import csv
+import io
+import json
+import math
+import os
+import random
+import signal
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import data
+import model as model_lib
+import real
+import scorer
+from config import flatten, from_dict, to_dict
+from model import ModelConfig
+
+
+# ----------------------------------------------------------------------------- system
+
+def seed_everything(seed):
+    """The one seeding block: Python, NumPy, PyTorch (CPU and CUDA), deterministic cuDNN."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.cuda.manual_seed_all(seed)
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
+
+
+def pick_device(name):
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def to_device(batch, device):
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def rng_state():
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(rng):
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    torch.set_rng_state(rng["torch"])
+    if rng["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, data_rng=None, **extra):
+    """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states (incl. the data-order generator),
+    anchors, resolved config and the log; `extra`: e.g. step and partial sums of an interrupted epoch. Written to a
+    temporary file, flushed to disk, then renamed (atomic), so a kill leaves the old checkpoint or the new one."""
+    if not all(torch.isfinite(v).all() for v in net.state_dict().values() if v.is_floating_point()):
+        raise SystemExit(f"non-finite weights at epoch {epoch} (an exploding update?); {path} was not overwritten")
+    rng = {**rng_state(), "data": None if data_rng is None else data_rng.get_state()}
+    ckpt = {"stage": stage, "model": net.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch,
+            "rng": rng, "anchors": None if anchors is None else torch.as_tensor(anchors),
+            "config": to_dict(cfg), "history": history, **extra}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(ckpt, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def read_checkpoint(path):
+    """The checkpoint dict; a missing, truncated or foreign file -> a one-line error naming it."""
+    if not Path(path).is_file():
+        raise SystemExit(f"checkpoint {path} not found (train it first; see the README)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file: RNG states and the config
+        ckpt["config"]["model"], ckpt["model"]                           # noqa: B018 (the keys every reader needs)
+    except Exception as e:  # noqa: BLE001 (unpickling a damaged file can raise almost anything)
+        raise SystemExit(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e}); retrain it "
+                         "(or --resume from an intact copy)") from None
+    return ckpt
+
+
+def load_checkpoint(path, device="cpu"):
+    """-> (model in eval mode, checkpoint dict). The model is rebuilt from the checkpoint's own config and anchors."""
+    ckpt = read_checkpoint(path)
+    try:
+        mcfg = from_dict(ModelConfig, ckpt["config"]["model"], f"{path}: model config")
+    except ValueError as e:
+        raise SystemExit(f"checkpoint {path} was written by another version of model.py ({e}); retrain it") from None
+    net = model_lib.build_model(mcfg, ckpt["anchors"])
+    try:
+        net.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise SystemExit(f"checkpoint {path}: weights do not fit its own model config ({str(e).splitlines()[0]})")
+    return net.to(device).eval(), ckpt
+
+
+# fields that may differ at --resume: they do not change the numbers (a moved data folder: its anchors are compared)
+RUN_ONLY = ("resume", "epochs", "workers", "device", "run_dir", "eval_every", "root")
+
+
+def config_diff(saved, cfg):
+    """'model.d_model 32 -> 64' for every field of a checkpoint's config that differs from the requested one."""
+    a, b = flatten(json.loads(json.dumps(saved))), flatten(to_dict(cfg))
+    return [f"{k} {a.get(k)} -> {b.get(k)}" for k in sorted(set(a) | set(b))
+            if k.split(".")[-1] not in RUN_ONLY and a.get(k) != b.get(k)]
+
+
+def check_resume(cfg, stage):
+    """--resume: the checkpoint in cfg.out; same stage and configuration as the requested run (before any work)."""
+    ckpt = read_checkpoint(cfg.out)
+    diff = config_diff(ckpt["config"], cfg)
+    if ckpt.get("stage") != stage or diff:
+        raise SystemExit(f"--resume: {cfg.out} is a {ckpt.get('stage')} checkpoint with another configuration "
+                         f"({'; '.join(diff[:4]) or 'stage'}); pass the same flags, or another --out for a new run")
+    return ckpt
+
+
+def restore(ckpt, net, optimizer, gen, anchors=None):
+    """--resume: weights, optimiser, RNG states and the data-order generator from the checkpoint."""
+    if anchors is not None and not torch.equal(ckpt["anchors"].float(), torch.as_tensor(anchors).float()):
+        raise SystemExit("--resume: the checkpoint's anchors differ from those of its data folder (the data was "
+                         "rebuilt?); resume with the data it was trained on, or start a new run")
+    net.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    set_rng_state(ckpt["rng"])
+    gen.set_state(ckpt["rng"]["data"])
+
+
+def check_writable(*folders):
+    """Fail before any work when a checkpoint or run folder cannot be written."""
+    for d in folders:
+        try:
+            Path(d).mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=d).close()
+        except OSError as e:
+            raise SystemExit(f"cannot write to {d} ({e.strerror or e}); choose another --out / --run_dir") from None
+
+
+def check_finite(terms, where, ckpt_path):
+    """A non-finite loss term stops the run before the update, naming the step and the term; the last checkpoint
+    (written only at the end of an epoch or on a signal, from finite weights) is kept as it is."""
+    bad = [f"{k} = {v}" for k, v in terms.items() if (k == "loss" or k.startswith("L_")) and not math.isfinite(v)]
+    if bad:
+        kept = f"the last good checkpoint {ckpt_path} is kept" if Path(ckpt_path).is_file() else "no checkpoint yet"
+        raise SystemExit(f"non-finite loss at {where}: {', '.join(bad)}; stopped before the update, {kept} "
+                         "(lower --lr or check the data; --resume true continues from the checkpoint)")
+
+
+# ----------------------------------------------------------------------------- SIGINT / SIGTERM
+
+# During training the first signal lets the current step finish, writes a checkpoint and exits 128 + signal; a
+# second one stops at once.
+STOP = {"signal": 0, "pid": None}
+
+
+def catch_stop_signals():
+    def handler(signum, frame):  # noqa: ARG001
+        if os.getpid() != STOP["pid"]:                                        # a forked scoring worker: parent decides
+            return
+        if STOP["signal"]:
+            raise SystemExit(128 + signum)
+        STOP["signal"] = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this step (checkpoint, then exit; again to stop now)",
+              file=sys.stderr, flush=True)
+    STOP["pid"] = os.getpid()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, handler)
+
+
+def stopped(where, path):
+    """-> SystemExit(128 + signal), the shell's status of a process the signal ended, after a one-line message."""
+    print(f"stopped by {signal.Signals(STOP['signal']).name} {where}; checkpoint {path}; continue with the same "
+          "flags and --resume true", file=sys.stderr, flush=True)
+    return SystemExit(128 + STOP["signal"])
+
+
+# ----------------------------------------------------------------------------- several processes (torchrun)
+
+def init_distributed(device_name):
+    """-> (rank, world size, device). torchrun sets WORLD_SIZE / RANK / LOCAL_RANK: one process per GPU (NCCL) or
+    per CPU share (gloo). Every process holds the whole model and the same data-order generator; each takes its share
+    of every global batch, DistributedDataParallel averages the gradients, and only rank 0 writes files."""
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    device = pick_device(device_name)
+    if world == 1:
+        return 0, 1, device
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(device)
+    torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return torch.distributed.get_rank(), world, device
+
+
+def wrap_ddp(net, device, world):
+    """DistributedDataParallel around net (net itself in one process). On GPUs BatchNorm is synchronised over the
+    processes (SyncBatchNorm); on CPU (gloo) each process normalises over its own share of the batch. Some parameters
+    get no gradient from a stage's loss (Stage II never trains the offset or BEV heads), hence find_unused_parameters."""
+    if world == 1:
+        return net
+    if device.type == "cuda":
+        net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
+    return torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None,
+                                                     find_unused_parameters=True)
+
+
+def epoch_batches(n, batch_size, gen):
+    """This epoch's global batches (lists of scene indices), drawn from `gen` exactly as DataLoader(shuffle=True,
+    generator=gen) draws them, so one process, K processes and a resumed run all see the same batches."""
+    order = torch.utils.data.DataLoader(range(n), batch_size=batch_size, shuffle=True, generator=gen,
+                                        drop_last=n > batch_size)
+    return [b.tolist() for b in order]
+
+
+def my_share(idx, rank, world):
+    """This process's share of a global batch: torch's DistributedSampler over the batch (rank r takes positions
+    r, r + K, ...; a batch that K does not divide is padded by repetition, as the sampler does)."""
+    if world == 1:
+        return idx
+    return [idx[j] for j in torch.utils.data.DistributedSampler(idx, world, rank, shuffle=False)]
+
+
+def all_sum(values, device, world):
+    """Sum of a list of floats over the processes (the values themselves in one process)."""
+    if world == 1:
+        return list(values)
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    torch.distributed.all_reduce(t)
+    return t.tolist()
+
+
+def run_stage(train, cfg):
+    """The main() of both stages: torchrun set-up, `train(cfg, rank, world, device)`, and whatever happens the signal
+    handlers restored and the process group closed."""
+    t_start = time.time()
+    rank, world, device = init_distributed(cfg.device)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        train(cfg, rank, world, device)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        STOP["signal"] = 0
+        if world > 1:
+            torch.distributed.destroy_process_group()
+    if rank == 0:
+        print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")
+
+
+# ----------------------------------------------------------------------------- run logs
+
+def default_run_dir(out):
+    """checkpoints/pretrain.pt -> runs/pretrain; checkpoints/seed1/finetune.pt -> runs/seed1/finetune."""
+    p = Path(out).with_suffix("")
+    parts = p.parts[1:] if len(p.parts) > 1 and p.parts[0] == "checkpoints" else (p.name,)
+    return str(Path("runs", *parts))
+
+
+def write_text(path, text):
+    """Atomic text file (temporary file, then rename): a kill never leaves half a log."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(f"{path}.tmp").write_text(text)
+    os.replace(f"{path}.tmp", path)
+
+
+def write_logs(run_dir, history):
+    """The curves as JSON (one dict per epoch) and CSV (one row per epoch)."""
+    keys, buf = list(dict.fromkeys(k for row in history for k in row)), io.StringIO()
+    w = csv.DictWriter(buf, keys)
+    w.writeheader()
+    w.writerows(history)
+    write_text(Path(run_dir) / "log.json", json.dumps(history, indent=1))
+    write_text(Path(run_dir) / "log.csv", buf.getvalue())
+
+
+def write_config(run_dir, cfg):
+    """runs/<name>/config.json: the resolved config (replay it with --config)."""
+    write_text(Path(run_dir) / "config.json", json.dumps(to_dict(cfg), indent=1))
+
+
+# ----------------------------------------------------------------------------- scoring a split with scorer.py
+
+_CACHES = None  # metric caches of the split being scored, inherited by forked workers
+
+
+def _score_one(args):
+    i, trajs, robust = args
+    try:
+        return scorer.score(_CACHES[i], trajs)
+    except Exception as e:  # noqa: BLE001 (robust: one scene's failure is that scene's row, as NAVSIM logs it)
+        if not robust:
+            raise
+        nan = np.full(len(trajs), np.nan)
+        res = scorer.PDMResults(nan, nan, nan, nan, nan, nan, nan, np.zeros(len(trajs), bool))
+        res.reason = f"scorer failed: {type(e).__name__}: {e}"
+        return res
+
+
+def score_many(caches, trajs, workers=1, desc=None, robust=False):
+    """scorer.score for every scene: trajs[i] (K, 8, 3) against caches[i] (all K candidates of a scene in one call)
+    -> list of PDMResults. `workers` > 1 forks processes (the scorer is NumPy, one core each). robust=True
+    (evaluation): a scene whose scoring raises gets valid=False and the reason in its result's `.reason`."""
+    global _CACHES
+    _CACHES = caches
+    jobs = [(i, np.asarray(t, np.float64), robust) for i, t in enumerate(trajs)]
+    bar = dict(total=len(jobs), desc=desc, leave=False, disable=desc is None)
+    if workers <= 1 or len(jobs) < 8:
+        return [_score_one(j) for j in tqdm(jobs, **bar)]
+    # data.init_worker: one BLAS thread per worker (the scorer's tiny least-squares fits are ~3x slower otherwise)
+    with ProcessPoolExecutor(workers, mp_context=torch.multiprocessing.get_context("fork"),
+                             initializer=data.init_worker) as ex:
+        return list(tqdm(ex.map(_score_one, jobs, chunksize=4), **bar))
+
+
+def summarise(results):
+    """Per-scene PDMResults (one row each) -> {NC, DAC, EP, TTC, C, PDMS} in percent and n_invalid: NAVSIM's average
+    row (scorer.average: the mean over valid scenes of each per-scene column, PDMS never recombined)."""
+    avg = scorer.average(results)
+    out = {m: 100 * avg[f] for m, f in zip(scorer.METRICS, scorer.METRIC_FIELDS)}
+    return {**out, "PDMS": 100 * avg["score"], "n_invalid": avg["n_invalid"]}
+
+
+@torch.no_grad()
+def predict(net, dataset, device, keys=("plan",)):
+    """Run a model over a split in order. keys: "plan" (B, 8, 3) chosen trajectory, and for EMPlan "V_hat" (B, N, 8, 3)
+    and "R" (B, N). Returns {key: numpy array over the split}."""
+    net.eval()
+    n_anchors = getattr(net.cfg, "n_anchors", 256) if net.cfg.variant == "emplan" else 1
+    loader = torch.utils.data.DataLoader(dataset, batch_size=max(1, 32 * 256 // max(n_anchors, 256)), shuffle=False)
+    outs = {k: [] for k in keys}
+    for batch in loader:
+        batch = to_device(batch, device)
+        if keys == ("plan",):
+            outs["plan"].append(net.plan(batch).cpu())
+            continue
+        out = net(batch)
+        best = out["R"].argmax(-1)                                             # (B,)
+        plan = out["V_hat"][torch.arange(len(best), device=best.device), best]  # (B, 8, 3)
+        for k in keys:
+            outs[k].append((plan if k == "plan" else out[k]).float().cpu())
+    return {k: torch.cat(v).numpy() for k, v in outs.items()}
+
+
+def val_pdms(net, dataset, scenes, device, workers=1):
+    """PDMS of the model's chosen plans on a split (the validation curve of both stages)."""
+    plans = predict(net, dataset, device)["plan"]                               # (n, 8, 3)
+    return summarise(score_many([s.metric_cache for s in scenes], plans[:, None], workers))
+
+
+# ----------------------------------------------------------------------------- the dataset of a run
+
+def build_source(cfg, n_anchors=None, targets=True):
+    """Stage I: the dataset cache of the run's source, built if missing (data.build_cache for the synthetic world,
+    real.build_cache for NAVSIM logs), with anchors_<n_anchors> and, if `targets`, their S*_sim; returns its root."""
+    if cfg.source == "synthetic":
+        return data.build_cache(cfg.data, n_anchors, targets)
+    try:
+        return real.build_cache("navsim", cfg.navsim_root, cfg.data, real.navsim_splits(cfg.navsim_devkit or None),
+                                n_anchors=n_anchors or 256, maps_root=cfg.navsim_maps or None,
+                                metric_cache=cfg.navsim_metric_cache or None)
+    except (FileNotFoundError, ImportError, RuntimeError, real.LogFormatError) as e:  # what to install or point to
+        raise SystemExit(f"--source navsim: {e}") from None
+
+
+def open_source(data_cfg):
+    """Stages that only read (Stage II, evaluation): the cache at data_cfg.root, which must have been built with this
+    data config (data.check_cache); nothing is ever written. Returns its root."""
+    return data.check_cache(data_cfg.root, data_cfg)
