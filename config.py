@@ -170,6 +170,13 @@ def _add_flags(p, obj, prefix, presets, only=None, exclude=()):
         p.add_argument("--" + name, **kw)
 
 
+def flag_names(cls):
+    """The dotted field names `parse_config(cls)` takes as flags (for --help listings and tests)."""
+    p = _Parser(allow_abbrev=False)
+    _add_flags(p, cls(), "", {})
+    return [a.dest for a in p._actions if a.dest != "help"]
+
+
 def parse_config(cls, argv=None, doc=None, presets=None, base=None):
     """The script's config from the command line (see the module docstring for the order of precedence).
     presets: {name: {dotted field: value}}, the first one is the default; base: a nested dict of values the script

@@ -294,7 +294,8 @@ def boxes_overlap(a, b):
 
 def footprint_ok(scene):
     """Expert poses 0.5..4 s with the scene's ego car: all corners in the drivable area and no overlap with an
-    object box of the same keyframe (../shared/real/README.md's check; no re-simulation). -> (8,) bool."""
+    object box of the same keyframe (the logged-footprint check of the README's real-data section; no
+    re-simulation). -> (8,) bool."""
     c, e = scene.metric_cache, scene.expert
     L, W, C = c.ego_length, c.ego_width, c.ego_rear_axle_to_center
     corners = world.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)

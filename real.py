@@ -38,11 +38,11 @@ def ego_car(length, width, rear_axle_to_center, wheel_base):
 
 
 # The car that recorded each source, scored as the ego (MetricCache.ego_*). AV2 files have no ego size and
-# ScenarioNet swaps the ego's length and width, so neither is read (../shared/real/README.md §2 and §4).
+# ScenarioNet swaps the ego's length and width, so neither is read (README, "Real data": ego car).
 VEHICLES = {"av2": ego_car(4.869, 1.852, 1.339, 2.850),       # Ford Fusion Hybrid, py123d estimate
             "nuscenes": ego_car(4.084, 1.730, 1.385, 2.588),  # Renault Zoe, py123d estimate
             "navsim": {}}                                     # nuPlan's Pacifica: the MetricCache defaults
-# ../shared/real/README.md §5 type mapping; other AV2 classes (SIGN, STOP_SIGN, DOG, ANIMAL, ...) -> generic_object
+# AV2 categories -> NAVSIM object types; other AV2 classes (SIGN, STOP_SIGN, DOG, ANIMAL, ...) -> generic_object
 AV2_TYPES = {**{k: "vehicle" for k in ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "SCHOOL_BUS", "ARTICULATED_BUS",
                                          "TRUCK", "BOX_TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "RAILED_VEHICLE")},
              **{k: "pedestrian" for k in ("PEDESTRIAN", "STROLLER", "WHEELCHAIR", "OFFICIAL_SIGNALER")},
@@ -264,7 +264,7 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
 
     ann, pose = read("annotations.feather"), read("city_SE3_egovehicle.feather")
     pose = {k: v[np.argsort(pose["timestamp_ns"], kind="stable")] for k, v in pose.items()}
-    keep = np.r_[True, np.diff(pose["timestamp_ns"]) > 1000]     # quirk: near-duplicate rows 1-13 ns apart (README §2)
+    keep = np.r_[True, np.diff(pose["timestamp_ns"]) > 1000]     # the pose table repeats rows 1-13 ns apart
     tp = pose["timestamp_ns"][keep]
     q_ego = np.stack([pose[k][keep] for k in ("qw", "qx", "qy", "qz")], 1)
     t_ego = np.stack([pose[k][keep] for k in ("tx_m", "ty_m", "tz_m")], 1)
@@ -274,7 +274,7 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
         return np.stack([np.interp(t, tp, t_ego[:, 0]), np.interp(t, tp, t_ego[:, 1]), wrap(np.interp(t, tp, yaw))],
                         -1)
 
-    # boxes: ego frame of their own sweep -> city in full SE(3) (quirk 1: roll/pitch are not 0); exact pose rows
+    # boxes: ego frame of their own sweep -> city in full SE(3) (roll / pitch are not 0); exact pose rows
     ts, cat, uuid = ann["timestamp_ns"], ann["category"], ann["track_uuid"]
     row = np.minimum(np.searchsorted(tp, ts), len(tp) - 1)
     if not np.all(tp[row] == ts):
@@ -350,16 +350,17 @@ def safe_load(path, allowed=NUMPY_GLOBALS):
 
 def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     """One ScenarioNet scenario pickle (nuScenes converter of May 2023) -> Scenes at steps 15, 20, ... (keyframes,
-    README §5: steps = 0 mod 5 are real annotations) while 5 s of future exist and the ego track is CAN-based."""
+    the 10 Hz steps at 0 mod 5 are nuScenes' annotated 2 Hz samples, the others interpolated) while 5 s of future
+    exist and the ego track is CAN-based."""
     sd = safe_load(path)
     sdc, T, ts = sd["metadata"]["sdc_id"], int(sd["length"]), np.asarray(sd["metadata"]["ts"], np.float64)
     ego = np.c_[sd["tracks"][sdc]["state"]["position"][:, :2], sd["tracks"][sdc]["state"]["heading"]]
-    # quirk 3: the last CAN-less ego steps fall back to keyframe interpolation and jump backwards: the log ends there
+    # the last CAN-less ego steps fall back to keyframe interpolation and jump backwards: the log ends there
     forward = np.einsum("ni,ni->n", np.diff(ego[:, :2], axis=0), np.c_[np.cos(ego[:-1, 2]), np.sin(ego[:-1, 2])])
     back = np.flatnonzero(forward < -0.2)
     end, tracks = int(back[0]) + 1 if len(back) else T, []
     for tid, tr in ((k, v) for k, v in sd["tracks"].items() if k != sdc):
-        st, valid = tr["state"], tr["state"]["valid"] > 0.5            # sizes are 0 where valid = 0 (quirk 4)
+        st, valid = tr["state"], tr["state"]["valid"] > 0.5            # sizes are 0 where valid = 0
         b = np.c_[st["position"][:, :2], st["heading"], st["length"][:, 0], st["width"][:, 0], np.zeros((T, 2))]
         if valid.any():                                                # the file's velocity is 0 next to gaps
             b[valid, 5:7] = track_velocity(ts[valid], b[valid, :2])
@@ -372,7 +373,7 @@ def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
 
 def scenarionet_map(features) -> dict:
     """ScenarioNet map features: drivable = even-odd area of the `boundary_*` rings (road_segment + road_block; the
-    lane polygons cover only 54-100 % of the expert's path, README quirk 5); lanes = LANE_SURFACE_STREET polygons
+    lane polygons cover only 54-100 % of the expert's path); lanes = LANE_SURFACE_STREET polygons
     (nuScenes lanes; lane connectors have none, so they appear only as BEV centrelines); polyline column 3 is yaw."""
     rings, lanes, ids, centers, extra = [], [], [], [], []
     for fid, f in features.items():

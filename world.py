@@ -5,7 +5,7 @@
 A small lane graph (roads = a reference line with parallel lanes; junctions = a box with lane connectors), ten scenario
 families on it, other agents as non-reactive IDM path followers (as in NAVSIM's log replay), a privileged IDM expert
 that sees the agents' true futures, three front pinhole cameras and the TransFuser BEV raster. NAVSIM conventions
-(navsim_pdm_v1.md §2): local frame at the current rear axle, x forward, y left, heading CCW in radians; 2 Hz frames.
+(navsim/common/dataclasses.py): local frame at the current rear axle, x forward, y left, heading CCW in radians; 2 Hz frames.
 """
 from dataclasses import dataclass
 from math import comb
@@ -17,7 +17,7 @@ from scorer import MetricCache
 
 cv2.setNumThreads(1)  # tiny images: threads buy nothing, and a fork after cv2 started its pool can hang (seen)
 
-EGO_L, EGO_W, EGO_FRONT, EGO_CENTER = 5.176, 2.297, 4.049, 1.461   # Pacifica (navsim_pdm_v1.md §1.2)
+EGO_L, EGO_W, EGO_FRONT, EGO_CENTER = 5.176, 2.297, 4.049, 1.461   # Pacifica (nuPlan get_pacifica_parameters)
 DT, T0, T1 = 0.25, -2.0, 5.0                              # simulation step and span (s); t = 0 is the current frame
 TT = np.round(np.arange(T0, T1 + 1e-9, DT), 3)
 I0, K = int(round(-T0 / DT)), int(round(0.5 / DT))        # index of t = 0; steps per 2 Hz frame
@@ -123,7 +123,8 @@ class Map:
             self.strip(ref, d + 0.08, d - 0.08, WHITE, dash=(1, 2), chunk=2, every=2)
         if nf and nb:
             self.strip(ref, 0.12, -0.12, YELLOW)
-        self.strip(ref, el - 0.1, el - 0.25, WHITE), self.strip(ref, er + 0.25, er + 0.1, WHITE)
+        self.strip(ref, el - 0.1, el - 0.25, WHITE)                         # edge lines
+        self.strip(ref, er + 0.25, er + 0.1, WHITE)
 
 
 def junction(M, arms, n_ew, n_ns, w, r, skew, length=150.0):
@@ -265,11 +266,14 @@ def simulate(ents):
     vcaps = np.stack([np.r_[speed_cap(ents[i].path), np.full(L - len(ents[i].path), 1e3)] for i in mov])
     prm = {k: np.array([getattr(ents[i], k) for i in mov], float) for k in ("v_des", "T", "a_max", "b", "red_s", "go_at", "brake_at", "brake")}
     walk = np.array([ents[i].walk for i in mov])
-    front = np.array([ents[i].l / 2 for i in mov]); half_w = np.array([ents[i].w / 2 for i in mov])
+    front = np.array([ents[i].l / 2 for i in mov])
+    half_w = np.array([ents[i].w / 2 for i in mov])
     s, v = np.array([ents[i].s for i in mov]), np.array([ents[i].v for i in mov])
     static = dict(l=np.array([e.l for e in ents]), w=np.array([e.w for e in ents]), tau=np.zeros(A), id=np.arange(A))
     for k, t in enumerate(TT):
-        idx = np.clip(s, 0, L - 1.001); i0 = idx.astype(int); f = (idx - i0)[:, None]
+        idx = np.clip(s, 0, L - 1.001)
+        i0 = idx.astype(int)
+        f = (idx - i0)[:, None]
         pose = paths[np.arange(len(mov)), i0] * (1 - f) + paths[np.arange(len(mov)), i0 + 1] * f
         pose[:, 2] = paths[np.arange(len(mov)), np.rint(idx).astype(int), 2]
         X[mov, k], V[mov, k] = pose, v
@@ -306,7 +310,8 @@ def render_cameras(ground, objects, hw):
     """ground: [(polygon (P,2), rgb)] in draw order; objects: [(x, y, h, l, w, z0, z1, rgb, front_rgb)] boxes drawn
     far to near (painter's order), each showing only its camera-facing faces."""
     H, W = hw
-    wf = int(round(W * 1920 / 4096)); ws = (W - wf) // 2   # F0 full width, L0/R0 cropped to 1088 of 1920 columns
+    wf = int(round(W * 1920 / 4096))                      # F0 full width, L0/R0 cropped to 1088 of 1920 columns
+    ws = (W - wf) // 2
     fx, fy = 1545.0 * W / 4096, 1545.0 * H / 1024           # nuPlan focal length ~1545 px at 1920 x 1080
     G = np.concatenate([g for g, _ in ground] + [np.zeros((0, 2))])
     polys, colors, sizes = [np.concatenate([G, np.zeros((len(G), 1))], 1)], [c for _, c in ground], [len(g) for g, _ in ground]
@@ -317,7 +322,8 @@ def render_cameras(ground, objects, hw):
         for f, (face, n) in enumerate(zip(FACES, [(c, s, 0), (-c, -s, 0), (-s, c, 0), (s, -c, 0), (0, 0, 1)])):
             if np.dot(n, P[list(face)].mean(0) - CAM_XYZ) < 0:                 # faces the (shared) camera centre
                 shade = 1.0 if f == 4 else 0.62 + 0.25 * abs(n[0])
-                polys.append(P[list(face)]); sizes.append(4)
+                polys.append(P[list(face)])
+                sizes.append(4)
                 colors.append(front if (f == 0 and front is not None) else tuple(int(ch * shade) for ch in color))
     starts = np.cumsum([0] + sizes)
     V = np.concatenate(polys + [np.zeros((1, 3))]) - CAM_XYZ
@@ -327,7 +333,10 @@ def render_cameras(ground, objects, hw):
         img[: H // 2], img[H // 2:] = SKY, GRASS
         c, s, tan = np.cos(yaw), np.sin(yaw), (wc / 2) / fx * 1.2
         pc = np.stack([s * V[:, 0] - c * V[:, 1], -V[:, 2], c * V[:, 0] + s * V[:, 1]], 1)   # right, down, forward
-        z, x, red = pc[:, 2], pc[:, 0], lambda f, v: f.reduceat(v, starts[:-1])
+        z, x = pc[:, 2], pc[:, 0]
+
+        def red(f, v):                                                       # f over each face's vertices
+            return f.reduceat(v, starts[:-1])
         vis = (red(np.maximum, z) > NEAR) & (red(np.minimum, z) < 150)                     # in front, not too far,
         vis &= ~red(np.minimum, x > z * tan + 1).astype(bool) & ~red(np.minimum, -x > z * tan + 1).astype(bool)  # in view
         for i in np.flatnonzero(vis) if sizes else []:
@@ -343,7 +352,10 @@ def render_bev(lanes, inters, walks, centers, boxes, types, hw, res):
     """TransFuser BEV semantics over the forward half: row = x / res, col = y / res + W / 2 (left = larger col)."""
     Hb, Wb = hw
     img = np.zeros((Hb, Wb), np.uint8)
-    px = lambda p: np.round(np.stack([p[:, 1] / res + Wb / 2, p[:, 0] / res], 1) * 8).astype(np.int32)
+
+    def px(p):                                                               # metres -> pixels, 3 fraction bits
+        return np.round(np.stack([p[:, 1] / res + Wb / 2, p[:, 0] / res], 1) * 8).astype(np.int32)
+
     for polys, cls in ((lanes + inters, 1), (walks, 2)):
         for p in polys:
             cv2.fillPoly(img, [px(p)], cls, shift=3)
@@ -376,7 +388,9 @@ def queue(rng, path, s_tail, n, v_des, go_at=np.inf):
     ents, s = [], s_tail
     for q in range(n):
         e = car(rng, path, 0.0, 0.0, v_des, go_at=go_at if q == n - 1 else -np.inf)
-        e.s = s + e.l / 2; ents.append(e); s += e.l + rng.uniform(2.0, 3.5)
+        e.s = s + e.l / 2
+        ents.append(e)
+        s += e.l + rng.uniform(2.0, 3.5)
     return ents
 
 
@@ -403,11 +417,17 @@ def road_world(rng, fam):
         c0 = max(5.0, s_sp + 2 * v0 + (rng.uniform(-40, 12) if fam == "curve" else rng.uniform(-45, 35)))
         arc = min(rng.uniform(0.3, 1.6) * R, 330 - c0 - 80)
         segs = [(c0, 0.0), (arc, rng.choice([-1, 1]) / R), (330 - c0 - arc, 0.0)]
-    M = Map(); ref = turtle((0.0, 0.0, 0.0), segs)
+    M = Map()
+    ref = turtle((0.0, 0.0, 0.0), segs)
     M.road("R", ref, nf, nb, w)
     ego_ids, ents, adj = [f"R_f{k}"], [], [d for d, j in ((w, k - 1), (-w, k + 1)) if 0 <= j < nf]
-    lane = lambda i, rev=False: lane_path(M, [f"R_{'b' if rev else 'f'}{i}"])
-    flow = lambda: limit * rng.uniform(0.6, 1.0)
+
+    def lane(i, rev=False):
+        return lane_path(M, [f"R_{'b' if rev else 'f'}{i}"])
+
+    def flow():                                                              # a background car's desired speed
+        return limit * rng.uniform(0.6, 1.0)
+
     # background traffic: other same-direction lanes, oncoming lanes, leads in the ego lane, walkers
     for j in range(nf):
         for s in (s_sp + np.cumsum(rng.uniform(14, 45, rng.integers(0, 4))) - 40 if j != k else []):
@@ -459,8 +479,10 @@ def road_world(rng, fam):
     if fam == "cut_in":
         j = k + (1 if k + 1 < nf and (k == 0 or rng.random() < 0.5) else -1)
         vc, tc, dur = v0 * rng.uniform(0.6, 0.9), rng.uniform(-0.5, 1.5), rng.uniform(2.5, 4.0)
-        base = lane(j); s_c0 = EXT + s_sp + EGO_FRONT + rng.uniform(5, 12) + 2.3 + (v0 - vc) * 2
-        sa = s_c0 + vc * (tc - T0); u = np.clip((np.arange(len(base)) - sa) / (vc * dur + 1), 0, 1)
+        base = lane(j)
+        s_c0 = EXT + s_sp + EGO_FRONT + rng.uniform(5, 12) + 2.3 + (v0 - vc) * 2
+        sa = s_c0 + vc * (tc - T0)
+        u = np.clip((np.arange(len(base)) - sa) / (vc * dur + 1), 0, 1)
         ents.append(car(rng, resample(offset(base, (j - k) * w * (3 * u ** 2 - 2 * u ** 3))), s_c0, vc, vc))
     ents += walkers(rng, M, int(rng.integers(0, 4)))
     return M, dict(ids=ego_ids, s=EXT + s_sp, v=v0, adj=adj, red_s=np.inf), ents, limit, False
@@ -472,7 +494,8 @@ def junction_world(rng, fam):
     arms = "ENWS" if fam != "t_junction" else "ENWS".replace(str(rng.choice(list("ENS"), p=[0.5, 0.25, 0.25])), "")
     n_ew, n_ns, w = int(rng.integers(1, 3)), int(rng.integers(1, 3)), rng.uniform(3.2, 3.7)
     skew = {a: rng.uniform(-0.1 if a == "S" else -0.3, 0.3) * (rng.random() < 0.7) for a in "ENS"}   # no hairpin rights
-    M = Map(); junction(M, arms, n_ew, n_ns, w, rng.uniform(6, 10), skew)
+    M = Map()
+    junction(M, arms, n_ew, n_ns, w, rng.uniform(6, 10), skew)
     red = fam == "red_light" or (fam == "t_junction" and rng.random() < 0.3)
     for L in M.lights:
         L["red"] = (L["group"] in "EW") == red
@@ -491,7 +514,10 @@ def junction_world(rng, fam):
     else:
         v0 = v0 if b == "E" else rng.uniform(2.5, 7.0)
         D = {"E": rng.uniform(-10, 50), "N": rng.uniform(-10, 5), "S": rng.uniform(-8, 8)}[b] + 1.5 * v0
-    ents, flow = [], lambda: limit * rng.uniform(0.6, 1.0)
+    ents = []
+
+    def flow():                                                              # a background car's desired speed
+        return limit * rng.uniform(0.6, 1.0)
 
     def through(a, i, s_list, v, red_arm):           # cars going straight from arm a, lane i (s: m before the line)
         o = {"E": "W", "W": "E", "N": "S", "S": "N"}[a]
@@ -501,7 +527,9 @@ def junction_world(rng, fam):
         rs = EXT + L_in_a(a, i) - 1.0 if red_arm else np.inf
         return [car(rng, p, EXT + L_in_a(a, i) - s, v if not red_arm or s > 25 else 0.0, limit, red_s=rs) for s in s_list]
 
-    L_in_a = lambda a, i: len(M.lanes[f"{a}_b{i}"]["pts"]) - 1
+    def L_in_a(a, i):                                                        # length of arm a's incoming lane i
+        return len(M.lanes[f"{a}_b{i}"]["pts"]) - 1
+
     for a in arms.replace("W", ""):
         n = n_ew if a in "EW" else n_ns
         red_arm = (a in "EW") == red
@@ -540,8 +568,10 @@ def drive(path, s, v, prm, X, V, ents, blind=False):
     EX, EV, EA = np.zeros((len(TT), 3)), np.zeros(len(TT)), np.zeros(len(TT))
     s, v = np.array([s]), np.array([v])
     for k in range(len(TT)):
-        i0 = int(min(s[0], len(path) - 2)); f = s[0] - i0
-        EX[k] = path[i0] * (1 - f) + path[i0 + 1] * f; EX[k, 2] = path[int(round(min(s[0], len(path) - 1))), 2]
+        i0 = int(min(s[0], len(path) - 2))
+        f = s[0] - i0
+        EX[k] = path[i0] * (1 - f) + path[i0 + 1] * f
+        EX[k, 2] = path[int(round(min(s[0], len(path) - 1))), 2]
         ks = np.minimum(k + np.rint(taus / DT).astype(int), len(TT) - 1)
         if blind or not ents:
             obj = dict(x=np.zeros(1), y=np.full(1, 1e6), h=np.zeros(1), l=np.zeros(1), w=np.zeros(1), v=np.zeros(1), tau=np.zeros(1))
@@ -572,7 +602,8 @@ def plan_lane_change(path, s0, v0, adj, ents, X):
     ahead = (np.abs(lat) < 2.5) & (q > s0)
     if not ahead.any():
         return None
-    sb = q[ahead].min() - 15.0; sa = max(s0 + 3, sb - np.clip(2.5 * v0, 20, 40))
+    sb = q[ahead].min() - 15.0
+    sa = max(s0 + 3, sb - np.clip(2.5 * v0, 20, 40))
     others = [m for m, e in enumerate(ents) if e.kind != "pedestrian"]
     qs, ls = project(path, X[others][:, ::K, :2].reshape(-1, 2))
     for d in adj if sb - sa >= 15 else []:
@@ -588,7 +619,11 @@ def driving_command(centerline, distance=20.0, lateral=2.0):
     """NAVSIM get_driving_command: route centerline 20 m ahead of the ego's projection, y in that pose's frame."""
     d = np.r_[0, np.cumsum(np.hypot(*np.diff(centerline[:, :2], axis=0).T))]
     p0 = d[np.argmin(np.hypot(centerline[:, 0], centerline[:, 1]))]
-    at = lambda s: np.r_[np.interp(s, d, centerline[:, 0]), np.interp(s, d, centerline[:, 1]), np.interp(s, d, np.unwrap(centerline[:, 2]))]
+
+    def at(s):                                                               # the centerline pose at arc length s
+        return np.r_[np.interp(s, d, centerline[:, 0]), np.interp(s, d, centerline[:, 1]),
+                     np.interp(s, d, np.unwrap(centerline[:, 2]))]
+
     y = to_local(at(p0 + distance)[None], at(p0))[0, 1]
     return np.eye(4, dtype=np.float32)[0 if y >= lateral else 2 if y <= -lateral else 1]
 
@@ -596,7 +631,8 @@ def driving_command(centerline, distance=20.0, lateral=2.0):
 def build_scene(cfg, rng, token):
     """One scene drawn with rng: its parts keyed by the fields of data.Scene (data.build_scene wraps them), so the
     world needs nothing from data.py. cfg: anything with image_hw (None: no cameras), bev_hw, bev_res."""
-    names = list(FAMILIES); p = np.array(list(FAMILIES.values())); fam = str(rng.choice(names, p=p / p.sum()))
+    names, p = list(FAMILIES), np.array(list(FAMILIES.values()))
+    fam = str(rng.choice(names, p=p / p.sum()))
     M, ego, ents, limit, red = (junction_world if "junction" in fam or fam == "red_light" else road_world)(rng, fam)
     X, V = simulate(ents)
     base = lane_path(M, ego["ids"])
@@ -612,7 +648,8 @@ def build_scene(cfg, rng, token):
     # route centerline: the route lanes from the lane that holds the rear axle at t = 0
     q = int(np.argmin(np.hypot(*(base[:, :2] - pose0[:2]).T)))
     dl = lc[-1] if lc is not None and abs(to_local(pose0[None], base[q])[0, 1]) > abs(lc[-1]) / 2 else 0.0
-    cl_w = resample(offset(base, dl)); q = int(np.argmin(np.hypot(*(cl_w[:, :2] - pose0[:2]).T)))
+    cl_w = resample(offset(base, dl))
+    q = int(np.argmin(np.hypot(*(cl_w[:, :2] - pose0[:2]).T)))
     centerline = to_local(cl_w[max(0, q - 30): q + 200], pose0)
     # objects within 100 m: 11 keyframes 0..5 s at 2 Hz, centre boxes and velocities in the local frame
     keep = [m for m in range(len(ents)) if np.hypot(*(X[m, I0, :2] - pose0[:2])) < 100]

@@ -1,9 +1,10 @@
-"""losses.py against independent truth: golden numbers (shared/spec/kto_focal_style.md), formulas transcribed from
-their source, gradient signs and invariants.   python -m pytest -q tests/test_losses.py
+"""losses.py against independent truth: golden numbers (computed by hand from torchvision.ops.sigmoid_focal_loss
+and TRL's KTO arithmetic), formulas transcribed from their source, gradient signs and invariants.
+    python -m pytest -q tests/test_losses.py
 
 KTO cross-check: `trl_kto_loss` below is transcribed independently from the arithmetic of huggingface/trl
-trl/trainer/kto_trainer.py (`KTOTrainer._compute_loss` from v1.6.0, the `kto_loss` method before it), as summarised
-in the spec: kl = mean(policy_KL_logps - reference_KL_logps).clamp(min=0).detach();
+trl/trainer/kto_trainer.py (`KTOTrainer._compute_loss` from v1.6.0, the `kto_loss` method before it), namely
+kl = mean(policy_KL_logps - reference_KL_logps).clamp(min=0).detach();
 chosen losses 1 - sigmoid(beta (chosen_logratios - kl)); rejected losses 1 - sigmoid(beta (kl - rejected_logratios));
 loss = mean(cat(desirable_weight * chosen, undesirable_weight * rejected)) (mean over examples).
 """

@@ -27,7 +27,7 @@ CFG = data.DataConfig(image_hw=None)
 
 # ------------------------------------------------------------------------------------------------ OpenScene exporter
 def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0, 0.7), t0_us=1_600_000_000_000_000):
-    """Data.Scenes -> one OpenScene-format log (14 frames per scene, concatenated), following navsim_pdm_v1.md §2.1.
+    """Data.Scenes -> one OpenScene-format log (14 frames per scene, concatenated), following the OpenScene log format NAVSIM reads (navsim/common/dataloader.py).
     Each scene is placed at its own global pose; frames 12, 13 (4.5, 5.0 s) continue the expert at constant
     velocity; frames 3..13 carry the objects of keyframes 0..10 in their own ego frame. -> (frames, {token: map})."""
     frames, maps = [], {}
@@ -204,9 +204,9 @@ def real_scenes():
 @needs_real
 def test_real_sample_counts_and_frames(real_scenes):
     av2, nus = real_scenes
-    # README §5: 19 AV2 samples with a 5 s window; nuScenes 5 s clean: 0103 26, 0553 28 (no fall-back steps reached)
+    # 19 AV2 samples with a 5 s window; nuScenes 5 s clean: 0103 26, 0553 28 (no fall-back steps reached)
     assert len(av2) == 19 and len(nus["0103"]) == 26 and len(nus["0553"]) == 28
-    # independent transcription of README §5 (local-frame transform) on the raw ScenarioNet file, sample i = 40
+    # independent transcription of the local-frame transform on the raw ScenarioNet file, sample i = 40
     sd = real.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
     st = sd["tracks"]["ego"]["state"]
     (x0, y0), psi0 = st["position"][40, :2], st["heading"][40]
@@ -217,7 +217,7 @@ def test_real_sample_counts_and_frames(real_scenes):
     s = next(s for s in nus["0103"] if s.token.endswith("-040"))
     np.testing.assert_allclose(s.expert, want, atol=1e-9)
     np.testing.assert_allclose(s.ego_history[-1], 0, atol=1e-12)
-    assert np.allclose([s.expert for s in nus["0553"]], 0, atol=0.05)           # parked ego (README quirk 7)
+    assert np.allclose([s.expert for s in nus["0553"]], 0, atol=0.05)           # parked ego
     for s in av2 + nus["0103"]:
         c = s.metric_cache
         assert s.camera is None and s.bev.shape == tuple(CFG.bev_hw) and (s.bev == 1).mean() > 0.05
@@ -231,11 +231,12 @@ def test_real_sample_counts_and_frames(real_scenes):
 
 @needs_real
 def test_real_expert_scores(real_scenes):
-    """Real drivers rarely crash or leave the road. The ego is the car that recorded the log (README §2 and §4 quirk 1:
+    """Real drivers rarely crash or leave the road. The ego is the car that recorded the log (README, "Real data":
     AV2 Ford Fusion 4.869 x 1.852 m; nuScenes Renault Zoe 4.084 x 1.730 m, whose length and width ScenarioNet swaps).
     The logged expert footprint is clear in every pose (the README's independent check); under the scorer (LQR
     re-simulation) the expert scores NC = DAC = 1 on every sample of AV2 + scenes 0103, 0553 but one: 0103-130, where a
-    car's annotation ends at t = 0 and NAVSIM freezes such a single-keyframe track in all frames (spec §1.4). The
+    car's annotation ends at t = 0 and NAVSIM freezes such a single-keyframe track in all frames (metric_cache_processor.py,
+    _interpolate_gt_observation). The
     full-set rate is printed by `python evaluate.py --source real`. Constant Velocity scores clearly below the expert where the ego
     moves (parked, both plans stand still)."""
     av2, nus = real_scenes
@@ -256,7 +257,7 @@ def test_real_expert_scores(real_scenes):
     many = s.metric_cache.obj_present.sum(1) > 1                                   # without single-keyframe tracks
     clean = dataclasses.replace(s.metric_cache, obj_present=s.metric_cache.obj_present & many[:, None])
     assert scorer.score(clean, s.expert[None]).no_at_fault_collisions[0] == 1
-    moving = [r.score for s, r in zip(scenes, res) if "0553" not in s.token]      # 0553's ego is parked (quirk 7)
+    moving = [r.score for s, r in zip(scenes, res) if "0553" not in s.token]      # 0553's ego is parked
     human, const = np.mean(moving, axis=0)
     assert human > const + 0.05, (human, const)
 

@@ -1,0 +1,215 @@
+"""The project's layout and its one command line: no file imports a file above it (no script imports a script),
+every flag a script shows reaches its config, and each Eq. (6) / Stage I / Stage II knob set on the command line
+arrives where it is used (the losses, the model's reward, the optimiser) in tiny real runs."""
+import ast
+import json
+import math
+import sys
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+import config  # noqa: E402
+import data  # noqa: E402
+import evaluate  # noqa: E402
+import finetune  # noqa: E402
+import losses  # noqa: E402
+import model  # noqa: E402
+import pretrain  # noqa: E402
+import scorer  # noqa: E402
+
+# the pipeline, bottom to top (README "Files"): a file may import only files of a lower layer
+LAYERS = [{"config"}, {"scorer", "model"}, {"world", "losses"}, {"data"}, {"real"}, {"common"},
+          {"pretrain", "finetune", "evaluate"}]
+LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
+
+
+def imported_modules(path):
+    """Every module a file imports, at top level or inside functions."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_no_file_imports_a_file_above_it():
+    files = {p.stem: p for p in REPO.glob("*.py")}
+    assert set(files) <= set(LAYER), f"a top-level file without a layer: {set(files) - set(LAYER)}"
+    for name, path in files.items():
+        for dep in imported_modules(path) & set(files):
+            assert LAYER[dep] < LAYER[name], f"{name}.py imports {dep}.py (layer {LAYER[dep]} >= {LAYER[name]})"
+
+
+def other_value(v, meta):
+    """A valid non-default value for a field (None if its bounds allow only the default)."""
+    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
+    if isinstance(v, bool):
+        return not v
+    if choices:
+        return next(c for c in choices if c != v)
+    if isinstance(v, str):
+        return v + "_x"
+    if isinstance(v, tuple):
+        if not v:
+            return (1,)
+        items = [other_value(x, meta) for x in v]
+        return None if None in items else tuple(items)
+    if isinstance(v, int):
+        for x in (2 * v, v + 1, v - 1):                                      # 2 v keeps d_model % n_heads == 0
+            if x != v and (lo is None or x >= lo) and (hi is None or x <= hi):
+                return x
+        return None
+    x = v * 0.9 if v else 0.5
+    return x if x != v and (lo is None or x >= lo) and (hi is None or x <= hi) else None
+
+
+def field_meta(cls, dotted):
+    *path, name = dotted.split(".")
+    for p in path:
+        cls = next(f for f in fields(cls) if f.name == p).default_factory
+    return next(f for f in fields(cls) if f.name == name).metadata
+
+
+def get(cfg, dotted):
+    for p in dotted.split("."):
+        cfg = getattr(cfg, p)
+    return cfg
+
+
+def flag_args(dotted, value):
+    items = value if isinstance(value, tuple) else (value,)
+    return ["--" + dotted, *map(str, items)]
+
+
+@pytest.fixture(scope="module")
+def stage1(tmp_path_factory):
+    """A tiny cache and a one-epoch Stage I checkpoint (the --init of the Stage II runs below)."""
+    tmp = tmp_path_factory.mktemp("cli")
+    args = ["--data.root", tmp / "data", "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
+            "--data.anchor_sizes", "32", "--model.n_anchors", "32", "--model.d_model", "32", "--model.n_heads", "2",
+            "--model.n_layers", "1", "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32",
+            "--epochs", "1", "--batch_size", "4", "--workers", "1", "--device", "cpu",
+            "--out", tmp / "pre.pt", "--run_dir", tmp / "run_pre"]
+    torch.set_num_threads(1)
+    pretrain.main([str(a) for a in args])
+    return tmp, [str(a) for a in args]
+
+
+@pytest.mark.parametrize("script", ["pretrain", "finetune", "evaluate", "data", "model"])
+def test_every_flag_reaches_the_config(script, stage1):
+    """Each flag the script shows, set alone to another valid value, is in the resolved config: nothing is
+    overwritten after parsing (the trap of the earlier --loss.w, --model.variant and --model.image_hw flags)."""
+    tmp, _ = stage1
+    mod = {"pretrain": pretrain, "finetune": finetune, "evaluate": evaluate, "data": data, "model": model}[script]
+    parse = {"pretrain": pretrain.parse, "finetune": finetune.parse}.get(script,
+                                                                          lambda a: config.parse_config(mod.Config, a))
+    extra = ["--init", str(tmp / "pre.pt")] if script == "finetune" else []
+    names = config.flag_names(mod.Config)
+    assert names, script
+    for dotted in names:
+        if dotted in ("config", "init"):
+            continue
+        value = other_value(get(mod.Config(), dotted), field_meta(mod.Config, dotted))
+        if value is None:
+            continue
+        cfg = parse(extra + flag_args(dotted, value))
+        assert get(cfg, dotted) == value, f"{script}.py --{dotted} {value} did not arrive: {get(cfg, dotted)}"
+
+
+def test_impossible_values_stop_before_any_work(capsys):
+    for argv, says in ((["--epochs", "0"], "--epochs must be >= 1"), (["--batch_size", "0"], "--batch_size"),
+                       (["--model.n_anchors", "0"], "--model.n_anchors must be >= 1"),
+                       (["--loss.q_low", "0.9"], "q_low 0.9 must be below q_high"),
+                       (["--data.image_hw", "64"], "--data.image_hw takes 2 values"),
+                       (["--model.w", "0.1", "0.5"], "--model.w takes 4 values"),
+                       (["--loss.sup", "bogus"], "invalid choice: 'bogus'"),
+                       (["--variant", "hydra"], "invalid choice: 'hydra'"),
+                       (["--lr", "nan"], "--lr must be a finite number")):
+        with pytest.raises(SystemExit) as e:
+            pretrain.parse(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(err) == 1 and says in err[0], (argv, err)
+
+
+def test_presets_and_config_replay(stage1):
+    tmp, args = stage1
+    assert pretrain.parse([]).epochs == 12 and pretrain.parse(["--preset", "paper"]).epochs == 35
+    assert pretrain.parse(["--preset", "paper"]).model.d_model == 256
+    dense = pretrain.parse(["--variant", "dense"]).model
+    assert (dense.n_anchors, dense.use_offset, dense.anchor_self_attn, dense.variant) == (8192, False, False, "emplan")
+    assert pretrain.parse(["--variant", "dense", "--model.n_anchors", "512"]).model.n_anchors == 512
+    saved = json.loads((tmp / "run_pre" / "config.json").read_text())
+    replay = pretrain.parse(["--config", str(tmp / "run_pre" / "config.json")])
+    assert config.to_dict(replay) == saved
+    assert pretrain.parse(["--config", str(tmp / "run_pre" / "config.json"), "--lr", "0.001"]).lr == 0.001
+
+
+def non_default(cls, skip=()):
+    """{dotted field: another valid value} for every non-nested field of cls (as flags: --loss.<field>)."""
+    out = {}
+    for f in fields(cls):
+        if f.name in skip or is_dataclass(getattr(cls(), f.name)):
+            continue
+        v = other_value(getattr(cls(), f.name), f.metadata)
+        if v is not None:
+            out[f.name] = v
+    return out
+
+
+def capture(monkeypatch, module, name):
+    """Patch module.<name> to record its arguments on every call."""
+    seen, fn = [], getattr(module, name)
+
+    def recording(*a, **k):
+        seen.append((a, k))
+        return fn(*a, **k)
+    monkeypatch.setattr(module, name, recording)
+    return seen
+
+
+def test_stage1_knobs_and_reward_weights_arrive(stage1, monkeypatch):
+    """Every --loss.* field of Eq. (4)-(5) and --model.w reach L_total's config and the model's R (Eq. 6)."""
+    tmp, args = stage1
+    knobs = non_default(losses.LossConfig)
+    w = (0.2, 0.4, 0.6, 0.8)
+    seen = capture(monkeypatch, losses, "L_total")
+    flags = [a for k, v in knobs.items() for a in flag_args("loss." + k, v)] + flag_args("model.w", w)
+    pretrain.main(args + ["--out", str(tmp / "knobs.pt"), "--run_dir", str(tmp / "run_knobs"), "--lr", "3e-4",
+                          "--weight_decay", "0.05"] + flags)
+    (out, batch, cfg), _ = seen[0]
+    assert {k: getattr(cfg, k) for k in knobs} == knobs
+    R = model.reward_R(out["S_im_logits"].log_softmax(-1), torch.nn.functional.logsigmoid(out["S_sim_logits"]), w)
+    assert torch.allclose(out["R"], R)
+    ck = torch.load(tmp / "knobs.pt", weights_only=False)
+    assert ck["optimizer"]["param_groups"][0]["lr"] == 3e-4 and ck["optimizer"]["param_groups"][0]["weight_decay"] == 0.05
+
+
+def test_stage2_knobs_and_reward_weights_arrive(stage1, monkeypatch):
+    """Every Stage II --loss.* field, --model.w (for R and R*), and the Stage II run knobs arrive."""
+    tmp, _ = stage1
+    knobs = non_default(losses.LossConfig)
+    knobs["sup"] = "score"                                                    # the knob that uses the most fields
+    w = (0.2, 0.4, 0.6, 0.8)
+    seen = capture(monkeypatch, losses, "L_finetune")
+    flags = [a for k, v in knobs.items() for a in flag_args("loss." + k, v)] + flag_args("model.w", w)
+    finetune.main(["--init", str(tmp / "pre.pt"), "--out", str(tmp / "ft.pt"), "--run_dir", str(tmp / "run_ft"),
+                   "--epochs", "3", "--round_every", "2", "--eval_every", "2", "--batch_size", "4", "--lr", "2e-5",
+                   "--weight_decay", "0.02", "--workers", "1", "--device", "cpu"] + flags)
+    (out, R_ref, cand, S_eval, expert, w_seen, cfg), _ = seen[0]
+    assert w_seen == w and {k: getattr(cfg, k) for k in knobs} == knobs
+    R = model.reward_R(out["S_im_logits"].log_softmax(-1), torch.nn.functional.logsigmoid(out["S_sim_logits"]), w)
+    assert torch.allclose(out["R"], R) and torch.allclose(R_ref, R.detach(), atol=1e-6)   # pi_ref uses w too
+    ck = torch.load(tmp / "ft.pt", weights_only=False)
+    assert ck["optimizer"]["param_groups"][0]["lr"] == 2e-5 and ck["optimizer"]["param_groups"][0]["weight_decay"] == 0.02
+    hist = ck["history"][1:]
+    assert [r["epoch"] for r in hist] == [1, 2, 3] and len(seen) == 3 * 2     # 8 scenes / batch 4 = 2 steps
+    assert [r["round_s"] > 0 for r in hist] == [True, False, True]             # candidates at epochs 1 and 3
+    assert ["val_PDMS" in r for r in hist] == [False, True, True]              # every 2nd epoch and the last
+    assert ck["config"]["model"]["w"] == list(w) and math.isfinite(hist[-1]["loss"])
