@@ -191,7 +191,9 @@ def train(cfg, rank, world, device):
             row.update({f"val_{k}": v for k, v in val.items() if k != "n_invalid"})
         row["time_s"] = time.time() - t0
         history.append(row)
-        g = lambda k: row.get(k, float("nan"))  # noqa: E731
+
+        def g(k):                                                             # a logged value, NaN if absent
+            return row.get(k, float("nan"))
         val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
         log(f"epoch {epoch:3d}/{cfg.epochs} | loss {g('loss'):.4f} (L_KTO {g('L_KTO'):.4f} L_sup {g('L_sup'):.4f}) "
             f"| z0 {g('z0'):+.4f} | D+ {row.get('n_pos', 0)} R* {g('R_star_pos'):+.2f} | D- {row.get('n_neg', 0)} "
