@@ -366,6 +366,16 @@ def predict(net, dataset, device, keys=("plan",)):
     return {k: torch.cat(v).numpy() for k, v in outs.items()}
 
 
+def score_candidates(net, dataset, caches, device, workers, desc="scoring candidates"):
+    """The model's refined candidates V_hat (n, N, 8, 3) over a split and the evaluator's sub-scores S (n, N, 5) of
+    every one of them (NC, DAC, EP, TTC, C; a candidate the scorer rejects counts 0): Stage II's candidates of a
+    round, and Stage I's refined targets (--refine_every)."""
+    V_hat = predict(net, dataset, device, keys=("V_hat",))["V_hat"]          # (n, N, 8, 3)
+    res = score_many(caches, V_hat, workers, desc=desc)
+    S = np.stack([r.subscores() for r in res])                                # (n, N, 5)
+    return torch.from_numpy(V_hat).float(), torch.from_numpy(np.nan_to_num(S, nan=0.0)).float()
+
+
 def val_pdms(net, dataset, scenes, device, workers=1):
     """PDMS of the model's chosen plans on a split (the validation curve of both stages)."""
     plans = predict(net, dataset, device)["plan"]                               # (n, 8, 3)

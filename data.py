@@ -40,6 +40,7 @@ from world import FAMILIES
 FORMAT_VERSION = 3                                       # of the files below; a cache of another version is refused
 KIND = "emplan dataset cache"                            # meta.json's marker: only a folder holding it is ever replaced
 SPLITS = {"train": 1, "val": 2, "test": 3}               # disjoint seed streams
+POOL = 4                                                 # the seed stream of the anchors' pool of expert futures
 BEV_CLASSES = ("background", "road", "walkways", "centerline", "static_objects", "vehicles", "pedestrians")
 
 
@@ -55,6 +56,9 @@ class DataConfig:
     bev_res: float = arg(0.5, "m per BEV pixel (TransFuser: 0.25)", positive=True)
     anchor_sizes: Tuple[int, ...] = arg((128, 256, 512), "anchor vocabularies fitted with the data (others, e.g. "
                                                          "8192, when a run first asks for them)", lo=1)
+    anchor_pool: int = arg(0, "fit the anchors on this many expert futures of their own seed stream (drawn without "
+                              "cameras or scoring; the same pool for every N), not on the training experts (0, the "
+                              "paper: k-means on the training set)", lo=0)
     heading_scale: float = arg(1.0, "k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE", lo=0.0)
     ep_mode: str = arg("pairwise", "EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token",
                        choices=("pairwise", "batch"))
@@ -137,6 +141,19 @@ def targets_job(job):
 
 def _token(cfg, split, i):
     return hashlib.sha1(f"{cfg.seed}/{split}/{i}".encode()).hexdigest()[:16]
+
+
+def pool_expert(job):
+    """Worker: expert future i of the anchors' pool, (8, 3), from the world without sensors or checks."""
+    cfg, i = job
+    return world.build_scene(cfg, np.random.default_rng([cfg.seed, POOL, i]), "", expert_only=True)
+
+
+def anchor_experts(cfg, train_experts, pool=None):
+    """The expert futures the anchors are fitted on: the pool (cfg.anchor_pool > 0) or the training experts."""
+    if not cfg.anchor_pool:
+        return train_experts
+    return np.stack(pool_map(pool, pool_expert, [(cfg, i) for i in range(cfg.anchor_pool)], "anchor pool"))
 
 
 def make_scene(job):
@@ -329,6 +346,10 @@ class CacheWriter:
     def save_anchors(self, n, anchors):
         np.save(self.dir / f"anchors_{n}.npy", np.asarray(anchors, np.float32))
 
+    def save_experts(self, experts):
+        """The expert futures the anchors were fitted on (vocabularies fitted later use the same ones)."""
+        np.save(self.dir / "anchor_experts.npy", np.asarray(experts))
+
     def close(self, **meta) -> Path:
         """Write the last shards, the targets and meta.json (last), then swap the new cache in for the old."""
         for split in self.buf:
@@ -386,7 +407,8 @@ def build_cache(cfg: DataConfig, n_anchors: Optional[int] = 256, targets: bool =
         train = [s for s, _, _ in res]
         redraws["train"] = int(sum(a for _, a, _ in res))
         times["scenes_train"], t = round(time.time() - t, 1), time.time()
-        experts = np.stack([s.expert for s in train])
+        experts = anchor_experts(cfg, np.stack([s.expert for s in train]), pool)
+        w.save_experts(experts)
         anchors = {n: fit_anchors(experts, n, cfg.heading_scale, cfg.seed) for n in sizes_n}
         for n, A in anchors.items():
             w.save_anchors(n, A)
@@ -421,7 +443,7 @@ def add_missing(root, n_anchors, targets, workers):
         if have:
             raise CacheError(f"{root}: S_star_{n_anchors}.npz exists but anchors_{n_anchors}.npy is missing (its "
                              "targets belong to anchors that are gone); delete the folder and rebuild it")
-        experts = np.concatenate([_read(f, meta)["expert"] for f in sorted((root / "train").glob("shard_*.npz"))])
+        experts = np.load(root / "anchor_experts.npy")
         np.save(str(a) + ".tmp.npy", fit_anchors(experts, n_anchors, cfg["heading_scale"], cfg["seed"]))
         os.replace(str(a) + ".tmp.npy", a)
     if not targets:

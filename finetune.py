@@ -29,8 +29,8 @@ from tqdm import tqdm
 import data
 import losses
 from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_writable, default_run_dir,
-                    epoch_batches, load_checkpoint, my_share, open_source, predict, read_checkpoint, restore,
-                    run_stage, save_checkpoint, score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp,
+                    epoch_batches, load_checkpoint, my_share, open_source, read_checkpoint, restore, run_stage,
+                    save_checkpoint, score_candidates, seed_everything, stopped, to_device, val_pdms, wrap_ddp,
                     write_config, write_logs)
 from config import arg, nested, parse_config
 from data import DataConfig
@@ -76,15 +76,6 @@ def parse(argv=None):
     cfg = parse_config(Config, argv, __doc__, PRESETS, base={k: ckpt["config"][k] for k in ("data", "model")})
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
-
-
-def collect_candidates(net, train_set, caches, device, workers):
-    """Steps 1-2 of a round: the current policy's refined candidates V_hat (n, N, 8, 3) and the offline evaluator's
-    sub-scores S_eval (n, N, 5) of every one of them (NC, DAC, EP, TTC, C; a candidate the scorer rejects counts 0)."""
-    V_hat = predict(net, train_set, device, keys=("V_hat",))["V_hat"]          # (n, N, 8, 3)
-    res = score_many(caches, V_hat, workers, desc="scoring candidates")
-    S_eval = np.stack([r.subscores() for r in res])                           # (n, N, 5)
-    return torch.from_numpy(V_hat).float(), torch.from_numpy(np.nan_to_num(S_eval, nan=0.0)).float()
 
 
 def train(cfg, rank, world, device):
@@ -143,14 +134,14 @@ def train(cfg, rank, world, device):
         if (epoch - 1) % cfg.round_every == 0 and not (epoch == start_epoch and start_step):
             # a new round: the candidates of the current policy, scored offline
             round_model = copy.deepcopy(pi_theta.state_dict())
-            V_hat, S_eval = collect_candidates(pi_theta, train_set, train_caches, device, cfg.workers)
+            V_hat, S_eval = score_candidates(pi_theta, train_set, train_caches, device, cfg.workers)
             t_round = time.time() - t0
         elif epoch == start_epoch:
             # resumed inside a round: its candidates again, from the round's policy kept in the checkpoint (the same
             # candidates, bit for bit on CPU)
             round_model, gen_net = resumed["round_model"], copy.deepcopy(pi_theta)
             gen_net.load_state_dict(round_model)
-            V_hat, S_eval = collect_candidates(gen_net, train_set, train_caches, device, cfg.workers)
+            V_hat, S_eval = score_candidates(gen_net, train_set, train_caches, device, cfg.workers)
         # BatchNorm keeps its Stage I statistics (eval mode) so that pi_theta = pi_ref exactly at the start (r = 0);
         # the model has no dropout, so eval mode changes nothing else and gradients flow as usual.
         pi_theta.eval()
@@ -161,6 +152,7 @@ def train(cfg, rank, world, device):
                          disable=rank > 0):
             idx = my_share(batches[step], rank, world)
             batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
+            batch["scored"] = V_hat[idx].to(device)                          # R of the candidates the evaluator scored
             out = model(batch)
             with torch.no_grad():
                 R_ref = pi_ref(batch)["R"]                                     # (B, N) frozen reference policy

@@ -63,6 +63,8 @@ class LossConfig:
     lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)", lo=0.0)
     sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table "
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
+    sim_ft: float = arg(0.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
+                             "heads keep their per-metric supervision (0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:
         """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high."""
@@ -279,7 +281,7 @@ def L_score_sup(out: Dict[str, Tensor], S_eval: Tensor, log_S_im_star: Tensor, c
 
 def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval: Tensor, expert: Tensor,
                w: Tuple[float, ...], cfg: LossConfig) -> Tuple[Tensor, Dict[str, float]]:
-    """Stage II loss = lambda_kto L_KTO + lambda_sup L_sup.
+    """Stage II loss = lambda_kto L_KTO + lambda_sup L_sup (+ sim_ft L_sim on the candidates' evaluator scores).
     out: current policy output with "R" (B, K), "S_im_logits" (B, K), "S_sim_logits" (B, K, 5) (K = N anchors);
     R_ref (B, K): the frozen reference policy's R on the same batch (no gradient flows into it);
     candidates (B, K, T, 3): the refined trajectories the evaluator scored; S_eval (B, K, 5): their sub-scores
@@ -306,6 +308,9 @@ def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval
     else:
         raise ValueError(f"sup must be 'reward', 'reward_mse', 'score' or 'none', got {cfg.sup!r}")
     loss = cfg.lambda_kto * l_kto + cfg.lambda_sup * l_sup
+    if cfg.sim_ft:                                                             # per-metric supervision kept
+        l_sim = L_sim(out["S_sim_logits"], S_eval, cfg)[0]
+        loss = loss + cfg.sim_ft * l_sim
 
     def masked_mean(x, m):
         return x[m].mean().item() if m.any() else float("nan")
@@ -320,4 +325,6 @@ def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval
              "frac_empty_neg": (~D_neg.any(1)).float().mean().item(),
              "frac_empty_ref": (~D_ref.any(1)).float().mean().item()}
     terms["margin"] = terms["rewards_desirable"] - terms["rewards_undesirable"]
+    if cfg.sim_ft:
+        terms["L_sim"] = l_sim.item()
     return loss, terms

@@ -37,6 +37,11 @@ class ModelConfig:
     n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)", lo=1)
     use_offset: bool = arg(True, "offset head of Eq. (3) (paper: on; Table IV 'offset off' row)")
     anchor_self_attn: bool = arg(True, "self-attention among planning tokens in the decoder (paper silent; WoTE on)")
+    score_refined: bool = arg(False, "the scorer head scores the refined trajectory V_hat (its Fourier encoding is "
+                                     "added to the planning token), as the paper's text says; false = the parallel "
+                                     "head on the planning token alone")
+    traj_bev: bool = arg(False, "the scorer head also sees the BEV along the scored trajectory: fine BEV features and "
+                                "segmentation probabilities sampled at the ego box centre and corners of its 8 poses")
     d_model: int = arg(128, "token width (paper silent; TransFuser/WoTE 256; 128 keeps CPU training cheap)", lo=1)
     n_heads: int = arg(4, "attention heads (paper silent; TransFuser 8)", lo=1)
     n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)", lo=1)
@@ -47,6 +52,7 @@ class ModelConfig:
                                     lo=1)
     bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256; must "
                                              "match the data)", lo=1)
+    bev_res: float = arg(0.5, "m per BEV pixel (TransFuser 0.25; must match the data)", positive=True)
     n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)", lo=1)
     cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)",
                                         lo=1, length=4)
@@ -188,7 +194,7 @@ class Perception(nn.Module):
         bev_logits = F.interpolate(self.seg_head(fine), size=tuple(cfg.bev_hw), mode="bilinear",
                                    align_corners=False)                    # (B, 7, Hb, Wb)
         E_env = coarse.flatten(2).transpose(1, 2) + self.env_pos            # (B, n_env, d)
-        return E_env, bev_logits
+        return E_env, bev_logits, fine
 
 
 # ----------------------------------------------------------------------------- trajectory decoder
@@ -205,6 +211,31 @@ def fourier_encode(V: Tensor, L: int) -> Tensor:
 def normalise(V: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
     """Map each coordinate (x, y, heading) from the anchor set's range [lo, hi] to [-1, 1]. V (..., 3)."""
     return 2 * (V - lo) / (hi - lo) - 1
+
+
+# The ego box in the rear-axle frame, as scorer.py scores it (nuPlan's Pacifica): box centre ahead of the rear axle,
+# half length, half width (m).
+EGO_BOX = (1.461, 2.588, 1.1485)
+
+
+def box_points(traj: Tensor) -> Tensor:
+    """Box centre and the four corners of every pose: traj (..., T, 3) rear-axle poses -> (..., T, 5, 2) (x, y)."""
+    c, hl, hw = EGO_BOX
+    cos, sin = traj[..., 2].cos(), traj[..., 2].sin()                          # (..., T)
+    fwd, left = torch.stack([cos, sin], -1), torch.stack([-sin, cos], -1)       # (..., T, 2)
+    centre = traj[..., :2] + c * fwd
+    corners = [centre + a * hl * fwd + b * hw * left for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+    return torch.stack([centre] + corners, -2)                                 # (..., T, 5, 2)
+
+
+def sample_bev(fmap: Tensor, pts: Tensor, extent: Tuple[float, float]) -> Tensor:
+    """Bilinear samples of a BEV map at metric points of the rear-axle frame (zero outside the map). fmap (B, C, H, W)
+    with rows = forward from x = 0 and columns = lateral, left of the centre column positive (world.render_bev);
+    pts (B, M, 2) x, y in m; extent = (forward, lateral) size of the map in m -> (B, M, C)."""
+    gx = pts[..., 1] / (extent[1] / 2)                                         # lateral -> [-1, 1] over the columns
+    gy = 2 * pts[..., 0] / extent[0] - 1                                       # forward -> [-1, 1] over the rows
+    grid = torch.stack([gx, gy], -1)[:, :, None]                               # (B, M, 1, 2)
+    return F.grid_sample(fmap, grid, align_corners=False)[..., 0].transpose(1, 2)   # (B, M, C)
 
 
 # Eq. (6): R(x,y) = w1 log S_im + w2 log S_NC + w3 log S_DAC + w4 log((5 S_EP + 5 S_TTC + 2 S_C) / 12)
@@ -262,10 +293,38 @@ class EMPlan(nn.Module):
             nn.init.zeros_(self.offset_head[-1].weight)
             nn.init.zeros_(self.offset_head[-1].bias)
         self.scorer_head = mlp(d, d, 1 + 5)                                  # S_im logit, S_sim logits NC..C
+        # what the scorer head sees of the trajectory it scores (created last: the paper's form inits as before)
+        if cfg.score_refined:
+            self.refined_mlp = mlp(T * (3 + 6 * cfg.L), d, d)                # Gamma(scored trajectory) -> d
+        if cfg.traj_bev:
+            ch = 64 if cfg.bev_fine_up else d
+            self.bev_proj = nn.Conv2d(ch, 16, 1)                              # fine BEV features -> 16 channels
+            self.traj_mlp = mlp(T * 5 * (16 + cfg.n_bev_classes), d, d)      # BEV along the trajectory -> d
 
-    def decode(self, E_env: Tensor, status: Tensor, anchor_idx: Tensor = None) -> Dict[str, Tensor]:
+    def scorer_input(self, E_plan_hat: Tensor, scored: Tensor, bev: Tuple[Tensor, Tensor]) -> Tensor:
+        """The scorer head's input for the trajectories it scores: the planning token, plus (score_refined) their
+        Fourier encoding and (traj_bev) the BEV at their ego boxes. scored (B, N, T, 3); bev = (fine features,
+        segmentation logits) of the perception -> (B, N, d)."""
+        cfg, h = self.cfg, E_plan_hat
+        B, N, T, _ = scored.shape
+        if cfg.score_refined:
+            h = h + self.refined_mlp(fourier_encode(normalise(scored, self.V_lo, self.V_hi), cfg.L).flatten(2))
+        if cfg.traj_bev:
+            fine, bev_logits = bev
+            pts = box_points(scored).reshape(B, N * T * 5, 2)                  # (B, M, 2) every box point
+            extent = (cfg.bev_hw[0] * cfg.bev_res, cfg.bev_hw[1] * cfg.bev_res)
+            feats = torch.cat([sample_bev(self.bev_proj(fine), pts, extent),
+                               sample_bev(bev_logits.softmax(1), pts, extent)], -1)   # (B, M, 16 + 7)
+            h = h + self.traj_mlp(feats.reshape(B, N, -1))                     # (B, N, d)
+        return h
+
+    def decode(self, E_env: Tensor, status: Tensor, anchor_idx: Tensor = None, scored: Tensor = None,
+               bev: Tuple[Tensor, Tensor] = None) -> Dict[str, Tensor]:
         """anchor_idx (n,): decode only these anchors (the dense baseline trains on blocks of its 8,192; without
-        anchor self-attention each anchor's outputs do not depend on the others, so a block is exact)."""
+        anchor self-attention each anchor's outputs do not depend on the others, so a block is exact). scored
+        (B, N, T, 3): the trajectories the scorer head scores when it looks at them (score_refined / traj_bev);
+        default this pass's refined V_hat (detached: the scorer does not move the offsets), training passes the
+        candidates whose evaluator scores are its targets. bev: (fine features, segmentation logits) for traj_bev."""
         cfg = self.cfg
         V = self.V if anchor_idx is None else self.V[anchor_idx]           # (N, T, 3)
         B, (N, T, _) = E_env.shape[0], V.shape
@@ -282,14 +341,19 @@ class EMPlan(nn.Module):
             V_hat = V + self.offset_head(E_plan_hat).view(B, N, T, 3)        # (B, N, T, 3)
         else:
             V_hat = V.expand(B, N, T, 3)
-        scores = self.scorer_head(E_plan_hat)                                # (B, N, 6)
+        if cfg.score_refined or cfg.traj_bev:
+            h = self.scorer_input(E_plan_hat, V_hat.detach() if scored is None else scored, bev)
+        else:
+            h = E_plan_hat                                                   # the paper's parallel heads
+        scores = self.scorer_head(h)                                         # (B, N, 6)
         S_im_logits, S_sim_logits = scores[..., 0], scores[..., 1:]          # (B, N), (B, N, 5)
         R = reward_R(S_im_logits.log_softmax(-1), F.logsigmoid(S_sim_logits), cfg.w)  # (B, N)  Eq. (6)
         return {"V_hat": V_hat, "S_im_logits": S_im_logits, "S_sim_logits": S_sim_logits, "R": R, "V": V}
 
     def forward(self, batch: Dict[str, Tensor], anchor_idx: Tensor = None) -> Dict[str, Tensor]:
-        E_env, bev_logits = self.perception(batch)
-        out = self.decode(E_env, batch["status"], anchor_idx)
+        """batch["scored"] (B, N, T, 3), if present: the trajectories the scorer head scores (see decode)."""
+        E_env, bev_logits, fine = self.perception(batch)
+        out = self.decode(E_env, batch["status"], anchor_idx, batch.get("scored"), (fine, bev_logits))
         out["bev_logits"] = bev_logits
         return out
 
@@ -322,7 +386,7 @@ class SingleMode(nn.Module):
         return {"trajectory": self.traj_head(q[:, 0]).view(-1, self.cfg.T, 3)}  # (B, T, 3)
 
     def forward(self, batch):
-        E_env, bev_logits = self.perception(batch)
+        E_env, bev_logits, _ = self.perception(batch)
         out = self.decode(E_env, batch["status"])
         out["bev_logits"] = bev_logits
         return out
@@ -400,7 +464,7 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     times = {name: ([], []) for name, *_ in models}
     with torch.inference_mode():
-        envs = {name: m.perception(batch)[0] for name, _, m, _ in models}
+        envs = {name: m.perception(batch)[0] for name, _, m, _ in models}        # E_env of each model
         for it in range(warmup + repeats):
             for name, cfg, m, _ in models:
                 sync()

@@ -28,8 +28,8 @@ import data
 import losses
 import model as model_lib
 from common import (STOP, all_sum, build_source, catch_stop_signals, check_finite, check_resume, check_writable,
-                    default_run_dir, epoch_batches, my_share, restore, run_stage, save_checkpoint, score_many,
-                    seed_everything, stopped, to_device, val_pdms, wrap_ddp, write_config, write_logs)
+                    default_run_dir, epoch_batches, my_share, restore, run_stage, save_checkpoint, score_candidates,
+                    score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp, write_config, write_logs)
 from config import arg, nested, parse_config
 from data import DataConfig
 from losses import LossConfig
@@ -54,6 +54,10 @@ class Config:
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)", lo=1)
     workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out: weights, optimiser, epoch and step, data order, RNG states")
+    refine_every: int = arg(0, "every k epochs (from epoch k + 1) score the model's refined candidates V_hat of every "
+                               "training scene with scorer.py and train the sub-score heads on them: the scorer head "
+                               "scores those V_hat, their evaluator scores are its targets (0: the raw anchors and "
+                               "their S*_sim, as the paper)", lo=0)
     # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
     dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)",
                            lo=1)
@@ -67,9 +71,9 @@ class Config:
                                        "itself)")
     navsim_devkit: str = arg("", "--source navsim: navsim repository with navtrain/navtest token lists (default "
                                  "$NAVSIM_DEVKIT_ROOT)")
-    # --- nested configs of the other stage files (model.variant / image_hw / bev_hw follow --variant and --data.*)
+    # --- nested configs of the other stage files (model.variant / image_hw / bev_hw / bev_res follow --variant, --data.*)
     data: DataConfig = nested(DataConfig)
-    model: ModelConfig = nested(ModelConfig, exclude=("variant", "image_hw", "bev_hw"))
+    model: ModelConfig = nested(ModelConfig, exclude=("variant", "image_hw", "bev_hw", "bev_res"))
     loss: LossConfig = nested(LossConfig)
 
 
@@ -91,7 +95,10 @@ def parse(argv=None):
         cfg = parse_config(Config, argv, __doc__, PRESETS, base=DENSE)
     m = cfg.model
     m.image_hw, m.bev_hw = tuple(cfg.data.image_hw), tuple(cfg.data.bev_hw)   # the model sees the data's sizes
+    m.bev_res = cfg.data.bev_res
     m.variant = "emplan" if cfg.variant == "dense" else cfg.variant
+    if cfg.refine_every and cfg.variant != "emplan":
+        raise SystemExit(f"--refine_every: only for --variant emplan (got {cfg.variant})")
     if cfg.source != "synthetic" and cfg.data.root == DataConfig().root:
         cfg.data.root = f"data/{cfg.source}"                                  # never write into the synthetic cache
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
@@ -163,6 +170,7 @@ def train(cfg, rank, world, device):
         train_set = data.SceneDataset(root, "train", n_anchors=n_targets)
         val_set = data.SceneDataset(root, "val")
         val_scenes = data.load_scenes(root, "val") if rank == 0 else None
+        train_caches = [s.metric_cache for s in data.load_scenes(root, "train")] if cfg.refine_every else None
         anchors = torch.as_tensor(data.load_anchors(root, cfg.model.n_anchors)).float() if emplan else None
         if cfg.variant == "dense":
             train_set = DenseTargets(train_set, [s.metric_cache for s in data.load_scenes(root, "train")],
@@ -179,6 +187,7 @@ def train(cfg, rank, world, device):
     net = model_lib.build_model(cfg.model, anchors).to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     history, start_epoch, start_step, partial = [], 1, 0, ({}, 0)
+    refined, refine_model = None, None         # (V_hat, S) of the last --refine_every round, the weights that made it
     if ckpt:
         restore(ckpt, net, optimizer, gen, anchors)
         history, start_epoch, start_step = ckpt["history"], ckpt["epoch"] + 1, ckpt.get("step", 0)
@@ -186,6 +195,12 @@ def train(cfg, rank, world, device):
         log(f"resumed {cfg.out}: epoch {ckpt['epoch']} done" + (f", {start_step} steps of the next" * bool(start_step)))
         if start_epoch > cfg.epochs:
             return log(f"{cfg.out} has finished its {cfg.epochs} epochs; nothing to resume (raise --epochs to go on)")
+        if ckpt.get("refine_model") is not None:          # the round's candidates again, from the weights that made them
+            refine_model = ckpt["refine_model"]
+            made_by = model_lib.build_model(cfg.model, anchors).to(device)
+            made_by.load_state_dict(refine_model)
+            refined = score_candidates(made_by, data.SceneDataset(root, "train"), train_caches, device, cfg.workers,
+                                       "refined targets (again)")
     model = wrap_ddp(net, device, world)
     log(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
         f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
@@ -195,6 +210,12 @@ def train(cfg, rank, world, device):
 
     for epoch in range(start_epoch, cfg.epochs + 1):
         t0 = time.time()
+        if cfg.refine_every and epoch > 1 and (epoch - 1) % cfg.refine_every == 0 and not (
+                epoch == start_epoch and start_step):
+            # a round of refined targets: this policy's V_hat of every training scene, scored offline
+            refine_model = {k: v.clone() for k, v in net.state_dict().items()}
+            refined = score_candidates(net, data.SceneDataset(root, "train"), train_caches, device, cfg.workers,
+                                       "refined targets")
         net.train()
         gen_epoch = gen.get_state()                                            # replays this epoch's order on resume
         if cfg.variant == "dense":
@@ -206,6 +227,8 @@ def train(cfg, rank, world, device):
                          disable=rank > 0):
             idx = my_share(batches[step], rank, world)
             batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
+            if refined is not None:                                           # score V_hat, against their scores
+                batch["scored"], batch["S_star"] = refined[0][idx].to(device), refined[1][idx].to(device)
             if cfg.variant == "dense":                                        # only this batch's block of anchors
                 out = model(batch, anchor_idx=torch.as_tensor(train_set.blocks[int(batch["block"][0])], device=device))
             else:
@@ -223,7 +246,8 @@ def train(cfg, rank, world, device):
             if stop and step + 1 < len(batches):                              # a signal: checkpoint inside the epoch
                 if rank == 0:                                                  # data state: this epoch's start
                     save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch - 1, anchors, cfg, history,
-                                    torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, n))
+                                    torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, n),
+                                    refine_model=refine_model)
                 raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
         row = {"epoch": epoch, **{k: v / max(n, 1) for k, v in sums.items()}, "train_s": time.time() - t0}
         if rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
@@ -235,7 +259,8 @@ def train(cfg, rank, world, device):
         val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
         log(f"epoch {epoch:3d}/{cfg.epochs} | loss {row['loss']:.4f} ({terms_txt}){val_txt} | {row['time_s']:.0f} s")
         if rank == 0:
-            save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen)
+            save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen,
+                            refine_model=refine_model)
             write_logs(cfg.run_dir, history)
         start_step = 0
         if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:

@@ -628,9 +628,11 @@ def driving_command(centerline, distance=20.0, lateral=2.0):
     return np.eye(4, dtype=np.float32)[0 if y >= lateral else 2 if y <= -lateral else 1]
 
 
-def build_scene(cfg, rng, token):
+def build_scene(cfg, rng, token, expert_only=False):
     """One scene drawn with rng: its parts keyed by the fields of data.Scene (data.build_scene wraps them), so the
-    world needs nothing from data.py. cfg: anything with image_hw (None: no cameras), bev_hw, bev_res."""
+    world needs nothing from data.py. cfg: anything with image_hw (None: no cameras), bev_hw, bev_res.
+    expert_only: only the expert's future (8, 3) in its rear-axle frame (the anchors' pool: no map polygons,
+    sensors, metric cache or expert check)."""
     names, p = list(FAMILIES), np.array(list(FAMILIES.values()))
     fam = str(rng.choice(names, p=p / p.sum()))
     M, ego, ents, limit, red = (junction_world if "junction" in fam or fam == "red_light" else road_world)(rng, fam)
@@ -643,8 +645,10 @@ def build_scene(cfg, rng, token):
     prm = dict(v_des=limit * rng.uniform(0.9, 1.05), T=rng.uniform(1.0, 1.6), a_max=rng.uniform(1.3, 2.0),
                b=rng.uniform(2.0, 3.0), red_s=ego["red_s"])                   # human variation
     EX, EV, EA = drive(path, ego["s"], ego["v"], prm, X, V, ents)
-    _, EVb, _ = drive(path, ego["s"], ego["v"], prm, X, V, ents, blind=True)
     pose0 = EX[I0]
+    if expert_only:
+        return to_local(EX[I0 + K: I0 + 8 * K + 1: K], pose0)
+    _, EVb, _ = drive(path, ego["s"], ego["v"], prm, X, V, ents, blind=True)
     # route centerline: the route lanes from the lane that holds the rear axle at t = 0
     q = int(np.argmin(np.hypot(*(base[:, :2] - pose0[:2]).T)))
     dl = lc[-1] if lc is not None and abs(to_local(pose0[None], base[q])[0, 1]) > abs(lc[-1]) / 2 else 0.0

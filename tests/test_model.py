@@ -4,6 +4,7 @@ import math
 import os
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -208,3 +209,46 @@ def test_cli_round_trip_and_latency_smoke():
     table = M.latency_table(M.ModelConfig(), "cpu", repeats=1, warmup=0)
     rows = [line for line in table.splitlines() if line.startswith("| EMPlan") or line.startswith("| Dense")]
     assert len(rows) == 4 and "| 1.00 |" in rows[1]
+
+
+# ----------------------------------------------------------------------------- the scorer's view of the trajectory
+
+def test_box_points_are_the_scorer_box():
+    """Centre 1.461 m ahead of the rear axle, corners +-2.588 m along and +-1.1485 m across the heading (Pacifica)."""
+    traj = torch.tensor([[[10.0, 2.0, math.pi / 2]]])                      # (1, 1, 3): heading left
+    pts = M.box_points(traj)[0, 0]                                           # (5, 2)
+    assert torch.allclose(pts[0], torch.tensor([10.0, 2.0 + 1.461]), atol=1e-6)
+    corners = {(round(x, 3), round(y, 3)) for x, y in pts[1:].tolist()}
+    want = {(round(10 + a * 1.1485, 3), round(2 + 1.461 + b * 2.588, 3)) for a in (-1, 1) for b in (-1, 1)}
+    assert corners == want
+
+
+def test_sample_bev_reads_the_raster_where_the_world_drew_it():
+    """Against world.render_bev: a box rasterised at (x, y) is read back at (x, y) and not at (x, -y) (the left /
+    right convention), for off-centre points in both halves; outside the map the sample is zero."""
+    import world
+    res, hw = 0.5, (64, 128)
+    for x, y in ((12.0, 9.0), (20.0, -14.0), (5.5, 3.25)):
+        box = np.array([[x, y, 0.3, 4.0, 2.0, 0.0, 0.0]])
+        bev = world.render_bev([], [], [], [], box, ["vehicle"], hw, res)    # (64, 128) classes
+        onehot = torch.nn.functional.one_hot(torch.from_numpy(bev.astype(np.int64)), 7).permute(2, 0, 1)[None].float()
+        got = M.sample_bev(onehot, torch.tensor([[[x, y], [x, -y], [40.0, 0.0]]]), (hw[0] * res, hw[1] * res))[0]
+        assert got[0, 5] == 1.0 and got[1, 5] == 0.0 and got[2].sum() == 0.0, (x, y, got)
+
+
+@pytest.mark.parametrize("flags", [dict(score_refined=True), dict(traj_bev=True), dict()])
+def test_scorer_sees_the_trajectory_it_scores(flags):
+    """With score_refined / traj_bev the scores depend on the trajectories passed as `scored` (and by default on this
+    pass's refined V_hat); the paper's parallel heads ignore them. The offsets never depend on `scored`."""
+    torch.manual_seed(0)
+    cfg = M.ModelConfig(n_anchors=16, d_model=32, n_heads=2, n_layers=1, d_ffn=64, cnn_channels=(8, 16, 16, 32),
+                        **flags)
+    m = M.build_model(cfg, M.fan_anchors(16)).eval()
+    batch = make_batch(cfg, 2)
+    base = m(batch)
+    moved = dict(batch, scored=base["V_hat"] + torch.tensor([0.0, 3.0, 0.2]))
+    out = m(moved)
+    assert torch.equal(out["V_hat"], base["V_hat"])
+    assert torch.equal(m(dict(batch, scored=base["V_hat"]))["S_sim_logits"], base["S_sim_logits"])
+    changed = not torch.allclose(out["S_sim_logits"], base["S_sim_logits"])
+    assert changed == bool(flags), flags
