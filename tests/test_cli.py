@@ -5,6 +5,7 @@ import ast
 import json
 import math
 import sys
+import typing
 from dataclasses import fields, is_dataclass
 from pathlib import Path
 
@@ -47,8 +48,9 @@ def test_no_file_imports_a_file_above_it():
             assert LAYER[dep] < LAYER[name], f"{name}.py imports {dep}.py (layer {LAYER[dep]} >= {LAYER[name]})"
 
 
-def other_value(v, meta):
-    """A valid non-default value for a field (None if its bounds allow only the default)."""
+def other_value(v, meta, item=int):
+    """A valid non-default value for a field (None if its bounds allow only the default); item: the element type of
+    an empty tuple field."""
     lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
     if isinstance(v, bool):
         return not v
@@ -58,7 +60,7 @@ def other_value(v, meta):
         return v + "_x"
     if isinstance(v, tuple):
         if not v:
-            return (1,)
+            return (item(1),)
         items = [other_value(x, meta) for x in v]
         return None if None in items else tuple(items)
     if isinstance(v, int):
@@ -70,11 +72,13 @@ def other_value(v, meta):
     return x if x != v and (lo is None or x >= lo) and (hi is None or x <= hi) else None
 
 
-def field_meta(cls, dotted):
+def field_info(cls, dotted):
+    """(metadata, element type of a tuple field) of a dotted field."""
     *path, name = dotted.split(".")
     for p in path:
         cls = next(f for f in fields(cls) if f.name == p).default_factory
-    return next(f for f in fields(cls) if f.name == name).metadata
+    item = [a for a in typing.get_args(typing.get_type_hints(cls).get(name)) if a is not Ellipsis]
+    return next(f for f in fields(cls) if f.name == name).metadata, (item[0] if item else int)
 
 
 def get(cfg, dotted):
@@ -116,7 +120,7 @@ def test_every_flag_reaches_the_config(script, stage1):
     for dotted in names:
         if dotted in ("config", "init"):
             continue
-        value = other_value(get(mod.Config(), dotted), field_meta(mod.Config, dotted))
+        value = other_value(get(mod.Config(), dotted), *field_info(mod.Config, dotted))
         if value is None:
             continue
         cfg = parse(extra + flag_args(dotted, value))
