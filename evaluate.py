@@ -71,6 +71,7 @@ class Config:
 METHODS = [
     ("Human", "-", "-", "-", "expert", None),
     ("PDM-Closed", "Perception GT", "-", "-", "pdm_closed", None),
+    ("Anchor nearest the expert", "Human future", "-", "256", "nearest_anchor", None),
     ("Constant Velocity", "Ego status", "-", "-", "constant_velocity", None),
     ("Ego-status MLP", "Ego status", "Human", "-", "ego_mlp.pt",
      "python pretrain.py --variant ego_mlp --out checkpoints/ego_mlp.pt"),
@@ -81,24 +82,33 @@ METHODS = [
     ("EMPlan w/o FT", "C", "Human & Rule", "256", "pretrain.pt", "python pretrain.py"),
     ("EMPlan", "C", "Human & Rule", "256", "finetune.pt", "python finetune.py"),
 ]
-ABLATIONS = {  # Table: (row label, checkpoint, command); the Stage I checkpoints are the 'w/o fine-tuning' models
-    "IV": [("offset off, SFLoss off", "abl_nooffset_nosf.pt", "python pretrain.py --model.use_offset false "
-            "--loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt"),
-           ("offset on, SFLoss off", "abl_nosf.pt",
-            "python pretrain.py --loss.sim_focal false --out checkpoints/abl_nosf.pt"),
-           ("offset on, SFLoss on", "pretrain.pt", "python pretrain.py")],
-    "V": [("N = 128", "abl_n128.pt", "python pretrain.py --model.n_anchors 128 --out checkpoints/abl_n128.pt"),
-          ("N = 256", "pretrain.pt", "python pretrain.py"),
-          ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
-    "VI": [("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
-           ("KTO + Score Sup., 4 epochs", "finetune_scoresup.pt",
-            "python finetune.py --epochs 4 --loss.sup score --out checkpoints/finetune_scoresup.pt"),
-           ("KTO + Reward Sup., 4 epochs", "finetune_e4.pt",
-            "python finetune.py --epochs 4 --out checkpoints/finetune_e4.pt"),
-           ("KTO + Reward Sup., MSE form, 4 epochs", "finetune_mse.pt",
-            "python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt"),
-           ("KTO + Reward Sup., 10 epochs (paper; default)", "finetune.pt", "python finetune.py")],
+# Ablation tables: title, rows (label, checkpoint file, command that trains it), the pairs whose per-scene difference
+# is reported with its bootstrap CI, and (Table IV) the checkpoint whose offsets are also taken away at test time.
+ABLATIONS = {
+    "IV": dict(title="offset refinement and SFLoss (Stage I models, w/o fine-tuning)", rows=[
+        ("offset off, SFLoss off", "abl_nooffset_nosf.pt",
+         "python pretrain.py --model.use_offset false --loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt"),
+        ("offset on, SFLoss off", "abl_nosf.pt",
+         "python pretrain.py --loss.sim_focal false --out checkpoints/abl_nosf.pt"),
+        ("offset on, SFLoss on", "pretrain.pt", "python pretrain.py")],
+        pairs=[("offset on, SFLoss off", "offset off, SFLoss off"), ("offset on, SFLoss on", "offset on, SFLoss off"),
+               ("offset on, SFLoss on", "offset on, SFLoss on; offsets removed at test")],
+        no_offsets="pretrain.pt"),
+    "V": dict(title="number of anchors N (Stage I models)", rows=[
+        ("N = 128", "abl_n128.pt", "python pretrain.py --model.n_anchors 128 --out checkpoints/abl_n128.pt"),
+        ("N = 256", "pretrain.pt", "python pretrain.py"),
+        ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
+        pairs=[("N = 256", "N = 128"), ("N = 512", "N = 256")]),
+    "VI": dict(title="the fine-tuning objective", rows=[
+        ("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
+        ("KTO + Score Sup.", "finetune_scoresup.pt",
+         "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
+        ("KTO + Reward Sup. (paper; default)", "finetune.pt", "python finetune.py")],
+        pairs=[("KTO + Score Sup.", "w/o Fine-tuning"), ("KTO + Reward Sup. (paper; default)", "KTO + Score Sup.")]),
 }
+# Table I directions reported with their paired CI
+TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
+                ("EMPlan", "Anchor nearest the expert")]
 COLS = scorer.METRICS + ("PDMS",)
 
 
@@ -110,7 +120,9 @@ def constant_velocity(scene):
     return np.stack([(np.arange(1, 9) * 0.5 * speed), np.zeros(8), np.zeros(8)], -1)   # (8, 3)
 
 
-def rule_plan(rule, s):
+def rule_plan(rule, s, anchors=None):
+    if rule == "nearest_anchor":  # privileged: EMPlan's best imitation (the WTA winner), what the rule heads must beat
+        return anchors[np.linalg.norm(anchors[..., :2] - s.expert[:, :2], axis=-1).mean(-1).argmin()]
     if rule == "expert":
         return s.expert
     if rule == "pdm_closed":  # privileged: PDM-Closed on the ground-truth objects and map
@@ -120,12 +132,12 @@ def rule_plan(rule, s):
     raise ValueError(rule)
 
 
-def rule_plans(rule, scenes):
+def rule_plans(rule, scenes, anchors=None):
     """(n, 8, 3) plans and {scene index: reason} of the scenes whose planner failed (their plan is NaN)."""
     plans, failed = [], {}
     for i, s in enumerate(scenes):
         try:
-            plans.append(np.asarray(rule_plan(rule, s), np.float64).reshape(8, 3))
+            plans.append(np.asarray(rule_plan(rule, s, anchors), np.float64).reshape(8, 3))
         except Exception as e:  # noqa: BLE001 (one scene's failure is that scene's row, valid=False)
             plans.append(np.full((8, 3), np.nan))
             failed[i] = f"planner failed: {type(e).__name__}: {e}"
@@ -157,6 +169,50 @@ def latency_ms(net, dataset, device, repeats):
         if it >= 3:
             times.append(1e3 * (time.perf_counter() - t0))
     return statistics.median(times)
+
+
+# ----------------------------------------------------------------------------- the statistical protocol
+
+def seed_paths(ckdir, fname, seeds):
+    """The checkpoint of a row: <ckdir>/<fname>, or <ckdir>/seed<s>/<fname> for each seed."""
+    return [ckdir / f"seed{s}" / fname for s in seeds] if seeds else [ckdir / fname]
+
+
+def paired_ci(a, b, n_boot=10000, seed=0):
+    """Paired per-scene difference of two rows: a, b (seeds, scenes) per-scene PDMS (0..1) -> mean difference in
+    points and the 95 % percentile bootstrap CI over scenes of (mean over seeds of a) - (mean over seeds of b)."""
+    d = 100 * (np.nanmean(a, 0) - np.nanmean(b, 0))                           # (scenes,)
+    d = d[np.isfinite(d)]
+    idx = np.random.default_rng(seed).integers(0, len(d), (n_boot, len(d)))
+    boot = d[idx].mean(1)
+    return float(d.mean()), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+
+
+def comparisons(per_row, pairs):
+    """One line per pair (A, B) with both rows present: the paired difference, its CI, and whether A > B holds."""
+    lines = []
+    for a, b in pairs:
+        if a in per_row and b in per_row:
+            m, lo, hi = paired_ci(per_row[a], per_row[b])
+            verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "not shown (the CI contains 0)")
+            lines.append(f"- {a} − {b}: {m:+.1f} PDMS, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
+                         f"{per_row[a].shape[1]} scenes, {per_row[a].shape[0]} / {per_row[b].shape[0]} seeds): "
+                         f"{a} > {b} {verdict}")
+    return lines
+
+
+@torch.no_grad()
+def plan_without_offsets(net, dataset, device):
+    """Table IV's within-model offset ablation: the model scores its raw anchors (the scorer sees V, not V_hat) and
+    outputs the chosen anchor as it is. -> (n, 8, 3)."""
+    net.eval()
+    plans = []
+    for batch in torch.utils.data.DataLoader(dataset, batch_size=32, shuffle=False):
+        batch = to_device(batch, device)
+        batch["scored"] = net.V.expand(len(batch["status"]), -1, -1, -1)
+        best = net(batch)["R"].argmax(-1)                                      # (B,)
+        plans.append(net.V[best].cpu())
+    return torch.cat(plans).numpy()
 
 
 # ----------------------------------------------------------------------------- tables
@@ -370,7 +426,8 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
             mask = (S[..., 0] > 0.5) & (S[..., 1] > 0.5) if metric == "EP" else None
             auc, k = concordance(S_sim[..., m], S[..., m], mask)
             row.append(f"{auc:.3f} ({k})")
-        table, ece = calibration(prob[..., m].ravel(), S_ref[..., m].ravel())
+        keep = ((S_ref[..., 0] > 0.5) & (S_ref[..., 1] > 0.5)).ravel() if metric == "EP" else slice(None)
+        table, ece = calibration(prob[..., m].ravel()[keep], S_ref[..., m].ravel()[keep])
         heads.append(row + [f"{ece:.3f}"])
         calib.append([metric] + [f"{t:.2f} ({c})" if c else "-" for _, t, c in table])
     offsets = [("winner ADE to the expert, raw anchor -> refined (m)", f"{d_raw[rows, winner].mean():.3f} -> "
@@ -390,8 +447,8 @@ def diagnosis_text(name, d):
         "Selection: mean PDMS (%) of the candidate each rule picks\n\n" + markdown(["candidates", "rule", "PDMS"],
                                                                                     d["selection"]),
         "Sub-score heads: within-scene AUC against the true sub-scores of the raw anchors and of the refined "
-        "candidates (scenes with ordered pairs in brackets; EP on NC, DAC > 0.5), and the expected calibration error "
-        "against the refined candidates\n\n" + markdown(["head", "AUC (raw)", "AUC (refined)", "ECE"], d["heads"]),
+        "candidates (scenes with ordered pairs in brackets; EP on NC, DAC > 0.5, as its loss), and the expected "
+        "calibration error against the refined candidates\n\n" + markdown(["head", "AUC (raw)", "AUC (refined)", "ECE"], d["heads"]),
         "Reliability: mean true sub-score (count) of the refined candidates per bin of predicted probability\n\n"
         + markdown(["head"] + bins, d["calibration"]),
         "Offsets\n\n" + markdown(["statistic", "value"], d["offsets"])])
@@ -566,17 +623,25 @@ def main(argv=None):
         return name.lower().replace(" ", "_").replace("/", "").replace("-", "_")
 
     # ---- Table I: every method on the same split
-    rows, plans_all, scores_all, results_all, missing = [], {}, {}, {}, []
+    rows, plans_all, scores_all, results_all, seed_scores, missing = [], {}, {}, {}, {}, []
     lat, n_invalid = {}, {}
+    emplan = next((p for p in seed_paths(ckdir, "pretrain.pt", cfg.seeds)[:1] if p.is_file()), None)
+    try:                                                                       # EMPlan's anchors, else the cache's
+        anchors = read_checkpoint(emplan)["anchors"].numpy() if emplan else data.load_anchors(root, 256)
+    except data.CacheError:
+        anchors = None
     for name, inp, sup, anc, how, cmd in METHODS:
         t0 = time.time()
+        if how == "nearest_anchor" and anchors is None:
+            missing.append((name, ["no anchors (no EMPlan checkpoint, no anchors_256.npy)"], "python pretrain.py"))
+            continue
         if not how.endswith(".pt"):
-            plans, failed = rule_plans(how, scenes)
+            plans, failed = rule_plans(how, scenes, anchors)
             res = score_many(caches, plans[:, None], cfg.workers, robust=True)
             report_invalid(slug(name), tokens, plans, res, failed, invalid_log)
             scorer.write_csv(out / "csv" / f"{slug(name)}.csv", tokens, res)
             summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
-            results_all[name] = res
+            results_all[name], seed_scores[name] = res, per_scene[None]
         else:
             seeded = cfg.seeds and how in ("pretrain.pt", "finetune.pt")
             paths = [ckdir / f"seed{s}" / how for s in cfg.seeds] if seeded else [ckdir / how]
@@ -593,6 +658,7 @@ def main(argv=None):
                 continue
             got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
             summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
+            seed_scores[name] = np.stack([g[1] for g in got])                 # (seeds, scenes)
             lat[name] = latency_ms(net, dataset, device, cfg.latency_repeats)
             if not seeded:
                 inp = {"camera": "C", "bev": "BEV GT"}.get(net.cfg.input_mode, inp) if inp == "C" else inp
@@ -609,6 +675,7 @@ def main(argv=None):
               f"{out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
     for name, paths, cmd in missing:
         notes.append(f"missing {name}: {', '.join(paths)} (train with `{cmd}`)")
+    notes += comparisons(seed_scores, TABLE1_PAIRS)
     if cfg.source == "real":
         notes += real_log_notes(scenes, results_all["Human"], scores_all)
     title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
@@ -631,29 +698,35 @@ def main(argv=None):
         (out / "table2.md").write_text(text2)
         print(text2)
 
-    # ---- Tables IV, V, VI: ablations
+    # ---- Tables IV, V, VI and the design choices: ablations, every row over the seeds when --seeds is given
     if cfg.ablations:
         parts = []
-        for tab, entries in ABLATIONS.items():
-            rows_a, miss = [], []
-            for label, fname, cmd in entries:
-                if not (ckdir / fname).is_file():
-                    miss.append(f"missing {label}: {ckdir / fname} (train with `{cmd}`)")
+        for tab, spec in ABLATIONS.items():
+            rows_a, miss, per_row = [], [], {}
+            for label, fname, cmd in spec["rows"]:
+                paths = seed_paths(ckdir, fname, cfg.seeds)
+                if not all(p.is_file() for p in paths):
+                    miss.append(f"missing {label}: {', '.join(str(p) for p in paths if not p.is_file())} (train "
+                                f"with `{cmd}`{' per seed' if cfg.seeds else ''})")
                     continue
-                summ, _, _, net = run(ckdir / fname, Path(fname).stem)
+                got = [run(p, Path(fname).stem + (f"_seed{s}" if cfg.seeds else "")) for p, s in
+                       zip(paths, cfg.seeds or [0])]
+                per_row[label] = np.stack([g[1] for g in got])                 # (seeds, scenes)
                 extra = []
                 if tab == "V":
+                    net = got[0][3]
                     extra = [f"{latency_ms(net, dataset, device, cfg.latency_repeats):.1f} ms",
                              f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M"]
-                rows_a.append([label] + [f"{summ[c]:.1f}" for c in COLS] + extra)
-            if tab == "IV" and (ckdir / "pretrain.pt").is_file():  # the offset's own effect, within one model:
-                net = run(ckdir / "pretrain.pt", "pretrain")[3]       # its choice with the offsets taken away
-                R = predict(net, dataset, device, keys=("R",))["R"]                 # (n, N)
-                raw = net.V.detach().cpu().numpy()[R.argmax(-1)]                   # (n, 8, 3) the chosen raw anchors
-                summ = summarise(score_many(caches, raw[:, None], cfg.workers, robust=True))
-                rows_a.append(["offset on, SFLoss on; offsets removed at test"] + [f"{summ[c]:.1f}" for c in COLS])
+                rows_a.append([label] + [fmt([g[0][c] for g in got]) for c in COLS] + extra)
+                if spec.get("no_offsets") == fname:                           # the offset's own effect, in one model
+                    res = [score_many(caches, plan_without_offsets(g[3], dataset, device)[:, None], cfg.workers,
+                                      robust=True) for g in got]
+                    label = f"{label}; offsets removed at test"
+                    per_row[label] = np.stack([[float(r.score[0]) for r in rs] for rs in res])
+                    rows_a.append([label] + [fmt([summarise(rs)[c] for rs in res]) for c in COLS] + extra)
             head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
-            parts.append(f"Table {tab}\n\n" + markdown(head, rows_a) + ("\n\n" + "\n".join(miss) if miss else ""))
+            parts.append(f"Table {tab}: {spec['title']}\n\n" + markdown(head, rows_a)
+                         + "\n\n" + "\n".join(comparisons(per_row, spec["pairs"]) + miss))
         text3 = "\n\n".join(parts) + "\n"
         (out / "ablations.md").write_text(text3)
         print(text3)

@@ -38,8 +38,9 @@ class LossConfig:
                                  "0.25)", hi=1.0)
     sim_gamma: float = arg(2.0, "sigmoid focal gamma of L_sim (paper silent; torchvision/RetinaNet 2.0)", lo=0.0)
     sim_focal: bool = arg(True, "SFLoss for L_sim; false = plain BCE (Table IV 'SFLoss off' rows)")
-    tau_im: float = arg(1.0, "temperature (m) of the imitation target softmax(-d/tau) (paper silent; WoTE 1)",
-                        positive=True)
+    tau_im: float = arg(1.0, "temperature (m) of the imitation target softmax(-d/tau) over our d (mean xy distance "
+                             "of the 8 poses); paper silent. WoTE's 1.0 divides an L2 norm over all 24 numbers, about "
+                             "0.35 m in our d", positive=True)
     # --- Stage II (Eq. 6-10); the reward weights w1..w4 of Eq. (6) are model.w (one Eq. 6 for R and R*)
     eps: float = arg(1e-3, "log clip log(max(S, eps)) of the evaluator's sub-scores in R* (paper silent)",
                      positive=True, hi=1.0)
