@@ -1,16 +1,21 @@
-"""NAVSIM v1.1 PDM score (PDMS): simulation, metrics, PDM-Closed reference, CSV.
+"""NAVSIM's PDM scores of K candidate trajectories in one scene: v1.1 PDMS (the paper's metric) and v2 EPDMS.
 
-Re-implements NAVSIM v1.1's `pdm_score` (navsim branch v1.1, 3e8291b) vectorised over the K candidates of a scene,
-following `shared/spec/navsim_pdm_v1.md` (cited as "spec §x"); tests/test_scorer.py checks it against 19 golden
-scenes scored by NAVSIM itself.
+    python scorer.py --benchmark        # v1.1 and v2 trajectories/s on one thread, K=256 and K=8192
 
-    python scorer.py --benchmark        # trajectories/s on one thread, K=256 and K=8192
-
-One scene (MetricCache), K candidates (K, 8, 3) of rear-axle poses at 0.5..4.0 s -> 41 states at 10 Hz -> LQR +
-kinematic bicycle re-simulation -> ego boxes -> NC, DAC, DDC, EP, TTC, C -> NC * DAC * (5 EP + 5 TTC + 2 C) / 12.
+One scene (MetricCache), K candidates (K, 8, 3) of rear-axle poses at 0.5..4.0 s -> 41 states at 10 Hz, re-simulated
+by NAVSIM's LQR tracker and kinematic bicycle model (simulation.py) -> ego boxes -> sub-scores, vectorised over K.
+  version="v1.1": NAVSIM v1.1 (branch v1.1, 3e8291b) `navsim/evaluate/pdm_score.py::pdm_score`
+      PDMS  = NC * DAC * (5 EP + 5 TTC + 2 C) / 12                           (DDC reported with weight 0)
+  version="v2":   NAVSIM v2 (main, 0a380a9) `pdm_score` with the human-penalty filter, then the one-stage script's
+      two-frame extended comfort and final score (navsim/planning/script/run_pdm_score_one_stage.py)
+      EPDMS = NC * DAC * DDC * TLC * (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16   (/ 14 without a previous frame)
+The metrics re-implement navsim/planning/simulation/planner/pdm_planner/scoring/pdm_scorer.py (PDMScorer, cited
+below by method name), pdm_scorer_utils.py (collision types) and pdm_comfort_metrics.py (comfort); the observation
+follows navsim/planning/metric_caching/metric_cache_processor.py. tests/test_scorer.py checks both versions against
+golden scenes scored by NAVSIM's own code (tests/fixtures/).
 """
-import argparse
 import csv
+import functools
 import math
 import os
 import pickle
@@ -23,35 +28,42 @@ from dataclasses import dataclass, field, replace
 from typing import List, Optional
 
 import numpy as np
-from scipy.signal import savgol_filter
+
+import simulation
+from config import arg, parse_config
+from simulation import (AX, AY, DT, HEADING, N_STATES, VX, VY, X, Y, YAW_ACC, YAW_RATE, interpolate_poses,
+                        principal, wrap)
 
 # NAVSIM's object type names (navsim_scenario_utils.annotations_to_detection_tracks), minus "ego".
 OBJECT_TYPES = ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier", "czone_sign", "generic_object")
 AGENT_TYPES = ("vehicle", "pedestrian", "bicycle")
 DRIVABLE_TYPES = ("ROADBLOCK", "INTERSECTION", "CARPARK_AREA", "DRIVABLE_AREA")
-# Chrysler Pacifica (nuPlan get_pacifica_parameters, spec §1.2): MetricCache's default ego; poses are rear-axle poses.
+# Chrysler Pacifica (nuPlan get_pacifica_parameters): MetricCache's default ego; poses are rear-axle poses.
 EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, WHEEL_BASE = 5.176, 2.297, 1.461, 3.089
-DT, N_STATES, N_FRAMES = 0.1, 41, 51          # 10 Hz; 41 simulated states (0..4 s); 51 observation frames (0..5 s)
-X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, YAW_RATE, YAW_ACC = range(11)   # NAVSIM StateIndex
+VERSIONS = ("v1.1", "v2")
+# object keyframes (2 Hz) and 10 Hz observation frames: v1.1 reads 0..5 s (11 / 51), v2 reads 0..4 s (9 / 41)
+N_KEYFRAMES = {"v1.1": 11, "v2": 9}
 
-@dataclass
+
+@dataclass(frozen=True)
 class PDMConfig:
-    """The constants of NAVSIM v1.1's PDMScorerConfig, LQR tracker and bicycle model (spec §1.3, §1.13)."""
-    weights: tuple = (5.0, 5.0, 2.0, 0.0)        # EP, TTC, C, DDC weights (DDC reported only in v1.1)
+    """The constants of NAVSIM's PDMScorerConfig (pdm_scorer.py) and pdm_comfort_metrics.py."""
+    weights: tuple = (5.0, 5.0, 2.0, 0.0)        # v1.1 EP, TTC, C, DDC weights (DDC reported only)
+    weights_v2: tuple = (5.0, 5.0, 2.0, 2.0, 2.0)  # v2 EP, TTC, LK, HC, EC weights
     progress_distance_threshold: float = 5.0     # m, EP normaliser threshold (strict >)
     ttc_stopped_speed: float = 5e-3              # m/s, TTC skips steps with ego speed below this
     stopped_speed: float = 5e-2                  # m/s, ego-stopped and track-stopped thresholds of NC
     ddc: tuple = (10, 2.0, 6.0)                  # DDC window (steps = 1.0 s), 1 / 0.5 / 0 bounds (m)
-    lqr_lon: tuple = (10.0, 1.0)                 # longitudinal LQR Q, R
-    lqr_lat: tuple = (1.0, 10.0, 0.0, 1.0)       # lateral LQR Q (lateral error, heading error, steering), R
-    horizon: int = 10                            # LQR tracking horizon (steps)
-    fit_penalties: tuple = (1e-4, 1e-2, 1e-10)   # profile fits: jerk, curvature rate, initial curvature
-    stopping: tuple = (0.5, 0.2)                 # stopping controller: P gain, engage below this speed (m/s)
-    max_steering: float = math.pi / 3            # rad, bicycle model steering limit
-    tau: tuple = (0.2, 0.05)                     # s, low-pass time constants of acceleration and steering
+    lane_keeping: tuple = (0.5, 20)              # LK: deviation limit (m), steps (ceil(2.0 s / 0.1 s))
+    ttc_steps_v2: int = 32                       # v2 TTC ego steps 0..31 (frame t + 9 must exist among 41)
+    # comfort bounds (all strict): lon. acc min / max, |lat. acc|, |jerk|, |lon. jerk|, |yaw rate|, |yaw acc|
+    comfort_bounds: tuple = (-4.05, 2.40, 4.89, 8.37, 4.13, 0.95, 1.93)
+    ec_thresholds: tuple = (0.7, 0.5, 0.1, 0.1)  # EC: RMS of acc, jerk, yaw rate, yaw acc differences (<=)
     chunk: int = 1024                            # candidates per vectorised chunk (bounds memory at large K)
 
+
 CFG = PDMConfig()
+
 
 @dataclass
 class MetricCache:
@@ -71,7 +83,7 @@ class MetricCache:
     centerline: np.ndarray               # (C, 3) route centerline x, y, heading (about 1 m spacing)
     reference: Optional[np.ndarray] = None   # (8, 3) PDM-Closed poses at 0.5..4.0 s, same frame as candidates
     speed_limit: float = 15.0            # m/s, for PDM-Closed's IDM (NAVSIM fallback_target_velocity 15)
-    red_light_polygons: List[np.ndarray] = field(default_factory=list)  # PDM-Closed only (v1.1 scoring ignores them)
+    red_light_polygons: List[np.ndarray] = field(default_factory=list)  # PDM-Closed only (scoring uses light_*)
     drivable_holes: List[List[np.ndarray]] = field(default_factory=list)  # optional holes per drivable polygon
     lane_holes: List[List[np.ndarray]] = field(default_factory=list)      # optional holes per lane polygon
     # the ego car (nuPlan VehicleParameters): NAVSIM's Pacifica by default; real.py sets the car that recorded a log
@@ -79,6 +91,15 @@ class MetricCache:
     ego_width: float = EGO_WIDTH         # m, box width
     ego_rear_axle_to_center: float = REAR_AXLE_TO_CENTER   # m, box centre ahead of the rear axle
     ego_wheel_base: float = WHEEL_BASE   # m, of the LQR tracker and the kinematic bicycle model
+    # v2 only (v1.1 ignores them). Traffic lights, one per lane connector (NAVSIM TrafficLightStatusData): a light
+    # that is red in a keyframe and whose connector is on the route puts the connector's polygon into that keyframe's
+    # 5 frames as a red-light pseudo-object (TLC).
+    light_lane_ids: List[str] = field(default_factory=list)          # (L,) lane connector id of each light
+    light_polygons: List[np.ndarray] = field(default_factory=list)   # (L,) that connector's polygon, each (P, 2)
+    light_red: np.ndarray = field(default_factory=lambda: np.zeros((0, 11), bool))  # (L, 11) red per keyframe 0..5 s
+    # The logged ego states before t = 0 (NAVSIM's past_human_trajectory without its last state, which is `ego`):
+    # (H, 7) like `ego`, at t = -1.5 + 1.5 i / H s (H = 3: NAVSIM's 2 Hz logs; H = 15: 10 Hz). HC input; None: HC = 1.
+    past_ego_states: Optional[np.ndarray] = None
 
     def validate(self) -> "MetricCache":
         """Raise ValueError naming the first malformed field (shape, finiteness, type names, id consistency)."""
@@ -88,10 +109,16 @@ class MetricCache:
 
         def arr(name, shape, finite=True):
             a = np.asarray(getattr(self, name))
-            check(a.ndim == len(shape) and all(s is None or a.shape[i] == s for i, s in enumerate(shape)), name,
-                  f"expected shape {shape}, got {a.shape}")
+            ok = a.ndim == len(shape) and all(s is None or a.shape[i] == s for i, s in enumerate(shape))
+            check(ok, name, f"expected shape {shape}, got {a.shape}")
             check(not finite or np.all(np.isfinite(a)), name, "non-finite values")
             return a
+
+        def polygons(name, polys):
+            for p in map(np.asarray, polys):
+                check(p.ndim == 2 and p.shape[1] == 2 and len(p) >= 3 and np.all(np.isfinite(p)), name,
+                      f"each polygon must be a finite (P>=3, 2) array, got {p.shape}")
+
         arr("ego", (7,))
         m = len(self.obj_tokens)
         check(len(set(self.obj_tokens)) == m, "obj_tokens", "duplicate tokens")
@@ -101,31 +128,41 @@ class MetricCache:
         for name, allowed in (("obj_types", OBJECT_TYPES), ("drivable_types", DRIVABLE_TYPES)):
             bad = [t for t in getattr(self, name) if t not in allowed]
             check(not bad, name, f"unknown type {bad[:1]}, not in {allowed}")
-        for name, tname in (("drivable_polygons", "drivable_types"), ("lane_polygons", "lane_ids")):
+        for name, tname in (("drivable_polygons", "drivable_types"), ("lane_polygons", "lane_ids"),
+                            ("light_polygons", "light_lane_ids")):
             polys, types = getattr(self, name), getattr(self, tname)
             check(len(types) == len(polys), tname, f"{len(types)} entries for {len(polys)} {name}")
-            for p in map(np.asarray, polys):
-                check(p.ndim == 2 and p.shape[1] == 2 and len(p) >= 3 and np.all(np.isfinite(p)), name,
-                      f"each polygon must be a finite (P>=3, 2) array, got {p.shape}")
+            polygons(name, polys)
         check(len(arr("centerline", (None, 3))) >= 2, "centerline", "needs >= 2 points")
         if self.reference is not None:
             arr("reference", (8, 3))
         for name in ("speed_limit", "ego_length", "ego_width", "ego_rear_axle_to_center", "ego_wheel_base"):
             check(np.isfinite(getattr(self, name)) and getattr(self, name) > 0, name, "must be a positive number")
+        red = arr("light_red", (len(self.light_lane_ids), 11))
+        check(np.isin(red, (0, 1)).all(), "light_red", "must be boolean")
+        if self.past_ego_states is not None:
+            check(len(arr("past_ego_states", (None, 7))) >= 1, "past_ego_states", "needs >= 1 state")
         return self
 
     def __getstate__(self):                      # never pickle the per-scene precomputation
         return {k: v for k, v in self.__dict__.items() if k != "_prep"}
+
 
 # The paper's five sub-scores (Eq. 6, Table I) in the project's one order, and the PDMResults field of each. Every
 # (K, 5) array of sub-scores (S*_sim, S_sim, S_eval) has its columns in this order; PDMResults.subscores() builds one.
 METRICS = ("NC", "DAC", "EP", "TTC", "C")
 METRIC_FIELDS = ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "time_to_collision_within_bound",
                  "comfort")
+# NAVSIM v2's nine sub-scores, in the order of its CSV columns; EPDMResults.subscores() -> (K, 9).
+METRICS_V2 = ("NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EC")
+METRIC_FIELDS_V2 = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+                    "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
+                    "history_comfort", "two_frame_extended_comfort")
+
 
 @dataclass
 class PDMResults:
-    """Per-candidate PDM sub-scores, (K,) arrays; NaN where `valid` is False (NAVSIM's PDMResults + valid)."""
+    """v1.1 per-candidate PDM sub-scores, (K,) arrays; NaN where `valid` is False (NAVSIM's PDMResults + valid)."""
     no_at_fault_collisions: np.ndarray
     drivable_area_compliance: np.ndarray
     ego_progress: np.ndarray
@@ -141,61 +178,158 @@ class PDMResults:
         return np.stack([getattr(self, k) for k in METRIC_FIELDS], -1)
 
 
+@dataclass
+class EPDMResults:
+    """v2 per-candidate sub-scores, (K,) arrays named as NAVSIM v2's PDMResults / CSV columns; NaN where `valid` is
+    False. The sub-scores are the human-filtered ones when a human plan was given (NAVSIM's official values), `score`
+    is the final EPDMS (filtered sub-scores + EC), `unfiltered` holds the same fields before the filter."""
+    no_at_fault_collisions: np.ndarray
+    drivable_area_compliance: np.ndarray
+    driving_direction_compliance: np.ndarray
+    traffic_light_compliance: np.ndarray
+    ego_progress: np.ndarray
+    time_to_collision_within_bound: np.ndarray
+    lane_keeping: np.ndarray
+    history_comfort: np.ndarray
+    two_frame_extended_comfort: np.ndarray       # NaN where not computed (no previous frame): its weight is dropped
+    score: np.ndarray                            # EPDMS
+    valid: np.ndarray
+    multiplicative_metrics_prod: np.ndarray      # NC * DAC * DDC * TLC
+    pdm_score: np.ndarray                        # the scorer's own aggregate: raw sub-scores, EC excluded (/ 14)
+    progress_raw: np.ndarray                     # m, centre progress along the centerline
+    unfiltered: Optional["EPDMResults"] = None   # before the human filter (equal to these values without a filter)
+    human: Optional[dict] = None                 # the human plan's own sub-scores {field: float}, or None
+
+    def subscores(self) -> np.ndarray:
+        """(K, 9) float array of NC, DAC, DDC, TLC, EP, TTC, LK, HC, EC (METRICS_V2 order)."""
+        return np.stack([getattr(self, k) for k in METRIC_FIELDS_V2], -1)
+
+
 # ------------------------------------------------------------------------------------------------ per-scene prep
 def _ring_edges(rings):
     """Edges (E, 4) x1, y1, x2, y2 of closed rings (exterior and holes together: the crossing parity handles holes)."""
-    rings = [np.asarray(r, np.float64)[:-1 if np.array_equal(r[0], r[-1]) else None] for r in rings]
-    return np.concatenate([np.concatenate([r, np.roll(r, -1, axis=0)], axis=1) for r in rings])
+    out = []
+    for r in rings:
+        r = np.asarray(r, np.float64)
+        if np.array_equal(r[0], r[-1]):
+            r = r[:-1]
+        out.append(np.concatenate([r, np.roll(r, -1, axis=0)], axis=1))
+    return np.concatenate(out)
 
-def _interpolate_objects(c: MetricCache):
-    """Spec §1.4: 11 keyframes -> 51 frames (linear, unwrapped heading); no extrapolation; single-keyframe tracks
-    frozen in every frame; size and velocity (hence 'stopped') from the first appearance."""
-    m, boxes = len(c.obj_tokens), np.asarray(c.obj_boxes, np.float64)
-    t_key, t_frame = np.arange(11, dtype=np.float64) * 0.5, np.arange(N_FRAMES, dtype=np.float64) * DT
-    xyh, present, size, speed = np.zeros((m, N_FRAMES, 3)), np.zeros((m, N_FRAMES), bool), np.zeros((m, 2)), np.zeros(m)
-    for i, k in enumerate(map(np.flatnonzero, np.asarray(c.obj_present, bool))):
+
+def _bbox(edges):
+    """(4,) x_min, y_min, x_max, y_max of edges (E, 4)."""
+    return np.r_[edges[:, [0, 2]].min(), edges[:, [1, 3]].min(), edges[:, [0, 2]].max(), edges[:, [1, 3]].max()]
+
+
+def _interpolate_objects(c: MetricCache, n_key: int):
+    """The first n_key keyframes -> 5 (n_key - 1) + 1 frames at 10 Hz (MetricCacheProcessor._interpolate_gt_observation:
+    linear, unwrapped heading, no extrapolation; a single-keyframe track is frozen in every frame; size and velocity,
+    hence 'stopped', from the first appearance). Returns xyh (M, F, 3), present (M, F), size (M, 2), speed (M,)."""
+    m, n_frames = len(c.obj_tokens), 5 * (n_key - 1) + 1
+    boxes = np.asarray(c.obj_boxes, np.float64)[:, :n_key]
+    t_key, t_frame = np.arange(n_key, dtype=np.float64) * 0.5, np.arange(n_frames, dtype=np.float64) * DT
+    xyh, present = np.zeros((m, n_frames, 3)), np.zeros((m, n_frames), bool)
+    size, speed = np.zeros((m, 2)), np.zeros(m)
+    for i, k in enumerate(map(np.flatnonzero, np.asarray(c.obj_present, bool)[:, :n_key])):
         if len(k) == 0:
             continue
         first = boxes[i, k[0]]
-        size[i], speed[i] = first[3:5], math.hypot(first[5], first[6]) if c.obj_types[i] in AGENT_TYPES else 0.0
-        # present only within [first, last] keyframe, except a single-keyframe track: there in all 51 frames (quirk)
-        present[i] = True if len(k) == 1 else (t_key[k[0]] <= t_frame) & (t_frame <= t_key[k[-1]])
+        size[i] = first[3:5]
+        speed[i] = math.hypot(first[5], first[6]) if c.obj_types[i] in AGENT_TYPES else 0.0
+        if len(k) == 1:                                  # seen once: present at that pose in all frames (quirk)
+            present[i] = True
+        else:                                            # else only within [first, last] keyframe
+            present[i] = (t_key[k[0]] <= t_frame) & (t_frame <= t_key[k[-1]])
         f = np.flatnonzero(present[i])
         for j, vals in enumerate((boxes[i, k, 0], boxes[i, k, 1], np.unwrap(boxes[i, k, 2]))):
             xyh[i, f, j] = np.interp(t_frame[f], t_key[k], vals)
-        xyh[i, f, 2] = _wrap(xyh[i, f, 2])
+        xyh[i, f, 2] = wrap(xyh[i, f, 2])
     return xyh, present, size, speed
 
+
 class _Scene:
-    """Everything of a MetricCache that does not depend on the candidates, computed once per cache."""
-    def __init__(self, c: MetricCache):
-        xyh, self.present, size, speed = _interpolate_objects(c)
+    """Everything of a MetricCache that does not depend on the candidates, for one version, computed once."""
+
+    def __init__(self, c: MetricCache, version: str):
+        self.version = version
+        self.ego_hl, self.ego_hw, self.ego_c = c.ego_length / 2, c.ego_width / 2, c.ego_rear_axle_to_center
+        xyh, present, size, speed = _interpolate_objects(c, N_KEYFRAMES[version])
+        agent = np.array([t in AGENT_TYPES for t in c.obj_types], bool).reshape(-1)
+        if version == "v2":
+            # the log-replay traffic policy deletes every object whose box meets the ego's initial box in frame 0
+            # (navsim/traffic_agents_policies/log_replay_traffic_agents.py; touching counts)
+            keep = ~(present[:, 0] & _meets_ego_at_t0(c, xyh[:, 0], size))
+            xyh, present, size, speed, agent = xyh[keep], present[keep], size[keep], speed[keep], agent[keep]
+        self.present = present
         self.obj_xy, self.obj_cos, self.obj_sin = xyh[..., :2], np.cos(xyh[..., 2]), np.sin(xyh[..., 2])
         self.obj_hl, self.obj_hw = size[:, 0] / 2, size[:, 1] / 2                 # (M,) half length / width
         self.obj_radius = np.hypot(self.obj_hl, self.obj_hw)
-        self.obj_xy_far = np.where(self.present[..., None], self.obj_xy, 1e12)   # absent objects never meet
-        agent = np.array([t in AGENT_TYPES for t in c.obj_types], bool)
+        self.obj_xy_far = np.where(present[..., None], self.obj_xy, 1e12)        # absent objects never meet
         self.obj_stopped = ~agent | (speed <= CFG.stopped_speed)                 # nuPlan is_track_stopped
         self.obj_value = np.where(agent, 0.0, 0.5)                               # NC value of an at-fault hit
-        edges = lambda polys, holes: [_ring_edges([p, *h]) for p, h in zip(polys, [*holes] + [[]] * len(polys))]
-        bbox = lambda e: np.r_[e[:, [0, 2]].min(), e[:, [1, 3]].min(), e[:, [0, 2]].max(), e[:, [1, 3]].max()]
-        self.drivable = [(e, bbox(e)) for e in edges(c.drivable_polygons, c.drivable_holes)]   # (edges, bbox) pairs
-        self.lanes = [(e, bbox(e)) for e in edges(c.lane_polygons, c.lane_holes)]
-        self.drivable_types, self.lane_on_route = list(c.drivable_types), [i in c.route_lane_ids for i in c.lane_ids]
+        holes = lambda hs, n: list(hs) + [[]] * (n - len(hs))
+        self.drivable = [(e, _bbox(e)) for e in (_ring_edges([p, *h]) for p, h in
+                                                 zip(c.drivable_polygons, holes(c.drivable_holes, len(c.drivable_polygons))))]
+        self.lanes = [(e, _bbox(e)) for e in (_ring_edges([p, *h]) for p, h in
+                                              zip(c.lane_polygons, holes(c.lane_holes, len(c.lane_polygons))))]
+        self.drivable_types = list(c.drivable_types)
+        self.lane_on_route = [i in c.route_lane_ids for i in c.lane_ids]
         cl = np.asarray(c.centerline, np.float64)[:, :2]
         self.seg_a, self.seg_d = cl[:-1], np.diff(cl, axis=0)                    # (S, 2) centerline segments
         len2 = (self.seg_d ** 2).sum(-1)
-        self.seg_len, self.seg_inv_len2 = np.sqrt(len2), np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
+        self.seg_len = np.sqrt(len2)
+        self.seg_inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
         self.seg_start = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
         self.ref_key, self.ref_metrics, self.pdm_closed = None, None, None
-        self.ego_hl, self.ego_hw, self.ego_c = c.ego_length / 2, c.ego_width / 2, c.ego_rear_axle_to_center
+        if version == "v2":
+            self.near_centerline = _NearPolyline(cl, CFG.lane_keeping[0])
+            # red-light pseudo-objects: on-route connectors, frame i showing the lights of keyframe i // 5
+            on_route = [i for i, lane in enumerate(c.light_lane_ids) if lane in c.route_lane_ids]
+            red = np.asarray(c.light_red, bool).reshape(-1, 11)[on_route][:, np.arange(N_STATES) // 5]   # (L, 41)
+            self.lights = [(_ring_edges([c.light_polygons[i]]), r) for i, r in zip(on_route, red) if r.any()]
+            self.history = None if c.past_ego_states is None else _history_states(c)
+            self.human_key, self.human_metrics = None, None
 
-def _prepare(c: MetricCache) -> _Scene:
+
+def _meets_ego_at_t0(c: MetricCache, xyh0, size):
+    """(M,) bool: object box at frame 0 meets the ego box at its logged pose (touching counts)."""
+    e = np.asarray(c.ego, np.float64)
+    ce, se = math.cos(e[2]), math.sin(e[2])
+    centre = e[:2] + c.ego_rear_axle_to_center * np.array([ce, se])
+    return _boxes_overlap(xyh0[:, :2] - centre, ce, se, c.ego_length / 2, c.ego_width / 2,
+                          np.cos(xyh0[:, 2]), np.sin(xyh0[:, 2]), size[:, 0] / 2, size[:, 1] / 2)
+
+
+def _history_states(c: MetricCache):
+    """PDMScorer._calculate_history_comfort's past: nuPlan's InterpolatedTrajectory over the logged states at
+    -1.5..0 s (linear in x, y, velocities and accelerations over microseconds; heading unwrapped, then linear, then
+    principal_value) sampled at -1.5, -1.4, ..., -0.2 s (its arange up to 0 s, last sample dropped): (14, 11) states
+    with yaw rate and yaw acceleration 0 (EgoState.from_split_state)."""
+    past = np.asarray(c.past_ego_states, np.float64)
+    knots = np.concatenate([past, np.asarray(c.ego, np.float64)[None]])          # (H + 1, 7)
+    h = len(past)
+    t_knot = np.round(-1.5e6 + 1.5e6 * np.arange(h + 1) / h).astype(np.int64)     # microseconds, last = 0
+    t = np.arange(-1500000, 0, 100000)[:-1]                                       # (14,)
+    knots[:, HEADING] = np.unwrap(knots[:, HEADING])
+    hi = np.clip(np.searchsorted(t_knot, t, side="left"), 1, h)
+    lo = hi - 1
+    slope = (knots[hi] - knots[lo]) / (t_knot[hi] - t_knot[lo])[:, None]
+    out = np.zeros((len(t), 11))
+    out[:, :7] = slope * (t - t_knot[lo])[:, None] + knots[lo]
+    out[:, HEADING] = principal(out[:, HEADING])
+    return out
+
+
+def _prepare(c: MetricCache, version: str = "v1.1") -> _Scene:
     """Validate, then return the per-scene precomputation memoised on the cache (rebuilt if any input changed)."""
     key = hash(pickle.dumps({k: v for k, v in c.validate().__dict__.items() if k not in ("_prep", "reference")}))
     if c.__dict__.get("_prep", (None,))[0] != key:
-        c.__dict__["_prep"] = (key, _Scene(c))
-    return c.__dict__["_prep"][1]
+        c.__dict__["_prep"] = (key, {})
+    scenes = c.__dict__["_prep"][1]
+    if version not in scenes:
+        scenes[version] = _Scene(c, version)
+    return scenes[version]
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -208,12 +342,14 @@ def _crossing_inside(qx, qy, edges):
         for x1, y1, x2, y2 in edges[span]:                                       # edges that can matter
             dy = qy - y1
             odd ^= ((y1 > qy) != (y2 > qy)) & (qx < x1 + dy * (x2 - x1) / (y2 - y1))   # half-open rule
-            on_edge |= ((x2 - x1) * dy == (y2 - y1) * (qx - x1)) & (qx >= min(x1, x2)) & (qx <= max(x1, x2)) & \
-                       (qy >= min(y1, y2)) & (qy <= max(y1, y2))                 # on an edge -> outside
+            on_edge |= (((x2 - x1) * dy == (y2 - y1) * (qx - x1)) & (qx >= min(x1, x2)) & (qx <= max(x1, x2)) &
+                        (qy >= min(y1, y2)) & (qy <= max(y1, y2)))               # on an edge -> outside
     return odd & ~on_edge
+
 
 class _Points:
     """Points (N, 2) bucketed once by x (radix sort of 1 m bins): each polygon visits only those of its x-range."""
+
     def __init__(self, flat):
         self.x0 = np.nanmin(flat[:, 0]) if np.isfinite(flat[:, 0]).any() else 0.0
         key = self._bin(np.nan_to_num(flat[:, 0], nan=np.inf))
@@ -226,21 +362,85 @@ class _Points:
     def inside(self, edges, bbox):
         """(N,) bool in the original order: strictly inside the polygon with these edges and bounding box."""
         out = np.zeros(self.sx.shape, bool)
-        lo, hi = (np.searchsorted(self.key, self._bin(b), side) for b, side in ((bbox[0], "left"), (bbox[2], "right")))
+        lo = np.searchsorted(self.key, self._bin(bbox[0]), "left")
+        hi = np.searchsorted(self.key, self._bin(bbox[2]), "right")
         sx, sy = self.sx[lo:hi], self.sy[lo:hi]
         idx = np.flatnonzero((sx > bbox[0]) & (sx < bbox[2]) & (sy > bbox[1]) & (sy < bbox[3]))
         if len(idx):
             out[self.order[idx + lo]] = _crossing_inside(sx[idx], sy[idx], edges)
         return out
 
+
 def _boxes_overlap(d, ca, sa, la, wa, cb, sb, lb, wb):
-    """Separating-axis test of oriented rectangles A, B (touching counts, as shapely `intersects`).
-    d: (n, 2) centre offset B - A; c*, s*: heading cos/sin; l*, w*: half length/width; all (n,)."""
+    """Separating-axis test of oriented rectangles A, B (touching counts, as shapely `intersects`); a half width or
+    length of 0 makes a box a segment. d: (n, 2) centre offset B - A; c*, s*: heading cos/sin; l*, w*: half
+    length/width; all (n,) or scalars."""
     c, s = np.abs(ca * cb + sa * sb), np.abs(ca * sb - sa * cb)                  # |u_a . u_b|, |u_a . v_b|
     dua, dva = np.abs(d[:, 0] * ca + d[:, 1] * sa), np.abs(-d[:, 0] * sa + d[:, 1] * ca)
     dub, dvb = np.abs(d[:, 0] * cb + d[:, 1] * sb), np.abs(-d[:, 0] * sb + d[:, 1] * cb)
     return ((dua <= la + lb * c + wb * s) & (dva <= wa + lb * s + wb * c) &
             (dub <= lb + la * c + wa * s) & (dvb <= wb + la * s + wa * c))
+
+
+def _box_meets_polygon(center, cos, sin, hl, hw, corners, edges):
+    """(n,) bool: oriented boxes meet a polygon (touching counts, as shapely `intersects`): a box corner strictly
+    inside it, or a polygon edge (a box of half width 0) meeting the box. center (n, 2), cos / sin (n,), corners
+    (n, 4, 2), edges (E, 4) of all rings."""
+    n = len(center)
+    if n == 0:
+        return np.zeros(0, bool)
+    hit = _crossing_inside(corners[..., 0].ravel(), corners[..., 1].ravel(), edges).reshape(n, 4).any(1)
+    a, b = edges[:, :2], edges[:, 2:]
+    length = np.hypot(*(b - a).T)
+    ux, uy = np.where(length > 0, (b - a).T / np.maximum(length, 1e-300), [[1.0], [0.0]])
+    mid, reach = (a + b) / 2, math.hypot(hl, hw) + length / 2
+    for e in range(len(edges)):                                                  # edges near a box not yet hit
+        d = mid[e] - center
+        todo = np.flatnonzero(~hit & ((d * d).sum(1) <= reach[e] ** 2))
+        hit[todo] = _boxes_overlap(d[todo], cos[todo], sin[todo], hl, hw, ux[e], uy[e], length[e] / 2, 0.0)
+    return hit
+
+
+class _NearPolyline:
+    """Which points lie within r of a polyline: each segment is listed in every square cell (side 2 r + the longest
+    segment) that its bounding box grown by r touches, and a point is measured only against the segments of its
+    own cell."""
+
+    def __init__(self, pts, r):
+        self.a, self.d, self.r = pts[:-1], np.diff(pts, axis=0), r
+        self.len2 = (self.d ** 2).sum(-1)
+        self.cell = 2 * r + max(float(np.sqrt(self.len2.max())), 1e-3)
+        lo = np.floor((np.minimum(pts[:-1], pts[1:]) - r) / self.cell).astype(np.int64)      # (S, 2) cell range
+        hi = np.floor((np.maximum(pts[:-1], pts[1:]) + r) / self.cell).astype(np.int64)
+        keys, segs = [], []
+        for dx in range(int((hi - lo)[:, 0].max()) + 1):
+            for dy in range(int((hi - lo)[:, 1].max()) + 1):
+                ok = (lo[:, 0] + dx <= hi[:, 0]) & (lo[:, 1] + dy <= hi[:, 1])
+                keys.append(self._key(lo[ok, 0] + dx, lo[ok, 1] + dy))
+                segs.append(np.flatnonzero(ok))
+        keys, segs = np.concatenate(keys), np.concatenate(segs)
+        order = np.argsort(keys, kind="stable")
+        self.keys, self.segs = keys[order], segs[order]
+
+    @staticmethod
+    def _key(ix, iy):
+        return (ix + (1 << 31)) * (1 << 32) + (iy + (1 << 31))
+
+    def within(self, q):
+        """(n, 2) points -> (n,) bool: Euclidean distance to the polyline <= r (shapely Point.distance)."""
+        cell = np.floor(np.nan_to_num(q, nan=1e15) / self.cell).astype(np.int64)
+        key = self._key(cell[:, 0], cell[:, 1])
+        lo, hi = np.searchsorted(self.keys, key, "left"), np.searchsorted(self.keys, key, "right")
+        count = hi - lo
+        point = np.repeat(np.arange(len(q)), count)                               # (pairs,) point of each pair
+        seg = self.segs[np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())]
+        rel = q[point] - self.a[seg]
+        f = np.clip((rel * self.d[seg]).sum(-1) / np.maximum(self.len2[seg], 1e-300), 0.0, 1.0)
+        gap = rel - f[:, None] * self.d[seg]
+        out = np.zeros(len(q), bool)
+        out[point[np.hypot(gap[:, 0], gap[:, 1]) <= self.r]] = True
+        return out
+
 
 def _relative_angle(rx, ry, h, ox, oy):
     """nuPlan's relative angle: arccos(ego heading . unit(object - ego rear axle)), NaN at zero distance (no clip)."""
@@ -248,141 +448,33 @@ def _relative_angle(rx, ry, h, ox, oy):
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.arccos(np.cos(h) * (vx / n) + np.sin(h) * (vy / n))
 
+
 def _ego_geometry(states, hl=EGO_LENGTH / 2, hw=EGO_WIDTH / 2, c=REAR_AXLE_TO_CENTER):
-    """Spec §1.2: centre (K, T, 2) = rear axle + c along heading; corners FL, RL, RR, FR (K, T, 4, 2) at +-hl, +-hw."""
+    """pdm_array_representation.state_array_to_coords_array: centre (K, T, 2) = rear axle + c along the heading;
+    corners FL, RL, RR, FR (K, T, 4, 2) at +-hl, +-hw. Returns corners, centre, cos, sin of the heading."""
     cos, sin = np.cos(states[..., HEADING]), np.sin(states[..., HEADING])
     cx, cy = states[..., X] + c * cos, states[..., Y] + c * sin
     corners = np.empty(states.shape[:-1] + (4, 2))
     for i, (lon, lat) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
         lon, lat = lon * hl, lat * hw
-        corners[..., i, 0], corners[..., i, 1] = cx + lon * cos - lat * sin, cy + lon * sin + lat * cos
+        corners[..., i, 0] = cx + lon * cos - lat * sin
+        corners[..., i, 1] = cy + lon * sin + lat * cos
     return corners, np.stack([cx, cy], axis=-1), cos, sin
 
 
-# ------------------------------------------------------------------------------------------------ simulation
-_wrap = lambda a: np.arctan2(np.sin(a), np.cos(a))                             # NAVSIM normalize_angle
-_principal = lambda a: (a + np.pi) % (2 * np.pi) - np.pi                        # nuPlan principal_value
-
-def interpolate_poses(ego, traj):
-    """Spec §1.1 steps 3-4: (K, 8, 3) poses relative to the ego rear axle -> (K, 41, 3) in the cache frame.
-    The real initial pose is prepended at t=0; x, y linear, heading unwrapped then linear (interp1d in us)."""
-    c, s = math.cos(ego[2]), math.sin(ego[2])                                    # relative_to_absolute_poses:
-    glob = np.stack([ego[0] + c * traj[..., 0] - s * traj[..., 1], ego[1] + s * traj[..., 0] + c * traj[..., 1],
-                     _wrap(ego[2] + traj[..., 2])], -1)
-    knots = np.concatenate([np.broadcast_to(ego[:3], (len(traj), 1, 3)), glob], axis=1)
-    knots[..., 2] = np.unwrap(knots[..., 2], axis=1)
-    t_knot, t = np.arange(9) * 500000, np.arange(N_STATES) * 100000              # us
-    hi = np.clip(np.searchsorted(t_knot, t, side="left"), 1, 8)
-    lo = hi - 1
-    out = (knots[:, hi] - knots[:, lo]) / (t_knot[hi] - t_knot[lo])[:, None] * (t - t_knot[lo])[:, None] + knots[:, lo]
-    out[..., 2] = _principal(out[..., 2])
-    return out
-
-def _velocity_fit_matrix(m=N_STATES - 1, dt=DT):
-    """pinv(A^T A + jerk R^T R) of the velocity least squares (batch_lqr_utils). A^T A does not depend on the
-    headings (cos^2 + sin^2 = 1): entry (j, k) = c_j c_k (m - max(j, k)), c_0 = dt, c_j = dt^2."""
-    c, j = np.r_[dt, np.full(m - 1, dt * dt)], np.arange(m)
-    ata = c[:, None] * c[None, :] * (m - np.maximum(j[:, None], j[None, :]))
-    # nuPlan's banded "difference" matrix: its second assignment overwrites the first, leaving -I plus one +1 in the
-    # last column, so the "jerk" penalty is in effect a penalty on the accelerations. Reproduced as is.
-    r = np.zeros((m - 2, m))                                                    # columns: v0, a_0..a_{m-2}
-    r[:, 1:m - 1], r[-1, -1] = -np.eye(m - 2), 1.0
-    return np.linalg.pinv(ata + CFG.fit_penalties[0] * r.T @ r), c
-
-def _lateral_coefficients(hz=CFG.horizon):
-    """With v_k = v + k*alpha (constant acceleration, k = 0..hz-1), every entry of NAVSIM's composed lateral system
-    x_N = A x_0 + B u + g is a polynomial in (v, alpha) with these coefficients; g is linear in kappa_k as well."""
-    k = np.arange(hz, dtype=np.float64)
-    rest, later = hz - 1 - k, np.array([k[i + 1:].sum() for i in range(hz)])     # count / index sum of later steps
-    c1, c2, c3 = rest, k * rest + later, k * later                               # kappa_k weights of g
-    poly = dict(a01=(hz, k.sum()), a02=(c1.sum(), c2.sum(), c3.sum()), b1=(rest.sum(), later.sum()),
-                b0=((k * c1).sum(), (k * c2).sum(), (k * c3).sum()))
-    return poly, np.stack([np.ones(hz), k, c1, c2, c3], axis=1)                  # (hz, 5) kappa weights
-
-_VEL_PINV, _VEL_C = _velocity_fit_matrix()
-_LAT, _LAT_KAPPA = _lateral_coefficients()
-
-def _fit_profiles(poses):
-    """Spec §1.3 reference profiles: regularised least squares of (v0, accelerations) and (kappa0, curvature rates)
-    from the reference poses only -> velocity, curvature profiles (K, 40)."""
-    dxy, h = np.diff(poses[..., :2], axis=1), poses[:, :-1, 2]                   # (K, 40, 2), (K, 40)
-    u = np.cos(h) * dxy[..., 0] + np.sin(h) * dxy[..., 1]
-    sol = (_VEL_C * np.cumsum(u[:, ::-1], axis=1)[:, ::-1]) @ _VEL_PINV.T        # A^T y -> (v0, a_0..a_38)
-    v = sol[:, :1] + np.pad(np.cumsum(sol[:, 1:] * DT, axis=1), ((0, 0), (1, 0)))
-    # Curvature: minimise sum (v_i dt k_i - dh_i)^2 + (lambda/dt^2) sum (k_i - k_{i-1})^2 + eps k_0^2 over the
-    # profile k itself (same minimiser as NAVSIM's pinv over (k0, rates)); tridiagonal -> Thomas algorithm.
-    w, mu, n = v * DT, CFG.fit_penalties[1] / DT ** 2, v.shape[1]
-    diag, rhs = w * w + 2 * mu, w * _wrap(np.diff(poses[..., 2], axis=1))
-    diag[:, 0] += CFG.fit_penalties[2] - mu
-    diag[:, -1] -= mu
-    cp, dp, kappa = np.empty_like(w), np.empty_like(w), np.empty_like(w)
-    cp[:, 0], dp[:, 0] = -mu / diag[:, 0], rhs[:, 0] / diag[:, 0]
-    for i in range(1, n):
-        den = diag[:, i] + mu * cp[:, i - 1]
-        cp[:, i], dp[:, i] = -mu / den, (rhs[:, i] + mu * dp[:, i - 1]) / den
-    kappa[:, -1] = dp[:, -1]
-    for i in range(n - 2, -1, -1):
-        kappa[:, i] = dp[:, i] - cp[:, i] * kappa[:, i + 1]
-    return v, kappa
-
-def _simulate_poses(ego, ref, L=WHEEL_BASE):
-    """Spec §1.3: batch LQR tracker + kinematic bicycle (wheel base L), 40 steps of 0.1 s from the logged state."""
-    k, hz, (q0, q1, _, r_lat), (q_lon, r_lon) = len(ref), CFG.horizon, CFG.lqr_lat, CFG.lqr_lon
-    v_prof, kappa = _fit_profiles(ref)
-    kappa = np.concatenate([kappa, np.repeat(kappa[:, -1:], hz, axis=1)], axis=1)
-    s = np.zeros((k, N_STATES, 11))
-    s[:, 0, :7] = ego
-    x, y, h, v, a = (s[:, 0, i].copy() for i in (X, Y, HEADING, VX, AX))
-    d, w, b_lon = np.zeros(k), np.zeros(k), hz * DT
-    for t in range(N_STATES - 1):
-        hr = ref[:, t, 2]                                                        # errors w.r.t. the pose at index t
-        e_lat, e_head = -(x - ref[:, t, 0]) * np.sin(hr) + (y - ref[:, t, 1]) * np.cos(hr), _wrap(h - hr)
-        v_ref = v_prof[:, min(t + hz, v_prof.shape[1] - 1)]
-        stop = (v_ref <= CFG.stopping[1]) & (v <= CFG.stopping[1])
-        acc_cmd = np.where(stop, -CFG.stopping[0] * (v - v_ref),
-                           -1.0 / (b_lon * q_lon * b_lon + r_lon) * b_lon * q_lon * (v - v_ref))
-        # lateral LQR (batch_lqr._lateral_lqr_controller) over the horizon, x_N = A x_0 + B u + g with
-        # A_k = I + v_k dt E01 + v_k dt / L E12, in closed form (see _lateral_coefficients)
-        al = acc_cmd * DT
-        ks = kappa[:, t:t + hz] @ _LAT_KAPPA                                     # (K, 5) weighted curvature sums
-        vv, va, aa = v * v, v * al, al * al
-        a01 = DT * (_LAT["a01"][0] * v + _LAT["a01"][1] * al)
-        a02 = DT * DT / L * (_LAT["a02"][0] * vv + _LAT["a02"][1] * va + _LAT["a02"][2] * aa)
-        b0 = DT ** 3 / L * (_LAT["b0"][0] * vv + _LAT["b0"][1] * va + _LAT["b0"][2] * aa)
-        b1 = DT * DT / L * (_LAT["b1"][0] * v + _LAT["b1"][1] * al)
-        err0 = e_lat + a01 * e_head + a02 * d - DT * DT * (vv * ks[:, 2] + va * ks[:, 3] + aa * ks[:, 4])
-        err1 = _wrap(e_head + a01 / L * d - DT * (v * ks[:, 0] + al * ks[:, 1]))
-        rate_cmd = np.where(stop, 0.0, -(b0 * q0 * err0 + b1 * q1 * err1) / (b0 * b0 * q0 + b1 * b1 * q1 + r_lat))
-        # kinematic bicycle with first-order command delays; derivatives use the current v and steering
-        a_new = DT / (DT + CFG.tau[0]) * (acc_cmd - a) + a
-        rate = (DT / (DT + CFG.tau[1]) * ((DT * rate_cmd + d) - d) + d - d) / DT
-        x, y = x + v * np.cos(h) * DT, y + v * np.sin(h) * DT
-        h = _principal(h + v * np.tan(d) / L * DT)
-        v = v + a_new * DT
-        d = np.clip(d + rate * DT, -CFG.max_steering, CFG.max_steering)
-        w_new = v * np.tan(d) / L
-        st = s[:, t + 1]
-        st[:, X], st[:, Y], st[:, HEADING], st[:, VX], st[:, AX] = x, y, h, v, a_new
-        st[:, STEER], st[:, STEER_RATE], st[:, YAW_RATE], st[:, YAW_ACC] = d, rate, w_new, (w_new - w) / DT
-        a, w = a_new, w_new
-    return s
-
 def simulate(cache: MetricCache, trajectories) -> np.ndarray:
     """(K, 8, 3) rear-axle poses at 0.5..4.0 s relative to the ego -> (K, 41, 11) simulated states (NAVSIM layout,
-    cache frame). Rows are independent: a NaN row gives NaN states and leaves the others unchanged."""
-    traj, ego = np.asarray(trajectories, np.float64), np.asarray(cache.ego, np.float64)
-    if traj.ndim != 3 or traj.shape[1:] != (8, 3):
-        raise ValueError(f"trajectories: expected (K, 8, 3), got {traj.shape}")
-    with np.errstate(all="ignore"):
-        return _simulate_poses(ego, interpolate_poses(ego, traj), float(cache.ego_wheel_base))
+    cache frame); see simulation.py. Rows are independent: a NaN row gives NaN states."""
+    return simulation.simulate(cache.ego, trajectories, cache.ego_wheel_base)
 
 
 # ------------------------------------------------------------------------------------------------ metrics
 def _ego_areas(sc: _Scene, corners, center, rear):
-    """Spec §1.5: MULTIPLE_LANES (> 1 lane holds a corner, none holds all 4), NON_DRIVABLE_AREA (a corner in no
-    ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE polygon), ONCOMING_TRAFFIC (centre in no on-route lane) per (K, T), and
-    rear axle inside an INTERSECTION (for TTC). All strict interior, as shapely `contains`."""
-    (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]                # n = K * T ego states
+    """PDMScorer._calculate_ego_area, per (K, T): MULTIPLE_LANES (> 1 lane holds a corner, none holds all 4),
+    NON_DRIVABLE_AREA (a corner in no ROADBLOCK/INTERSECTION/CARPARK/DRIVABLE polygon), ONCOMING_TRAFFIC (centre in
+    no on-route lane); plus the rear axle (TTC) and the centre (v2 DDC and LK) inside an INTERSECTION. All strict
+    interior, as shapely `contains` / `within`."""
+    (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]              # n = K * T ego states
     pts = _Points(np.concatenate([corners.reshape(-1, 2), center.reshape(-1, 2), rear.reshape(-1, 2)]))
     all4 = np.frombuffer(np.ones(4, bool).tobytes(), np.uint32)[0]
     # the (K*T*4,) corner flags viewed as one uint32 per (k, t): != 0 -> some corner inside, == all4 -> all four
@@ -390,23 +482,31 @@ def _ego_areas(sc: _Scene, corners, center, rear):
     for (edges, bbox), routed in zip(sc.lanes, sc.lane_on_route):
         inside = pts.inside(edges, bbox)
         word = inside[:4 * n].view(np.uint32)
-        n_touched, one_lane = n_touched + (word != 0), one_lane | (word == all4)
-        on_route |= inside[4 * n:5 * n] if routed else False
-    corner_ok, junction = np.zeros(4 * n, bool), np.zeros(n, bool)
+        n_touched += word != 0
+        one_lane |= word == all4
+        if routed:
+            on_route |= inside[4 * n:5 * n]
+    corner_ok, rear_junction, centre_junction = np.zeros(4 * n, bool), np.zeros(n, bool), np.zeros(n, bool)
     for (edges, bbox), typ in zip(sc.drivable, sc.drivable_types):
         inside = pts.inside(edges, bbox)
         corner_ok |= inside[:4 * n]                                              # union of drivable polygons
-        junction |= inside[5 * n:] if typ == "INTERSECTION" else False
-    return (((n_touched > 1) & ~one_lane).reshape(k, t), (corner_ok.view(np.uint32) != all4).reshape(k, t),
-            ~on_route.reshape(k, t), junction.reshape(k, t))
+        if typ == "INTERSECTION":
+            centre_junction |= inside[4 * n:5 * n]
+            rear_junction |= inside[5 * n:]
+    return dict(multiple=((n_touched > 1) & ~one_lane).reshape(k, t),
+                non_drivable=(corner_ok.view(np.uint32) != all4).reshape(k, t),
+                oncoming=~on_route.reshape(k, t), rear_junction=rear_junction.reshape(k, t),
+                centre_junction=centre_junction.reshape(k, t))
+
 
 def _contacts(sc, center, cos, sin, shift, f_idx):
     """All (k, t, f, m) with the ego box at step t shifted by shift[..., f, :] overlapping object m at frame
     t + f_idx[f]. Prefilters: the envelope of all K ego centres per (t, f), then bounding circles; exact test: SAT."""
-    (k, t_n), f_n, centers = center.shape[:2], len(f_idx), center[:, :, None, :] + shift   # (K, T, F, 2)
-    cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)       # (K, T*F)
-    frame = (np.arange(t_n)[:, None] + f_idx[None, :]).ravel()                    # (T*F,)
-    ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]               # (M, T*F), absent = far away
+    (k, t_n), f_n = center.shape[:2], len(f_idx)
+    centers = center[:, :, None, :] + shift                                      # (K, T, F, 2)
+    cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)      # (K, T*F)
+    frame = (np.arange(t_n)[:, None] + f_idx[None, :]).ravel()                   # (T*F,)
+    ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]              # (M, T*F), absent = far away
     rad, hits = math.hypot(sc.ego_hl, sc.ego_hw) + sc.obj_radius + 1e-6, []
     x_lo, x_hi, y_lo, y_hi = np.fmin.reduce(cx), np.fmax.reduce(cx), np.fmin.reduce(cy), np.fmax.reduce(cy)  # NaN-safe
     for mm, r in enumerate(rad):
@@ -421,40 +521,46 @@ def _contacts(sc, center, cos, sin, shift, f_idx):
                         sc.obj_hl[mi], sc.obj_hw[mi])
     return ki[ok], ti[ok], fi[ok], mi[ok]
 
+
 def _first_contact_rule(k, m, ki, si, mi, bad):
     """Events (k, si, m): counts only if no earlier event of the same (k, m) was harmless (-> ignore list)."""
     first_harmless = np.full(k * m, np.iinfo(np.int64).max)
     np.minimum.at(first_harmless, (ki * m + mi)[~bad], si[~bad])
     return bad & (si < first_harmless[ki * m + mi])
 
+
 def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
-    """NC (spec §1.6): at every step 0..40 the ego box meets the objects of the same 10 Hz frame. Type by precedence:
-    stopped ego (<=0.05 m/s), stopped track (static type or first-seen speed <=0.05), rear (centroid >150 deg off the
-    heading, seen from the rear axle), front (front edge FL-FR touches), lateral. At fault: front, stopped track, or
-    lateral while in multiple lanes / off-road; value 0 for agents, 0.5 for static objects, NC = min. A token whose
-    first contact is not at fault is ignored for the rest of that proposal. Returns NC (K,)."""
+    """NC (PDMScorer._calculate_no_at_fault_collision): at every step 0..40 the ego box meets the objects of the same
+    10 Hz frame. Type by precedence (pdm_scorer_utils.get_collision_type): stopped ego (<= 0.05 m/s), stopped track
+    (static type or first-seen speed <= 0.05), rear (centroid > 150 deg off the heading, seen from the rear axle),
+    front (front edge FL-FR touches), lateral. At fault: front, stopped track, or lateral while in multiple lanes /
+    off-road; value 0 for agents, 0.5 for static objects, NC = min. A token whose first contact is not at fault is
+    ignored for the rest of that proposal. Returns NC (K,)."""
     k, m, nc = states.shape[0], len(sc.obj_hl), np.ones(states.shape[0])
     ki, ti, _, mi = _contacts(sc, center, cos, sin, np.zeros((1, 2)), np.array([0]))  # contacts at f = 0
     st, obj = states[ki, ti], sc.obj_xy[mi, ti]
     ego_stopped = np.hypot(st[:, VX], st[:, VY]) <= CFG.stopped_speed
     behind = _relative_angle(st[:, X], st[:, Y], st[:, HEADING], obj[:, 0], obj[:, 1]) > np.deg2rad(150)
     ca, sa = cos[ki, ti], sin[ki, ti]
-    front_mid = center[ki, ti] + sc.ego_hl * np.stack([ca, sa], -1)              # front edge = zero-length box
+    front_mid = center[ki, ti] + sc.ego_hl * np.stack([ca, sa], -1)             # front edge = zero-length box
     front = _boxes_overlap(obj - front_mid, ca, sa, 0.0, sc.ego_hw, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
                            sc.obj_hl[mi], sc.obj_hw[mi])
-    stopped_track = sc.obj_stopped[mi]                                           # lateral = none of the others
-    fault = ~ego_stopped & (stopped_track | (~behind & front) | (~stopped_track & ~behind & ~front & at_risk[ki, ti]))
+    stopped_track = sc.obj_stopped[mi]                                          # lateral = none of the others
+    lateral = ~stopped_track & ~behind & ~front
+    fault = ~ego_stopped & (stopped_track | (~behind & front) | (lateral & at_risk[ki, ti]))
     counted = _first_contact_rule(k, m, ki, ti, mi, fault)
     np.minimum.at(nc, ki[counted], sc.obj_value[mi[counted]])
     return nc
 
+
 def time_to_collision(sc, states, cos, sin, center, at_risk_or_junction):
-    """TTC (spec §1.9): for t = 0..40 and f = 0, 3, 6, 9 the ego box, moved by speed*(cos h, sin h)*0.1 f, meets the
-    objects of frame t + f. Steps with ego speed < 5e-3 are skipped. Violation if the object's centroid is ahead
-    (< 30 deg from the unshifted rear axle) or, while in multiple lanes / off-road / rear axle in an intersection, not
-    behind (<= 150 deg); otherwise the token is ignored for the rest of that proposal. Returns TTC (K,)."""
+    """TTC (PDMScorer._calculate_ttc): for each step t of the given states (v1.1: 0..40, v2: 0..31) and f = 0, 3, 6,
+    9 the ego box, moved by speed * (cos h, sin h) * 0.1 f, meets the objects of frame t + f. Steps with ego speed
+    < 5e-3 are skipped. Violation if the object's centroid is ahead (< 30 deg from the unshifted rear axle) or, while
+    in multiple lanes / off-road / rear axle in an intersection, not behind (<= 150 deg); otherwise the token is
+    ignored for the rest of that proposal. Returns TTC (K,)."""
     k, m, f_idx = states.shape[0], len(sc.obj_hl), np.arange(0, 10, 3)
-    ttc, speed = np.ones(k), np.hypot(states[..., VX], states[..., VY])           # (K, T)
+    ttc, speed = np.ones(k), np.hypot(states[..., VX], states[..., VY])          # (K, T)
     shift = np.stack([cos * speed, sin * speed], -1)[:, :, None, :] * (f_idx * DT)[:, None]   # (K, T, F, 2)
     ki, ti, fi, mi = _contacts(sc, center, cos, sin, shift, f_idx)
     keep = speed[ki, ti] >= CFG.ttc_stopped_speed
@@ -465,68 +571,227 @@ def time_to_collision(sc, states, cos, sin, center, at_risk_or_junction):
     ttc[ki[_first_contact_rule(k, m, ki, ti * len(f_idx) + fi, mi, bad)]] = 0.0
     return ttc
 
+
 def drivable_area_compliance(non_drivable):
-    """DAC (spec §1.7): 0 if at any step 0..40 a corner of the ego box lies in no ROADBLOCK / INTERSECTION /
-    CARPARK_AREA / DRIVABLE_AREA polygon (strict interior; lanes do not count, the centre is not checked), else 1."""
+    """DAC (PDMScorer._calculate_drivable_area_compliance): 0 if at any step 0..40 a corner of the ego box lies in no
+    ROADBLOCK / INTERSECTION / CARPARK_AREA / DRIVABLE_AREA polygon (strict interior; lanes do not count, the centre
+    is not checked), else 1."""
     return np.where(non_drivable.any(axis=1), 0.0, 1.0)
 
+
 def driving_direction_compliance(center, oncoming):
-    """DDC (spec §1.8): centre displacement summed over oncoming steps (centre in no on-route lane) in every
-    11-sample window; max < 2 m -> 1, < 6 m -> 0.5, else 0. Weight 0 in v1.1 (reported only)."""
+    """DDC (PDMScorer._calculate_driving_direction_compliance): centre displacement summed over oncoming steps in
+    every 11-sample window; max < 2 m -> 1, < 6 m -> 0.5, else 0. v1.1: oncoming = centre in no on-route lane, weight
+    0 (reported only); v2: and not strictly inside an INTERSECTION polygon, multiplicative."""
     step = np.where(oncoming, np.pad(np.linalg.norm(np.diff(center, axis=1), axis=-1), ((0, 0), (1, 0))), 0.0)
     win, lo, hi = CFG.ddc
-    worst = np.lib.stride_tricks.sliding_window_view(np.pad(step, ((0, 0), (win, 0))), win + 1, axis=1).sum(-1).max(1)
+    windows = np.lib.stride_tricks.sliding_window_view(np.pad(step, ((0, 0), (win, 0))), win + 1, axis=1)
+    worst = windows.sum(-1).max(1)
     return np.where(worst < lo, 1.0, np.where(worst < hi, 0.5, 0.0))
 
+
+def traffic_light_compliance(sc, corners, center, cos, sin):
+    """TLC (PDMScorer._calculate_traffic_light_compliance, v2): 0 if at any step 0..40 the ego box meets (touching
+    counts) a red-light pseudo-object of that frame, i.e. the polygon of an on-route lane connector whose light is
+    red; else 1. No exemption for an ego already inside the connector at t = 0."""
+    tlc = np.ones(len(center))
+    lo, hi = corners.min(axis=2), corners.max(axis=2)                           # (K, T, 2) box bounding boxes
+    for edges, red in sc.lights:
+        bb = _bbox(edges)
+        near = (red[None, :len(red)] & (lo[..., 0] <= bb[2]) & (hi[..., 0] >= bb[0]) & (lo[..., 1] <= bb[3]) &
+                (hi[..., 1] >= bb[1]))
+        ki, ti = np.nonzero(near)
+        hit = _box_meets_polygon(center[ki, ti], cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, corners[ki, ti],
+                                 edges)
+        tlc[ki[hit]] = 0.0
+    return tlc
+
+
+def lane_keeping(sc, center, centre_junction):
+    """LK (PDMScorer._calculate_lane_keeping, v2): a counter over steps 0..40 counts the steps whose centre is
+    more than 0.5 m from the centerline polyline and resets on any other step; steps with the centre strictly inside
+    an INTERSECTION polygon are skipped without a reset. LK = 0 once the counter reaches 20 (2 s), else 1."""
+    limit, steps = CFG.lane_keeping
+    k, t = center.shape[:2]
+    far = ~sc.near_centerline.within(center.reshape(-1, 2)).reshape(k, t)
+    count = np.cumsum(far & ~centre_junction, axis=1)                            # deviating steps so far
+    last_reset = np.maximum.accumulate(np.where(~far & ~centre_junction, count, 0), axis=1)
+    return np.where((count - last_reset).max(axis=1) >= steps, 0.0, 1.0)
+
+
 def progress_raw(sc, center):
-    """EP raw progress (spec §1.10): arc length of the box centre at t=40 minus t=0 (the shared logged start, projected
-    once) along the centerline (shapely LineString.project: nearest point, first segment on ties), clipped at 0."""
+    """EP raw progress (PDMScorer._calculate_progress): arc length of the box centre at t = 40 minus t = 0 (the
+    shared logged start, projected once) along the centerline (shapely LineString.project: nearest point, first
+    segment on ties), clipped at 0."""
     pts = np.concatenate([center[:1, 0], center[:, -1]])                          # (1 + K, 2)
-    rx, ry = pts[:, :1] - sc.seg_a[:, 0], pts[:, 1:] - sc.seg_a[:, 1]             # (2K, S)
+    rx, ry = pts[:, :1] - sc.seg_a[:, 0], pts[:, 1:] - sc.seg_a[:, 1]             # (1 + K, S)
     frac = np.clip((rx * sc.seg_d[:, 0] + ry * sc.seg_d[:, 1]) * sc.seg_inv_len2, 0.0, 1.0)
     ex, ey = rx - frac * sc.seg_d[:, 0], ry - frac * sc.seg_d[:, 1]
     seg = np.argmin(np.nan_to_num(ex * ex + ey * ey, nan=np.inf), axis=1)
     arc = sc.seg_start[seg] + frac[np.arange(len(seg)), seg] * sc.seg_len[seg]
     return np.clip(arc[1:] - arc[0], 0.0, None)
 
-_DX = np.diff(np.arange(N_STATES).astype(np.float64) * DT).mean()            # NAVSIM's savgol delta
 
-def comfort(states):
-    """C (spec §1.11): all 41 simulated states, scipy savgol_filter exactly as NAVSIM (mode 'interp', values rounded
-    to 8 decimals after each stage), strict bounds: lon. acc (window 41, poly 2) in (-4.05, 2.40); |lat. acc| < 4.89;
-    |jerk| of |a| and |lon. jerk| (acc window 8 poly 2, then derivative window 41 poly 2) < 8.37 and < 4.13;
-    heading phase-unwrapped, |yaw rate| (window 5, poly 2) < 0.95 and |yaw acc| (window 5, poly 3, 2nd deriv) < 1.93.
-    Signals that share filter parameters are stacked into one savgol_filter call (rows are filtered independently)."""
-    ax, ay, hd, n = states[..., AX], states[..., AY], states[..., HEADING], states.shape[1]
-    sg = lambda sig, win, poly, **kw: np.round(savgol_filter(sig, min(win, n), poly, axis=-1, **kw), 8)
-    lon, lat = np.split(sg(np.concatenate([ax, ay]), n, 2), 2)
-    acc = sg(np.concatenate([np.hypot(ax, ay), ax]), 8, 2)
-    jerk, lon_jerk = np.split(sg(acc, n, 2, deriv=1, delta=_DX), 2)
-    unwrapped = hd - 2 * np.pi * np.pad(np.cumsum(np.round(np.diff(hd, axis=-1) / (2 * np.pi)), axis=-1),
-                                        ((0, 0), (1, 0)))                         # NAVSIM _phase_unwrap
-    yaw_rate, yaw_acc = sg(unwrapped, 5, 2, deriv=1, delta=_DX), sg(unwrapped, 5, 3, deriv=2, delta=_DX)
-    ok = (((lon > -4.05) & (lon < 2.40)).all(-1) & (np.abs(lat) < 4.89).all(-1) & (np.abs(jerk) < 8.37).all(-1) &
-          (np.abs(lon_jerk) < 4.13).all(-1) & (np.abs(yaw_rate) < 0.95).all(-1) & (np.abs(yaw_acc) < 1.93).all(-1))
+# ------------------------------------------------------------------------------------------------ comfort
+@functools.lru_cache(maxsize=None)
+def savgol_operator(n, window, order, deriv=0, delta=1.0):
+    """(n, n) matrix M with M @ x = scipy.signal.savgol_filter(x, min(window, n), order, deriv, delta,
+    mode="interp") for any series x of length n (tests/test_scorer.py checks it against scipy). Row i evaluates the
+    deriv-th derivative of the least-squares polynomial of degree `order` fitted to w = min(window, n) samples: the
+    first / last w samples for the w // 2 rows at either end, else the window starting at i - (w - 1) // 2,
+    evaluated at its middle (so an even window's value is the fit half a sample after i, as scipy's convolution)."""
+    w = min(window, n)
+    centre = (w - 1) / 2
+    tau = np.arange(w) - centre                                                 # centred positions: well conditioned
+    fit = np.linalg.pinv(tau[:, None] ** np.arange(order + 1))                  # (order + 1, w): samples -> coefs
+
+    def row(u):                                                                  # the derivative at position u
+        powers = [math.factorial(j) / math.factorial(j - deriv) * (u - centre) ** (j - deriv) if j >= deriv else 0.0
+                  for j in range(order + 1)]
+        return np.array(powers) @ fit / delta ** deriv
+
+    m = np.zeros((n, n))
+    for i in range(w // 2):
+        m[i, :w] = row(i)
+        m[n - 1 - i, n - w:] = row(w - 1 - i)
+    middle = row(centre)
+    for i in range(w // 2, n - w // 2):
+        start = i - (w - 1) // 2
+        m[i, start:start + w] = middle
+    return m
+
+
+def _smooth(signal, window, order, deriv=0, delta=1.0):
+    """Savitzky-Golay filter along the last axis, rounded to 8 decimals as every stage of pdm_comfort_metrics."""
+    return np.round(signal @ savgol_operator(signal.shape[-1], window, order, deriv, delta).T, 8)
+
+
+def _phase_unwrap(headings):
+    """pdm_comfort_metrics._phase_unwrap: successive differences brought into [-pi, pi] by whole turns."""
+    turns = np.cumsum(np.round(np.diff(headings, axis=-1) / (2 * np.pi)), axis=-1)
+    return headings - 2 * np.pi * np.pad(turns, ((0, 0), (1, 0)))
+
+
+def _is_comfortable(lon_acc, lat_acc, mag_acc, heading, acc_window, jerk_window):
+    """pdm_comfort_metrics.ego_is_comfortable over (K, n) series at 0.1 s: all six checks hold at every sample
+    (strict bounds, CFG.comfort_bounds): lon. and lat. acceleration (window acc_window, order 2); jerk = derivative
+    (window jerk_window, order 2) of |a| smoothed with window 8, and lon. jerk likewise from lon_acc; yaw rate and
+    yaw acceleration of the unwrapped heading (window 5, orders 2 and 3; _extract_ego_yaw_rate never forwards its
+    window). Series sharing a filter are stacked into one matmul. Returns (K,) float."""
+    lo_acc, hi_acc, lat_max, jerk_max, lon_jerk_max, yaw_rate_max, yaw_acc_max = CFG.comfort_bounds
+    k, n = lon_acc.shape
+    dx = np.diff(np.arange(n) * DT).mean()                                      # _approximate_derivatives' delta
+    lon, lat = np.split(_smooth(np.concatenate([lon_acc, lat_acc]), acc_window, 2), 2)
+    acc = _smooth(np.concatenate([mag_acc, lon_acc]), 8, 2)
+    jerk, lon_jerk = np.split(_smooth(acc, jerk_window, 2, 1, dx), 2)
+    yaw = _phase_unwrap(heading)
+    yaw_rate, yaw_acc = _smooth(yaw, 5, 2, 1, dx), _smooth(yaw, 5, 3, 2, dx)
+    ok = (((lon > lo_acc) & (lon < hi_acc)).all(-1) & (np.abs(lat) < lat_max).all(-1) &
+          (np.abs(jerk) < jerk_max).all(-1) & (np.abs(lon_jerk) < lon_jerk_max).all(-1) &
+          (np.abs(yaw_rate) < yaw_rate_max).all(-1) & (np.abs(yaw_acc) < yaw_acc_max).all(-1))
     return ok.astype(np.float64)
 
-def _score_states(sc: _Scene, states):
-    """All per-proposal metrics of simulated states (K, 41, 11); EP normalisation is left to the caller."""
-    corners, center, cos, sin = _ego_geometry(states, sc.ego_hl, sc.ego_hw, sc.ego_c)
-    multiple, non_drivable, oncoming, junction = _ego_areas(sc, corners, center, states[..., :2])
-    at_risk = multiple | non_drivable
-    return dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk), c=comfort(states),
-                ttc=time_to_collision(sc, states, cos, sin, center, at_risk | junction),
-                dac=drivable_area_compliance(non_drivable), ddc=driving_direction_compliance(center, oncoming),
-                progress=progress_raw(sc, center))
 
+def comfort(states):
+    """C (v1.1): the six checks over the 41 simulated states at the rear axle, acceleration windows 41 and the
+    jerk derivative window 41 (v1.1's ego_is_comfortable)."""
+    ax, ay = states[..., AX], states[..., AY]
+    n = states.shape[1]
+    return _is_comfortable(ax, ay, np.hypot(ax, ay), states[..., HEADING], n, n)
+
+
+def history_comfort(sc, states, c):
+    """HC (PDMScorer._calculate_history_comfort, v2): the six checks over the 14 past samples (-1.5..-0.2 s, the same
+    for all K) followed by the 41 simulated states, all taken as 0.1 s apart (55 samples); v2 windows 8 (acceleration)
+    and 15 (jerk derivative); the longitudinal acceleration at the box centre, a_x + c (omega^2 + alpha)
+    (state_array_to_center_state_array); |a| at the rear axle. 1 for every proposal without a past (NAVSIM's branch
+    for a missing past_human_trajectory)."""
+    if sc.history is None:
+        return np.ones(len(states))
+    past = np.broadcast_to(sc.history, (len(states),) + sc.history.shape)
+    s = np.concatenate([past, states], axis=1)                                   # (K, 55, 11)
+    ax, ay = s[..., AX], s[..., AY]
+    lon = ax + c * (s[..., YAW_RATE] ** 2 + s[..., YAW_ACC])
+    return _is_comfortable(lon, ay, np.hypot(ax, ay), s[..., HEADING], 8, 15)
+
+
+def _ec_features(states):
+    """pdm_comfort_metrics.extract_features of (K, n, 11) states: |a| (window 8), its jerk (window 15), yaw rate
+    and yaw acceleration (window 5, order 2 for both), each rounded to 8 decimals; (4, K, n)."""
+    n = states.shape[1]
+    dx = np.diff(np.arange(n) * DT).mean()
+    acc = _smooth(np.hypot(states[..., AX], states[..., AY]), 8, 2)
+    yaw = _phase_unwrap(states[..., HEADING])
+    return np.stack([acc, _smooth(acc, 15, 2, 1, dx), _smooth(yaw, 5, 2, 1, dx), _smooth(yaw, 5, 2, 2, dx)])
+
+
+def two_frame_extended_comfort(current, previous):
+    """EC (scene_aggregator.SceneAggregator._compute_two_frame_comfort, pdm_comfort_metrics
+    .ego_is_two_frame_extended_comfort): a plan simulated now (K, 41, 11) against the previous frame's plan simulated
+    0.5 s earlier (K or 1, 41, 11), aligned in absolute time: current[0..35] vs previous[5..40]. EC = 1 if the RMS
+    over the 36 samples of the feature differences (|a|, jerk, yaw rate, yaw acceleration) are all <= 0.7, 0.5, 0.1,
+    0.1, else 0. Returns EC (K,) and the RMS (4, K)."""
+    overlap = N_STATES - 5                                                       # round(0.5 s / 0.1 s) = 5
+    diff = _ec_features(current[:, :overlap]) - _ec_features(previous[:, 5:])
+    rms = np.sqrt(np.mean(diff ** 2, axis=-1))                                   # (4, K)
+    return np.all(rms <= np.array(CFG.ec_thresholds)[:, None], axis=0).astype(np.float64), rms
+
+
+def _score_states(sc: _Scene, states, history=True):
+    """All per-proposal metrics of simulated states (K, 41, 11) under the scene's version; EP normalisation is left
+    to the caller. history: compute v2's history comfort (not needed for the reference)."""
+    corners, center, cos, sin = _ego_geometry(states, sc.ego_hl, sc.ego_hw, sc.ego_c)
+    areas = _ego_areas(sc, corners, center, states[..., :2])
+    at_risk = areas["multiple"] | areas["non_drivable"]
+    met = dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk),
+               dac=drivable_area_compliance(areas["non_drivable"]), progress=progress_raw(sc, center))
+    ttc_risk = at_risk | areas["rear_junction"]
+    if sc.version == "v1.1":
+        met.update(ttc=time_to_collision(sc, states, cos, sin, center, ttc_risk), c=comfort(states),
+                   ddc=driving_direction_compliance(center, areas["oncoming"]))
+        return met
+    t = CFG.ttc_steps_v2
+    met.update(ttc=time_to_collision(sc, states[:, :t], cos[:, :t], sin[:, :t], center[:, :t], ttc_risk[:, :t]),
+               ddc=driving_direction_compliance(center, areas["oncoming"] & ~areas["centre_junction"]),
+               tlc=traffic_light_compliance(sc, corners, center, cos, sin),
+               lk=lane_keeping(sc, center, areas["centre_junction"]),
+               hc=history_comfort(sc, states, sc.ego_c) if history else np.ones(len(states)))
+    return met
+
+
+# ------------------------------------------------------------------------------------------------ aggregation
 def _aggregate(met, norm_raw):
-    """Spec §1.10 EP and §1.12 score. norm_raw: (K,) max of progress*NC*DAC over the proposals of each candidate's
-    scorer call. EP = raw/max if max > 5 m, else 1 (0 where NC*DAC = 0). Returns EP, score."""
+    """v1.1 EP and score (PDMScorer._aggregate_scores). norm_raw: (K,) max of progress * NC * DAC over the proposals
+    of each candidate's scorer call. EP = raw / max if max > 5 m, else 1 (0 where NC * DAC = 0). Returns EP, score."""
     multi = met["nc"] * met["dac"]
     with np.errstate(divide="ignore", invalid="ignore"):
         ep = np.where(norm_raw > CFG.progress_distance_threshold, met["progress"] * multi / norm_raw,
                       np.where(multi == 0.0, 0.0, 1.0))
     return ep, multi * np.dot(CFG.weights, [ep, met["ttc"], met["c"], met["ddc"]]) / sum(CFG.weights)
+
+
+def _product_v2(met):
+    """The v2 multiplicative metrics' product NC * DAC * DDC * TLC (MultiMetricIndex order)."""
+    return met["nc"] * met["dac"] * met["ddc"] * met["tlc"]
+
+
+def _ep_v2(met, norm_raw):
+    """v2 EP (PDMScorer._aggregate_pdm_scores): norm_raw = max of progress * product over the proposals of the call;
+    EP = clip(progress / norm, 0, 1) with the candidate's own unmasked progress if norm > 5 m, else 1 for all."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(norm_raw > CFG.progress_distance_threshold, np.clip(met["progress"] / norm_raw, 0.0, 1.0), 1.0)
+
+
+def _weighted_v2(met, ec=None):
+    """(5 EP + 5 TTC + 2 LK + 2 HC [+ 2 EC]) / (14 [16]): run_pdm_score_one_stage.compute_final_scores, where a
+    missing EC (NaN or None) takes weight 0 (without EC this is also PDMScorer._aggregate_pdm_scores)."""
+    w = np.array(CFG.weights_v2)
+    ec = np.full(len(met["ep"]), np.nan) if ec is None else ec
+    has_ec = ~np.isnan(ec)
+    values = np.stack([met["ep"], met["ttc"], met["lk"], met["hc"], np.where(has_ec, ec, 0.0)])   # (5, K)
+    weights = np.where(has_ec, w[:, None], np.r_[w[:4], 0.0][:, None])
+    return (values * weights).sum(axis=0) / weights.sum(axis=0)
+
 
 def _row(r):
     """One candidate (or a whole batch) as a float array; an all-NaN (8, 3) row for anything that is not numeric."""
@@ -535,31 +800,67 @@ def _row(r):
     except (TypeError, ValueError):
         return np.full((8, 3), np.nan)
 
+
 def _check_rows(trajectories):
     """(K, 8, 3) float array with invalid rows zeroed, and the (K,) validity mask (wrong shape or non-finite)."""
-    arr = _row(trajectories)                                                     # fast path: a (K, 8, 3) array
-    if arr.ndim != 3 or arr.shape[1:] != (8, 3):                                 # else row by row
+    arr = _row(trajectories)                                                    # fast path: a (K, 8, 3) array
+    if arr.ndim != 3 or arr.shape[1:] != (8, 3):                                # else row by row
         arr = np.array([r if r.shape == (8, 3) else np.full((8, 3), np.nan) for r in map(_row, trajectories)])
     valid = np.isfinite(arr.reshape(-1, 24)).all(axis=1)
     return np.where(valid[:, None, None], arr.reshape(-1, 8, 3), 0.0), valid
 
-def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise") -> PDMResults:
-    """PDM sub-scores of K candidates (K, 8, 3) (rear-axle poses at 0.5..4.0 s relative to the ego). ep_mode="pairwise"
-    (every benchmark number and training target: S*_sim, Stage II rewards): each candidate's EP is normalised against
-    the PDM-Closed reference alone, exactly as NAVSIM's `pdm_score`, so a label does not depend on the other candidates
-    scored with it; "batch": against the best of the reference and all K candidates, as one `score_proposals` call (what
-    WoTE-style anchor labels do). The reference is `cache.reference`, or `pdm_closed(cache)` (memoised) when it is None.
-    Invalid rows (wrong shape, NaN/inf) get NaN scores and valid=False; they never affect the other rows."""
-    if ep_mode not in ("pairwise", "batch"):
-        raise ValueError(f"ep_mode must be 'pairwise' or 'batch', got {ep_mode!r}")
-    sc, (traj, valid) = _prepare(cache), _check_rows(trajectories)
+
+def _metrics_in_chunks(cache, sc, traj, history=True):
+    """_score_states of all K candidates, CFG.chunk at a time, concatenated."""
+    parts = [_score_states(sc, simulate(cache, traj[i:i + CFG.chunk]), history) for i in range(0, len(traj), CFG.chunk)]
+    keys = parts[0].keys() if parts else ("nc",)
+    return {key: np.concatenate([p[key] for p in parts]) if parts else np.zeros(0) for key in keys}
+
+
+def _reference_metrics(cache, sc):
+    """Metrics of the reference (cache.reference, or PDM-Closed when it is None), memoised per reference."""
     ref = np.asarray(cache.reference if cache.reference is not None else pdm_closed(cache), np.float64)
     if sc.ref_key != ref.tobytes():
-        sc.ref_metrics, sc.ref_key = _score_states(sc, simulate(cache, ref[None])), ref.tobytes()
-    ref_raw = float(sc.ref_metrics["progress"][0] * sc.ref_metrics["nc"][0] * sc.ref_metrics["dac"][0])
-    parts = [_score_states(sc, simulate(cache, traj[i:i + CFG.chunk])) for i in range(0, len(traj), CFG.chunk)]
-    met = {key: np.concatenate([p[key] for p in parts]) if parts else np.zeros(0) for key in sc.ref_metrics}
-    valid &= np.all([np.isfinite(v) for v in met.values()], axis=0) if len(traj) else valid
+        sc.ref_metrics, sc.ref_key = _score_states(sc, simulate(cache, ref[None]), history=False), ref.tobytes()
+    return sc.ref_metrics
+
+
+def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise", version: str = "v1.1", *, human=None,
+          previous=None, human_filter: bool = True):
+    """Sub-scores of K candidates (K, 8, 3) (rear-axle poses at 0.5..4.0 s relative to the ego).
+
+    ep_mode="pairwise" (every benchmark number and training target: S*_sim, Stage II rewards): each candidate's EP is
+    normalised against the reference alone, exactly as NAVSIM's `pdm_score`, so a label does not depend on the other
+    candidates scored with it; "batch": against the best of the reference and all K candidates, as one
+    `score_proposals` call (what WoTE-style anchor labels do). The reference is `cache.reference`, or
+    `pdm_closed(cache)` (memoised) when it is None. Invalid rows (wrong shape, NaN/inf) get NaN scores and
+    valid=False; they never affect the other rows.
+
+    version="v1.1" -> PDMResults (PDMS). version="v2" -> EPDMResults (EPDMS), with the v2-only keywords:
+      human: (8, 3) the logged human plan (NAVSIM's metric_cache.human_trajectory, relative to the ego), scored alone
+          for the human-penalty filter (pdm_score.pdm_score: a sub-score the human scores exactly 0 on is set to 1
+          for every candidate, then the product and the weighted metrics are recomputed; EP is not renormalised).
+          None: no filter, as NAVSIM's synthetic scenes.
+      previous: (ego, plans): the previous frame's (0.5 s earlier) ego state (7,) in this cache's frame and the
+          plans made there, (K, 8, 3) or one (8, 3) for all, relative to that ego; gives the two-frame extended
+          comfort EC (weight 2 of 16). None: EC is NaN and its weight is dropped (/ 14).
+      human_filter: False scores without the filter even when `human` is given (the values are in .unfiltered
+          anyway)."""
+    if ep_mode not in ("pairwise", "batch"):
+        raise ValueError(f"ep_mode must be 'pairwise' or 'batch', got {ep_mode!r}")
+    if version not in VERSIONS:
+        raise ValueError(f"version must be one of {VERSIONS}, got {version!r}")
+    traj, valid = _check_rows(trajectories)
+    if version == "v2":
+        return _score_v2(cache, traj, valid, ep_mode, human, previous, human_filter)
+    if human is not None or previous is not None:
+        raise ValueError("human= and previous= are NAVSIM v2 inputs; use version='v2'")
+    sc = _prepare(cache, "v1.1")
+    ref = _reference_metrics(cache, sc)
+    ref_raw = float(ref["progress"][0] * ref["nc"][0] * ref["dac"][0])
+    met = _metrics_in_chunks(cache, sc, traj)
+    if len(traj):
+        valid &= np.all([np.isfinite(v) for v in met.values()], axis=0)
     raw = met["progress"] * met["nc"] * met["dac"]
     norm = np.maximum(raw, ref_raw) if ep_mode == "pairwise" else np.full(len(raw), max([ref_raw, *raw[valid]]))
     ep, total = _aggregate(met, norm)
@@ -568,35 +869,113 @@ def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise") -> PDMRes
                       met["ddc"] * nan, total * nan, valid, met["progress"] * nan)
 
 
+V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")                  # filterable, METRIC_FIELDS_V2 order
+_FIELD = dict(zip(V2_KEYS + ("ec",), METRIC_FIELDS_V2))
+
+
+def _human_metrics(cache, sc, human):
+    """The human plan scored alone (one proposal, no past: HC = 1; EP normalised by itself), memoised."""
+    human = np.asarray(human, np.float64)
+    if human.shape != (8, 3) or not np.all(np.isfinite(human)):
+        raise ValueError(f"human: expected a finite (8, 3) plan, got shape {human.shape}")
+    if sc.human_key != human.tobytes():
+        met = _score_states(sc, simulate(cache, human[None]), history=False)
+        met["ep"] = _ep_v2(met, met["progress"] * _product_v2(met))
+        sc.human_metrics, sc.human_key = {key: float(met[key][0]) for key in V2_KEYS}, human.tobytes()
+    return sc.human_metrics
+
+
+def _previous_states(previous, k):
+    """The previous frame's plans simulated from its own ego state: (K or 1, 41, 11) and a (K,) validity mask."""
+    try:
+        ego, plans = previous
+    except (TypeError, ValueError):
+        raise ValueError("previous: expected (ego (7,), plans (K, 8, 3) or (8, 3))") from None
+    ego = np.asarray(ego, np.float64)
+    if ego.shape != (7,) or not np.all(np.isfinite(ego)):
+        raise ValueError(f"previous: the ego state must be a finite (7,) array, got shape {ego.shape}")
+    plans, ok = _check_rows(np.asarray(plans, np.float64)[None] if np.shape(plans) == (8, 3) else plans)
+    if len(plans) not in (1, k):
+        raise ValueError(f"previous: {len(plans)} plans for {k} candidates (give K plans or one)")
+    return plans, ok, ego
+
+
+def _score_v2(cache, traj, valid, ep_mode, human, previous, human_filter):
+    """score(version="v2"): raw metrics, EP, human filter, EC, EPDMS; see score."""
+    sc = _prepare(cache, "v2")
+    ref = _reference_metrics(cache, sc)
+    ref_raw = float(ref["progress"][0] * _product_v2(ref)[0])
+    met = _metrics_in_chunks(cache, sc, traj)
+    if len(traj):
+        valid &= np.all([np.isfinite(v) for v in met.values()], axis=0)
+    raw = met["progress"] * _product_v2(met)
+    norm = np.maximum(raw, ref_raw) if ep_mode == "pairwise" else np.full(len(raw), max([ref_raw, *raw[valid]]))
+    met["ep"] = _ep_v2(met, norm)
+    ec = None
+    if previous is not None:
+        plans, ok, prev_ego = _previous_states(previous, len(traj))
+        prev = simulation.simulate(prev_ego, plans, cache.ego_wheel_base)
+        cur = np.concatenate([simulate(cache, traj[i:i + CFG.chunk]) for i in range(0, len(traj), CFG.chunk)]) \
+            if len(traj) else np.zeros((0, N_STATES, 11))
+        ec = two_frame_extended_comfort(cur, prev)[0]
+        valid &= ok if len(ok) == len(traj) else ok[0]
+    raw_result = _results_v2(met, ec, valid)
+    if human is None or not human_filter:
+        raw_result.human = None if human is None else _human_metrics(cache, sc, human)
+        raw_result.unfiltered = replace(raw_result)
+        return raw_result
+    him = _human_metrics(cache, sc, human)
+    filtered = {**met, **{key: np.where(met[key] == met[key], 1.0, np.nan) for key in V2_KEYS if him[key] == 0}}
+    result = _results_v2(filtered, ec, valid, pdm_score=raw_result.pdm_score)
+    result.unfiltered, result.human = raw_result, dict(him)
+    return result
+
+
+def _results_v2(met, ec, valid, pdm_score=None):
+    """EPDMResults from (possibly filtered) metrics, EC (K,) or None; NaN where not valid."""
+    nan = np.where(valid, 1.0, np.nan)
+    product = _product_v2(met)
+    own = product * _weighted_v2(met)                                            # EC excluded: the scorer's
+    final = product * _weighted_v2(met, ec)
+    ec = np.full(len(product), np.nan) if ec is None else ec
+    return EPDMResults(*(met[key] * nan for key in V2_KEYS), two_frame_extended_comfort=ec * nan,
+                       score=final * nan, valid=valid, multiplicative_metrics_prod=product * nan,
+                       pdm_score=(own if pdm_score is None else pdm_score) * nan, progress_raw=met["progress"] * nan)
+
+
 # ------------------------------------------------------------------------------------------------ PDM-Closed
 def pdm_closed(cache: MetricCache) -> np.ndarray:
-    """PDM-Closed reference (spec §1.10): 3 paths (centerline, +-1 m) x IDM at 0.2..1.0 of the speed limit = 15
-    proposals (IDM: min gap 1 m, headway 1.5 s, a_max 1.5, b 3.0 as NAVSIM's BatchIDMPolicy); the lead is the nearest
-    object present at t=0 on the path, moved at constant velocity, or a red-light polygon (stopped). The proposals
-    are simulated and scored (batch EP) against that constant-velocity forecast, and the best is kept.
-    Returns (8, 3) poses at 0.5..4.0 s relative to the ego rear axle. Memoised on the cache."""
+    """A simplified PDM-Closed reference (NAVSIM's MetricCacheProcessor runs PDMClosedPlanner,
+    navsim/planning/simulation/planner/pdm_planner/pdm_closed_planner.py): 3 paths (centerline, +-1 m) x IDM at
+    0.2..1.0 of the speed limit = 15 proposals (IDM: min gap 1 m, headway 1.5 s, a_max 1.5, b 3.0 as NAVSIM's
+    BatchIDMPolicy); the lead is the nearest object present at t = 0 on the path, moved at constant velocity, or a
+    red-light polygon (stopped). The proposals are simulated and scored with v1.1's rules (batch EP) against that
+    constant-velocity forecast, and the best is kept. Returns (8, 3) poses at 0.5..4.0 s relative to the ego rear
+    axle. Memoised on the cache."""
     sc = _prepare(cache)
     if sc.pdm_closed is None:
         ego, cl = np.asarray(cache.ego, np.float64), np.asarray(cache.centerline, np.float64)
-        front_length = cache.ego_rear_axle_to_center + cache.ego_length / 2      # rear axle -> front bumper
-        b0 = _forecast_cache(cache).obj_boxes[:, 0]                          # (N, 7) objects at t=0
+        front_length = cache.ego_rear_axle_to_center + cache.ego_length / 2     # rear axle -> front bumper
+        forecast = _forecast_cache(cache)
+        b0 = forecast.obj_boxes[:, 0]                                            # (N, 7) objects at t = 0
+        lights = [np.r_[p.mean(0), np.ptp(p, 0).max() / 2, 0, 0][None] for p in map(np.asarray,
+                                                                                 cache.red_light_polygons)]
         obs = np.concatenate([np.c_[b0[:, :2], np.maximum(b0[:, 3], b0[:, 4]) / 2, b0[:, 5:7]],  # x, y, r, vx, vy
-                              [[1e9, 1e9, 0.0, 0.0, 0.0]]] +                  # sentinel: never on the path
-                             [np.r_[p.mean(0), np.ptp(p, 0).max() / 2, 0, 0][None] for p in map(np.asarray,
-                                                                                             cache.red_light_polygons)])
+                              [[1e9, 1e9, 0.0, 0.0, 0.0]]] + lights)             # sentinel: never on the path
         frac, proposals, heading = np.array([0.2, 0.4, 0.6, 0.8, 1.0])[:, None], [], np.unwrap(cl[:, 2])
         for offset in (0.0, -1.0, 1.0):
             path = cl[:, :2] + offset * np.stack([-np.sin(cl[:, 2]), np.cos(cl[:, 2])], -1)
             arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
             s_ego = _project(path, arc, ego[None, :2])[0][0]
             s_obs, lat, tangent = _project(path, arc, obs[:, :2])
-            v_obs, on_path = (obs[:, 3:5] * tangent).sum(-1), np.abs(lat) < cache.ego_width / 2 + obs[:, 2]
+            v_obs = (obs[:, 3:5] * tangent).sum(-1)
+            on_path = np.abs(lat) < cache.ego_width / 2 + obs[:, 2]
             s, v, traj_s = np.full((5, 1), s_ego), np.full((5, 1), math.hypot(ego[3], ego[4])), []
-            for step in range(40):                                           # IDM at 10 Hz, vectorised over speeds
-                rear = s_obs + v_obs * step * DT - obs[:, 2]                 # obstacle rear along the path
-                ahead = on_path & (rear > s)                                 # (5, N)
+            for step in range(40):                                               # IDM at 10 Hz, over the 5 speeds
+                rear = s_obs + v_obs * step * DT - obs[:, 2]                     # obstacle rear along the path
+                ahead = on_path & (rear > s)                                     # (5, N)
                 j = np.argmin(np.where(ahead, rear, np.inf), axis=1)
-                has = ahead[np.arange(5), j][:, None]                        # a lead exists
+                has = ahead[np.arange(5), j][:, None]                            # a lead exists
                 gap = np.where(has, rear[j][:, None] - s - front_length, np.inf)
                 v_lead = np.where(has, np.maximum(v_obs[j][:, None], 0.0), v)
                 s_star = 1.0 + v * 1.5 + v * (v - v_lead) / (2 * math.sqrt(1.5 * 3.0))
@@ -604,35 +983,39 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
                 v_next = np.maximum(v + np.clip(acc, -3.0, 1.5) * DT, 0.0)
                 s, v = s + (v + v_next) / 2 * DT, v_next
                 traj_s.append(s[:, 0])
-            proposals += [_to_relative(ego, np.stack([np.interp(sk, arc, p) for p in (path[:, 0], path[:, 1], heading)],
-                                                     -1)) for sk in np.array(traj_s)[4::5].T]   # at 0.5..4.0 s
-        proposals, forecast = np.array(proposals), _forecast_cache(cache)   # (15, 8, 3)
+            for sk in np.array(traj_s)[4::5].T:                                  # at 0.5..4.0 s
+                pose = np.stack([np.interp(sk, arc, p) for p in (path[:, 0], path[:, 1], heading)], -1)
+                proposals.append(_to_relative(ego, pose))
+        proposals = np.array(proposals)                                          # (15, 8, 3)
         met = _score_states(_prepare(forecast), simulate(forecast, proposals))
         raw = met["progress"] * met["nc"] * met["dac"]
         sc.pdm_closed = proposals[int(np.argmax(_aggregate(met, np.full(len(raw), raw.max()))[1]))]
     return sc.pdm_closed.copy()
 
+
 def _project(path, arc, pts):
     """Arc length, signed lateral offset and unit tangent of points (N, 2) on a polyline."""
     a, d = path[:-1], np.diff(path, axis=0)
     l2 = np.maximum((d * d).sum(-1), 1e-12)
-    rel = pts[:, None] - a                                                   # (N, S, 2)
+    rel = pts[:, None] - a                                                       # (N, S, 2)
     f = np.clip((rel * d).sum(-1) / l2, 0, 1)
     j, n = ((rel - f[..., None] * d) ** 2).sum(-1).argmin(1), np.arange(len(pts))
     tan, r = d[j] / np.sqrt(l2[j])[:, None], rel[n, j]
     return arc[j] + f[n, j] * np.sqrt(l2[j]), tan[:, 0] * r[:, 1] - tan[:, 1] * r[:, 0], tan
 
+
 def _to_relative(ego, poses):
     """Cache-frame poses -> poses relative to the ego rear axle (inverse of relative_to_absolute_poses)."""
     c, s, dx, dy = math.cos(ego[2]), math.sin(ego[2]), poses[:, 0] - ego[0], poses[:, 1] - ego[1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, _wrap(poses[:, 2] - ego[2])], -1)
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap(poses[:, 2] - ego[2])], -1)
+
 
 def _forecast_cache(cache: MetricCache) -> MetricCache:
-    """Copy of the cache whose objects are those present at t=0, moved at constant velocity (PDM-Closed's view)."""
+    """Copy of the cache whose objects are those present at t = 0, moved at constant velocity (PDM-Closed's view)."""
     keep = np.asarray(cache.obj_present, bool)[:, 0]
     agent = np.array([t in AGENT_TYPES for t in cache.obj_types], bool)[keep]
     boxes = np.repeat(np.asarray(cache.obj_boxes, np.float64)[keep, :1], 11, axis=1)
-    boxes[..., 5:7] *= agent[:, None, None]                                  # static objects do not move
+    boxes[..., 5:7] *= agent[:, None, None]                                      # static objects do not move
     boxes[..., :2] += boxes[..., 5:7] * (np.arange(11) * 0.5)[None, :, None]
     pick = lambda xs: [x for x, k in zip(xs, keep) if k]
     return replace(cache, obj_tokens=pick(cache.obj_tokens), obj_types=pick(cache.obj_types), obj_boxes=boxes,
@@ -640,34 +1023,44 @@ def _forecast_cache(cache: MetricCache) -> MetricCache:
 
 
 # ------------------------------------------------------------------------------------------------ CSV
+# NAVSIM's CSV columns: v1.1 run_pdm_score.py, v2 run_pdm_score_one_stage.py (with its "average_all_frames" row)
 CSV_COLUMNS = ("token", "valid", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
                "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score")
+CSV_COLUMNS_V2 = ("token", "valid") + METRIC_FIELDS_V2 + ("score",)
+
 
 def _columns(results):
-    """{CSV column: (N,) array} of one PDMResults with (N,) arrays or a list of per-scene PDMResults of length 1."""
-    results = [results] if isinstance(results, PDMResults) else results
-    return {c: np.concatenate([np.atleast_1d(getattr(r, c)) for r in results]) for c in CSV_COLUMNS[1:]}
+    """{CSV column: (N,) array} of one result with (N,) arrays or a list of per-scene results of length 1, and the
+    CSV layout (columns, name of the average row) of its version."""
+    results = [results] if isinstance(results, (PDMResults, EPDMResults)) else list(results)
+    v2 = bool(results) and isinstance(results[0], EPDMResults)
+    columns, average_name = (CSV_COLUMNS_V2, "average_all_frames") if v2 else (CSV_COLUMNS, "average")
+    cols = {c: np.concatenate([np.atleast_1d(getattr(r, c)) for r in results]) for c in columns[1:]}
+    return cols, columns, average_name
+
 
 def average(results) -> dict:
-    """NAVSIM's `average` row: {metric column: mean over the valid rows} (per-scene scores averaged, never
-    recombined; NaN if no row is valid), plus "n_invalid". `results` as for write_csv."""
-    cols = _columns(results)
-    avg = {m: float(np.nanmean(cols[m])) if np.any(~np.isnan(cols[m])) else float("nan") for m in CSV_COLUMNS[2:]}
+    """NAVSIM's average row: {metric column: mean over the rows that have it} (invalid rows and a missing v2 EC
+    are NaN and skipped; per-scene scores averaged, never recombined; NaN if no row has it), plus "n_invalid".
+    `results` as for write_csv, v1.1 or v2."""
+    cols, columns, _ = _columns(results)
+    avg = {m: float(np.nanmean(cols[m])) if np.any(~np.isnan(cols[m])) else float("nan") for m in columns[2:]}
     return {**avg, "n_invalid": int((~cols["valid"].astype(bool)).sum())}
 
+
 def write_csv(path, tokens, results) -> float:
-    """NAVSIM's CSV (spec §4): an unnamed index column, one row per scene, then the `average` row (see `average`).
-    `results`: one PDMResults with (N,) arrays (one row per scene) or a list of per-scene PDMResults of length 1.
+    """NAVSIM's CSV: an unnamed index column, one row per scene, then the average row (see `average`). `results`:
+    one PDMResults / EPDMResults with (N,) arrays (one row per scene) or a list of per-scene results of length 1.
     Returns the average score."""
-    cols = _columns(results)
+    cols, columns, average_name = _columns(results)
     if len(cols["score"]) != len(tokens):
         raise ValueError(f"write_csv: {len(tokens)} tokens for {len(cols['score'])} result rows")
-    metrics, fmt = CSV_COLUMNS[2:], lambda x: "" if np.isnan(x) else repr(float(x))
+    metrics, fmt = columns[2:], lambda x: "" if np.isnan(x) else repr(float(x))
     avg = [average(results)[m] for m in metrics]
+    rows = [[i, tok, bool(cols["valid"][i])] + [fmt(cols[m][i]) for m in metrics] for i, tok in enumerate(tokens)]
     with open(path, "w", newline="") as fh:
-        rows = [[i, tok, bool(cols["valid"][i])] + [fmt(cols[m][i]) for m in metrics] for i, tok in enumerate(tokens)]
-        csv.writer(fh).writerows([[""] + list(CSV_COLUMNS)] + rows +
-                                 [[len(tokens), "average", bool(np.all(cols["valid"]))] + [fmt(a) for a in avg]])
+        csv.writer(fh).writerows([[""] + list(columns)] + rows +
+                                 [[len(tokens), average_name, bool(np.all(cols["valid"]))] + [fmt(a) for a in avg]])
     return avg[-1]
 
 
@@ -675,47 +1068,73 @@ def write_csv(path, tokens, results) -> float:
 def benchmark_scene(seed=0) -> MetricCache:
     """Synthetic 2-lane road with a 0.5 m shoulder: 10 sections x (1 roadblock + 2 lanes) = 30 map polygons, and 24
     objects: 12 vehicles in both lanes (4..14 m/s, >= 12 m from the ego), 4 pedestrians and 4 cyclists beside the
-    road, 2 cones and 2 barriers on the shoulders; ego at 10 m/s in the right lane."""
+    road, 2 cones and 2 barriers on the shoulders; ego at 10 m/s in the right lane. For v2 (v1.1 ignores them): 1.5 s
+    of past at 10 m/s and a light on the right lane at 70..100 m that turns red at 2.5 s."""
     rng, x0s = np.random.default_rng(seed), -50.0 + 30 * np.arange(10)
     box = lambda x, y0, y1: np.array([[x, y0], [x + 30, y0], [x + 30, y1], [x, y1]], np.float64)
     lanes, ids = [box(x, y, y + 3.5) for x in x0s for y in (-1.75, 1.75)], [f"lane_{i}" for i in range(20)]
-    spec = ([("vehicle", 4.8, 2.0, (0.0, 3.5), (4, 14), (-60, 80))] * 12 +      # type, size, y, speed, x ranges
-            [("pedestrian", 0.6, 0.6, (-3.0, 7.0), (0.5, 2), (0, 100)), ("bicycle", 1.8, 0.7, (-3.0, 7.0), (1, 5),
-             (0, 100))] * 4 + [(typ, 0.5, 0.5, (-2.0, 5.5), (0, 0), (10, 100)) for typ in ("traffic_cone", "barrier")]
-            * 2)
+    vehicle = ("vehicle", 4.8, 2.0, (0.0, 3.5), (4, 14), (-60, 80))            # type, size, y, speed, x ranges
+    beside = [("pedestrian", 0.6, 0.6, (-3.0, 7.0), (0.5, 2), (0, 100)), ("bicycle", 1.8, 0.7, (-3.0, 7.0), (1, 5),
+                                                                          (0, 100))]
+    static = [(typ, 0.5, 0.5, (-2.0, 5.5), (0, 0), (10, 100)) for typ in ("traffic_cone", "barrier")]
+    spec = [vehicle] * 12 + beside * 4 + static * 2
     boxes, tk = np.zeros((len(spec), 11, 7)), np.arange(11) * 0.5
     for m, (typ, length, width, ys, vs, xs) in enumerate(spec):
         v, x = rng.uniform(*vs), rng.uniform(*xs)
         x += 24 * (typ == "vehicle" and abs(x) < 12)                             # clear of the ego at t = 0
         boxes[m, :, 0], boxes[m, :, 1], boxes[m, :, 3:6] = x + v * tk, rng.choice(ys), (length, width, v)
     cl = np.stack([np.arange(-50, 250.0), np.zeros(300), np.zeros(300)], 1)
-    return MetricCache(np.array([0, 0, 0, 10.0, 0, 0, 0]), [f"obj_{m}" for m in range(len(spec))], [t[0] for t in spec],
-                       boxes, np.ones(boxes.shape[:2], bool), [box(x, -2.25, 5.75) for x in x0s], ["ROADBLOCK"] * 10,
-                       lanes, ids, ids[::2], cl)
+    past = np.array([[-10.0 * t, 0, 0, 10.0, 0, 0, 0] for t in (1.5, 1.0, 0.5)])
+    return MetricCache(np.array([0, 0, 0, 10.0, 0, 0, 0]), [f"obj_{m}" for m in range(len(spec))],
+                       [t[0] for t in spec], boxes, np.ones(boxes.shape[:2], bool), [box(x, -2.25, 5.75) for x in x0s],
+                       ["ROADBLOCK"] * 10, lanes, ids, ids[::2], cl, light_lane_ids=["lane_8"],
+                       light_polygons=[lanes[8]], light_red=np.arange(11)[None] >= 5, past_ego_states=past)
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--benchmark", action="store_true", help="print trajectories/s for K=256 and K=8192")
-    ap.add_argument("--repeats", type=int, default=5, help="timed repetitions per K (best and median reported)")
-    if not (args := ap.parse_args()).benchmark:
-        return ap.print_help()
-    rng, t = np.random.default_rng(1), np.arange(1, 9) * 0.5     # candidates: 2..14 m/s, lateral -0.5..4 m, curving
-    v, lat, yaw = rng.uniform(2, 14, (8192, 1)), rng.uniform(-0.5, 4.0, (8192, 1)), rng.uniform(-0.02, 0.02, (8192, 1))
+
+def _benchmark_candidates(n=8192, seed=1):
+    """n candidates: 2..14 m/s, lateral -0.5..4 m, curving."""
+    rng, t = np.random.default_rng(seed), np.arange(1, 9) * 0.5
+    v, lat, yaw = rng.uniform(2, 14, (n, 1)), rng.uniform(-0.5, 4.0, (n, 1)), rng.uniform(-0.02, 0.02, (n, 1))
     x, y = v * t, lat * (1 - np.cos(np.pi * t / 4)) / 2 + yaw * (v * t) ** 2 / 20
-    cands = np.stack([x, y, np.arctan2(np.gradient(y, axis=1), np.gradient(x, axis=1) + 1e-6)], -1)
-    cache, t0 = benchmark_scene(), time.perf_counter()
+    return np.stack([x, y, np.arctan2(np.gradient(y, axis=1), np.gradient(x, axis=1) + 1e-6)], -1)
+
+
+@dataclass
+class Config:
+    benchmark: bool = arg(False, "time v1.1 and v2 scoring (trajectories/s, one thread) at K = 256 and 8192")
+    repeats: int = arg(7, "timed repetitions per K and version (median and best reported)", lo=1)
+    sizes: tuple = arg((256, 8192), "numbers of candidates K to time")
+
+
+def main(cfg: Config):
+    """The benchmark: v1.1 (PDMS) and v2 (EPDMS with the human filter, a 1.5 s past and the previous frame's plans,
+    0.5 s earlier, for EC) on benchmark_scene, one thread, CPU time and wall clock (the machine may be shared)."""
+    if not cfg.benchmark:
+        return print("nothing to do: pass --benchmark (see --help)")
+    cands, cache, t0 = _benchmark_candidates(max(cfg.sizes)), benchmark_scene(), time.perf_counter()
     cache.reference = pdm_closed(cache)
-    score(cache, cands[:1])
+    human = cands[0]
+    prev_ego = np.array([-5.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0])                  # 0.5 s earlier at 10 m/s
+    kwargs = {"v1.1": {}, "v2": dict(human=human)}
+    for version in VERSIONS:
+        score(cache, cands[:1], version=version, **kwargs[version])
     print(f"scene: {len(cache.obj_tokens)} objects, {len(cache.drivable_polygons) + len(cache.lane_polygons)} map "
-          f"polygons; per-scene preparation + PDM-Closed {1e3 * (time.perf_counter() - t0):.1f} ms (once per scene)")
-    for k in (256, 8192):
-        runs = [(time.perf_counter(), time.process_time(), score(cache, cands[:k]), time.perf_counter(),
-                 time.process_time()) for _ in range(args.repeats)]    # wall and CPU time (the CPU is shared)
-        res, wall, cpu = runs[-1][2], [r[3] - r[0] for r in runs], min(r[4] - r[1] for r in runs)
-        print(f"K={k:5d}: {k / min(wall):6.0f} traj/s best, {k / np.median(wall):6.0f} median wall clock "
-              f"({1e3 * np.median(wall):.1f} ms per call); {k / cpu:6.0f} traj/s per CPU-second; "
-              f"mean PDMS {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k}")
+          f"polygons; per-scene preparation (both versions) + PDM-Closed {1e3 * (time.perf_counter() - t0):.0f} ms")
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} (2 cores; one thread used here)")
+    for k in cfg.sizes:
+        for version in VERSIONS:
+            kw = dict(kwargs[version], previous=(prev_ego, cands[:k])) if version == "v2" else {}
+            runs = []
+            for _ in range(cfg.repeats):
+                w0, c0 = time.perf_counter(), time.process_time()
+                res = score(cache, cands[:k], version=version, **kw)
+                runs.append((time.perf_counter() - w0, time.process_time() - c0))
+            wall, cpu = np.array(runs).T
+            print(f"{version:>4} K={k:5d}: {k / np.median(cpu):6.0f} traj/s per CPU-second median ({k / cpu.min():6.0f} "
+                  f"best); wall clock {k / np.median(wall):6.0f} median ({1e3 * np.median(wall):7.1f} ms per call); "
+                  f"mean score {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k}")
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":
-    main()
+    main(parse_config(Config, doc=__doc__))
