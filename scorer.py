@@ -672,12 +672,15 @@ def _phase_unwrap(headings):
     return headings - 2 * np.pi * np.pad(turns, ((0, 0), (1, 0)))
 
 
-def _is_comfortable(lon_acc, lat_acc, mag_acc, heading, acc_window, jerk_window):
-    """pdm_comfort_metrics.ego_is_comfortable over (K, n) series at 0.1 s: all six checks hold at every sample
-    (strict bounds, CFG.comfort_bounds): lon. and lat. acceleration (window acc_window, order 2); jerk = derivative
-    (window jerk_window, order 2) of |a| smoothed with window 8, and lon. jerk likewise from lon_acc; yaw rate and
-    yaw acceleration of the unwrapped heading (window 5, orders 2 and 3; _extract_ego_yaw_rate never forwards its
-    window). Series sharing a filter are stacked into one matmul. Returns (K,) float."""
+COMFORT_CHECKS = ("lon_acc", "lat_acc", "jerk", "lon_jerk", "yaw_acc", "yaw_rate")   # ego_is_comfortable's order
+
+
+def comfort_checks(lon_acc, lat_acc, mag_acc, heading, acc_window, jerk_window):
+    """pdm_comfort_metrics.ego_is_comfortable over (K, n) series at 0.1 s: (K, 6) bool, one column per check of
+    COMFORT_CHECKS, True if it holds at every sample (strict bounds, CFG.comfort_bounds): lon. and lat. acceleration
+    (window acc_window, order 2); jerk = derivative (window jerk_window, order 2) of |a| smoothed with window 8, and
+    lon. jerk likewise from lon_acc; yaw acceleration and yaw rate of the unwrapped heading (window 5, orders 3 and 2;
+    _extract_ego_yaw_rate never forwards its window). Series sharing a filter are stacked into one matmul."""
     lo_acc, hi_acc, lat_max, jerk_max, lon_jerk_max, yaw_rate_max, yaw_acc_max = CFG.comfort_bounds
     k, n = lon_acc.shape
     dx = np.diff(np.arange(n) * DT).mean()                                      # _approximate_derivatives' delta
@@ -686,10 +689,9 @@ def _is_comfortable(lon_acc, lat_acc, mag_acc, heading, acc_window, jerk_window)
     jerk, lon_jerk = np.split(_smooth(acc, jerk_window, 2, 1, dx), 2)
     yaw = _phase_unwrap(heading)
     yaw_rate, yaw_acc = _smooth(yaw, 5, 2, 1, dx), _smooth(yaw, 5, 3, 2, dx)
-    ok = (((lon > lo_acc) & (lon < hi_acc)).all(-1) & (np.abs(lat) < lat_max).all(-1) &
-          (np.abs(jerk) < jerk_max).all(-1) & (np.abs(lon_jerk) < lon_jerk_max).all(-1) &
-          (np.abs(yaw_rate) < yaw_rate_max).all(-1) & (np.abs(yaw_acc) < yaw_acc_max).all(-1))
-    return ok.astype(np.float64)
+    return np.stack([((lon > lo_acc) & (lon < hi_acc)).all(-1), (np.abs(lat) < lat_max).all(-1),
+                     (np.abs(jerk) < jerk_max).all(-1), (np.abs(lon_jerk) < lon_jerk_max).all(-1),
+                     (np.abs(yaw_acc) < yaw_acc_max).all(-1), (np.abs(yaw_rate) < yaw_rate_max).all(-1)], -1)
 
 
 def comfort(states):
@@ -697,22 +699,23 @@ def comfort(states):
     jerk derivative window 41 (v1.1's ego_is_comfortable)."""
     ax, ay = states[..., AX], states[..., AY]
     n = states.shape[1]
-    return _is_comfortable(ax, ay, np.hypot(ax, ay), states[..., HEADING], n, n)
+    return comfort_checks(ax, ay, np.hypot(ax, ay), states[..., HEADING], n, n).all(-1).astype(np.float64)
 
 
-def history_comfort(sc, states, c):
+def history_comfort(sc, states, c, checks=False):
     """HC (PDMScorer._calculate_history_comfort, v2): the six checks over the 14 past samples (-1.5..-0.2 s, the same
     for all K) followed by the 41 simulated states, all taken as 0.1 s apart (55 samples); v2 windows 8 (acceleration)
     and 15 (jerk derivative); the longitudinal acceleration at the box centre, a_x + c (omega^2 + alpha)
     (state_array_to_center_state_array); |a| at the rear axle. 1 for every proposal without a past (NAVSIM's branch
-    for a missing past_human_trajectory)."""
+    for a missing past_human_trajectory). checks=True: the (K, 6) checks (COMFORT_CHECKS) instead."""
     if sc.history is None:
-        return np.ones(len(states))
+        return np.ones((len(states), 6), bool) if checks else np.ones(len(states))
     past = np.broadcast_to(sc.history, (len(states),) + sc.history.shape)
     s = np.concatenate([past, states], axis=1)                                   # (K, 55, 11)
     ax, ay = s[..., AX], s[..., AY]
     lon = ax + c * (s[..., YAW_RATE] ** 2 + s[..., YAW_ACC])
-    return _is_comfortable(lon, ay, np.hypot(ax, ay), s[..., HEADING], 8, 15)
+    ok = comfort_checks(lon, ay, np.hypot(ax, ay), s[..., HEADING], 8, 15)
+    return ok if checks else ok.all(-1).astype(np.float64)
 
 
 def _ec_features(states):
