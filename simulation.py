@@ -134,43 +134,55 @@ def simulate_poses(ego, ref, wheel_base):
     (q0, q1, _, r_lat), (q_lon, r_lon) = TRACKER.lqr_lat, TRACKER.lqr_lon
     v_prof, kappa = _fit_profiles(ref)
     kappa = np.concatenate([kappa, np.repeat(kappa[:, -1:], hz, axis=1)], axis=1)
-    s = np.zeros((k, N_STATES, 11))
-    s[:, 0, :7] = ego
-    x, y, h, v, a = (s[:, 0, i].copy() for i in (X, Y, HEADING, VX, AX))
-    d, w, b_lon = np.zeros(k), np.zeros(k), hz * DT
+    # what does not depend on the tracked state, for all 40 steps at once, one row per step
+    ref_x, ref_y = ref[:, :-1, 0].T.copy(), ref[:, :-1, 1].T.copy()             # (40, K)
+    ref_h = ref[:, :-1, 2].T.copy()
+    sin_r, cos_r = np.sin(ref_h), np.cos(ref_h)
+    v_ref = v_prof[:, np.minimum(np.arange(N_STATES - 1) + hz, v_prof.shape[1] - 1)].T.copy()
+    b_lon = hz * DT
+    lon_gain = -1.0 / (b_lon * q_lon * b_lon + r_lon) * b_lon * q_lon          # one-step longitudinal LQR gain
+    dt2_l, dt3_l = DT * DT / L, DT ** 3 / L
+    keep_a, keep_d = DT / (DT + TRACKER.tau[0]), DT / (DT + TRACKER.tau[1])     # first-order lags
+    x, y, h, v, a = (np.array(ego[i], np.float64).repeat(k) for i in (X, Y, HEADING, VX, AX))
+    d, w, tan_d = np.zeros(k), np.zeros(k), np.zeros(k)
+    out = {i: [] for i in (X, Y, HEADING, VX, AX, STEER, STEER_RATE, YAW_RATE, YAW_ACC)}
     for t in range(N_STATES - 1):
-        hr = ref[:, t, 2]
-        e_lat = -(x - ref[:, t, 0]) * np.sin(hr) + (y - ref[:, t, 1]) * np.cos(hr)
+        hr = ref_h[t]
+        e_lat = -(x - ref_x[t]) * sin_r[t] + (y - ref_y[t]) * cos_r[t]
         e_head = wrap(h - hr)
-        v_ref = v_prof[:, min(t + hz, v_prof.shape[1] - 1)]
         # longitudinal: one-step LQR over the horizon, or the stopping P controller (batch_lqr._stopping_controller)
-        stop = (v_ref <= TRACKER.stopping[1]) & (v <= TRACKER.stopping[1])
-        acc_cmd = np.where(stop, -TRACKER.stopping[0] * (v - v_ref),
-                           -1.0 / (b_lon * q_lon * b_lon + r_lon) * b_lon * q_lon * (v - v_ref))
+        stop = (v_ref[t] <= TRACKER.stopping[1]) & (v <= TRACKER.stopping[1])
+        dv = v - v_ref[t]
+        acc_cmd = np.where(stop, -TRACKER.stopping[0] * dv, lon_gain * dv)
         # lateral LQR (batch_lqr._lateral_lqr_controller) over the horizon, x_N = A x_0 + B u + g with
         # A_k = I + v_k dt E01 + v_k dt / L E12, in closed form (see _lateral_coefficients)
         al = acc_cmd * DT
         ks = kappa[:, t:t + hz] @ _LAT_KAPPA                                    # (K, 5) weighted curvature sums
         vv, va, aa = v * v, v * al, al * al
         a01 = DT * (_LAT["a01"][0] * v + _LAT["a01"][1] * al)
-        a02 = DT * DT / L * (_LAT["a02"][0] * vv + _LAT["a02"][1] * va + _LAT["a02"][2] * aa)
-        b0 = DT ** 3 / L * (_LAT["b0"][0] * vv + _LAT["b0"][1] * va + _LAT["b0"][2] * aa)
-        b1 = DT * DT / L * (_LAT["b1"][0] * v + _LAT["b1"][1] * al)
+        a02 = dt2_l * (_LAT["a02"][0] * vv + _LAT["a02"][1] * va + _LAT["a02"][2] * aa)
+        b0 = dt3_l * (_LAT["b0"][0] * vv + _LAT["b0"][1] * va + _LAT["b0"][2] * aa)
+        b1 = dt2_l * (_LAT["b1"][0] * v + _LAT["b1"][1] * al)
         err0 = e_lat + a01 * e_head + a02 * d - DT * DT * (vv * ks[:, 2] + va * ks[:, 3] + aa * ks[:, 4])
         err1 = wrap(e_head + a01 / L * d - DT * (v * ks[:, 0] + al * ks[:, 1]))
         rate_cmd = np.where(stop, 0.0, -(b0 * q0 * err0 + b1 * q1 * err1) / (b0 * b0 * q0 + b1 * b1 * q1 + r_lat))
         # kinematic bicycle with first-order command delays; derivatives use the current v and steering
-        a_new = DT / (DT + TRACKER.tau[0]) * (acc_cmd - a) + a
-        rate = (DT / (DT + TRACKER.tau[1]) * ((DT * rate_cmd + d) - d) + d - d) / DT
+        a_new = keep_a * (acc_cmd - a) + a
+        rate = (keep_d * ((DT * rate_cmd + d) - d) + d - d) / DT
         x, y = x + v * np.cos(h) * DT, y + v * np.sin(h) * DT
-        h = principal(h + v * np.tan(d) / L * DT)
+        h = principal(h + v * tan_d / L * DT)                                   # tan_d = tan(d) of the current d
         v = v + a_new * DT
-        d = np.clip(d + rate * DT, -TRACKER.max_steering, TRACKER.max_steering)
-        w_new = v * np.tan(d) / L
-        st = s[:, t + 1]
-        st[:, X], st[:, Y], st[:, HEADING], st[:, VX], st[:, AX] = x, y, h, v, a_new
-        st[:, STEER], st[:, STEER_RATE], st[:, YAW_RATE], st[:, YAW_ACC] = d, rate, w_new, (w_new - w) / DT
+        d = np.minimum(np.maximum(d + rate * DT, -TRACKER.max_steering), TRACKER.max_steering)
+        tan_d = np.tan(d)
+        w_new = v * tan_d / L
+        for i, val in ((X, x), (Y, y), (HEADING, h), (VX, v), (AX, a_new), (STEER, d), (STEER_RATE, rate),
+                       (YAW_RATE, w_new), (YAW_ACC, (w_new - w) / DT)):
+            out[i].append(val)
         a, w = a_new, w_new
+    s = np.zeros((k, N_STATES, 11))
+    s[:, 0, :7] = ego
+    for i, vals in out.items():
+        s[:, 1:, i] = np.stack(vals, axis=1)
     return s
 
 
