@@ -269,10 +269,9 @@ class _Scene:
         self.obj_stopped = ~agent | (speed <= CFG.stopped_speed)                 # nuPlan is_track_stopped
         self.obj_value = np.where(agent, 0.0, 0.5)                               # NC value of an at-fault hit
         holes = lambda hs, n: list(hs) + [[]] * (n - len(hs))
-        self.drivable = [(e, _bbox(e)) for e in (_ring_edges([p, *h]) for p, h in
-                                                 zip(c.drivable_polygons, holes(c.drivable_holes, len(c.drivable_polygons))))]
-        self.lanes = [(e, _bbox(e)) for e in (_ring_edges([p, *h]) for p, h in
-                                              zip(c.lane_polygons, holes(c.lane_holes, len(c.lane_polygons))))]
+        self.drivable = [_Polygon([p, *h]) for p, h in zip(c.drivable_polygons,
+                                                         holes(c.drivable_holes, len(c.drivable_polygons)))]
+        self.lanes = [_Polygon([p, *h]) for p, h in zip(c.lane_polygons, holes(c.lane_holes, len(c.lane_polygons)))]
         self.drivable_types = list(c.drivable_types)
         self.lane_on_route = [i in c.route_lane_ids for i in c.lane_ids]
         cl = np.asarray(c.centerline, np.float64)[:, :2]
@@ -335,16 +334,65 @@ def _prepare(c: MetricCache, version: str = "v1.1") -> _Scene:
 # ------------------------------------------------------------------------------------------------ geometry
 def _crossing_inside(qx, qy, edges):
     """Crossing-number point-in-polygon, strict interior (points on an edge are outside, as shapely `contains`).
-    qx, qy: (n,) -> (n,) bool; edges: (E, 4) x1, y1, x2, y2 of all rings (holes flip the parity)."""
+    qx, qy: (n,) -> (n,) bool; edges: (E, 4) x1, y1, x2, y2 of all rings (holes flip the parity). The ray to +x
+    crosses an edge that spans the point's y half-open when the point lies left of the upward edge (cross > 0)."""
     span = (np.minimum(edges[:, 1], edges[:, 3]) <= qy.max()) & (np.maximum(edges[:, 1], edges[:, 3]) >= qy.min())
     odd, on_edge = np.zeros(qx.shape, bool), np.zeros(qx.shape, bool)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for x1, y1, x2, y2 in edges[span]:                                       # edges that can matter
-            dy = qy - y1
-            odd ^= ((y1 > qy) != (y2 > qy)) & (qx < x1 + dy * (x2 - x1) / (y2 - y1))   # half-open rule
-            on_edge |= (((x2 - x1) * dy == (y2 - y1) * (qx - x1)) & (qx >= min(x1, x2)) & (qx <= max(x1, x2)) &
-                        (qy >= min(y1, y2)) & (qy <= max(y1, y2)))               # on an edge -> outside
+    for x1, y1, x2, y2 in edges[span]:                                       # edges that can matter
+        cross = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)                # > 0: left of the edge direction
+        if y1 < y2:
+            odd ^= (y1 <= qy) & (qy < y2) & (cross > 0)
+        elif y2 < y1:
+            odd ^= (y2 <= qy) & (qy < y1) & (cross < 0)
+        zero = np.flatnonzero(cross == 0)                                    # on the edge's line: on the edge?
+        if len(zero):
+            zx, zy = qx[zero], qy[zero]
+            on_edge[zero] |= ((zx >= min(x1, x2)) & (zx <= max(x1, x2)) & (zy >= min(y1, y2)) & (zy <= max(y1, y2)))
     return odd & ~on_edge
+
+
+class _Polygon:
+    """A map polygon (exterior ring + holes) prepared for strict point-in-polygon tests of many points: its edges,
+    bounding box, and a grid of square cells over the box, each known to lie strictly inside (1) or outside (0), or
+    to come near the boundary (2): only points in those get the exact crossing test. A cell is 'near' if it is in
+    the 3 x 3 neighbourhood of a point sampled every h / 2 along an edge, so every other cell keeps >= h / 4 from
+    the boundary and the status of its centre (scanline parity) is that of all its points."""
+
+    def __init__(self, rings, max_cells=4096, min_cell=0.25):
+        self.edges = e = _ring_edges(rings)
+        self.bbox = x0, y0, x1, y1 = _bbox(e)
+        self.h = h = max(min_cell, math.sqrt((x1 - x0) * (y1 - y0) / max_cells))
+        nx, ny = int((x1 - x0) / h) + 1, int((y1 - y0) / h) + 1
+        # near cells: the neighbourhoods of samples every h / 2 along every edge (endpoints included)
+        n_samples = np.ceil(np.hypot(e[:, 2] - e[:, 0], e[:, 3] - e[:, 1]) / (h / 2)).astype(np.int64) + 1
+        edge = np.repeat(np.arange(len(e)), n_samples)
+        frac = (np.arange(n_samples.sum()) - np.repeat(np.cumsum(n_samples) - n_samples, n_samples)) / \
+            np.repeat(np.maximum(n_samples - 1, 1), n_samples)
+        sx, sy = e[edge, 0] + frac * (e[edge, 2] - e[edge, 0]), e[edge, 1] + frac * (e[edge, 3] - e[edge, 1])
+        ix, iy = np.floor((sx - x0) / h).astype(np.int64) + 1, np.floor((sy - y0) / h).astype(np.int64) + 1
+        near = np.zeros((ny + 3, nx + 3), bool)                               # padded by one cell (and rounding)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                near[np.clip(iy + dy, 0, ny + 2), np.clip(ix + dx, 0, nx + 2)] = True
+        near = near[1:ny + 1, 1:nx + 1]
+        # the other cells: inside iff the centre is, by the parity of the edges that the row's centre line crosses
+        xc, yc = x0 + (np.arange(nx) + 0.5) * h, y0 + (np.arange(ny) + 0.5) * h
+        row, ei = np.nonzero((e[None, :, 1] > yc[:, None]) != (e[None, :, 3] > yc[:, None]))   # (row, edge) pairs
+        xi = e[ei, 0] + (yc[row] - e[ei, 1]) * (e[ei, 2] - e[ei, 0]) / (e[ei, 3] - e[ei, 1])
+        stride = (x1 - x0) / h + 3.0                                          # > any x offset in cells: row keys
+        keys = np.sort(row * stride + (xi - x0) / h + 1.0)
+        cell = np.arange(ny)[:, None] * stride + (xc[None, :] - x0) / h + 1.0
+        right = np.searchsorted(keys, (np.arange(ny)[:, None] + 1) * stride) - np.searchsorted(keys, cell, "right")
+        self.grid = np.where(near, 2, right % 2).astype(np.int8)              # (ny, nx)
+
+    def inside(self, x, y):
+        """(m,) bool: points (strictly within the bounding box) strictly inside the polygon."""
+        code = self.grid[((y - self.bbox[1]) / self.h).astype(np.intp), ((x - self.bbox[0]) / self.h).astype(np.intp)]
+        out = code == 1
+        unsure = np.flatnonzero(code == 2)
+        if len(unsure):
+            out[unsure] = _crossing_inside(x[unsure], y[unsure], self.edges)
+        return out
 
 
 class _Points:
@@ -352,22 +400,24 @@ class _Points:
 
     def __init__(self, flat):
         self.x0 = np.nanmin(flat[:, 0]) if np.isfinite(flat[:, 0]).any() else 0.0
-        key = self._bin(np.nan_to_num(flat[:, 0], nan=np.inf))
+        key = np.clip(np.nan_to_num(flat[:, 0] - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0), 0, 65535)
+        key = key.astype(np.uint16)
         self.order = np.argsort(key, kind="stable")                              # radix sort for uint16
         self.key, self.sx, self.sy = key[self.order], flat[self.order, 0], flat[self.order, 1]
 
     def _bin(self, x):
-        return np.clip(np.nan_to_num(x - self.x0, posinf=65535.0, neginf=0.0), 0, 65535).astype(np.uint16)
+        """The bin of one coordinate (as the keys: x - x0 clipped to 0..65535, truncated)."""
+        return int(min(max(x - self.x0, 0.0), 65535.0))
 
-    def inside(self, edges, bbox):
-        """(N,) bool in the original order: strictly inside the polygon with these edges and bounding box."""
-        out = np.zeros(self.sx.shape, bool)
+    def inside(self, poly: _Polygon):
+        """(N,) bool in the original order: strictly inside the polygon."""
+        bbox, out = poly.bbox, np.zeros(self.sx.shape, bool)
         lo = np.searchsorted(self.key, self._bin(bbox[0]), "left")
         hi = np.searchsorted(self.key, self._bin(bbox[2]), "right")
         sx, sy = self.sx[lo:hi], self.sy[lo:hi]
         idx = np.flatnonzero((sx > bbox[0]) & (sx < bbox[2]) & (sy > bbox[1]) & (sy < bbox[3]))
         if len(idx):
-            out[self.order[idx + lo]] = _crossing_inside(sx[idx], sy[idx], edges)
+            out[self.order[idx + lo]] = poly.inside(sx[idx], sy[idx])
         return out
 
 
@@ -475,24 +525,23 @@ def _ego_areas(sc: _Scene, corners, center, rear):
     no on-route lane); plus the rear axle (TTC) and the centre (v2 DDC and LK) inside an INTERSECTION. All strict
     interior, as shapely `contains` / `within`."""
     (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]              # n = K * T ego states
-    pts = _Points(np.concatenate([corners.reshape(-1, 2), center.reshape(-1, 2), rear.reshape(-1, 2)]))
+    corner_pts, centre_pts = _Points(corners.reshape(-1, 2)), _Points(center.reshape(-1, 2))
     all4 = np.frombuffer(np.ones(4, bool).tobytes(), np.uint32)[0]
     # the (K*T*4,) corner flags viewed as one uint32 per (k, t): != 0 -> some corner inside, == all4 -> all four
     n_touched, one_lane, on_route = np.zeros(n, np.int32), np.zeros(n, bool), np.zeros(n, bool)
-    for (edges, bbox), routed in zip(sc.lanes, sc.lane_on_route):
-        inside = pts.inside(edges, bbox)
-        word = inside[:4 * n].view(np.uint32)
+    for lane, routed in zip(sc.lanes, sc.lane_on_route):
+        word = corner_pts.inside(lane).view(np.uint32)
         n_touched += word != 0
         one_lane |= word == all4
         if routed:
-            on_route |= inside[4 * n:5 * n]
+            on_route |= centre_pts.inside(lane)
     corner_ok, rear_junction, centre_junction = np.zeros(4 * n, bool), np.zeros(n, bool), np.zeros(n, bool)
-    for (edges, bbox), typ in zip(sc.drivable, sc.drivable_types):
-        inside = pts.inside(edges, bbox)
-        corner_ok |= inside[:4 * n]                                              # union of drivable polygons
+    rear_pts = _Points(rear.reshape(-1, 2)) if "INTERSECTION" in sc.drivable_types else None
+    for poly, typ in zip(sc.drivable, sc.drivable_types):
+        corner_ok |= corner_pts.inside(poly)                                     # union of drivable polygons
         if typ == "INTERSECTION":
-            centre_junction |= inside[4 * n:5 * n]
-            rear_junction |= inside[5 * n:]
+            centre_junction |= centre_pts.inside(poly)
+            rear_junction |= rear_pts.inside(poly)
     return dict(multiple=((n_touched > 1) & ~one_lane).reshape(k, t),
                 non_drivable=(corner_ok.view(np.uint32) != all4).reshape(k, t),
                 oncoming=~on_route.reshape(k, t), rear_junction=rear_junction.reshape(k, t),

@@ -384,8 +384,7 @@ def test_point_in_polygon_matches_shapely_with_holes():
         pts[:20] = ext[rng.integers(0, len(ext), 20)]                      # exactly on vertices -> outside
         want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         got_direct = scorer._crossing_inside(pts[:, 0], pts[:, 1], edges)
-        bbox = np.r_[ext.min(0), ext.max(0)]
-        got_bucketed = scorer._Points(pts).inside(edges, bbox)
+        got_bucketed = scorer._Points(pts).inside(scorer._Polygon([ext] + holes))      # grid + exact near edges
         near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-9
         assert not got_direct[:20].any()
         disagreements += np.count_nonzero(((got_direct != want) | (got_bucketed != want)) & ~near)
