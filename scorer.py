@@ -274,15 +274,9 @@ class _Scene:
         self.lanes = [_Polygon([p, *h]) for p, h in zip(c.lane_polygons, holes(c.lane_holes, len(c.lane_polygons)))]
         self.drivable_types = list(c.drivable_types)
         self.lane_on_route = [i in c.route_lane_ids for i in c.lane_ids]
-        cl = np.asarray(c.centerline, np.float64)[:, :2]
-        self.seg_a, self.seg_d = cl[:-1], np.diff(cl, axis=0)                    # (S, 2) centerline segments
-        len2 = (self.seg_d ** 2).sum(-1)
-        self.seg_len = np.sqrt(len2)
-        self.seg_inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
-        self.seg_start = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
+        self.centerline = _Polyline(np.asarray(c.centerline, np.float64)[:, :2], CFG.lane_keeping[0])
         self.ref_key, self.ref_metrics, self.pdm_closed = None, None, None
         if version == "v2":
-            self.near_centerline = _NearPolyline(cl, CFG.lane_keeping[0])
             # red-light pseudo-objects: on-route connectors, frame i showing the lights of keyframe i // 5
             on_route = [i for i, lane in enumerate(c.light_lane_ids) if lane in c.route_lane_ids]
             red = np.asarray(c.light_red, bool).reshape(-1, 11)[on_route][:, np.arange(N_STATES) // 5]   # (L, 41)
@@ -451,44 +445,93 @@ def _box_meets_polygon(center, cos, sin, hl, hw, corners, edges):
     return hit
 
 
-class _NearPolyline:
-    """Which points lie within r of a polyline: each segment is listed in every square cell (side 2 r + the longest
-    segment) that its bounding box grown by r touches, and a point is measured only against the segments of its
-    own cell."""
+class _SegmentGrid:
+    """Segments a -> b (S, 2) listed in every square cell (side `cell`) of a dense grid that a segment's bounding box
+    grown by `grow` touches; `pairs(q, reach)` gives the (point, segment) pairs of the cells within `reach` cells of
+    each point's cell (points off the grid have none)."""
 
-    def __init__(self, pts, r):
-        self.a, self.d, self.r = pts[:-1], np.diff(pts, axis=0), r
-        self.len2 = (self.d ** 2).sum(-1)
-        self.cell = 2 * r + max(float(np.sqrt(self.len2.max())), 1e-3)
-        lo = np.floor((np.minimum(pts[:-1], pts[1:]) - r) / self.cell).astype(np.int64)      # (S, 2) cell range
-        hi = np.floor((np.maximum(pts[:-1], pts[1:]) + r) / self.cell).astype(np.int64)
-        keys, segs = [], []
+    def __init__(self, a, b, cell, grow=0.0):
+        self.cell = cell
+        self.origin = np.minimum(a, b).min(0) - grow - cell                      # one spare cell on every side
+        lo = np.floor((np.minimum(a, b) - grow - self.origin) / cell).astype(np.int64)   # (S, 2) cell ranges
+        hi = np.floor((np.maximum(a, b) + grow - self.origin) / cell).astype(np.int64)
+        self.nx, self.ny = int(hi[:, 0].max()) + 2, int(hi[:, 1].max()) + 2
+        cells, segs = [], []
         for dx in range(int((hi - lo)[:, 0].max()) + 1):
             for dy in range(int((hi - lo)[:, 1].max()) + 1):
                 ok = (lo[:, 0] + dx <= hi[:, 0]) & (lo[:, 1] + dy <= hi[:, 1])
-                keys.append(self._key(lo[ok, 0] + dx, lo[ok, 1] + dy))
+                cells.append((lo[ok, 1] + dy) * self.nx + lo[ok, 0] + dx)
                 segs.append(np.flatnonzero(ok))
-        keys, segs = np.concatenate(keys), np.concatenate(segs)
-        order = np.argsort(keys, kind="stable")
-        self.keys, self.segs = keys[order], segs[order]
+        cells, segs = np.concatenate(cells), np.concatenate(segs)
+        order = np.lexsort((segs, cells))                                        # by cell, then segment index
+        self.segs = segs[order]
+        self.start = np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=self.nx * self.ny))])
 
-    @staticmethod
-    def _key(ix, iy):
-        return (ix + (1 << 31)) * (1 << 32) + (iy + (1 << 31))
+    def pairs(self, q, reach=0):
+        """(point, segment) index pairs for points q (n, 2)."""
+        ij = np.floor((np.nan_to_num(q, nan=-1e18) - self.origin) / self.cell)
+        ix, iy = np.clip(ij[:, 0], -1, self.nx).astype(np.int64), np.clip(ij[:, 1], -1, self.ny).astype(np.int64)
+        points, segs = [], []
+        for dy in range(-reach, reach + 1):
+            for dx in range(-reach, reach + 1):
+                cx, cy = ix + dx, iy + dy
+                on = (cx >= 0) & (cx < self.nx) & (cy >= 0) & (cy < self.ny)
+                cell = np.where(on, cy * self.nx + cx, 0)
+                lo, count = self.start[cell], np.where(on, self.start[cell + 1] - self.start[cell], 0)
+                points.append(np.repeat(np.arange(len(q)), count))
+                segs.append(self.segs[np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())])
+        return np.concatenate(points), np.concatenate(segs)
+
+
+class _Polyline:
+    """The route centerline (C, 2) for many point queries. project(): shapely LineString.project, the arc length of
+    the nearest point (first segment on ties); within(): Euclidean distance <= r (shapely Point.distance). Both look
+    only at the segments listed in a grid around each point (see _SegmentGrid), with proofs of completeness below."""
+
+    def __init__(self, pts, r):
+        a, d = pts[:-1], np.diff(pts, axis=0)                                    # (S, 2) segments a -> a + d
+        self.ax, self.ay, self.dx, self.dy, self.r = a[:, 0].copy(), a[:, 1].copy(), d[:, 0].copy(), d[:, 1].copy(), r
+        len2 = (d ** 2).sum(-1)
+        self.seg_len = np.sqrt(len2)
+        self.inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
+        self.seg_start = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
+        longest = max(float(self.seg_len.max()), 1e-3)
+        # within r: every segment within r of a point is listed in the point's own cell (bounding boxes grown by r)
+        self.near = _SegmentGrid(pts[:-1], pts[1:], 2 * r + longest, grow=r)
+        # projection: a nearest point found within one cell side lies in the 3 x 3 cells around the point's cell
+        self.around = _SegmentGrid(pts[:-1], pts[1:], max(4.0, 2 * longest))
+
+    def _foot(self, qx, qy, seg):
+        """Squared distance and segment fraction of the nearest point of segment seg to (qx, qy) (pairs)."""
+        rx, ry = qx - self.ax[seg], qy - self.ay[seg]
+        dx, dy = self.dx[seg], self.dy[seg]
+        frac = np.clip((rx * dx + ry * dy) * self.inv_len2[seg], 0.0, 1.0)
+        ex, ey = rx - frac * dx, ry - frac * dy
+        return ex * ex + ey * ey, frac
+
+    def project(self, q):
+        """(n, 2) points -> (n,) arc length of the nearest point on the polyline."""
+        n, qx, qy = len(q), q[:, 0].copy(), q[:, 1].copy()
+        point, seg = self.around.pairs(q, reach=1)
+        d2, _ = self._foot(qx[point], qy[point], seg)
+        best_d2, best = np.full(n, np.inf), np.full(n, len(self.ax))
+        np.minimum.at(best_d2, point, d2)
+        tie = d2 == best_d2[point]                                               # the nearest, then the first
+        np.minimum.at(best, point[tie], seg[tie])
+        far = np.flatnonzero(~(best_d2 <= self.around.cell ** 2))                # not proven nearest: all segments
+        if len(far):
+            s_all = np.arange(len(self.ax))
+            d2, _ = self._foot(np.repeat(qx[far], len(s_all)), np.repeat(qy[far], len(s_all)), np.tile(s_all, len(far)))
+            best[far] = np.argmin(np.nan_to_num(d2, nan=np.inf).reshape(len(far), -1), axis=1)
+        _, frac = self._foot(qx, qy, best)
+        return self.seg_start[best] + frac * self.seg_len[best]
 
     def within(self, q):
-        """(n, 2) points -> (n,) bool: Euclidean distance to the polyline <= r (shapely Point.distance)."""
-        cell = np.floor(np.nan_to_num(q, nan=1e15) / self.cell).astype(np.int64)
-        key = self._key(cell[:, 0], cell[:, 1])
-        lo, hi = np.searchsorted(self.keys, key, "left"), np.searchsorted(self.keys, key, "right")
-        count = hi - lo
-        point = np.repeat(np.arange(len(q)), count)                               # (pairs,) point of each pair
-        seg = self.segs[np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())]
-        rel = q[point] - self.a[seg]
-        f = np.clip((rel * self.d[seg]).sum(-1) / np.maximum(self.len2[seg], 1e-300), 0.0, 1.0)
-        gap = rel - f[:, None] * self.d[seg]
+        """(n, 2) points -> (n,) bool: Euclidean distance to the polyline <= r."""
+        point, seg = self.near.pairs(q)
+        d2, _ = self._foot(q[:, 0][point], q[:, 1][point], seg)
         out = np.zeros(len(q), bool)
-        out[point[np.hypot(gap[:, 0], gap[:, 1]) <= self.r]] = True
+        out[point[np.sqrt(d2) <= self.r]] = True
         return out
 
 
@@ -548,13 +591,14 @@ def _ego_areas(sc: _Scene, corners, center, rear):
                 centre_junction=centre_junction.reshape(k, t))
 
 
-def _contacts(sc, center, cos, sin, shift, f_idx):
+def _contacts(sc, center, cos, sin, shift, f_idx, first_frame=0):
     """All (k, t, f, m) with the ego box at step t shifted by shift[..., f, :] overlapping object m at frame
-    t + f_idx[f]. Prefilters: the envelope of all K ego centres per (t, f), then bounding circles; exact test: SAT."""
+    first_frame + t + f_idx[f]. Prefilters: the envelope of all K ego centres per (t, f), then bounding circles;
+    exact test: SAT."""
     (k, t_n), f_n = center.shape[:2], len(f_idx)
     centers = center[:, :, None, :] + shift                                      # (K, T, F, 2)
     cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)      # (K, T*F)
-    frame = (np.arange(t_n)[:, None] + f_idx[None, :]).ravel()                   # (T*F,)
+    frame = (first_frame + np.arange(t_n)[:, None] + f_idx[None, :]).ravel()     # (T*F,)
     ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]              # (M, T*F), absent = far away
     rad, hits = math.hypot(sc.ego_hl, sc.ego_hw) + sc.obj_radius + 1e-6, []
     x_lo, x_hi, y_lo, y_hi = np.fmin.reduce(cx), np.fmax.reduce(cx), np.fmin.reduce(cy), np.fmax.reduce(cy)  # NaN-safe
@@ -578,15 +622,36 @@ def _first_contact_rule(k, m, ki, si, mi, bad):
     return bad & (si < first_harmless[ki * m + mi])
 
 
-def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
+TTC_PROJECTIONS = np.arange(0, 10, 3)                                           # f = 0, 3, 6, 9 steps ahead
+
+
+def _all_contacts(sc, states, center, cos, sin, n_ttc):
+    """The box-object contacts both NC and TTC need, found once: TTC's (k, t, f, m) for steps t < n_ttc, each box
+    moved by speed * (cos h, sin h) * 0.1 f against frame t + f; NC's (k, t, m) are the unmoved boxes (f = 0) at
+    all steps. Returns (ttc contacts, nc contacts)."""
+    speed = np.hypot(states[:, :n_ttc, VX], states[:, :n_ttc, VY])              # (K, T)
+    c, s = cos[:, :n_ttc], sin[:, :n_ttc]
+    shift = np.stack([c * speed, s * speed], -1)[:, :, None, :] * (TTC_PROJECTIONS * DT)[:, None]   # (K, T, F, 2)
+    ttc = _contacts(sc, center[:, :n_ttc], c, s, shift, TTC_PROJECTIONS)
+    unmoved = ttc[2] == 0
+    nc = [z[unmoved] for z in ttc]
+    if n_ttc < states.shape[1]:                                                   # v2: NC's steps beyond TTC's
+        ki, ti, fi, mi = _contacts(sc, center[:, n_ttc:], cos[:, n_ttc:], sin[:, n_ttc:], np.zeros((1, 2)),
+                                   np.array([0]), first_frame=n_ttc)
+        nc = [np.concatenate(z) for z in zip(nc, (ki, ti + n_ttc, fi, mi))]
+    return ttc, nc
+
+
+def no_at_fault_collisions(sc, states, cos, sin, center, at_risk, contacts):
     """NC (PDMScorer._calculate_no_at_fault_collision): at every step 0..40 the ego box meets the objects of the same
     10 Hz frame. Type by precedence (pdm_scorer_utils.get_collision_type): stopped ego (<= 0.05 m/s), stopped track
     (static type or first-seen speed <= 0.05), rear (centroid > 150 deg off the heading, seen from the rear axle),
     front (front edge FL-FR touches), lateral. At fault: front, stopped track, or lateral while in multiple lanes /
     off-road; value 0 for agents, 0.5 for static objects, NC = min. A token whose first contact is not at fault is
-    ignored for the rest of that proposal. Returns NC (K,)."""
+    ignored for the rest of that proposal. contacts: (k, t, f, m) of the boxes meeting objects (f = 0). Returns NC
+    (K,)."""
     k, m, nc = states.shape[0], len(sc.obj_hl), np.ones(states.shape[0])
-    ki, ti, _, mi = _contacts(sc, center, cos, sin, np.zeros((1, 2)), np.array([0]))  # contacts at f = 0
+    ki, ti, _, mi = contacts
     st, obj = states[ki, ti], sc.obj_xy[mi, ti]
     ego_stopped = np.hypot(st[:, VX], st[:, VY]) <= CFG.stopped_speed
     behind = _relative_angle(st[:, X], st[:, Y], st[:, HEADING], obj[:, 0], obj[:, 1]) > np.deg2rad(150)
@@ -602,17 +667,15 @@ def no_at_fault_collisions(sc, states, cos, sin, center, at_risk):
     return nc
 
 
-def time_to_collision(sc, states, cos, sin, center, at_risk_or_junction):
+def time_to_collision(sc, states, at_risk_or_junction, contacts):
     """TTC (PDMScorer._calculate_ttc): for each step t of the given states (v1.1: 0..40, v2: 0..31) and f = 0, 3, 6,
     9 the ego box, moved by speed * (cos h, sin h) * 0.1 f, meets the objects of frame t + f. Steps with ego speed
     < 5e-3 are skipped. Violation if the object's centroid is ahead (< 30 deg from the unshifted rear axle) or, while
     in multiple lanes / off-road / rear axle in an intersection, not behind (<= 150 deg); otherwise the token is
-    ignored for the rest of that proposal. Returns TTC (K,)."""
-    k, m, f_idx = states.shape[0], len(sc.obj_hl), np.arange(0, 10, 3)
-    ttc, speed = np.ones(k), np.hypot(states[..., VX], states[..., VY])          # (K, T)
-    shift = np.stack([cos * speed, sin * speed], -1)[:, :, None, :] * (f_idx * DT)[:, None]   # (K, T, F, 2)
-    ki, ti, fi, mi = _contacts(sc, center, cos, sin, shift, f_idx)
-    keep = speed[ki, ti] >= CFG.ttc_stopped_speed
+    ignored for the rest of that proposal. contacts: (k, t, f, m) from _all_contacts. Returns TTC (K,)."""
+    k, m, f_idx = states.shape[0], len(sc.obj_hl), TTC_PROJECTIONS
+    ttc, ki, ti, fi, mi = np.ones(k), *contacts
+    keep = np.hypot(states[ki, ti, VX], states[ki, ti, VY]) >= CFG.ttc_stopped_speed
     ki, ti, fi, mi = ki[keep], ti[keep], fi[keep], mi[keep]
     st, obj = states[ki, ti], sc.obj_xy[mi, ti + f_idx[fi]]
     ang = _relative_angle(st[:, X], st[:, Y], st[:, HEADING], obj[:, 0], obj[:, 1])
@@ -662,7 +725,7 @@ def lane_keeping(sc, center, centre_junction):
     an INTERSECTION polygon are skipped without a reset. LK = 0 once the counter reaches 20 (2 s), else 1."""
     limit, steps = CFG.lane_keeping
     k, t = center.shape[:2]
-    far = ~sc.near_centerline.within(center.reshape(-1, 2)).reshape(k, t)
+    far = ~sc.centerline.within(center.reshape(-1, 2)).reshape(k, t)
     count = np.cumsum(far & ~centre_junction, axis=1)                            # deviating steps so far
     last_reset = np.maximum.accumulate(np.where(~far & ~centre_junction, count, 0), axis=1)
     return np.where((count - last_reset).max(axis=1) >= steps, 0.0, 1.0)
@@ -672,12 +735,7 @@ def progress_raw(sc, center):
     """EP raw progress (PDMScorer._calculate_progress): arc length of the box centre at t = 40 minus t = 0 (the
     shared logged start, projected once) along the centerline (shapely LineString.project: nearest point, first
     segment on ties), clipped at 0."""
-    pts = np.concatenate([center[:1, 0], center[:, -1]])                          # (1 + K, 2)
-    rx, ry = pts[:, :1] - sc.seg_a[:, 0], pts[:, 1:] - sc.seg_a[:, 1]             # (1 + K, S)
-    frac = np.clip((rx * sc.seg_d[:, 0] + ry * sc.seg_d[:, 1]) * sc.seg_inv_len2, 0.0, 1.0)
-    ex, ey = rx - frac * sc.seg_d[:, 0], ry - frac * sc.seg_d[:, 1]
-    seg = np.argmin(np.nan_to_num(ex * ex + ey * ey, nan=np.inf), axis=1)
-    arc = sc.seg_start[seg] + frac[np.arange(len(seg)), seg] * sc.seg_len[seg]
+    arc = sc.centerline.project(np.concatenate([center[:1, 0], center[:, -1]]))     # (1 + K,)
     return np.clip(arc[1:] - arc[0], 0.0, None)
 
 
@@ -795,16 +853,15 @@ def _score_states(sc: _Scene, states, history=True):
     corners, center, cos, sin = _ego_geometry(states, sc.ego_hl, sc.ego_hw, sc.ego_c)
     areas = _ego_areas(sc, corners, center, states[..., :2])
     at_risk = areas["multiple"] | areas["non_drivable"]
-    met = dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk),
-               dac=drivable_area_compliance(areas["non_drivable"]), progress=progress_raw(sc, center))
-    ttc_risk = at_risk | areas["rear_junction"]
+    n_ttc = N_STATES if sc.version == "v1.1" else CFG.ttc_steps_v2
+    ttc_contacts, nc_contacts = _all_contacts(sc, states, center, cos, sin, n_ttc)
+    met = dict(nc=no_at_fault_collisions(sc, states, cos, sin, center, at_risk, nc_contacts),
+               dac=drivable_area_compliance(areas["non_drivable"]), progress=progress_raw(sc, center),
+               ttc=time_to_collision(sc, states, at_risk | areas["rear_junction"], ttc_contacts))
     if sc.version == "v1.1":
-        met.update(ttc=time_to_collision(sc, states, cos, sin, center, ttc_risk), c=comfort(states),
-                   ddc=driving_direction_compliance(center, areas["oncoming"]))
+        met.update(c=comfort(states), ddc=driving_direction_compliance(center, areas["oncoming"]))
         return met
-    t = CFG.ttc_steps_v2
-    met.update(ttc=time_to_collision(sc, states[:, :t], cos[:, :t], sin[:, :t], center[:, :t], ttc_risk[:, :t]),
-               ddc=driving_direction_compliance(center, areas["oncoming"] & ~areas["centre_junction"]),
+    met.update(ddc=driving_direction_compliance(center, areas["oncoming"] & ~areas["centre_junction"]),
                tlc=traffic_light_compliance(sc, corners, center, cos, sin),
                lk=lane_keeping(sc, center, areas["centre_junction"]),
                hc=history_comfort(sc, states, sc.ego_c) if history else np.ones(len(states)))

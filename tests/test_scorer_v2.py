@@ -265,7 +265,7 @@ def test_lane_keeping_pauses_in_intersections_without_reset():
     sc = scorer._prepare(_off_centre_scene(junction=(10.9, 32.0)), "v2")
     center = scorer._ego_geometry(scorer.simulate(_off_centre_scene(), const(10.0)[None]))[1]
     assert np.allclose(center[0, :, 0], 1.461 + np.arange(41), atol=1e-9)
-    assert sc.near_centerline.within(center[0]).sum() == 0      # never within 0.5 m
+    assert sc.centerline.within(center[0]).sum() == 0      # never within 0.5 m
 
 
 def _oncoming_scene(junction=False, v0=10.0):
@@ -673,7 +673,7 @@ def test_point_to_polyline_distance_matches_shapely():
         s = np.cumsum(rng.uniform(0.0 if i % 3 == 0 else 0.3, 2.0, 120))
         pts = np.stack([30 * np.sin(s / (20 + 10 * i)) + 5 * i, s * 0.7, np.zeros(120)], -1)[:, :2]
         pts += rng.normal(0, 0.05, pts.shape) * (i % 2)
-        near = scorer._NearPolyline(pts, 0.5)
+        near = scorer._Polyline(pts, 0.5)
         q = pts[rng.integers(0, len(pts), 5000)] + rng.normal(0, 0.6, (5000, 2))
         got = near.within(q)
         dist = shapely.distance(shapely.points(q), shapely.LineString(pts))
@@ -682,4 +682,4 @@ def test_point_to_polyline_distance_matches_shapely():
         total += len(q)
         assert 0.2 < want.mean() < 0.9
     assert total == 50000 and disagree == 0
-    assert not scorer._NearPolyline(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.5).within(np.array([[np.nan, 0.0]]))[0]
+    assert not scorer._Polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.5).within(np.array([[np.nan, 0.0]]))[0]
