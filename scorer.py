@@ -315,9 +315,10 @@ def _history_states(c: MetricCache):
 
 
 def _prepare(c: MetricCache, version: str = "v1.1") -> _Scene:
-    """Validate, then return the per-scene precomputation memoised on the cache (rebuilt if any input changed)."""
-    key = hash(pickle.dumps({k: v for k, v in c.validate().__dict__.items() if k not in ("_prep", "reference")}))
+    """The per-scene precomputation memoised on the cache, rebuilt (after validation) if any input changed."""
+    key = hash(pickle.dumps({k: v for k, v in c.__dict__.items() if k not in ("_prep", "reference")}))
     if c.__dict__.get("_prep", (None,))[0] != key:
+        c.validate()
         c.__dict__["_prep"] = (key, {})
     scenes = c.__dict__["_prep"][1]
     if version not in scenes:
@@ -398,6 +399,7 @@ class _Points:
         key = key.astype(np.uint16)
         self.order = np.argsort(key, kind="stable")                              # radix sort for uint16
         self.key, self.sx, self.sy = key[self.order], flat[self.order, 0], flat[self.order, 1]
+        self.hull = np.r_[np.fmin.reduce(flat, axis=0), np.fmax.reduce(flat, axis=0)]   # bounding box (NaN-safe)
 
     def _bin(self, x):
         """The bin of one coordinate (as the keys: x - x0 clipped to 0..65535, truncated)."""
@@ -406,6 +408,8 @@ class _Points:
     def inside(self, poly: _Polygon):
         """(N,) bool in the original order: strictly inside the polygon."""
         bbox, out = poly.bbox, np.zeros(self.sx.shape, bool)
+        if not (bbox[0] < self.hull[2] and bbox[2] > self.hull[0] and bbox[1] < self.hull[3] and bbox[3] > self.hull[1]):
+            return out                                                           # no point can be inside
         lo = np.searchsorted(self.key, self._bin(bbox[0]), "left")
         hi = np.searchsorted(self.key, self._bin(bbox[2]), "right")
         sx, sy = self.sx[lo:hi], self.sy[lo:hi]
@@ -919,9 +923,20 @@ def _check_rows(trajectories):
     return np.where(valid[:, None, None], arr.reshape(-1, 8, 3), 0.0), valid
 
 
-def _metrics_in_chunks(cache, sc, traj, history=True):
-    """_score_states of all K candidates, CFG.chunk at a time, concatenated."""
-    parts = [_score_states(sc, simulate(cache, traj[i:i + CFG.chunk]), history) for i in range(0, len(traj), CFG.chunk)]
+def _metrics_in_chunks(cache, sc, traj, history=True, previous=None):
+    """_score_states of all K candidates, CFG.chunk at a time, concatenated. previous: (ego, plans (K or 1, 8, 3))
+    of the previous frame, simulated from that ego, for v2's EC (met["ec"])."""
+    parts, prev_once = [], None
+    if previous is not None and len(previous[1]) == 1:
+        prev_once = simulation.simulate(previous[0], previous[1], cache.ego_wheel_base)
+    for i in range(0, len(traj), CFG.chunk):
+        states = simulate(cache, traj[i:i + CFG.chunk])
+        met = _score_states(sc, states, history)
+        if previous is not None:
+            prev = prev_once if prev_once is not None else \
+                simulation.simulate(previous[0], previous[1][i:i + CFG.chunk], cache.ego_wheel_base)
+            met["ec"] = two_frame_extended_comfort(states, prev)[0]
+        parts.append(met)
     keys = parts[0].keys() if parts else ("nc",)
     return {key: np.concatenate([p[key] for p in parts]) if parts else np.zeros(0) for key in keys}
 
@@ -1014,20 +1029,18 @@ def _score_v2(cache, traj, valid, ep_mode, human, previous, human_filter):
     sc = _prepare(cache, "v2")
     ref = _reference_metrics(cache, sc)
     ref_raw = float(ref["progress"][0] * _product_v2(ref)[0])
-    met = _metrics_in_chunks(cache, sc, traj)
+    prev = None
+    if previous is not None:
+        plans, ok, prev_ego = _previous_states(previous, len(traj))
+        valid &= ok if len(ok) == len(traj) else ok[0]
+        prev = (prev_ego, plans)
+    met = _metrics_in_chunks(cache, sc, traj, previous=prev)
     if len(traj):
         valid &= np.all([np.isfinite(v) for v in met.values()], axis=0)
+    ec = met.pop("ec", None)
     raw = met["progress"] * _product_v2(met)
     norm = np.maximum(raw, ref_raw) if ep_mode == "pairwise" else np.full(len(raw), max([ref_raw, *raw[valid]]))
     met["ep"] = _ep_v2(met, norm)
-    ec = None
-    if previous is not None:
-        plans, ok, prev_ego = _previous_states(previous, len(traj))
-        prev = simulation.simulate(prev_ego, plans, cache.ego_wheel_base)
-        cur = np.concatenate([simulate(cache, traj[i:i + CFG.chunk]) for i in range(0, len(traj), CFG.chunk)]) \
-            if len(traj) else np.zeros((0, N_STATES, 11))
-        ec = two_frame_extended_comfort(cur, prev)[0]
-        valid &= ok if len(ok) == len(traj) else ok[0]
     raw_result = _results_v2(met, ec, valid)
     if human is None or not human_filter:
         raw_result.human = None if human is None else _human_metrics(cache, sc, human)
@@ -1178,7 +1191,7 @@ def benchmark_scene(seed=0) -> MetricCache:
     """Synthetic 2-lane road with a 0.5 m shoulder: 10 sections x (1 roadblock + 2 lanes) = 30 map polygons, and 24
     objects: 12 vehicles in both lanes (4..14 m/s, >= 12 m from the ego), 4 pedestrians and 4 cyclists beside the
     road, 2 cones and 2 barriers on the shoulders; ego at 10 m/s in the right lane. For v2 (v1.1 ignores them): 1.5 s
-    of past at 10 m/s and a light on the right lane at 70..100 m that turns red at 2.5 s."""
+    of past at 10 m/s and a light on the right lane at 40..70 m that turns red at 2.5 s."""
     rng, x0s = np.random.default_rng(seed), -50.0 + 30 * np.arange(10)
     box = lambda x, y0, y1: np.array([[x, y0], [x + 30, y0], [x + 30, y1], [x, y1]], np.float64)
     lanes, ids = [box(x, y, y + 3.5) for x in x0s for y in (-1.75, 1.75)], [f"lane_{i}" for i in range(20)]
@@ -1196,8 +1209,8 @@ def benchmark_scene(seed=0) -> MetricCache:
     past = np.array([[-10.0 * t, 0, 0, 10.0, 0, 0, 0] for t in (1.5, 1.0, 0.5)])
     return MetricCache(np.array([0, 0, 0, 10.0, 0, 0, 0]), [f"obj_{m}" for m in range(len(spec))],
                        [t[0] for t in spec], boxes, np.ones(boxes.shape[:2], bool), [box(x, -2.25, 5.75) for x in x0s],
-                       ["ROADBLOCK"] * 10, lanes, ids, ids[::2], cl, light_lane_ids=["lane_8"],
-                       light_polygons=[lanes[8]], light_red=np.arange(11)[None] >= 5, past_ego_states=past)
+                       ["ROADBLOCK"] * 10, lanes, ids, ids[::2], cl, light_lane_ids=["lane_6"],
+                       light_polygons=[lanes[6]], light_red=np.arange(11)[None] >= 5, past_ego_states=past)
 
 
 def _benchmark_candidates(n=8192, seed=1):

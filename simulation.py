@@ -111,18 +111,18 @@ def _fit_profiles(poses):
     # Curvature: minimise sum (v_i dt k_i - dh_i)^2 + (lambda/dt^2) sum (k_i - k_{i-1})^2 + eps k_0^2 over the
     # profile k itself (same minimiser as NAVSIM's pinv over (k0, rates)); tridiagonal -> Thomas algorithm.
     w, mu, n = v * DT, TRACKER.fit_penalties[1] / DT ** 2, v.shape[1]
-    diag, rhs = w * w + 2 * mu, w * wrap(np.diff(poses[..., 2], axis=1))
-    diag[:, 0] += TRACKER.fit_penalties[2] - mu
-    diag[:, -1] -= mu
-    cp, dp, kappa = np.empty_like(w), np.empty_like(w), np.empty_like(w)
-    cp[:, 0], dp[:, 0] = -mu / diag[:, 0], rhs[:, 0] / diag[:, 0]
+    diag, rhs = (w * w + 2 * mu).T, (w * wrap(np.diff(poses[..., 2], axis=1))).T   # (40, K): one row per step
+    diag[0] += TRACKER.fit_penalties[2] - mu
+    diag[-1] -= mu
+    cp, dp, kappa = np.empty_like(diag), np.empty_like(diag), np.empty_like(diag)
+    cp[0], dp[0] = -mu / diag[0], rhs[0] / diag[0]
     for i in range(1, n):
-        den = diag[:, i] + mu * cp[:, i - 1]
-        cp[:, i], dp[:, i] = -mu / den, (rhs[:, i] + mu * dp[:, i - 1]) / den
-    kappa[:, -1] = dp[:, -1]
+        den = diag[i] + mu * cp[i - 1]
+        cp[i], dp[i] = -mu / den, (rhs[i] + mu * dp[i - 1]) / den
+    kappa[-1] = dp[-1]
     for i in range(n - 2, -1, -1):
-        kappa[:, i] = dp[:, i] - cp[:, i] * kappa[:, i + 1]
-    return v, kappa
+        kappa[i] = dp[i] - cp[i] * kappa[i + 1]
+    return v, kappa.T
 
 
 # ------------------------------------------------------------------------------------------------ tracking
@@ -145,7 +145,8 @@ def simulate_poses(ego, ref, wheel_base):
     keep_a, keep_d = DT / (DT + TRACKER.tau[0]), DT / (DT + TRACKER.tau[1])     # first-order lags
     x, y, h, v, a = (np.array(ego[i], np.float64).repeat(k) for i in (X, Y, HEADING, VX, AX))
     d, w, tan_d = np.zeros(k), np.zeros(k), np.zeros(k)
-    out = {i: [] for i in (X, Y, HEADING, VX, AX, STEER, STEER_RATE, YAW_RATE, YAW_ACC)}
+    columns = (X, Y, HEADING, VX, AX, STEER, STEER_RATE, YAW_RATE, YAW_ACC)
+    out = []                                                                    # per step: the 9 columns
     for t in range(N_STATES - 1):
         hr = ref_h[t]
         e_lat = -(x - ref_x[t]) * sin_r[t] + (y - ref_y[t]) * cos_r[t]
@@ -175,14 +176,11 @@ def simulate_poses(ego, ref, wheel_base):
         d = np.minimum(np.maximum(d + rate * DT, -TRACKER.max_steering), TRACKER.max_steering)
         tan_d = np.tan(d)
         w_new = v * tan_d / L
-        for i, val in ((X, x), (Y, y), (HEADING, h), (VX, v), (AX, a_new), (STEER, d), (STEER_RATE, rate),
-                       (YAW_RATE, w_new), (YAW_ACC, (w_new - w) / DT)):
-            out[i].append(val)
+        out.append((x, y, h, v, a_new, d, rate, w_new, (w_new - w) / DT))
         a, w = a_new, w_new
     s = np.zeros((k, N_STATES, 11))
     s[:, 0, :7] = ego
-    for i, vals in out.items():
-        s[:, 1:, i] = np.stack(vals, axis=1)
+    s[:, 1:, columns] = np.array(out).transpose(2, 0, 1)                        # (40, 9, K) -> (K, 40, 9)
     return s
 
 
