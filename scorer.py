@@ -382,7 +382,8 @@ class _Polygon:
 
     def inside(self, x, y):
         """(m,) bool: points (strictly within the bounding box) strictly inside the polygon."""
-        code = self.grid[((y - self.bbox[1]) / self.h).astype(np.intp), ((x - self.bbox[0]) / self.h).astype(np.intp)]
+        row, col = ((y - self.bbox[1]) / self.h).astype(np.intp), ((x - self.bbox[0]) / self.h).astype(np.intp)
+        code = self.grid.take(row * self.grid.shape[1] + col)
         out = code == 1
         unsure = np.flatnonzero(code == 2)
         if len(unsure):
@@ -394,12 +395,12 @@ class _Points:
     """Points (N, 2) bucketed once by x (radix sort of 1 m bins): each polygon visits only those of its x-range."""
 
     def __init__(self, flat):
-        self.x0 = np.nanmin(flat[:, 0]) if np.isfinite(flat[:, 0]).any() else 0.0
-        key = np.clip(np.nan_to_num(flat[:, 0] - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0), 0, 65535)
-        key = key.astype(np.uint16)
+        x, y = np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
+        self.hull = np.array([np.fmin.reduce(x), np.fmin.reduce(y), np.fmax.reduce(x), np.fmax.reduce(y)])  # NaN-safe
+        self.x0 = self.hull[0] if np.isfinite(self.hull[0]) else 0.0
+        key = np.clip(np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0), 0, 65535).astype(np.uint16)
         self.order = np.argsort(key, kind="stable")                              # radix sort for uint16
-        self.key, self.sx, self.sy = key[self.order], flat[self.order, 0], flat[self.order, 1]
-        self.hull = np.r_[np.fmin.reduce(flat, axis=0), np.fmax.reduce(flat, axis=0)]   # bounding box (NaN-safe)
+        self.key, self.sx, self.sy = key[self.order], x[self.order], y[self.order]
 
     def _bin(self, x):
         """The bin of one coordinate (as the keys: x - x0 clipped to 0..65535, truncated)."""
@@ -437,7 +438,8 @@ def _box_meets_polygon(center, cos, sin, hl, hw, corners, edges):
     n = len(center)
     if n == 0:
         return np.zeros(0, bool)
-    hit = _crossing_inside(corners[..., 0].ravel(), corners[..., 1].ravel(), edges).reshape(n, 4).any(1)
+    inside = _crossing_inside(corners[..., 0].ravel(), corners[..., 1].ravel(), edges)       # (4n,) corner flags
+    hit = inside.view(np.uint32) != 0                                           # 4 flags = one word per box
     a, b = edges[:, :2], edges[:, 2:]
     length = np.hypot(*(b - a).T)
     ux, uy = np.where(length > 0, (b - a).T / np.maximum(length, 1e-300), [[1.0], [0.0]])
@@ -711,11 +713,16 @@ def traffic_light_compliance(sc, corners, center, cos, sin):
     counts) a red-light pseudo-object of that frame, i.e. the polygon of an on-route lane connector whose light is
     red; else 1. No exemption for an ego already inside the connector at t = 0."""
     tlc = np.ones(len(center))
-    lo, hi = corners.min(axis=2), corners.max(axis=2)                           # (K, T, 2) box bounding boxes
+    if not sc.lights:
+        return tlc
+    # half extents of the boxes' bounding boxes (a hair wider than the corners': a prefilter only)
+    ex = sc.ego_hl * np.abs(cos) + sc.ego_hw * np.abs(sin) + 1e-9
+    ey = sc.ego_hl * np.abs(sin) + sc.ego_hw * np.abs(cos) + 1e-9
+    cx, cy = center[..., 0], center[..., 1]
     for edges, red in sc.lights:
         bb = _bbox(edges)
-        near = (red[None, :len(red)] & (lo[..., 0] <= bb[2]) & (hi[..., 0] >= bb[0]) & (lo[..., 1] <= bb[3]) &
-                (hi[..., 1] >= bb[1]))
+        near = (red[None, :len(red)] & (cx - ex <= bb[2]) & (cx + ex >= bb[0]) & (cy - ey <= bb[3]) &
+                (cy + ey >= bb[1]))
         ki, ti = np.nonzero(near)
         hit = _box_meets_polygon(center[ki, ti], cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, corners[ki, ti],
                                  edges)
