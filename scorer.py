@@ -597,25 +597,25 @@ def _ego_areas(sc: _Scene, corners, center, rear):
                 centre_junction=centre_junction.reshape(k, t))
 
 
-def _contacts(sc, center, cos, sin, shift, f_idx, first_frame=0):
-    """All (k, t, f, m) with the ego box at step t shifted by shift[..., f, :] overlapping object m at frame
-    first_frame + t + f_idx[f]. Prefilters: the envelope of all K ego centres per (t, f), then bounding circles;
-    exact test: SAT."""
-    (k, t_n), f_n = center.shape[:2], len(f_idx)
-    centers = center[:, :, None, :] + shift                                      # (K, T, F, 2)
-    cx, cy = centers[..., 0].reshape(k, -1), centers[..., 1].reshape(k, -1)      # (K, T*F)
+def _contacts(sc, cx, cy, cos, sin, f_idx, first_frame=0):
+    """All (k, t, f, m) with the ego box of step t, its centre moved to (cx, cy)[t, f, k] (T, F, K), overlapping
+    object m at frame first_frame + t + f_idx[f]. Prefilters: the envelope of all K ego centres per (t, f), then
+    bounding circles; exact test: SAT (with the unmoved heading cos, sin (K, T))."""
+    t_n, f_n, k = cx.shape
+    cx, cy = cx.reshape(-1, k), cy.reshape(-1, k)                                # (T*F, K): row j = (t, f)
     frame = (first_frame + np.arange(t_n)[:, None] + f_idx[None, :]).ravel()     # (T*F,)
     ox, oy = sc.obj_xy_far[:, frame, 0], sc.obj_xy_far[:, frame, 1]              # (M, T*F), absent = far away
     rad, hits = math.hypot(sc.ego_hl, sc.ego_hw) + sc.obj_radius + 1e-6, []
-    x_lo, x_hi, y_lo, y_hi = np.fmin.reduce(cx), np.fmax.reduce(cx), np.fmin.reduce(cy), np.fmax.reduce(cy)  # NaN-safe
+    x_lo, x_hi = np.fmin.reduce(cx, axis=1), np.fmax.reduce(cx, axis=1)           # NaN-safe envelopes (T*F,)
+    y_lo, y_hi = np.fmin.reduce(cy, axis=1), np.fmax.reduce(cy, axis=1)
     for mm, r in enumerate(rad):
-        cols = np.flatnonzero((ox[mm] >= x_lo - r) & (ox[mm] <= x_hi + r) & (oy[mm] >= y_lo - r) & (oy[mm] <= y_hi + r))
-        dx, dy = cx[:, cols] - ox[mm, cols], cy[:, cols] - oy[mm, cols]
-        ki, jj = np.nonzero(dx * dx + dy * dy <= r * r)
-        hits.append((ki, cols[jj], np.full(len(ki), mm)))
+        rows = np.flatnonzero((ox[mm] >= x_lo - r) & (ox[mm] <= x_hi + r) & (oy[mm] >= y_lo - r) & (oy[mm] <= y_hi + r))
+        dx, dy = cx[rows] - ox[mm, rows, None], cy[rows] - oy[mm, rows, None]    # (rows, K)
+        jj, ki = np.divmod(np.flatnonzero(dx * dx + dy * dy <= r * r), k)
+        hits.append((ki, rows[jj], np.full(len(ki), mm)))
     ki, ji, mi = (np.concatenate(z) for z in zip(*hits)) if hits else (np.zeros(0, int),) * 3
     ti, fi, fr = ji // f_n, ji % f_n, frame[ji]                                  # step, projection, frame
-    d = np.stack([sc.obj_xy[mi, fr, 0] - cx[ki, ji], sc.obj_xy[mi, fr, 1] - cy[ki, ji]], -1)
+    d = np.stack([sc.obj_xy[mi, fr, 0] - cx[ji, ki], sc.obj_xy[mi, fr, 1] - cy[ji, ki]], -1)
     ok = _boxes_overlap(d, cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
                         sc.obj_hl[mi], sc.obj_hw[mi])
     return ki[ok], ti[ok], fi[ok], mi[ok]
@@ -637,13 +637,16 @@ def _all_contacts(sc, states, center, cos, sin, n_ttc):
     all steps. Returns (ttc contacts, nc contacts)."""
     speed = np.hypot(states[:, :n_ttc, VX], states[:, :n_ttc, VY])              # (K, T)
     c, s = cos[:, :n_ttc], sin[:, :n_ttc]
-    shift = np.stack([c * speed, s * speed], -1)[:, :, None, :] * (TTC_PROJECTIONS * DT)[:, None]   # (K, T, F, 2)
-    ttc = _contacts(sc, center[:, :n_ttc], c, s, shift, TTC_PROJECTIONS)
+    fdt = (TTC_PROJECTIONS * DT)[None, :, None]                                  # (1, F, 1) seconds ahead
+    cx = center[:, :n_ttc, 0].T[:, None, :] + (c * speed).T[:, None, :] * fdt    # (T, F, K) moved centres
+    cy = center[:, :n_ttc, 1].T[:, None, :] + (s * speed).T[:, None, :] * fdt
+    ttc = _contacts(sc, cx, cy, c, s, TTC_PROJECTIONS)
     unmoved = ttc[2] == 0
     nc = [z[unmoved] for z in ttc]
     if n_ttc < states.shape[1]:                                                   # v2: NC's steps beyond TTC's
-        ki, ti, fi, mi = _contacts(sc, center[:, n_ttc:], cos[:, n_ttc:], sin[:, n_ttc:], np.zeros((1, 2)),
-                                   np.array([0]), first_frame=n_ttc)
+        rest = center[:, n_ttc:].transpose(2, 1, 0)[:, :, None, :]               # (2, T', 1, K)
+        ki, ti, fi, mi = _contacts(sc, rest[0], rest[1], cos[:, n_ttc:], sin[:, n_ttc:], np.array([0]),
+                                   first_frame=n_ttc)
         nc = [np.concatenate(z) for z in zip(nc, (ki, ti + n_ttc, fi, mi))]
     return ttc, nc
 
