@@ -357,7 +357,8 @@ class _Polygon:
         self.edges = e = _ring_edges(rings)
         self.bbox = x0, y0, x1, y1 = _bbox(e)
         self.h = h = max(min_cell, math.sqrt((x1 - x0) * (y1 - y0) / max_cells))
-        nx, ny = int((x1 - x0) / h) + 1, int((y1 - y0) / h) + 1
+        self.inv_h = 1.0 / h                                                    # (rounding at a cell border is safe)
+        nx, ny = int((x1 - x0) / h) + 2, int((y1 - y0) / h) + 2                # a spare row and column
         # near cells: the neighbourhoods of samples every h / 2 along every edge (endpoints included)
         n_samples = np.ceil(np.hypot(e[:, 2] - e[:, 0], e[:, 3] - e[:, 1]) / (h / 2)).astype(np.int64) + 1
         edge = np.repeat(np.arange(len(e)), n_samples)
@@ -382,7 +383,8 @@ class _Polygon:
 
     def inside(self, x, y):
         """(m,) bool: points (strictly within the bounding box) strictly inside the polygon."""
-        row, col = ((y - self.bbox[1]) / self.h).astype(np.intp), ((x - self.bbox[0]) / self.h).astype(np.intp)
+        row = ((y - self.bbox[1]) * self.inv_h).astype(np.intp)
+        col = ((x - self.bbox[0]) * self.inv_h).astype(np.intp)
         code = self.grid.take(row * self.grid.shape[1] + col)
         out = code == 1
         unsure = np.flatnonzero(code == 2)
@@ -398,7 +400,10 @@ class _Points:
         x, y = np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
         self.hull = np.array([np.fmin.reduce(x), np.fmin.reduce(y), np.fmax.reduce(x), np.fmax.reduce(y)])  # NaN-safe
         self.x0 = self.hull[0] if np.isfinite(self.hull[0]) else 0.0
-        key = np.clip(np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0), 0, 65535).astype(np.uint16)
+        if np.isfinite(self.hull).all():                                         # x - x0 >= 0
+            key = np.minimum(x - self.x0, 65535.0).astype(np.uint16)
+        else:                                                                    # NaN / inf rows: last bin
+            key = np.clip(np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0), 0, 65535).astype(np.uint16)
         self.order = np.argsort(key, kind="stable")                              # radix sort for uint16
         self.key, self.sx, self.sy = key[self.order], x[self.order], y[self.order]
 
