@@ -268,10 +268,10 @@ class _Scene:
         self.obj_xy_far = np.where(present[..., None], self.obj_xy, 1e12)        # absent objects never meet
         self.obj_stopped = ~agent | (speed <= CFG.stopped_speed)                 # nuPlan is_track_stopped
         self.obj_value = np.where(agent, 0.0, 0.5)                               # NC value of an at-fault hit
-        holes = lambda hs, n: list(hs) + [[]] * (n - len(hs))
-        self.drivable = [_Polygon([p, *h]) for p, h in zip(c.drivable_polygons,
-                                                         holes(c.drivable_holes, len(c.drivable_polygons)))]
-        self.lanes = [_Polygon([p, *h]) for p, h in zip(c.lane_polygons, holes(c.lane_holes, len(c.lane_polygons)))]
+        drivable_holes = list(c.drivable_holes) + [[]] * (len(c.drivable_polygons) - len(c.drivable_holes))
+        lane_holes = list(c.lane_holes) + [[]] * (len(c.lane_polygons) - len(c.lane_holes))
+        self.drivable = [_Polygon([p, *h]) for p, h in zip(c.drivable_polygons, drivable_holes)]
+        self.lanes = [_Polygon([p, *h]) for p, h in zip(c.lane_polygons, lane_holes)]
         self.drivable_types = list(c.drivable_types)
         self.lane_on_route = [i in c.route_lane_ids for i in c.lane_ids]
         self.centerline = _Polyline(np.asarray(c.centerline, np.float64)[:, :2], CFG.lane_keeping[0])
@@ -403,7 +403,8 @@ class _Points:
         if np.isfinite(self.hull).all():                                         # x - x0 >= 0
             key = np.minimum(x - self.x0, 65535.0).astype(np.uint16)
         else:                                                                    # NaN / inf rows: last bin
-            key = np.clip(np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0), 0, 65535).astype(np.uint16)
+            key = np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0)
+            key = np.clip(key, 0, 65535).astype(np.uint16)
         self.order = np.argsort(key, kind="stable")                              # radix sort for uint16
         self.key, self.sx, self.sy = key[self.order], x[self.order], y[self.order]
 
@@ -414,7 +415,8 @@ class _Points:
     def inside(self, poly: _Polygon):
         """(N,) bool in the original order: strictly inside the polygon."""
         bbox, out = poly.bbox, np.zeros(self.sx.shape, bool)
-        if not (bbox[0] < self.hull[2] and bbox[2] > self.hull[0] and bbox[1] < self.hull[3] and bbox[3] > self.hull[1]):
+        hull = self.hull
+        if not (bbox[0] < hull[2] and bbox[2] > hull[0] and bbox[1] < hull[3] and bbox[3] > hull[1]):
             return out                                                           # no point can be inside
         lo = np.searchsorted(self.key, self._bin(bbox[0]), "left")
         hi = np.searchsorted(self.key, self._bin(bbox[2]), "right")
@@ -1154,8 +1156,9 @@ def _forecast_cache(cache: MetricCache) -> MetricCache:
     boxes = np.repeat(np.asarray(cache.obj_boxes, np.float64)[keep, :1], 11, axis=1)
     boxes[..., 5:7] *= agent[:, None, None]                                      # static objects do not move
     boxes[..., :2] += boxes[..., 5:7] * (np.arange(11) * 0.5)[None, :, None]
-    pick = lambda xs: [x for x, k in zip(xs, keep) if k]
-    return replace(cache, obj_tokens=pick(cache.obj_tokens), obj_types=pick(cache.obj_types), obj_boxes=boxes,
+    tokens = [x for x, k in zip(cache.obj_tokens, keep) if k]
+    types = [x for x, k in zip(cache.obj_types, keep) if k]
+    return replace(cache, obj_tokens=tokens, obj_types=types, obj_boxes=boxes,
                    obj_present=np.ones(boxes.shape[:2], bool), reference=np.zeros((8, 3)))
 
 
@@ -1185,6 +1188,11 @@ def average(results) -> dict:
     return {**avg, "n_invalid": int((~cols["valid"].astype(bool)).sum())}
 
 
+def _fmt(x):
+    """A CSV cell: empty for NaN (pandas writes NaN as an empty field), else the float's repr."""
+    return "" if np.isnan(x) else repr(float(x))
+
+
 def write_csv(path, tokens, results) -> float:
     """NAVSIM's CSV: an unnamed index column, one row per scene, then the average row (see `average`). `results`:
     one PDMResults / EPDMResults with (N,) arrays (one row per scene) or a list of per-scene results of length 1.
@@ -1192,24 +1200,28 @@ def write_csv(path, tokens, results) -> float:
     cols, columns, average_name = _columns(results)
     if len(cols["score"]) != len(tokens):
         raise ValueError(f"write_csv: {len(tokens)} tokens for {len(cols['score'])} result rows")
-    metrics, fmt = columns[2:], lambda x: "" if np.isnan(x) else repr(float(x))
+    metrics = columns[2:]
     avg = [average(results)[m] for m in metrics]
-    rows = [[i, tok, bool(cols["valid"][i])] + [fmt(cols[m][i]) for m in metrics] for i, tok in enumerate(tokens)]
+    rows = [[i, tok, bool(cols["valid"][i])] + [_fmt(cols[m][i]) for m in metrics] for i, tok in enumerate(tokens)]
     with open(path, "w", newline="") as fh:
         csv.writer(fh).writerows([[""] + list(columns)] + rows +
-                                 [[len(tokens), average_name, bool(np.all(cols["valid"]))] + [fmt(a) for a in avg]])
+                                 [[len(tokens), average_name, bool(np.all(cols["valid"]))] + [_fmt(a) for a in avg]])
     return avg[-1]
 
 
 # ------------------------------------------------------------------------------------------------ benchmark
+def _rect(x0, x1, y0, y1):
+    """An axis-aligned rectangle (4, 2)."""
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], np.float64)
+
+
 def benchmark_scene(seed=0) -> MetricCache:
     """Synthetic 2-lane road with a 0.5 m shoulder: 10 sections x (1 roadblock + 2 lanes) = 30 map polygons, and 24
     objects: 12 vehicles in both lanes (4..14 m/s, >= 12 m from the ego), 4 pedestrians and 4 cyclists beside the
     road, 2 cones and 2 barriers on the shoulders; ego at 10 m/s in the right lane. For v2 (v1.1 ignores them): 1.5 s
     of past at 10 m/s and a light on the right lane at 40..70 m that turns red at 2.5 s."""
     rng, x0s = np.random.default_rng(seed), -50.0 + 30 * np.arange(10)
-    box = lambda x, y0, y1: np.array([[x, y0], [x + 30, y0], [x + 30, y1], [x, y1]], np.float64)
-    lanes, ids = [box(x, y, y + 3.5) for x in x0s for y in (-1.75, 1.75)], [f"lane_{i}" for i in range(20)]
+    lanes, ids = [_rect(x, x + 30, y, y + 3.5) for x in x0s for y in (-1.75, 1.75)], [f"lane_{i}" for i in range(20)]
     vehicle = ("vehicle", 4.8, 2.0, (0.0, 3.5), (4, 14), (-60, 80))            # type, size, y, speed, x ranges
     beside = [("pedestrian", 0.6, 0.6, (-3.0, 7.0), (0.5, 2), (0, 100)), ("bicycle", 1.8, 0.7, (-3.0, 7.0), (1, 5),
                                                                           (0, 100))]
@@ -1223,7 +1235,8 @@ def benchmark_scene(seed=0) -> MetricCache:
     cl = np.stack([np.arange(-50, 250.0), np.zeros(300), np.zeros(300)], 1)
     past = np.array([[-10.0 * t, 0, 0, 10.0, 0, 0, 0] for t in (1.5, 1.0, 0.5)])
     return MetricCache(np.array([0, 0, 0, 10.0, 0, 0, 0]), [f"obj_{m}" for m in range(len(spec))],
-                       [t[0] for t in spec], boxes, np.ones(boxes.shape[:2], bool), [box(x, -2.25, 5.75) for x in x0s],
+                       [t[0] for t in spec], boxes, np.ones(boxes.shape[:2], bool),
+                       [_rect(x, x + 30, -2.25, 5.75) for x in x0s],
                        ["ROADBLOCK"] * 10, lanes, ids, ids[::2], cl, light_lane_ids=["lane_6"],
                        light_polygons=[lanes[6]], light_red=np.arange(11)[None] >= 5, past_ego_states=past)
 
@@ -1267,8 +1280,8 @@ def main(cfg: Config):
                 res = score(cache, cands[:k], version=version, **kw)
                 runs.append((time.perf_counter() - w0, time.process_time() - c0))
             wall, cpu = np.array(runs).T
-            print(f"{version:>4} K={k:5d}: {k / np.median(cpu):6.0f} traj/s per CPU-second median ({k / cpu.min():6.0f} "
-                  f"best); wall clock {k / np.median(wall):6.0f} median ({1e3 * np.median(wall):7.1f} ms per call); "
+            print(f"{version:>4} K={k:5d}: {k / np.median(cpu):6.0f} traj/s per CPU-second median "
+                  f"({k / cpu.min():6.0f} best); wall clock {k / np.median(wall):6.0f} median ({1e3 * np.median(wall):7.1f} ms per call); "
                   f"mean score {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k}")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 

@@ -1,5 +1,6 @@
 """Tests of scorer.py against independent truth: NAVSIM's own v1.1 scorer (golden fixture), hand-built scenes with
-sub-scores derived by hand from the rules (spec §1), shapely cross-checks of the geometry, and invariants.
+sub-scores derived by hand from the rules (NAVSIM v1.1's pdm_scorer.py), shapely cross-checks of the geometry, and
+invariants.
 
     python -m pytest -q tests/test_scorer.py
 """
@@ -174,7 +175,8 @@ def test_free_road_constant_speed_all_ones():
 
 
 def test_braking_into_stopped_car_ahead_is_at_fault():
-    """Stopped vehicle (STOPPED_TRACK, agent) -> NC 0, hence EP 0 and score 0 (spec §1.6, §1.10 consequence 2)."""
+    """Stopped vehicle (STOPPED_TRACK, agent) -> NC 0, hence EP 0 and score 0 (PDMScorer
+    ._calculate_no_at_fault_collision; _aggregate_scores masks EP with NC * DAC)."""
     cache = road(objects=[obj("stopped_car", "vehicle", 20.0, 0.0)], reference=const(10.0))
     r = one(cache, braking(10.0, 2.0))                     # stops at 25 m: too late
     assert (r["no_at_fault_collisions"], r["ego_progress"], r["score"]) == (0.0, 0.0, 0.0)
@@ -182,7 +184,8 @@ def test_braking_into_stopped_car_ahead_is_at_fault():
 
 def test_rear_ended_in_one_lane_is_not_at_fault():
     """A follower 1 m/s faster hits the ego from behind: ACTIVE_REAR -> not at fault, and at 3 m/s the 0.9 s TTC
-    projection never puts its centroid ahead of the rear axle, so TTC stays 1 (spec §1.6, §1.9)."""
+    projection never puts its centroid ahead of the rear axle, so TTC stays 1 (pdm_scorer_utils.get_collision_type,
+    PDMScorer._calculate_ttc)."""
     follower = obj("follower", "vehicle", -1.127 - 2.4 - 1.0, 0.0, vx=4.0)
     cache = road(objects=[follower], v0=3.0, reference=const(3.0))
     r = one(cache, const(3.0))
@@ -202,7 +205,7 @@ def test_lateral_contact_single_lane_not_at_fault_vs_straddling_at_fault():
     r = one(single, const(8.0))
     assert r["no_at_fault_collisions"] == 1.0                # lateral while the ego is in one lane: ignored
     # TTC looks from the *unshifted* rear axle at the neighbour's centroid 0.9 s later: same speed -> 8.7 m ahead,
-    # about 15 deg off the heading -> "ahead" -> TTC 0 (spec §1.9, §7), and score = (5 + 0 + 2) / 12
+    # about 15 deg off the heading -> "ahead" -> TTC 0 (PDMScorer._calculate_ttc), and score = (5 + 0 + 2) / 12
     assert r["time_to_collision_within_bound"] == 0.0 and r["score"] == pytest.approx(7 / 12)
     straddle = road(lanes=((-3.5, 0.0), (0.0, 3.5)), objects=[_alongside(2.0)], v0=8.0, reference=const(8.0))
     r = one(straddle, const(8.0))
@@ -306,7 +309,7 @@ def test_heading_wrap_across_pi():
 
 def test_human_row_formula():
     """Per-scene formula only: NC 1, DAC 1, EP 0.875, TTC 1, C 0.999 -> 94.8 (the paper's Human row), plus the EP
-    threshold: a best progress of <= 5 m gives EP 1 (spec §1.10, §1.12)."""
+    threshold: a best progress of <= 5 m gives EP 1 (PDMScorer._aggregate_scores)."""
     met = {"nc": np.array([1.0]), "dac": np.array([1.0]), "progress": np.array([0.875 * 6.0]),
            "ttc": np.array([1.0]), "c": np.array([0.999]), "ddc": np.array([1.0])}
     ep, total = scorer._aggregate(met, np.array([6.0]))                 # normaliser 6 m > 5 m: EP = raw / max
@@ -401,10 +404,10 @@ def test_points_on_axis_aligned_edges_are_outside():
 
 
 def test_ego_geometry_fields_take_effect():
-    """MetricCache's ego car. Default = nuPlan's Pacifica (spec §1.2: width 2 * 1.1485, front 4.049 and rear 1.127 m
-    from the rear axle, wheel base 3.089), so NAVSIM's scores stay as they are. A smaller car (the Renault Zoe of the
-    nuScenes logs: 4.084 x 1.730 m, centre 1.385 m ahead, wheel base 2.588) clears a cone beside its path, a cone
-    just ahead of where it stops and a narrow road that the Pacifica touches or leaves."""
+    """MetricCache's ego car. Default = nuPlan's Pacifica (get_pacifica_parameters: width 2 * 1.1485, front 4.049
+    and rear 1.127 m from the rear axle, wheel base 3.089), so NAVSIM's scores stay as they are. A smaller car (the
+    Renault Zoe of the nuScenes logs: 4.084 x 1.730 m, centre 1.385 m ahead, wheel base 2.588) clears a cone beside
+    its path, a cone just ahead of where it stops and a narrow road that the Pacifica touches or leaves."""
     c = road()
     assert (c.ego_length, c.ego_width, c.ego_rear_axle_to_center, c.ego_wheel_base) == (4.049 + 1.127, 2 * 1.1485,
                                                                                       (4.049 + 1.127) / 2 - 1.127, 3.089)
@@ -422,7 +425,8 @@ def test_ego_geometry_fields_take_effect():
     narrow = road(lanes=((-1.0, 1.0),), shoulder=0.0, reference=const(10.0))          # 2.0 m wide roadblock
     assert one(narrow, const(10.0))["drivable_area_compliance"] == 0.0
     assert one(small(narrow), const(10.0))["drivable_area_compliance"] == 1.0
-    # wheel base: the bicycle model's yaw rate is v tan(delta) / L with the cache's L (spec §1.3), on a 30 m arc
+    # wheel base: the bicycle model's yaw rate is v tan(delta) / L with the cache's L (batch_kinematic_bicycle.py), on
+    # a 30 m arc
     s = 6.0 * T8
     arc = np.stack([30 * np.sin(s / 30), 30 * (1 - np.cos(s / 30)), s / 30], -1)[None]
     for cache, L in ((road(v0=6.0), 3.089), (small(road(v0=6.0)), 2.588)):
@@ -451,7 +455,8 @@ def test_lqr_tracking_accuracy():
 
 
 def test_simulation_quirks_lateral_acceleration_zero_after_t0():
-    """a_y (and v_y) are the logged values at t=0 only; the bicycle model sets them to 0 afterwards (spec §1.3)."""
+    """a_y (and v_y) are the logged values at t=0 only; the bicycle model sets them to 0 afterwards
+    (batch_kinematic_bicycle.py)."""
     cache = road(v0=10.0, ego_extra=(0.3, 0.5, 1.2))                # vy, ax, ay logged
     sim = scorer.simulate(cache, np.stack([const(10.0), braking(10.0, 2.0)]))
     assert np.all(sim[:, 0, [4, 5, 6]] == [0.3, 0.5, 1.2])

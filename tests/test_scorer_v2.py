@@ -79,7 +79,8 @@ def test_golden_totals_and_max_differences(golden):
             n_rows += 1
             n_changed += any(row[k] != row["filtered"][k] for k in KEYS)
             worst = max(worst, abs(res.ego_progress[i] - row["filtered"]["ep"]), abs(res.score[i] - row["epdms"]),
-                        abs(res.unfiltered.score[i] - row["epdms_unfiltered"]), abs(res.pdm_score[i] - row["pdm_score"]))
+                        abs(res.unfiltered.score[i] - row["epdms_unfiltered"]),
+                        abs(res.pdm_score[i] - row["pdm_score"]))
     assert (len(golden), n_rows, n_changed) == (33, 335, 38)
     assert worst < 1e-12, worst
 
@@ -168,7 +169,8 @@ def connector_road(red=(True,) * 11, lc=(30.0, 40.0), on_route=True, v0=10.0, pa
     """Straight two-lane road: the ego lane is cut into lane_in (x < lc[0]), the connector lc_0 (lc[0]..lc[1]) and
     lane_out; lane_onc is the oncoming lane (off route). One traffic light on lc_0 with the given keyframe states."""
     x0, x1 = lc
-    lanes = [rect(-60, x0, -1.75, 1.75), rect(x0, x1, -1.75, 1.75), rect(x1, 200, -1.75, 1.75), rect(-60, 200, 1.75, 5.25)]
+    lanes = [rect(-60, x0, -1.75, 1.75), rect(x0, x1, -1.75, 1.75), rect(x1, 200, -1.75, 1.75),
+             rect(-60, 200, 1.75, 5.25)]
     ids = ["lane_in", "lc_0", "lane_out", "lane_onc"]
     cache = road(v0=v0, reference=const(v0))
     cache.lane_polygons, cache.lane_ids = lanes, ids
@@ -296,7 +298,8 @@ def test_oncoming_lane_in_and_outside_an_intersection():
     onc = center[:, 1] > 1.75
     assert onc.sum() > 25 and np.all(center[onc, 0] > 10.0)
     slow = _oncoming_scene(v0=4.0)
-    assert v2(slow, along(4.0 * T8, np.r_[1.5, 3.5, 3.5, 3.5, 3.5, 3.5, 3.5, 3.5])).driving_direction_compliance[0] == 0.5
+    slow_swerve = along(4.0 * T8, np.r_[1.5, 3.5, 3.5, 3.5, 3.5, 3.5, 3.5, 3.5])
+    assert v2(slow, slow_swerve).driving_direction_compliance[0] == 0.5
 
 
 def _past(v, a, lateral=0.0):
@@ -400,7 +403,8 @@ def test_human_failing_a_metric_is_forgiven():
     assert list(res.drivable_area_compliance) == [1.0, 1.0] and list(res.lane_keeping) == [1.0, 1.0]
     assert raw.score[1] == 0.0 and res.score[1] > 0.5 and list(raw.driving_direction_compliance) == [1.0, 0.0]
     assert list(res.driving_direction_compliance) == [1.0, 1.0]
-    for f in ("no_at_fault_collisions", "traffic_light_compliance", "time_to_collision_within_bound", "history_comfort"):
+    for f in ("no_at_fault_collisions", "traffic_light_compliance", "time_to_collision_within_bound",
+              "history_comfort"):
         np.testing.assert_array_equal(getattr(res, f), getattr(raw, f))
     np.testing.assert_array_equal(res.ego_progress, raw.ego_progress)             # not renormalised
     want = res.multiplicative_metrics_prod * (5 * res.ego_progress + 5 * res.time_to_collision_within_bound +
@@ -496,13 +500,15 @@ def test_interface_errors_invalid_rows_and_csv(tmp_path):
     assert rows[0] == [""] + list(scorer.CSV_COLUMNS_V2)
     assert rows[-1][1:3] == ["average_all_frames", "False"] and rows[2][3:] == [""] * 10
     ec_col = scorer.CSV_COLUMNS_V2.index("two_frame_extended_comfort") + 1
-    assert rows[4][ec_col] == "" and float(rows[-1][ec_col]) == pytest.approx(np.nanmean(res.two_frame_extended_comfort))
+    assert rows[4][ec_col] == ""
+    assert float(rows[-1][ec_col]) == pytest.approx(np.nanmean(res.two_frame_extended_comfort))
     assert avg == pytest.approx(np.mean([res.score[0], res.score[2], no_ec.score[0]]))
 
 
 @pytest.mark.parametrize("field,value", [
     ("light_red", np.ones((1, 9), bool)), ("light_polygons", [np.zeros((2, 2))]), ("light_lane_ids", ["a", "b"]),
-    ("past_ego_states", np.zeros((3, 6))), ("past_ego_states", np.full((3, 7), np.nan)), ("light_red", np.full((1, 11), 2))])
+    ("past_ego_states", np.zeros((3, 6))), ("past_ego_states", np.full((3, 7), np.nan)),
+    ("light_red", np.full((1, 11), 2))])
 def test_malformed_v2_fields_raise(field, value):
     cache = connector_road()
     cache.past_ego_states = _past([10.0] * 3, [0.0] * 3)
@@ -587,7 +593,8 @@ def test_comfort_outcomes_equal_scipy_on_golden_states(golden):
                                                                      41).all(-1).astype(float))
         sc = scorer._prepare(cache, "v2")
         s = np.concatenate([np.broadcast_to(sc.history, (len(states), 14, 11)), states], axis=1)
-        lon = s[..., scorer.AX] + cache.ego_rear_axle_to_center * (s[..., scorer.YAW_RATE] ** 2 + s[..., scorer.YAW_ACC])
+        spin = s[..., scorer.YAW_RATE] ** 2 + s[..., scorer.YAW_ACC]
+        lon = s[..., scorer.AX] + cache.ego_rear_axle_to_center * spin
         want = _scipy_comfort(lon, s[..., scorer.AY], np.hypot(s[..., scorer.AX], s[..., scorer.AY]), s[..., 2], 8, 15)
         assert np.array_equal(scorer.history_comfort(sc, states, cache.ego_rear_axle_to_center, checks=True), want)
         if kw["previous"] is not None:
