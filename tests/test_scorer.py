@@ -537,3 +537,53 @@ def test_pdm_closed_stops_at_red_light():
     ref = scorer.pdm_closed(cache)
     sim = scorer.simulate(cache, ref[None])[0]
     assert sim[-1, 0] + 4.049 < 25.5
+
+
+def test_polygon_grid_matches_shapely_in_global_coordinates():
+    """_Polygon's grid (cells known inside / outside, the exact test near edges) on long, thin, rotated and curved
+    polygons at large global offsets (NAVSIM's frame): strict containment equals shapely contains on 60,000 points,
+    including points exactly on vertices."""
+    rng = np.random.default_rng(7)
+    total = disagree = 0
+    for i in range(12):
+        theta, length, width = rng.uniform(-np.pi, np.pi), rng.uniform(20, 200), rng.uniform(2.5, 8.0)
+        s = np.linspace(0, length, 60)
+        bend = rng.uniform(-0.01, 0.01) * s ** 1.5 if i % 2 else 0.0 * s
+        centre = np.stack([s, bend], -1)
+        left, right = centre + [0, width / 2], centre - [0, width / 2]
+        ring = np.concatenate([right, left[::-1]])
+        c, sn = math.cos(theta), math.sin(theta)
+        ring = ring @ np.array([[c, sn], [-sn, c]]) + [664123.0 + 100 * i, 3998765.0]
+        poly = shapely.Polygon(ring)
+        pts = ring[rng.integers(0, len(ring), 5000)] + rng.normal(0, width / 3, (5000, 2))
+        pts[:50] = ring[rng.integers(0, len(ring), 50)]
+        got = scorer._Points(pts).inside(scorer._Polygon([ring]))
+        want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
+        near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-7
+        assert not got[:50].any() and 0.2 < want.mean() < 0.8
+        disagree += np.count_nonzero((got != want) & ~near)
+        total += len(pts)
+    assert total == 60000 and disagree == 0
+
+
+def test_centerline_projection_matches_shapely():
+    """progress_raw's projection (_Polyline.project: segments hashed into cells, the full scan for points far from
+    the line) equals shapely LineString.project on points near and far (up to 60 m) from curved polylines with
+    uneven and zero-length segments; on a tie (a point equidistant from two segments) the first one wins."""
+    rng = np.random.default_rng(8)
+    worst = 0.0
+    for i in range(8):
+        s = np.cumsum(rng.uniform(0.0 if i % 2 else 0.5, 2.0, 150))
+        offset = np.array([664123.0, 3998765.0]) if i % 3 == 0 else np.zeros(2)
+        pts = np.stack([s, 15 * np.sin(s / (15 + 5 * i))], -1) + offset
+        line = shapely.LineString(pts)
+        spread = 1 + 20 * (rng.random((3000, 1)) < 0.1)                       # 10 % of the points far away
+        q = pts[rng.integers(0, len(pts), 3000)] + rng.normal(0, 1.0, (3000, 2)) * spread
+        got = scorer._Polyline(pts, 0.5).project(q)
+        want = shapely.line_locate_point(line, shapely.points(q))
+        worst = max(worst, np.abs(got - want).max())
+    assert worst < 1e-6, worst
+    # a point on the bisector of a right angle: both legs are 1 m away; the first segment is taken
+    corner = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    assert scorer._Polyline(corner, 0.5).project(np.array([[9.0, 1.0]]))[0] == 9.0
+    assert shapely.line_locate_point(shapely.LineString(corner), shapely.Point(9.0, 1.0)) == 9.0
