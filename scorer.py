@@ -15,7 +15,6 @@ follows navsim/planning/metric_caching/metric_cache_processor.py. tests/test_sco
 golden scenes scored by NAVSIM's own code (tests/fixtures/).
 """
 import csv
-import functools
 import math
 import os
 import pickle
@@ -29,10 +28,11 @@ from typing import List, Optional
 
 import numpy as np
 
+import comfort
 import simulation
 from config import arg, parse_config
-from simulation import (AX, AY, DT, HEADING, N_STATES, VX, VY, X, Y, YAW_ACC, YAW_RATE, interpolate_poses,
-                        principal, wrap)
+from geometry import Points, Polygon, Polyline, bbox, box_meets_polygon, boxes_overlap, ring_edges
+from simulation import (DT, HEADING, N_STATES, VX, VY, X, Y, principal, wrap)
 
 # NAVSIM's object type names (navsim_scenario_utils.annotations_to_detection_tracks), minus "ego".
 OBJECT_TYPES = ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier", "czone_sign", "generic_object")
@@ -47,7 +47,7 @@ N_KEYFRAMES = {"v1.1": 11, "v2": 9}
 
 @dataclass(frozen=True)
 class PDMConfig:
-    """The constants of NAVSIM's PDMScorerConfig (pdm_scorer.py) and pdm_comfort_metrics.py."""
+    """The constants of NAVSIM's PDMScorerConfig (pdm_scorer.py); comfort.py has pdm_comfort_metrics.py's."""
     weights: tuple = (5.0, 5.0, 2.0, 0.0)        # v1.1 EP, TTC, C, DDC weights (DDC reported only)
     weights_v2: tuple = (5.0, 5.0, 2.0, 2.0, 2.0)  # v2 EP, TTC, LK, HC, EC weights
     progress_distance_threshold: float = 5.0     # m, EP normaliser threshold (strict >)
@@ -56,9 +56,6 @@ class PDMConfig:
     ddc: tuple = (10, 2.0, 6.0)                  # DDC window (steps = 1.0 s), 1 / 0.5 / 0 bounds (m)
     lane_keeping: tuple = (0.5, 20)              # LK: deviation limit (m), steps (ceil(2.0 s / 0.1 s))
     ttc_steps_v2: int = 32                       # v2 TTC ego steps 0..31 (frame t + 9 must exist among 41)
-    # comfort bounds (all strict): lon. acc min / max, |lat. acc|, |jerk|, |lon. jerk|, |yaw rate|, |yaw acc|
-    comfort_bounds: tuple = (-4.05, 2.40, 4.89, 8.37, 4.13, 0.95, 1.93)
-    ec_thresholds: tuple = (0.7, 0.5, 0.1, 0.1)  # EC: RMS of acc, jerk, yaw rate, yaw acc differences (<=)
     chunk: int = 1024                            # candidates per vectorised chunk (bounds memory at large K)
 
 
@@ -206,22 +203,6 @@ class EPDMResults:
 
 
 # ------------------------------------------------------------------------------------------------ per-scene prep
-def _ring_edges(rings):
-    """Edges (E, 4) x1, y1, x2, y2 of closed rings (exterior and holes together: the crossing parity handles holes)."""
-    out = []
-    for r in rings:
-        r = np.asarray(r, np.float64)
-        if np.array_equal(r[0], r[-1]):
-            r = r[:-1]
-        out.append(np.concatenate([r, np.roll(r, -1, axis=0)], axis=1))
-    return np.concatenate(out)
-
-
-def _bbox(edges):
-    """(4,) x_min, y_min, x_max, y_max of edges (E, 4)."""
-    return np.r_[edges[:, [0, 2]].min(), edges[:, [1, 3]].min(), edges[:, [0, 2]].max(), edges[:, [1, 3]].max()]
-
-
 def _interpolate_objects(c: MetricCache, n_key: int):
     """The first n_key keyframes -> 5 (n_key - 1) + 1 frames at 10 Hz (MetricCacheProcessor._interpolate_gt_observation:
     linear, unwrapped heading, no extrapolation; a single-keyframe track is frozen in every frame; size and velocity,
@@ -270,17 +251,17 @@ class _Scene:
         self.obj_value = np.where(agent, 0.0, 0.5)                               # NC value of an at-fault hit
         drivable_holes = list(c.drivable_holes) + [[]] * (len(c.drivable_polygons) - len(c.drivable_holes))
         lane_holes = list(c.lane_holes) + [[]] * (len(c.lane_polygons) - len(c.lane_holes))
-        self.drivable = [_Polygon([p, *h]) for p, h in zip(c.drivable_polygons, drivable_holes)]
-        self.lanes = [_Polygon([p, *h]) for p, h in zip(c.lane_polygons, lane_holes)]
+        self.drivable = [Polygon([p, *h]) for p, h in zip(c.drivable_polygons, drivable_holes)]
+        self.lanes = [Polygon([p, *h]) for p, h in zip(c.lane_polygons, lane_holes)]
         self.drivable_types = list(c.drivable_types)
         self.lane_on_route = [i in c.route_lane_ids for i in c.lane_ids]
-        self.centerline = _Polyline(np.asarray(c.centerline, np.float64)[:, :2], CFG.lane_keeping[0])
+        self.centerline = Polyline(np.asarray(c.centerline, np.float64)[:, :2], CFG.lane_keeping[0])
         self.ref_key, self.ref_metrics, self.pdm_closed = None, None, None
         if version == "v2":
             # red-light pseudo-objects: on-route connectors, frame i showing the lights of keyframe i // 5
             on_route = [i for i, lane in enumerate(c.light_lane_ids) if lane in c.route_lane_ids]
             red = np.asarray(c.light_red, bool).reshape(-1, 11)[on_route][:, np.arange(N_STATES) // 5]   # (L, 41)
-            self.lights = [(_ring_edges([c.light_polygons[i]]), r) for i, r in zip(on_route, red) if r.any()]
+            self.lights = [(ring_edges([c.light_polygons[i]]), r) for i, r in zip(on_route, red) if r.any()]
             self.history = None if c.past_ego_states is None else _history_states(c)
             self.human_key, self.human_metrics = None, None
 
@@ -290,7 +271,7 @@ def _meets_ego_at_t0(c: MetricCache, xyh0, size):
     e = np.asarray(c.ego, np.float64)
     ce, se = math.cos(e[2]), math.sin(e[2])
     centre = e[:2] + c.ego_rear_axle_to_center * np.array([ce, se])
-    return _boxes_overlap(xyh0[:, :2] - centre, ce, se, c.ego_length / 2, c.ego_width / 2,
+    return boxes_overlap(xyh0[:, :2] - centre, ce, se, c.ego_length / 2, c.ego_width / 2,
                           np.cos(xyh0[:, 2]), np.sin(xyh0[:, 2]), size[:, 0] / 2, size[:, 1] / 2)
 
 
@@ -327,227 +308,6 @@ def _prepare(c: MetricCache, version: str = "v1.1") -> _Scene:
 
 
 # ------------------------------------------------------------------------------------------------ geometry
-def _crossing_inside(qx, qy, edges):
-    """Crossing-number point-in-polygon, strict interior (points on an edge are outside, as shapely `contains`).
-    qx, qy: (n,) -> (n,) bool; edges: (E, 4) x1, y1, x2, y2 of all rings (holes flip the parity). The ray to +x
-    crosses an edge that spans the point's y half-open when the point lies left of the upward edge (cross > 0)."""
-    span = (np.minimum(edges[:, 1], edges[:, 3]) <= qy.max()) & (np.maximum(edges[:, 1], edges[:, 3]) >= qy.min())
-    odd, on_edge = np.zeros(qx.shape, bool), np.zeros(qx.shape, bool)
-    for x1, y1, x2, y2 in edges[span]:                                       # edges that can matter
-        cross = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)                # > 0: left of the edge direction
-        if y1 < y2:
-            odd ^= (y1 <= qy) & (qy < y2) & (cross > 0)
-        elif y2 < y1:
-            odd ^= (y2 <= qy) & (qy < y1) & (cross < 0)
-        zero = np.flatnonzero(cross == 0)                                    # on the edge's line: on the edge?
-        if len(zero):
-            zx, zy = qx[zero], qy[zero]
-            on_edge[zero] |= ((zx >= min(x1, x2)) & (zx <= max(x1, x2)) & (zy >= min(y1, y2)) & (zy <= max(y1, y2)))
-    return odd & ~on_edge
-
-
-class _Polygon:
-    """A map polygon (exterior ring + holes) prepared for strict point-in-polygon tests of many points: its edges,
-    bounding box, and a grid of square cells over the box, each known to lie strictly inside (1) or outside (0), or
-    to come near the boundary (2): only points in those get the exact crossing test. A cell is 'near' if it is in
-    the 3 x 3 neighbourhood of a point sampled every h / 2 along an edge, so every other cell keeps >= h / 4 from
-    the boundary and the status of its centre (scanline parity) is that of all its points."""
-
-    def __init__(self, rings, max_cells=4096, min_cell=0.25):
-        self.edges = e = _ring_edges(rings)
-        self.bbox = x0, y0, x1, y1 = _bbox(e)
-        self.h = h = max(min_cell, math.sqrt((x1 - x0) * (y1 - y0) / max_cells))
-        self.inv_h = 1.0 / h                                                    # (rounding at a cell border is safe)
-        nx, ny = int((x1 - x0) / h) + 2, int((y1 - y0) / h) + 2                # a spare row and column
-        # near cells: the neighbourhoods of samples every h / 2 along every edge (endpoints included)
-        n_samples = np.ceil(np.hypot(e[:, 2] - e[:, 0], e[:, 3] - e[:, 1]) / (h / 2)).astype(np.int64) + 1
-        edge = np.repeat(np.arange(len(e)), n_samples)
-        frac = (np.arange(n_samples.sum()) - np.repeat(np.cumsum(n_samples) - n_samples, n_samples)) / \
-            np.repeat(np.maximum(n_samples - 1, 1), n_samples)
-        sx, sy = e[edge, 0] + frac * (e[edge, 2] - e[edge, 0]), e[edge, 1] + frac * (e[edge, 3] - e[edge, 1])
-        ix, iy = np.floor((sx - x0) / h).astype(np.int64) + 1, np.floor((sy - y0) / h).astype(np.int64) + 1
-        near = np.zeros((ny + 3, nx + 3), bool)                               # padded by one cell (and rounding)
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                near[np.clip(iy + dy, 0, ny + 2), np.clip(ix + dx, 0, nx + 2)] = True
-        near = near[1:ny + 1, 1:nx + 1]
-        # the other cells: inside iff the centre is, by the parity of the edges that the row's centre line crosses
-        xc, yc = x0 + (np.arange(nx) + 0.5) * h, y0 + (np.arange(ny) + 0.5) * h
-        row, ei = np.nonzero((e[None, :, 1] > yc[:, None]) != (e[None, :, 3] > yc[:, None]))   # (row, edge) pairs
-        xi = e[ei, 0] + (yc[row] - e[ei, 1]) * (e[ei, 2] - e[ei, 0]) / (e[ei, 3] - e[ei, 1])
-        stride = (x1 - x0) / h + 3.0                                          # > any x offset in cells: row keys
-        keys = np.sort(row * stride + (xi - x0) / h + 1.0)
-        cell = np.arange(ny)[:, None] * stride + (xc[None, :] - x0) / h + 1.0
-        right = np.searchsorted(keys, (np.arange(ny)[:, None] + 1) * stride) - np.searchsorted(keys, cell, "right")
-        self.grid = np.where(near, 2, right % 2).astype(np.int8)              # (ny, nx)
-
-    def inside(self, x, y):
-        """(m,) bool: points (strictly within the bounding box) strictly inside the polygon."""
-        row = ((y - self.bbox[1]) * self.inv_h).astype(np.intp)
-        col = ((x - self.bbox[0]) * self.inv_h).astype(np.intp)
-        code = self.grid.take(row * self.grid.shape[1] + col)
-        out = code == 1
-        unsure = np.flatnonzero(code == 2)
-        if len(unsure):
-            out[unsure] = _crossing_inside(x[unsure], y[unsure], self.edges)
-        return out
-
-
-class _Points:
-    """Points (N, 2) bucketed once by x (radix sort of 1 m bins): each polygon visits only those of its x-range."""
-
-    def __init__(self, flat):
-        x, y = np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
-        self.hull = np.array([np.fmin.reduce(x), np.fmin.reduce(y), np.fmax.reduce(x), np.fmax.reduce(y)])  # NaN-safe
-        self.x0 = self.hull[0] if np.isfinite(self.hull[0]) else 0.0
-        if np.isfinite(self.hull).all():                                         # x - x0 >= 0
-            key = np.minimum(x - self.x0, 65535.0).astype(np.uint16)
-        else:                                                                    # NaN / inf rows: last bin
-            key = np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0)
-            key = np.clip(key, 0, 65535).astype(np.uint16)
-        self.order = np.argsort(key, kind="stable")                              # radix sort for uint16
-        self.key, self.sx, self.sy = key[self.order], x[self.order], y[self.order]
-
-    def _bin(self, x):
-        """The bin of one coordinate (as the keys: x - x0 clipped to 0..65535, truncated)."""
-        return int(min(max(x - self.x0, 0.0), 65535.0))
-
-    def inside(self, poly: _Polygon):
-        """(N,) bool in the original order: strictly inside the polygon."""
-        bbox, out = poly.bbox, np.zeros(self.sx.shape, bool)
-        hull = self.hull
-        if not (bbox[0] < hull[2] and bbox[2] > hull[0] and bbox[1] < hull[3] and bbox[3] > hull[1]):
-            return out                                                           # no point can be inside
-        lo = np.searchsorted(self.key, self._bin(bbox[0]), "left")
-        hi = np.searchsorted(self.key, self._bin(bbox[2]), "right")
-        sx, sy = self.sx[lo:hi], self.sy[lo:hi]
-        idx = np.flatnonzero((sx > bbox[0]) & (sx < bbox[2]) & (sy > bbox[1]) & (sy < bbox[3]))
-        if len(idx):
-            out[self.order[idx + lo]] = poly.inside(sx[idx], sy[idx])
-        return out
-
-
-def _boxes_overlap(d, ca, sa, la, wa, cb, sb, lb, wb):
-    """Separating-axis test of oriented rectangles A, B (touching counts, as shapely `intersects`); a half width or
-    length of 0 makes a box a segment. d: (n, 2) centre offset B - A; c*, s*: heading cos/sin; l*, w*: half
-    length/width; all (n,) or scalars."""
-    c, s = np.abs(ca * cb + sa * sb), np.abs(ca * sb - sa * cb)                  # |u_a . u_b|, |u_a . v_b|
-    dua, dva = np.abs(d[:, 0] * ca + d[:, 1] * sa), np.abs(-d[:, 0] * sa + d[:, 1] * ca)
-    dub, dvb = np.abs(d[:, 0] * cb + d[:, 1] * sb), np.abs(-d[:, 0] * sb + d[:, 1] * cb)
-    return ((dua <= la + lb * c + wb * s) & (dva <= wa + lb * s + wb * c) &
-            (dub <= lb + la * c + wa * s) & (dvb <= wb + la * s + wa * c))
-
-
-def _box_meets_polygon(center, cos, sin, hl, hw, corners, edges):
-    """(n,) bool: oriented boxes meet a polygon (touching counts, as shapely `intersects`): a box corner strictly
-    inside it, or a polygon edge (a box of half width 0) meeting the box. center (n, 2), cos / sin (n,), corners
-    (n, 4, 2), edges (E, 4) of all rings."""
-    n = len(center)
-    if n == 0:
-        return np.zeros(0, bool)
-    inside = _crossing_inside(corners[..., 0].ravel(), corners[..., 1].ravel(), edges)       # (4n,) corner flags
-    hit = inside.view(np.uint32) != 0                                           # 4 flags = one word per box
-    a, b = edges[:, :2], edges[:, 2:]
-    length = np.hypot(*(b - a).T)
-    ux, uy = np.where(length > 0, (b - a).T / np.maximum(length, 1e-300), [[1.0], [0.0]])
-    mid, reach = (a + b) / 2, math.hypot(hl, hw) + length / 2
-    for e in range(len(edges)):                                                  # edges near a box not yet hit
-        d = mid[e] - center
-        todo = np.flatnonzero(~hit & ((d * d).sum(1) <= reach[e] ** 2))
-        hit[todo] = _boxes_overlap(d[todo], cos[todo], sin[todo], hl, hw, ux[e], uy[e], length[e] / 2, 0.0)
-    return hit
-
-
-class _SegmentGrid:
-    """Segments a -> b (S, 2) listed in every square cell (side `cell`) of a dense grid that a segment's bounding box
-    grown by `grow` touches; `pairs(q, reach)` gives the (point, segment) pairs of the cells within `reach` cells of
-    each point's cell (points off the grid have none)."""
-
-    def __init__(self, a, b, cell, grow=0.0):
-        self.cell = cell
-        self.origin = np.minimum(a, b).min(0) - grow - cell                      # one spare cell on every side
-        lo = np.floor((np.minimum(a, b) - grow - self.origin) / cell).astype(np.int64)   # (S, 2) cell ranges
-        hi = np.floor((np.maximum(a, b) + grow - self.origin) / cell).astype(np.int64)
-        self.nx, self.ny = int(hi[:, 0].max()) + 2, int(hi[:, 1].max()) + 2
-        cells, segs = [], []
-        for dx in range(int((hi - lo)[:, 0].max()) + 1):
-            for dy in range(int((hi - lo)[:, 1].max()) + 1):
-                ok = (lo[:, 0] + dx <= hi[:, 0]) & (lo[:, 1] + dy <= hi[:, 1])
-                cells.append((lo[ok, 1] + dy) * self.nx + lo[ok, 0] + dx)
-                segs.append(np.flatnonzero(ok))
-        cells, segs = np.concatenate(cells), np.concatenate(segs)
-        order = np.lexsort((segs, cells))                                        # by cell, then segment index
-        self.segs = segs[order]
-        self.start = np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=self.nx * self.ny))])
-
-    def pairs(self, q, reach=0):
-        """(point, segment) index pairs for points q (n, 2)."""
-        ij = np.floor((np.nan_to_num(q, nan=-1e18) - self.origin) / self.cell)
-        ix, iy = np.clip(ij[:, 0], -1, self.nx).astype(np.int64), np.clip(ij[:, 1], -1, self.ny).astype(np.int64)
-        points, segs = [], []
-        for dy in range(-reach, reach + 1):
-            for dx in range(-reach, reach + 1):
-                cx, cy = ix + dx, iy + dy
-                on = (cx >= 0) & (cx < self.nx) & (cy >= 0) & (cy < self.ny)
-                cell = np.where(on, cy * self.nx + cx, 0)
-                lo, count = self.start[cell], np.where(on, self.start[cell + 1] - self.start[cell], 0)
-                points.append(np.repeat(np.arange(len(q)), count))
-                segs.append(self.segs[np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())])
-        return np.concatenate(points), np.concatenate(segs)
-
-
-class _Polyline:
-    """The route centerline (C, 2) for many point queries. project(): shapely LineString.project, the arc length of
-    the nearest point (first segment on ties); within(): Euclidean distance <= r (shapely Point.distance). Both look
-    only at the segments listed in a grid around each point (see _SegmentGrid), with proofs of completeness below."""
-
-    def __init__(self, pts, r):
-        a, d = pts[:-1], np.diff(pts, axis=0)                                    # (S, 2) segments a -> a + d
-        self.ax, self.ay, self.dx, self.dy, self.r = a[:, 0].copy(), a[:, 1].copy(), d[:, 0].copy(), d[:, 1].copy(), r
-        len2 = (d ** 2).sum(-1)
-        self.seg_len = np.sqrt(len2)
-        self.inv_len2 = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
-        self.seg_start = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
-        longest = max(float(self.seg_len.max()), 1e-3)
-        # within r: every segment within r of a point is listed in the point's own cell (bounding boxes grown by r)
-        self.near = _SegmentGrid(pts[:-1], pts[1:], 2 * r + longest, grow=r)
-        # projection: a nearest point found within one cell side lies in the 3 x 3 cells around the point's cell
-        self.around = _SegmentGrid(pts[:-1], pts[1:], max(4.0, 2 * longest))
-
-    def _foot(self, qx, qy, seg):
-        """Squared distance and segment fraction of the nearest point of segment seg to (qx, qy) (pairs)."""
-        rx, ry = qx - self.ax[seg], qy - self.ay[seg]
-        dx, dy = self.dx[seg], self.dy[seg]
-        frac = np.clip((rx * dx + ry * dy) * self.inv_len2[seg], 0.0, 1.0)
-        ex, ey = rx - frac * dx, ry - frac * dy
-        return ex * ex + ey * ey, frac
-
-    def project(self, q):
-        """(n, 2) points -> (n,) arc length of the nearest point on the polyline."""
-        n, qx, qy = len(q), q[:, 0].copy(), q[:, 1].copy()
-        point, seg = self.around.pairs(q, reach=1)
-        d2, _ = self._foot(qx[point], qy[point], seg)
-        best_d2, best = np.full(n, np.inf), np.full(n, len(self.ax))
-        np.minimum.at(best_d2, point, d2)
-        tie = d2 == best_d2[point]                                               # the nearest, then the first
-        np.minimum.at(best, point[tie], seg[tie])
-        far = np.flatnonzero(~(best_d2 <= self.around.cell ** 2))                # not proven nearest: all segments
-        if len(far):
-            s_all = np.arange(len(self.ax))
-            d2, _ = self._foot(np.repeat(qx[far], len(s_all)), np.repeat(qy[far], len(s_all)), np.tile(s_all, len(far)))
-            best[far] = np.argmin(np.nan_to_num(d2, nan=np.inf).reshape(len(far), -1), axis=1)
-        _, frac = self._foot(qx, qy, best)
-        return self.seg_start[best] + frac * self.seg_len[best]
-
-    def within(self, q):
-        """(n, 2) points -> (n,) bool: Euclidean distance to the polyline <= r."""
-        point, seg = self.near.pairs(q)
-        d2, _ = self._foot(q[:, 0][point], q[:, 1][point], seg)
-        out = np.zeros(len(q), bool)
-        out[point[np.sqrt(d2) <= self.r]] = True
-        return out
-
-
 def _relative_angle(rx, ry, h, ox, oy):
     """nuPlan's relative angle: arccos(ego heading . unit(object - ego rear axle)), NaN at zero distance (no clip)."""
     vx, vy, n = ox - rx, oy - ry, np.hypot(ox - rx, oy - ry)
@@ -581,7 +341,7 @@ def _ego_areas(sc: _Scene, corners, center, rear):
     no on-route lane); plus the rear axle (TTC) and the centre (v2 DDC and LK) inside an INTERSECTION. All strict
     interior, as shapely `contains` / `within`."""
     (k, t), n = center.shape[:2], center.shape[0] * center.shape[1]              # n = K * T ego states
-    corner_pts, centre_pts = _Points(corners.reshape(-1, 2)), _Points(center.reshape(-1, 2))
+    corner_pts, centre_pts = Points(corners.reshape(-1, 2)), Points(center.reshape(-1, 2))
     all4 = np.frombuffer(np.ones(4, bool).tobytes(), np.uint32)[0]
     # the (K*T*4,) corner flags viewed as one uint32 per (k, t): != 0 -> some corner inside, == all4 -> all four
     n_touched, one_lane, on_route = np.zeros(n, np.int32), np.zeros(n, bool), np.zeros(n, bool)
@@ -592,7 +352,7 @@ def _ego_areas(sc: _Scene, corners, center, rear):
         if routed:
             on_route |= centre_pts.inside(lane)
     corner_ok, rear_junction, centre_junction = np.zeros(4 * n, bool), np.zeros(n, bool), np.zeros(n, bool)
-    rear_pts = _Points(rear.reshape(-1, 2)) if "INTERSECTION" in sc.drivable_types else None
+    rear_pts = Points(rear.reshape(-1, 2)) if "INTERSECTION" in sc.drivable_types else None
     for poly, typ in zip(sc.drivable, sc.drivable_types):
         corner_ok |= corner_pts.inside(poly)                                     # union of drivable polygons
         if typ == "INTERSECTION":
@@ -623,7 +383,7 @@ def _contacts(sc, cx, cy, cos, sin, f_idx, first_frame=0):
     ki, ji, mi = (np.concatenate(z) for z in zip(*hits)) if hits else (np.zeros(0, int),) * 3
     ti, fi, fr = ji // f_n, ji % f_n, frame[ji]                                  # step, projection, frame
     d = np.stack([sc.obj_xy[mi, fr, 0] - cx[ji, ki], sc.obj_xy[mi, fr, 1] - cy[ji, ki]], -1)
-    ok = _boxes_overlap(d, cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
+    ok = boxes_overlap(d, cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
                         sc.obj_hl[mi], sc.obj_hw[mi])
     return ki[ok], ti[ok], fi[ok], mi[ok]
 
@@ -673,7 +433,7 @@ def no_at_fault_collisions(sc, states, cos, sin, center, at_risk, contacts):
     behind = _relative_angle(st[:, X], st[:, Y], st[:, HEADING], obj[:, 0], obj[:, 1]) > np.deg2rad(150)
     ca, sa = cos[ki, ti], sin[ki, ti]
     front_mid = center[ki, ti] + sc.ego_hl * np.stack([ca, sa], -1)             # front edge = zero-length box
-    front = _boxes_overlap(obj - front_mid, ca, sa, 0.0, sc.ego_hw, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
+    front = boxes_overlap(obj - front_mid, ca, sa, 0.0, sc.ego_hw, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
                            sc.obj_hl[mi], sc.obj_hw[mi])
     stopped_track = sc.obj_stopped[mi]                                          # lateral = none of the others
     lateral = ~stopped_track & ~behind & ~front
@@ -730,11 +490,11 @@ def traffic_light_compliance(sc, corners, center, cos, sin):
     ey = sc.ego_hl * np.abs(sin) + sc.ego_hw * np.abs(cos) + 1e-9
     cx, cy = center[..., 0], center[..., 1]
     for edges, red in sc.lights:
-        bb = _bbox(edges)
+        bb = bbox(edges)
         near = (red[None, :len(red)] & (cx - ex <= bb[2]) & (cx + ex >= bb[0]) & (cy - ey <= bb[3]) &
                 (cy + ey >= bb[1]))
         ki, ti = np.nonzero(near)
-        hit = _box_meets_polygon(center[ki, ti], cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, corners[ki, ti],
+        hit = box_meets_polygon(center[ki, ti], cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, corners[ki, ti],
                                  edges)
         tlc[ki[hit]] = 0.0
     return tlc
@@ -761,113 +521,6 @@ def progress_raw(sc, center):
 
 
 # ------------------------------------------------------------------------------------------------ comfort
-@functools.lru_cache(maxsize=None)
-def savgol_operator(n, window, order, deriv=0, delta=1.0):
-    """(n, n) matrix M with M @ x = scipy.signal.savgol_filter(x, min(window, n), order, deriv, delta,
-    mode="interp") for any series x of length n (tests/test_scorer.py checks it against scipy). Row i evaluates the
-    deriv-th derivative of the least-squares polynomial of degree `order` fitted to w = min(window, n) samples: the
-    first / last w samples for the w // 2 rows at either end, else the window starting at i - (w - 1) // 2,
-    evaluated at its middle (so an even window's value is the fit half a sample after i, as scipy's convolution)."""
-    w = min(window, n)
-    centre = (w - 1) / 2
-    tau = np.arange(w) - centre                                                 # centred positions: well conditioned
-    fit = np.linalg.pinv(tau[:, None] ** np.arange(order + 1))                  # (order + 1, w): samples -> coefs
-
-    def row(u):                                                                  # the derivative at position u
-        powers = [math.factorial(j) / math.factorial(j - deriv) * (u - centre) ** (j - deriv) if j >= deriv else 0.0
-                  for j in range(order + 1)]
-        return np.array(powers) @ fit / delta ** deriv
-
-    m = np.zeros((n, n))
-    for i in range(w // 2):
-        m[i, :w] = row(i)
-        m[n - 1 - i, n - w:] = row(w - 1 - i)
-    middle = row(centre)
-    for i in range(w // 2, n - w // 2):
-        start = i - (w - 1) // 2
-        m[i, start:start + w] = middle
-    return m
-
-
-def _smooth(signal, window, order, deriv=0, delta=1.0):
-    """Savitzky-Golay filter along the last axis, rounded to 8 decimals as every stage of pdm_comfort_metrics."""
-    return np.round(signal @ savgol_operator(signal.shape[-1], window, order, deriv, delta).T, 8)
-
-
-def _phase_unwrap(headings):
-    """pdm_comfort_metrics._phase_unwrap: successive differences brought into [-pi, pi] by whole turns."""
-    turns = np.cumsum(np.round(np.diff(headings, axis=-1) / (2 * np.pi)), axis=-1)
-    return headings - 2 * np.pi * np.pad(turns, ((0, 0), (1, 0)))
-
-
-COMFORT_CHECKS = ("lon_acc", "lat_acc", "jerk", "lon_jerk", "yaw_acc", "yaw_rate")   # ego_is_comfortable's order
-
-
-def comfort_checks(lon_acc, lat_acc, mag_acc, heading, acc_window, jerk_window):
-    """pdm_comfort_metrics.ego_is_comfortable over (K, n) series at 0.1 s: (K, 6) bool, one column per check of
-    COMFORT_CHECKS, True if it holds at every sample (strict bounds, CFG.comfort_bounds): lon. and lat. acceleration
-    (window acc_window, order 2); jerk = derivative (window jerk_window, order 2) of |a| smoothed with window 8, and
-    lon. jerk likewise from lon_acc; yaw acceleration and yaw rate of the unwrapped heading (window 5, orders 3 and 2;
-    _extract_ego_yaw_rate never forwards its window). Series sharing a filter are stacked into one matmul."""
-    lo_acc, hi_acc, lat_max, jerk_max, lon_jerk_max, yaw_rate_max, yaw_acc_max = CFG.comfort_bounds
-    k, n = lon_acc.shape
-    dx = np.diff(np.arange(n) * DT).mean()                                      # _approximate_derivatives' delta
-    lon, lat = np.split(_smooth(np.concatenate([lon_acc, lat_acc]), acc_window, 2), 2)
-    acc = _smooth(np.concatenate([mag_acc, lon_acc]), 8, 2)
-    jerk, lon_jerk = np.split(_smooth(acc, jerk_window, 2, 1, dx), 2)
-    yaw = _phase_unwrap(heading)
-    yaw_rate, yaw_acc = _smooth(yaw, 5, 2, 1, dx), _smooth(yaw, 5, 3, 2, dx)
-    return np.stack([((lon > lo_acc) & (lon < hi_acc)).all(-1), (np.abs(lat) < lat_max).all(-1),
-                     (np.abs(jerk) < jerk_max).all(-1), (np.abs(lon_jerk) < lon_jerk_max).all(-1),
-                     (np.abs(yaw_acc) < yaw_acc_max).all(-1), (np.abs(yaw_rate) < yaw_rate_max).all(-1)], -1)
-
-
-def comfort(states):
-    """C (v1.1): the six checks over the 41 simulated states at the rear axle, acceleration windows 41 and the
-    jerk derivative window 41 (v1.1's ego_is_comfortable)."""
-    ax, ay = states[..., AX], states[..., AY]
-    n = states.shape[1]
-    return comfort_checks(ax, ay, np.hypot(ax, ay), states[..., HEADING], n, n).all(-1).astype(np.float64)
-
-
-def history_comfort(sc, states, c, checks=False):
-    """HC (PDMScorer._calculate_history_comfort, v2): the six checks over the 14 past samples (-1.5..-0.2 s, the same
-    for all K) followed by the 41 simulated states, all taken as 0.1 s apart (55 samples); v2 windows 8 (acceleration)
-    and 15 (jerk derivative); the longitudinal acceleration at the box centre, a_x + c (omega^2 + alpha)
-    (state_array_to_center_state_array); |a| at the rear axle. 1 for every proposal without a past (NAVSIM's branch
-    for a missing past_human_trajectory). checks=True: the (K, 6) checks (COMFORT_CHECKS) instead."""
-    if sc.history is None:
-        return np.ones((len(states), 6), bool) if checks else np.ones(len(states))
-    past = np.broadcast_to(sc.history, (len(states),) + sc.history.shape)
-    s = np.concatenate([past, states], axis=1)                                   # (K, 55, 11)
-    ax, ay = s[..., AX], s[..., AY]
-    lon = ax + c * (s[..., YAW_RATE] ** 2 + s[..., YAW_ACC])
-    ok = comfort_checks(lon, ay, np.hypot(ax, ay), s[..., HEADING], 8, 15)
-    return ok if checks else ok.all(-1).astype(np.float64)
-
-
-def _ec_features(states):
-    """pdm_comfort_metrics.extract_features of (K, n, 11) states: |a| (window 8), its jerk (window 15), yaw rate
-    and yaw acceleration (window 5, order 2 for both), each rounded to 8 decimals; (4, K, n)."""
-    n = states.shape[1]
-    dx = np.diff(np.arange(n) * DT).mean()
-    acc = _smooth(np.hypot(states[..., AX], states[..., AY]), 8, 2)
-    yaw = _phase_unwrap(states[..., HEADING])
-    return np.stack([acc, _smooth(acc, 15, 2, 1, dx), _smooth(yaw, 5, 2, 1, dx), _smooth(yaw, 5, 2, 2, dx)])
-
-
-def two_frame_extended_comfort(current, previous):
-    """EC (scene_aggregator.SceneAggregator._compute_two_frame_comfort, pdm_comfort_metrics
-    .ego_is_two_frame_extended_comfort): a plan simulated now (K, 41, 11) against the previous frame's plan simulated
-    0.5 s earlier (K or 1, 41, 11), aligned in absolute time: current[0..35] vs previous[5..40]. EC = 1 if the RMS
-    over the 36 samples of the feature differences (|a|, jerk, yaw rate, yaw acceleration) are all <= 0.7, 0.5, 0.1,
-    0.1, else 0. Returns EC (K,) and the RMS (4, K)."""
-    overlap = N_STATES - 5                                                       # round(0.5 s / 0.1 s) = 5
-    diff = _ec_features(current[:, :overlap]) - _ec_features(previous[:, 5:])
-    rms = np.sqrt(np.mean(diff ** 2, axis=-1))                                   # (4, K)
-    return np.all(rms <= np.array(CFG.ec_thresholds)[:, None], axis=0).astype(np.float64), rms
-
-
 def _score_states(sc: _Scene, states, history=True):
     """All per-proposal metrics of simulated states (K, 41, 11) under the scene's version; EP normalisation is left
     to the caller. history: compute v2's history comfort (not needed for the reference)."""
@@ -880,12 +533,12 @@ def _score_states(sc: _Scene, states, history=True):
                dac=drivable_area_compliance(areas["non_drivable"]), progress=progress_raw(sc, center),
                ttc=time_to_collision(sc, states, at_risk | areas["rear_junction"], ttc_contacts))
     if sc.version == "v1.1":
-        met.update(c=comfort(states), ddc=driving_direction_compliance(center, areas["oncoming"]))
+        met.update(c=comfort.comfort(states), ddc=driving_direction_compliance(center, areas["oncoming"]))
         return met
     met.update(ddc=driving_direction_compliance(center, areas["oncoming"] & ~areas["centre_junction"]),
                tlc=traffic_light_compliance(sc, corners, center, cos, sin),
                lk=lane_keeping(sc, center, areas["centre_junction"]),
-               hc=history_comfort(sc, states, sc.ego_c) if history else np.ones(len(states)))
+               hc=comfort.history_comfort(sc.history, states, sc.ego_c) if history else np.ones(len(states)))
     return met
 
 
@@ -952,7 +605,7 @@ def _metrics_in_chunks(cache, sc, traj, history=True, previous=None):
         if previous is not None:
             prev = prev_once if prev_once is not None else \
                 simulation.simulate(previous[0], previous[1][i:i + CFG.chunk], cache.ego_wheel_base)
-            met["ec"] = two_frame_extended_comfort(states, prev)[0]
+            met["ec"] = comfort.two_frame_extended_comfort(states, prev)[0]
         parts.append(met)
     keys = parts[0].keys() if parts else ("nc",)
     return {key: np.concatenate([p[key] for p in parts]) if parts else np.zeros(0) for key in keys}

@@ -16,7 +16,9 @@ import shapely
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import geometry  # noqa: E402
 import scorer  # noqa: E402
+import simulation  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
 from scorer import MetricCache  # noqa: E402
 
@@ -349,7 +351,7 @@ def test_box_box_intersection_matches_shapely():
     ca, cb = rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
     ha, hb = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
     la, wa, lb, wb = (rng.uniform(0.05, 3.0, n) for _ in range(4))
-    got = scorer._boxes_overlap(cb - ca, np.cos(ha), np.sin(ha), la, wa, np.cos(hb), np.sin(hb), lb, wb)
+    got = geometry.boxes_overlap(cb - ca, np.cos(ha), np.sin(ha), la, wa, np.cos(hb), np.sin(hb), lb, wb)
     pa, pb = shapely.polygons(_box_coords(ca, ha, la, wa)), shapely.polygons(_box_coords(cb, hb, lb, wb))
     want = shapely.intersects(pa, pb)
     boundary = np.where(want, shapely.area(shapely.intersection(pa, pb)) < 1e-9, shapely.distance(pa, pb) < 1e-9)
@@ -359,7 +361,7 @@ def test_box_box_intersection_matches_shapely():
     coords = _box_coords(ca, ha, la, wa)
     fl, fr = coords[:, 0], coords[:, 3]
     mid = (fl + fr) / 2
-    got = scorer._boxes_overlap(cb - mid, np.cos(ha), np.sin(ha), 0.0, wa, np.cos(hb), np.sin(hb), lb, wb)
+    got = geometry.boxes_overlap(cb - mid, np.cos(ha), np.sin(ha), 0.0, wa, np.cos(hb), np.sin(hb), lb, wb)
     seg = shapely.linestrings(np.stack([fl, fr], 1))
     want = shapely.intersects(seg, pb)
     near = np.where(want, shapely.length(shapely.intersection(seg, pb)) < 1e-9, shapely.distance(seg, pb) < 1e-9)
@@ -382,12 +384,12 @@ def test_point_in_polygon_matches_shapely_with_holes():
         poly = shapely.Polygon(ext, holes)
         if not poly.is_valid:
             continue
-        edges = scorer._ring_edges([ext] + holes)
+        edges = geometry.ring_edges([ext] + holes)
         pts = c + rng.uniform(-11, 11, (400, 2))
         pts[:20] = ext[rng.integers(0, len(ext), 20)]                      # exactly on vertices -> outside
         want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
-        got_direct = scorer._crossing_inside(pts[:, 0], pts[:, 1], edges)
-        got_bucketed = scorer._Points(pts).inside(scorer._Polygon([ext] + holes))      # grid + exact near edges
+        got_direct = geometry.crossing_inside(pts[:, 0], pts[:, 1], edges)
+        got_bucketed = geometry.Points(pts).inside(geometry.Polygon([ext] + holes))      # grid + exact near edges
         near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-9
         assert not got_direct[:20].any()
         disagreements += np.count_nonzero(((got_direct != want) | (got_bucketed != want)) & ~near)
@@ -396,10 +398,10 @@ def test_point_in_polygon_matches_shapely_with_holes():
 
 
 def test_points_on_axis_aligned_edges_are_outside():
-    edges = scorer._ring_edges([rect(0, 10, 0, 5)])
+    edges = geometry.ring_edges([rect(0, 10, 0, 5)])
     px = np.array([0.0, 10.0, 5.0, 5.0, 5.0, 1e-12])
     py = np.array([2.0, 2.0, 0.0, 5.0, 2.5, 2.5])
-    np.testing.assert_array_equal(scorer._crossing_inside(px, py, edges), [False, False, False, False, True, True])
+    np.testing.assert_array_equal(geometry.crossing_inside(px, py, edges), [False, False, False, False, True, True])
 
 
 
@@ -448,7 +450,7 @@ def test_lqr_tracking_accuracy():
     cache = road(v0=10.0, ego_extra=(0.0, 0.2, 0.0))
     sim = scorer.simulate(cache, trajs[:3])
     sim = np.concatenate([scorer.simulate(road(v0=10.0), trajs[:3]), scorer.simulate(cache, trajs[3:])])
-    ref = scorer.interpolate_poses(cache.ego, trajs)
+    ref = simulation.interpolate_poses(cache.ego, trajs)
     err = np.hypot(sim[..., 0] - ref[..., 0], sim[..., 1] - ref[..., 1]).max(axis=1)
     assert err[0] < 1e-9 and np.all(err[1:] < 0.2), err
     assert np.abs(sim[0, :, 3] - 10.0).max() < 1e-9
@@ -557,7 +559,7 @@ def test_polygon_grid_matches_shapely_in_global_coordinates():
         poly = shapely.Polygon(ring)
         pts = ring[rng.integers(0, len(ring), 5000)] + rng.normal(0, width / 3, (5000, 2))
         pts[:50] = ring[rng.integers(0, len(ring), 50)]
-        got = scorer._Points(pts).inside(scorer._Polygon([ring]))
+        got = geometry.Points(pts).inside(geometry.Polygon([ring]))
         want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-7
         assert not got[:50].any() and 0.2 < want.mean() < 0.8
@@ -579,11 +581,11 @@ def test_centerline_projection_matches_shapely():
         line = shapely.LineString(pts)
         spread = 1 + 20 * (rng.random((3000, 1)) < 0.1)                       # 10 % of the points far away
         q = pts[rng.integers(0, len(pts), 3000)] + rng.normal(0, 1.0, (3000, 2)) * spread
-        got = scorer._Polyline(pts, 0.5).project(q)
+        got = geometry.Polyline(pts, 0.5).project(q)
         want = shapely.line_locate_point(line, shapely.points(q))
         worst = max(worst, np.abs(got - want).max())
     assert worst < 1e-6, worst
     # a point on the bisector of a right angle: both legs are 1 m away; the first segment is taken
     corner = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
-    assert scorer._Polyline(corner, 0.5).project(np.array([[9.0, 1.0]]))[0] == 9.0
+    assert geometry.Polyline(corner, 0.5).project(np.array([[9.0, 1.0]]))[0] == 9.0
     assert shapely.line_locate_point(shapely.LineString(corner), shapely.Point(9.0, 1.0)) == 9.0

@@ -6,7 +6,6 @@ derived from the rule, scipy's savgol_filter for the comfort operators, and shap
 """
 import csv
 import dataclasses
-import math
 import sys
 from pathlib import Path
 
@@ -17,7 +16,10 @@ from scipy.signal import savgol_filter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import comfort  # noqa: E402
+import geometry  # noqa: E402
 import scorer  # noqa: E402
+import simulation  # noqa: E402
 from golden import load_case_v2, load_cases_v2  # noqa: E402
 from test_scorer import T8, along, braking, const, obj, rect, road  # noqa: E402
 
@@ -122,13 +124,13 @@ def test_golden_debug_history_checks_and_ec_rms(golden):
     for name, (case, cache, cand, kw, res) in golden.items():
         sc = scorer._prepare(cache, "v2")
         states = scorer.simulate(cache, cand)
-        checks = scorer.history_comfort(sc, states, cache.ego_rear_axle_to_center, checks=True)
-        prev = None if kw["previous"] is None else scorer.simulation.simulate(kw["previous"][0], kw["previous"][1],
+        checks = comfort.history_comfort(sc.history, states, cache.ego_rear_axle_to_center, checks=True)
+        prev = None if kw["previous"] is None else simulation.simulate(kw["previous"][0], kw["previous"][1],
                                                                              cache.ego_wheel_base)
-        rms = None if prev is None else scorer.two_frame_extended_comfort(states, prev)[1]
+        rms = None if prev is None else comfort.two_frame_extended_comfort(states, prev)[1]
         for i, row in enumerate(case["outputs"]["pairwise"]):
             want = row["debug"]["hc_checks"]
-            assert dict(zip(scorer.COMFORT_CHECKS, checks[i].tolist())) == want, (name, i)
+            assert dict(zip(comfort.COMFORT_CHECKS, checks[i].tolist())) == want, (name, i)
             if row["debug"]["ec_rms"] is None:
                 assert prev is None
                 continue
@@ -146,7 +148,7 @@ def test_golden_simulated_states_current_and_previous_frame(golden):
         sims = [(scorer.simulate(cache, cand[:1])[0], row["sim_xyhv"])]
         if kw["previous"] is not None:
             ego, plans = kw["previous"]
-            sims.append((scorer.simulation.simulate(ego, plans[:1], cache.ego_wheel_base)[0], row["prev_sim_xyhv"]))
+            sims.append((simulation.simulate(ego, plans[:1], cache.ego_wheel_base)[0], row["prev_sim_xyhv"]))
         for sim, want in sims:
             d = sim[:, :4] - np.asarray(want)
             d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
@@ -320,30 +322,30 @@ def test_history_comfort_smooth_and_jerky_past():
     assert scorer.score(smooth, plan[None]).comfort[0] == 1.0
     assert [v2(c, plan).history_comfort[0] for c in (smooth, jerky, none)] == [1.0, 0.0, 1.0]
     sc = scorer._prepare(jerky, "v2")
-    checks = scorer.history_comfort(sc, scorer.simulate(jerky, plan[None]), jerky.ego_rear_axle_to_center, checks=True)
-    assert not checks[0, scorer.COMFORT_CHECKS.index("lon_acc")]
+    checks = comfort.history_comfort(sc.history, scorer.simulate(jerky, plan[None]), jerky.ego_rear_axle_to_center, checks=True)
+    assert not checks[0, comfort.COMFORT_CHECKS.index("lon_acc")]
     # a 10 Hz past (15 states) of the same steady drive gives the same 14 interpolated samples as the 2 Hz one
     ten = dataclasses.replace(smooth, past_ego_states=np.array([[-10.0 * (1.5 - 0.1 * i), 0, 0, 10.0, 0, 0, 0]
                                                                 for i in range(15)]))
     np.testing.assert_allclose(scorer._prepare(ten, "v2").history, scorer._prepare(smooth, "v2").history, atol=1e-12)
     # the past samples: -1.5..-0.2 s, linear between the logged states, yaw rate / acceleration 0
     h = scorer._prepare(jerky, "v2").history
-    assert h.shape == (14, 11) and np.all(h[:, [scorer.YAW_RATE, scorer.YAW_ACC]] == 0.0)
-    assert h[5, scorer.VX] == pytest.approx(13.0) and h[2, scorer.VX] == pytest.approx(16.0 - 3.0 * 0.2 / 0.5)
+    assert h.shape == (14, 11) and np.all(h[:, [simulation.YAW_RATE, simulation.YAW_ACC]] == 0.0)
+    assert h[5, simulation.VX] == pytest.approx(13.0) and h[2, simulation.VX] == pytest.approx(16.0 - 3.0 * 0.2 / 0.5)
 
 
 def test_history_uses_the_centre_acceleration():
     """HC's longitudinal acceleration is taken at the box centre: a_x + 1.461 (omega^2 + alpha). A tight circle at
     constant speed has a_x = 0 at the rear axle but omega^2 * 1.461 at the centre."""
     states = np.zeros((1, 41, 11))
-    states[0, :, scorer.VX], states[0, :, scorer.YAW_RATE] = 5.0, 1.4          # omega^2 * c = 2.86 > 2.40
-    states[0, :, scorer.HEADING] = scorer.wrap(1.4 * 0.1 * np.arange(41))
+    states[0, :, simulation.VX], states[0, :, simulation.YAW_RATE] = 5.0, 1.4          # omega^2 * c = 2.86 > 2.40
+    states[0, :, simulation.HEADING] = simulation.wrap(1.4 * 0.1 * np.arange(41))
     cache = road(v0=5.0, reference=const(5.0))
     cache.past_ego_states = _past([5.0] * 3, [0.0] * 3)
     sc = scorer._prepare(cache, "v2")
-    checks = dict(zip(scorer.COMFORT_CHECKS, scorer.history_comfort(sc, states, 1.461, checks=True)[0]))
+    checks = dict(zip(comfort.COMFORT_CHECKS, comfort.history_comfort(sc.history, states, 1.461, checks=True)[0]))
     assert not checks["lon_acc"] and checks["lat_acc"]
-    assert dict(zip(scorer.COMFORT_CHECKS, scorer.history_comfort(sc, states, 0.0, checks=True)[0]))["lon_acc"]
+    assert dict(zip(comfort.COMFORT_CHECKS, comfort.history_comfort(sc.history, states, 0.0, checks=True)[0]))["lon_acc"]
 
 
 def test_two_frame_extended_comfort_consistent_and_inconsistent_plans():
@@ -355,8 +357,8 @@ def test_two_frame_extended_comfort_consistent_and_inconsistent_plans():
     cands = np.stack([const(10.0), braking(10.0, 3.0)])
     res = v2(cache, cands, previous=(prev_ego, const(10.0)))          # one previous plan for all candidates
     assert list(res.two_frame_extended_comfort) == [1.0, 0.0]
-    _, rms = scorer.two_frame_extended_comfort(scorer.simulate(cache, cands),
-                                               scorer.simulation.simulate(prev_ego, const(10.0)[None], 3.089))
+    _, rms = comfort.two_frame_extended_comfort(scorer.simulate(cache, cands),
+                                               simulation.simulate(prev_ego, const(10.0)[None], 3.089))
     assert rms[0, 0] < 0.05 and rms[0, 1] > 0.7
     # broadcasting one previous plan = giving it K times
     same = v2(cache, cands, previous=(prev_ego, np.stack([const(10.0)] * 2)))
@@ -380,10 +382,10 @@ def test_ec_aligns_the_two_plans_in_absolute_time():
     t = np.arange(41) * 0.1
     profile = lambda tt: 2.5 * np.sin(1.5 * tt)
     cur, aligned, same = np.zeros((1, 41, 11)), np.zeros((1, 41, 11)), np.zeros((1, 41, 11))
-    cur[0, :, scorer.AX], aligned[0, :, scorer.AX], same[0, :, scorer.AX] = profile(t), profile(t - 0.5), profile(t)
-    ec, rms = scorer.two_frame_extended_comfort(np.abs(cur), np.abs(aligned))
+    cur[0, :, simulation.AX], aligned[0, :, simulation.AX], same[0, :, simulation.AX] = profile(t), profile(t - 0.5), profile(t)
+    ec, rms = comfort.two_frame_extended_comfort(np.abs(cur), np.abs(aligned))
     assert ec[0] == 1.0 and rms[:, 0].max() < 1e-12
-    ec, rms = scorer.two_frame_extended_comfort(np.abs(cur), np.abs(same))
+    ec, rms = comfort.two_frame_extended_comfort(np.abs(cur), np.abs(same))
     assert ec[0] == 0.0 and rms[0, 0] > 0.7
 
 
@@ -543,7 +545,7 @@ def test_savgol_operators_equal_scipy():
     for n, w, p, d in combos:
         x = rng.normal(0, 10, (50, n)) + np.cumsum(rng.normal(0, 1, (50, n)), axis=1)
         dx = np.diff(np.arange(n) * 0.1).mean()
-        got = x @ scorer.savgol_operator(n, w, p, d, dx).T
+        got = x @ comfort.savgol_operator(n, w, p, d, dx).T
         want = savgol_filter(x, min(w, n), p, deriv=d, delta=dx, axis=-1)
         assert np.abs(got - want).max() < 1e-12 * max(1.0, np.abs(want).max()), (n, w, p, d)
 
@@ -569,8 +571,8 @@ def _scipy_ec(cur, prev):
     sg = lambda x, w, p, **kw: np.round(savgol_filter(x, w, p, axis=-1, **kw), 8)
 
     def feats(s):
-        acc = sg(np.hypot(s[..., scorer.AX], s[..., scorer.AY]), 8, 2)
-        h = s[..., scorer.HEADING].copy()
+        acc = sg(np.hypot(s[..., simulation.AX], s[..., simulation.AY]), 8, 2)
+        h = s[..., simulation.HEADING].copy()
         h[:, 1:] -= 2 * np.pi * np.cumsum(np.round(np.diff(h, axis=-1) / (2 * np.pi)), axis=-1)
         return [acc, sg(acc, 15, 2, deriv=1, delta=dx), sg(h, 5, 2, deriv=1, delta=dx), sg(h, 5, 2, deriv=2, delta=dx)]
 
@@ -588,19 +590,19 @@ def test_comfort_outcomes_equal_scipy_on_golden_states(golden):
             cand = np.concatenate([cand, cand[rng.integers(0, len(cand), 660)] + rng.normal(0, 0.3, (660, 8, 3)) *
                                    [1, 0.3, 0.01]])
         states = scorer.simulate(cache, cand)
-        ax, ay = states[..., scorer.AX], states[..., scorer.AY]
-        assert np.array_equal(scorer.comfort(states), _scipy_comfort(ax, ay, np.hypot(ax, ay), states[..., 2], 41,
+        ax, ay = states[..., simulation.AX], states[..., simulation.AY]
+        assert np.array_equal(comfort.comfort(states), _scipy_comfort(ax, ay, np.hypot(ax, ay), states[..., 2], 41,
                                                                      41).all(-1).astype(float))
         sc = scorer._prepare(cache, "v2")
         s = np.concatenate([np.broadcast_to(sc.history, (len(states), 14, 11)), states], axis=1)
-        spin = s[..., scorer.YAW_RATE] ** 2 + s[..., scorer.YAW_ACC]
-        lon = s[..., scorer.AX] + cache.ego_rear_axle_to_center * spin
-        want = _scipy_comfort(lon, s[..., scorer.AY], np.hypot(s[..., scorer.AX], s[..., scorer.AY]), s[..., 2], 8, 15)
-        assert np.array_equal(scorer.history_comfort(sc, states, cache.ego_rear_axle_to_center, checks=True), want)
+        spin = s[..., simulation.YAW_RATE] ** 2 + s[..., simulation.YAW_ACC]
+        lon = s[..., simulation.AX] + cache.ego_rear_axle_to_center * spin
+        want = _scipy_comfort(lon, s[..., simulation.AY], np.hypot(s[..., simulation.AX], s[..., simulation.AY]), s[..., 2], 8, 15)
+        assert np.array_equal(comfort.history_comfort(sc.history, states, cache.ego_rear_axle_to_center, checks=True), want)
         if kw["previous"] is not None:
             ego, plans = kw["previous"]
-            prev = scorer.simulation.simulate(ego, plans[np.arange(len(cand)) % len(plans)], cache.ego_wheel_base)
-            assert np.array_equal(scorer.two_frame_extended_comfort(states, prev)[0], _scipy_ec(states, prev))
+            prev = simulation.simulate(ego, plans[np.arange(len(cand)) % len(plans)], cache.ego_wheel_base)
+            assert np.array_equal(comfort.two_frame_extended_comfort(states, prev)[0], _scipy_ec(states, prev))
         n_rows += len(cand)
     assert n_rows > 2300
 
@@ -629,7 +631,7 @@ def test_box_meets_polygon_matches_shapely_including_touching():
         hl, hw = 2.588 * rng.uniform(0.1, 1.0), 1.1485 * rng.uniform(0.1, 1.0)
         corners = np.stack([ctr + a * hl * np.stack([np.cos(h), np.sin(h)], -1) + b * hw *
                             np.stack([-np.sin(h), np.cos(h)], -1) for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))], 1)
-        got = scorer._box_meets_polygon(ctr, np.cos(h), np.sin(h), hl, hw, corners, scorer._ring_edges([ext] + holes))
+        got = geometry.box_meets_polygon(ctr, np.cos(h), np.sin(h), hl, hw, corners, geometry.ring_edges([ext] + holes))
         boxes = shapely.polygons(corners)
         want = shapely.intersects(boxes, poly)
         near = shapely.distance(boxes, poly.boundary) < 1e-9
@@ -638,14 +640,14 @@ def test_box_meets_polygon_matches_shapely_including_touching():
     assert total >= 15000 and disagree == 0
     # exact touching: a unit square against unit boxes that share an edge or a corner, one 1e-9 away, one inside,
     # and a big box that holds the whole square (no corner of it inside the square)
-    square = scorer._ring_edges([rect(0, 1, 0, 1)])
+    square = geometry.ring_edges([rect(0, 1, 0, 1)])
     ctr = np.array([[1.5, 0.5], [1.5, 1.5], [1.5 + 1e-9, 0.5], [0.5, 0.5]])
     corners = ctr[:, None] + np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * 0.5
-    got = scorer._box_meets_polygon(ctr, np.ones(4), np.zeros(4), 0.5, 0.5, corners, square)
+    got = geometry.box_meets_polygon(ctr, np.ones(4), np.zeros(4), 0.5, 0.5, corners, square)
     want = shapely.intersects(shapely.polygons(corners), shapely.Polygon(rect(0, 1, 0, 1)))
     assert list(got) == list(want) == [True, True, False, True]
     big = np.array([[[5.0, 5.0], [-5.0, 5.0], [-5.0, -5.0], [5.0, -5.0]]])
-    assert scorer._box_meets_polygon(np.zeros((1, 2)), np.ones(1), np.zeros(1), 5.0, 5.0, big, square)[0]
+    assert geometry.box_meets_polygon(np.zeros((1, 2)), np.ones(1), np.zeros(1), 5.0, 5.0, big, square)[0]
 
 
 def test_point_strictly_inside_intersection_matches_shapely():
@@ -680,7 +682,7 @@ def test_point_to_polyline_distance_matches_shapely():
         s = np.cumsum(rng.uniform(0.0 if i % 3 == 0 else 0.3, 2.0, 120))
         pts = np.stack([30 * np.sin(s / (20 + 10 * i)) + 5 * i, s * 0.7, np.zeros(120)], -1)[:, :2]
         pts += rng.normal(0, 0.05, pts.shape) * (i % 2)
-        near = scorer._Polyline(pts, 0.5)
+        near = geometry.Polyline(pts, 0.5)
         q = pts[rng.integers(0, len(pts), 5000)] + rng.normal(0, 0.6, (5000, 2))
         got = near.within(q)
         dist = shapely.distance(shapely.points(q), shapely.LineString(pts))
@@ -689,4 +691,4 @@ def test_point_to_polyline_distance_matches_shapely():
         total += len(q)
         assert 0.2 < want.mean() < 0.9
     assert total == 50000 and disagree == 0
-    assert not scorer._Polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.5).within(np.array([[np.nan, 0.0]]))[0]
+    assert not geometry.Polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.5).within(np.array([[np.nan, 0.0]]))[0]
