@@ -28,7 +28,8 @@ def ring_edges(rings):
 
 def bbox(edges):
     """(4,) x_min, y_min, x_max, y_max of edges (E, 4)."""
-    return np.r_[edges[:, [0, 2]].min(), edges[:, [1, 3]].min(), edges[:, [0, 2]].max(), edges[:, [1, 3]].max()]
+    x, y = edges[:, 0], edges[:, 1]                                              # every vertex starts an edge
+    return np.array([x.min(), y.min(), x.max(), y.max()])
 
 
 def crossing_inside(qx, qy, edges):
@@ -52,16 +53,21 @@ def crossing_inside(qx, qy, edges):
 
 class Polygon:
     """A map polygon (exterior ring + holes) prepared for strict point-in-polygon tests of many points: its edges,
-    bounding box, and a grid of square cells over the box, each known to lie strictly inside (1) or outside (0), or
-    to come near the boundary (2): only points in those get the exact crossing test. A cell is 'near' if it is in
-    the 3 x 3 neighbourhood of a point sampled every h / 2 along an edge, so every other cell keeps >= h / 4 from
-    the boundary and the status of its centre (scanline parity) is that of all its points."""
+    bounding box, and (built on the first large query) a grid of square cells over the box, each known to lie
+    strictly inside (1) or outside (0), or to come near the boundary (2): only points in those get the exact crossing
+    test. A cell is 'near' if it is in the 3 x 3 neighbourhood of a point sampled every h / 2 along an edge, so every
+    other cell keeps >= h / 4 from the boundary and the status of its centre (scanline parity) is that of all its
+    points: the grid changes the cost, never the answer."""
 
     def __init__(self, rings, max_cells=4096, min_cell=0.25):
-        self.edges = e = ring_edges(rings)
-        self.bbox = x0, y0, x1, y1 = bbox(e)
-        self.h = h = max(min_cell, math.sqrt((x1 - x0) * (y1 - y0) / max_cells))
-        self.inv_h = 1.0 / h                                                    # (rounding at a cell border is safe)
+        self.edges = ring_edges(rings)
+        self.bbox = x0, y0, x1, y1 = bbox(self.edges)
+        self.h = max(min_cell, math.sqrt((x1 - x0) * (y1 - y0) / max_cells))
+        self.inv_h = 1.0 / self.h                                               # (rounding at a cell border is safe)
+        self.grid = None
+
+    def _build_grid(self):
+        e, (x0, y0, x1, y1), h = self.edges, self.bbox, self.h
         nx, ny = int((x1 - x0) / h) + 2, int((y1 - y0) / h) + 2                # a spare row and column
         # near cells: the neighbourhoods of samples every h / 2 along every edge (endpoints included)
         n_samples = np.ceil(np.hypot(e[:, 2] - e[:, 0], e[:, 3] - e[:, 1]) / (h / 2)).astype(np.int64) + 1
@@ -69,12 +75,14 @@ class Polygon:
         frac = (np.arange(n_samples.sum()) - np.repeat(np.cumsum(n_samples) - n_samples, n_samples)) / \
             np.repeat(np.maximum(n_samples - 1, 1), n_samples)
         sx, sy = e[edge, 0] + frac * (e[edge, 2] - e[edge, 0]), e[edge, 1] + frac * (e[edge, 3] - e[edge, 1])
-        ix, iy = np.floor((sx - x0) / h).astype(np.int64) + 1, np.floor((sy - y0) / h).astype(np.int64) + 1
-        near = np.zeros((ny + 3, nx + 3), bool)                               # padded by one cell (and rounding)
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                near[np.clip(iy + dy, 0, ny + 2), np.clip(ix + dx, 0, nx + 2)] = True
-        near = near[1:ny + 1, 1:nx + 1]
+        ix = np.clip(np.floor((sx - x0) / h).astype(np.int64) + 1, 0, nx + 1)    # +1: a padding cell on each side
+        iy = np.clip(np.floor((sy - y0) / h).astype(np.int64) + 1, 0, ny + 1)
+        sampled = np.zeros((ny + 2, nx + 2), bool)
+        sampled[iy, ix] = True
+        near = np.zeros((ny, nx), bool)
+        for dy in range(3):
+            for dx in range(3):
+                near |= sampled[dy:dy + ny, dx:dx + nx]
         # the other cells: inside iff the centre is, by the parity of the edges that the row's centre line crosses
         xc, yc = x0 + (np.arange(nx) + 0.5) * h, y0 + (np.arange(ny) + 0.5) * h
         row, ei = np.nonzero((e[None, :, 1] > yc[:, None]) != (e[None, :, 3] > yc[:, None]))   # (row, edge) pairs
@@ -87,6 +95,10 @@ class Polygon:
 
     def inside(self, x, y):
         """(m,) bool: points (strictly within the bounding box) strictly inside the polygon."""
+        if self.grid is None:
+            if len(x) < 2048:                                                    # few points: the exact test alone
+                return crossing_inside(x, y, self.edges)
+            self._build_grid()
         row = ((y - self.bbox[1]) * self.inv_h).astype(np.intp)
         col = ((x - self.bbox[0]) * self.inv_h).astype(np.intp)
         code = self.grid.take(row * self.grid.shape[1] + col)

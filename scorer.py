@@ -3,7 +3,8 @@
     python scorer.py --benchmark        # v1.1 and v2 trajectories/s on one thread, K=256 and K=8192
 
 One scene (MetricCache), K candidates (K, 8, 3) of rear-axle poses at 0.5..4.0 s -> 41 states at 10 Hz, re-simulated
-by NAVSIM's LQR tracker and kinematic bicycle model (simulation.py) -> ego boxes -> sub-scores, vectorised over K.
+by NAVSIM's LQR tracker and kinematic bicycle model (simulation.py) -> ego boxes -> sub-scores, vectorised over K,
+with shapely's predicates done by geometry.py and the comfort filters by comfort.py.
   version="v1.1": NAVSIM v1.1 (branch v1.1, 3e8291b) `navsim/evaluate/pdm_score.py::pdm_score`
       PDMS  = NC * DAC * (5 EP + 5 TTC + 2 C) / 12                           (DDC reported with weight 0)
   version="v2":   NAVSIM v2 (main, 0a380a9) `pdm_score` with the human-penalty filter, then the one-stage script's
@@ -11,8 +12,8 @@ by NAVSIM's LQR tracker and kinematic bicycle model (simulation.py) -> ego boxes
       EPDMS = NC * DAC * DDC * TLC * (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16   (/ 14 without a previous frame)
 The metrics re-implement navsim/planning/simulation/planner/pdm_planner/scoring/pdm_scorer.py (PDMScorer, cited
 below by method name), pdm_scorer_utils.py (collision types) and pdm_comfort_metrics.py (comfort); the observation
-follows navsim/planning/metric_caching/metric_cache_processor.py. tests/test_scorer.py checks both versions against
-golden scenes scored by NAVSIM's own code (tests/fixtures/).
+follows navsim/planning/metric_caching/metric_cache_processor.py. tests/test_scorer.py (v1.1) and
+tests/test_scorer_v2.py (v2) check them against golden scenes scored by NAVSIM's own code (tests/fixtures/).
 """
 import csv
 import math
@@ -32,7 +33,7 @@ import comfort
 import simulation
 from config import arg, parse_config
 from geometry import Points, Polygon, Polyline, bbox, box_meets_polygon, boxes_overlap, ring_edges
-from simulation import (DT, HEADING, N_STATES, VX, VY, X, Y, principal, wrap)
+from simulation import DT, HEADING, N_STATES, VX, VY, X, Y, principal, wrap
 
 # NAVSIM's object type names (navsim_scenario_utils.annotations_to_detection_tracks), minus "ego".
 OBJECT_TYPES = ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier", "czone_sign", "generic_object")
@@ -232,7 +233,8 @@ def _interpolate_objects(c: MetricCache, n_key: int):
 class _Scene:
     """Everything of a MetricCache that does not depend on the candidates, for one version, computed once."""
 
-    def __init__(self, c: MetricCache, version: str):
+    def __init__(self, c: MetricCache, version: str, same_map=None):
+        """same_map: a _Scene of a cache with the same map, whose prepared polygons and centerline are reused."""
         self.version = version
         self.ego_hl, self.ego_hw, self.ego_c = c.ego_length / 2, c.ego_width / 2, c.ego_rear_axle_to_center
         xyh, present, size, speed = _interpolate_objects(c, N_KEYFRAMES[version])
@@ -249,13 +251,16 @@ class _Scene:
         self.obj_xy_far = np.where(present[..., None], self.obj_xy, 1e12)        # absent objects never meet
         self.obj_stopped = ~agent | (speed <= CFG.stopped_speed)                 # nuPlan is_track_stopped
         self.obj_value = np.where(agent, 0.0, 0.5)                               # NC value of an at-fault hit
-        drivable_holes = list(c.drivable_holes) + [[]] * (len(c.drivable_polygons) - len(c.drivable_holes))
-        lane_holes = list(c.lane_holes) + [[]] * (len(c.lane_polygons) - len(c.lane_holes))
-        self.drivable = [Polygon([p, *h]) for p, h in zip(c.drivable_polygons, drivable_holes)]
-        self.lanes = [Polygon([p, *h]) for p, h in zip(c.lane_polygons, lane_holes)]
+        if same_map is not None:
+            self.drivable, self.lanes, self.centerline = same_map.drivable, same_map.lanes, same_map.centerline
+        else:
+            drivable_holes = list(c.drivable_holes) + [[]] * (len(c.drivable_polygons) - len(c.drivable_holes))
+            lane_holes = list(c.lane_holes) + [[]] * (len(c.lane_polygons) - len(c.lane_holes))
+            self.drivable = [Polygon([p, *h]) for p, h in zip(c.drivable_polygons, drivable_holes)]
+            self.lanes = [Polygon([p, *h]) for p, h in zip(c.lane_polygons, lane_holes)]
+            self.centerline = Polyline(np.asarray(c.centerline, np.float64)[:, :2], CFG.lane_keeping[0])
         self.drivable_types = list(c.drivable_types)
         self.lane_on_route = [i in c.route_lane_ids for i in c.lane_ids]
-        self.centerline = Polyline(np.asarray(c.centerline, np.float64)[:, :2], CFG.lane_keeping[0])
         self.ref_key, self.ref_metrics, self.pdm_closed = None, None, None
         if version == "v2":
             # red-light pseudo-objects: on-route connectors, frame i showing the lights of keyframe i // 5
@@ -272,7 +277,7 @@ def _meets_ego_at_t0(c: MetricCache, xyh0, size):
     ce, se = math.cos(e[2]), math.sin(e[2])
     centre = e[:2] + c.ego_rear_axle_to_center * np.array([ce, se])
     return boxes_overlap(xyh0[:, :2] - centre, ce, se, c.ego_length / 2, c.ego_width / 2,
-                          np.cos(xyh0[:, 2]), np.sin(xyh0[:, 2]), size[:, 0] / 2, size[:, 1] / 2)
+                         np.cos(xyh0[:, 2]), np.sin(xyh0[:, 2]), size[:, 0] / 2, size[:, 1] / 2)
 
 
 def _history_states(c: MetricCache):
@@ -307,7 +312,7 @@ def _prepare(c: MetricCache, version: str = "v1.1") -> _Scene:
     return scenes[version]
 
 
-# ------------------------------------------------------------------------------------------------ geometry
+# ------------------------------------------------------------------------------------------------ ego boxes
 def _relative_angle(rx, ry, h, ox, oy):
     """nuPlan's relative angle: arccos(ego heading . unit(object - ego rear axle)), NaN at zero distance (no clip)."""
     vx, vy, n = ox - rx, oy - ry, np.hypot(ox - rx, oy - ry)
@@ -384,7 +389,7 @@ def _contacts(sc, cx, cy, cos, sin, f_idx, first_frame=0):
     ti, fi, fr = ji // f_n, ji % f_n, frame[ji]                                  # step, projection, frame
     d = np.stack([sc.obj_xy[mi, fr, 0] - cx[ji, ki], sc.obj_xy[mi, fr, 1] - cy[ji, ki]], -1)
     ok = boxes_overlap(d, cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, sc.obj_cos[mi, fr], sc.obj_sin[mi, fr],
-                        sc.obj_hl[mi], sc.obj_hw[mi])
+                       sc.obj_hl[mi], sc.obj_hw[mi])
     return ki[ok], ti[ok], fi[ok], mi[ok]
 
 
@@ -434,7 +439,7 @@ def no_at_fault_collisions(sc, states, cos, sin, center, at_risk, contacts):
     ca, sa = cos[ki, ti], sin[ki, ti]
     front_mid = center[ki, ti] + sc.ego_hl * np.stack([ca, sa], -1)             # front edge = zero-length box
     front = boxes_overlap(obj - front_mid, ca, sa, 0.0, sc.ego_hw, sc.obj_cos[mi, ti], sc.obj_sin[mi, ti],
-                           sc.obj_hl[mi], sc.obj_hw[mi])
+                          sc.obj_hl[mi], sc.obj_hw[mi])
     stopped_track = sc.obj_stopped[mi]                                          # lateral = none of the others
     lateral = ~stopped_track & ~behind & ~front
     fault = ~ego_stopped & (stopped_track | (~behind & front) | (lateral & at_risk[ki, ti]))
@@ -491,11 +496,11 @@ def traffic_light_compliance(sc, corners, center, cos, sin):
     cx, cy = center[..., 0], center[..., 1]
     for edges, red in sc.lights:
         bb = bbox(edges)
-        near = (red[None, :len(red)] & (cx - ex <= bb[2]) & (cx + ex >= bb[0]) & (cy - ey <= bb[3]) &
+        near = (red[None, :] & (cx - ex <= bb[2]) & (cx + ex >= bb[0]) & (cy - ey <= bb[3]) &
                 (cy + ey >= bb[1]))
         ki, ti = np.nonzero(near)
         hit = box_meets_polygon(center[ki, ti], cos[ki, ti], sin[ki, ti], sc.ego_hl, sc.ego_hw, corners[ki, ti],
-                                 edges)
+                                edges)
         tlc[ki[hit]] = 0.0
     return tlc
 
@@ -504,8 +509,7 @@ def lane_keeping(sc, center, centre_junction):
     """LK (PDMScorer._calculate_lane_keeping, v2): a counter over steps 0..40 counts the steps whose centre is
     more than 0.5 m from the centerline polyline and resets on any other step; steps with the centre strictly inside
     an INTERSECTION polygon are skipped without a reset. LK = 0 once the counter reaches 20 (2 s), else 1."""
-    limit, steps = CFG.lane_keeping
-    k, t = center.shape[:2]
+    steps, (k, t) = CFG.lane_keeping[1], center.shape[:2]
     far = ~sc.centerline.within(center.reshape(-1, 2)).reshape(k, t)
     count = np.cumsum(far & ~centre_junction, axis=1)                            # deviating steps so far
     last_reset = np.maximum.accumulate(np.where(~far & ~centre_junction, count, 0), axis=1)
@@ -520,7 +524,7 @@ def progress_raw(sc, center):
     return np.clip(arc[1:] - arc[0], 0.0, None)
 
 
-# ------------------------------------------------------------------------------------------------ comfort
+# ------------------------------------------------------------------------------------------------ all metrics
 def _score_states(sc: _Scene, states, history=True):
     """All per-proposal metrics of simulated states (K, 41, 11) under the scene's version; EP normalisation is left
     to the caller. history: compute v2's history comfort (not needed for the reference)."""
@@ -664,7 +668,6 @@ def score(cache: MetricCache, trajectories, ep_mode: str = "pairwise", version: 
 
 
 V2_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")                  # filterable, METRIC_FIELDS_V2 order
-_FIELD = dict(zip(V2_KEYS + ("ec",), METRIC_FIELDS_V2))
 
 
 def _human_metrics(cache, sc, human):
@@ -680,7 +683,7 @@ def _human_metrics(cache, sc, human):
 
 
 def _previous_states(previous, k):
-    """The previous frame's plans simulated from its own ego state: (K or 1, 41, 11) and a (K,) validity mask."""
+    """score's `previous` checked: plans (K or 1, 8, 3) with invalid rows zeroed, their validity mask, ego (7,)."""
     try:
         ego, plans = previous
     except (TypeError, ValueError):
@@ -717,7 +720,8 @@ def _score_v2(cache, traj, valid, ep_mode, human, previous, human_filter):
         raw_result.unfiltered = replace(raw_result)
         return raw_result
     him = _human_metrics(cache, sc, human)
-    filtered = {**met, **{key: np.where(met[key] == met[key], 1.0, np.nan) for key in V2_KEYS if him[key] == 0}}
+    forgiven = [key for key in V2_KEYS if him[key] == 0]                          # exactly 0: 0.5 is not forgiven
+    filtered = {**met, **{key: np.where(np.isnan(met[key]), np.nan, 1.0) for key in forgiven}}
     result = _results_v2(filtered, ec, valid, pdm_score=raw_result.pdm_score)
     result.unfiltered, result.human = raw_result, dict(him)
     return result
@@ -779,7 +783,7 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
                 pose = np.stack([np.interp(sk, arc, p) for p in (path[:, 0], path[:, 1], heading)], -1)
                 proposals.append(_to_relative(ego, pose))
         proposals = np.array(proposals)                                          # (15, 8, 3)
-        met = _score_states(_prepare(forecast), simulate(forecast, proposals))
+        met = _score_states(_Scene(forecast.validate(), "v1.1", same_map=sc), simulate(forecast, proposals))
         raw = met["progress"] * met["nc"] * met["dac"]
         sc.pdm_closed = proposals[int(np.argmax(_aggregate(met, np.full(len(raw), raw.max()))[1]))]
     return sc.pdm_closed.copy()
@@ -925,17 +929,20 @@ def main(cfg: Config):
           f"polygons; per-scene preparation (both versions) + PDM-Closed {1e3 * (time.perf_counter() - t0):.0f} ms")
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} (2 cores; one thread used here)")
     for k in cfg.sizes:
-        for version in VERSIONS:
-            kw = dict(kwargs[version], previous=(prev_ego, cands[:k])) if version == "v2" else {}
-            runs = []
-            for _ in range(cfg.repeats):
+        kw = {"v1.1": {}, "v2": dict(kwargs["v2"], previous=(prev_ego, cands[:k]))}
+        runs, rate = {v: [] for v in VERSIONS}, {}
+        for _ in range(cfg.repeats):                                             # the versions take turns
+            for version in VERSIONS:
                 w0, c0 = time.perf_counter(), time.process_time()
-                res = score(cache, cands[:k], version=version, **kw)
-                runs.append((time.perf_counter() - w0, time.process_time() - c0))
-            wall, cpu = np.array(runs).T
-            print(f"{version:>4} K={k:5d}: {k / np.median(cpu):6.0f} traj/s per CPU-second median "
-                  f"({k / cpu.min():6.0f} best); wall clock {k / np.median(wall):6.0f} median ({1e3 * np.median(wall):7.1f} ms per call); "
-                  f"mean score {np.nanmean(res.score):.3f}, valid {res.valid.sum()}/{k}")
+                res = score(cache, cands[:k], version=version, **kw[version])
+                runs[version].append((time.perf_counter() - w0, time.process_time() - c0, np.nanmean(res.score)))
+        for version in VERSIONS:
+            wall, cpu, mean = np.array(runs[version]).T
+            rate[version] = k / np.median(cpu)
+            print(f"{version:>4} K={k:5d}: {rate[version]:6.0f} traj/s per CPU-second median ({k / cpu.min():6.0f} "
+                  f"best); wall clock {k / np.median(wall):6.0f} median, {1e3 * np.median(wall):6.1f} ms per call; "
+                  f"mean score {mean[-1]:.3f}")
+        print(f"        v2 / v1.1 speed at K={k}: {rate['v2'] / rate['v1.1']:.2f}")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

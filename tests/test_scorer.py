@@ -389,7 +389,9 @@ def test_point_in_polygon_matches_shapely_with_holes():
         pts[:20] = ext[rng.integers(0, len(ext), 20)]                      # exactly on vertices -> outside
         want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         got_direct = geometry.crossing_inside(pts[:, 0], pts[:, 1], edges)
-        got_bucketed = geometry.Points(pts).inside(geometry.Polygon([ext] + holes))      # grid + exact near edges
+        gridded = geometry.Polygon([ext] + holes)
+        gridded._build_grid()                                   # (built lazily for >= 2048 points otherwise)
+        got_bucketed = geometry.Points(pts).inside(gridded)     # grid + the exact test near edges
         near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-9
         assert not got_direct[:20].any()
         disagreements += np.count_nonzero(((got_direct != want) | (got_bucketed != want)) & ~near)
