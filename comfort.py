@@ -100,10 +100,11 @@ def history_comfort(past, states, c, checks=False):
     checks=True: the (K, 6) checks (COMFORT_CHECKS) instead."""
     if past is None:
         return np.ones((len(states), 6), bool) if checks else np.ones(len(states))
-    s = np.concatenate([np.broadcast_to(past, (len(states),) + past.shape), states], axis=1)   # (K, 55, 11)
-    ax, ay = s[..., AX], s[..., AY]
-    lon = ax + c * (s[..., YAW_RATE] ** 2 + s[..., YAW_ACC])
-    ok = comfort_checks(lon, ay, np.hypot(ax, ay), s[..., HEADING], 8, 15)
+    k = len(states)
+    ax, ay, yaw_rate, yaw_acc, heading = (np.concatenate([np.broadcast_to(past[:, i], (k, len(past))), states[..., i]],
+                                                         axis=1) for i in (AX, AY, YAW_RATE, YAW_ACC, HEADING))
+    lon = ax + c * (yaw_rate ** 2 + yaw_acc)                                    # (K, 55) each
+    ok = comfort_checks(lon, ay, np.hypot(ax, ay), heading, 8, 15)
     return ok if checks else ok.all(-1).astype(np.float64)
 
 
