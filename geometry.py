@@ -36,8 +36,10 @@ def crossing_inside(qx, qy, edges):
     """Crossing-number point-in-polygon, strict interior (points on an edge are outside, as shapely `contains`).
     qx, qy: (n,) -> (n,) bool; edges: (E, 4) x1, y1, x2, y2 of all rings (holes flip the parity). The ray to +x
     crosses an edge that spans the point's y half-open when the point lies left of the upward edge (cross > 0)."""
-    span = (np.minimum(edges[:, 1], edges[:, 3]) <= qy.max()) & (np.maximum(edges[:, 1], edges[:, 3]) >= qy.min())
     odd, on_edge = np.zeros(qx.shape, bool), np.zeros(qx.shape, bool)
+    if len(qx) == 0:
+        return odd
+    span = (np.minimum(edges[:, 1], edges[:, 3]) <= qy.max()) & (np.maximum(edges[:, 1], edges[:, 3]) >= qy.min())
     for x1, y1, x2, y2 in edges[span]:                                       # edges that can matter
         cross = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)                # > 0: left of the edge direction
         if y1 < y2:
@@ -159,8 +161,6 @@ def box_meets_polygon(center, cos, sin, hl, hw, corners, edges):
     inside it, or a polygon edge (a box of half width 0) meeting the box. center (n, 2), cos / sin (n,), corners
     (n, 4, 2), edges (E, 4) of all rings."""
     n = len(center)
-    if n == 0:
-        return np.zeros(0, bool)
     inside = crossing_inside(corners[..., 0].ravel(), corners[..., 1].ravel(), edges)       # (4n,) corner flags
     hit = inside.view(np.uint32) != 0                                           # 4 flags = one word per box
     a, b = edges[:, :2], edges[:, 2:]
