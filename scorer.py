@@ -382,6 +382,8 @@ def _contacts(sc, cx, cy, cos, sin, f_idx, first_frame=0):
     y_lo, y_hi = np.fmin.reduce(cy, axis=1), np.fmax.reduce(cy, axis=1)
     for mm, r in enumerate(rad):
         rows = np.flatnonzero((ox[mm] >= x_lo - r) & (ox[mm] <= x_hi + r) & (oy[mm] >= y_lo - r) & (oy[mm] <= y_hi + r))
+        if len(rows) == 0:                                                       # never near any ego box
+            continue
         dx, dy = cx[rows] - ox[mm, rows, None], cy[rows] - oy[mm, rows, None]    # (rows, K)
         jj, ki = np.divmod(np.flatnonzero(dx * dx + dy * dy <= r * r), k)
         hits.append((ki, rows[jj], np.full(len(ki), mm)))
