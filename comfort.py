@@ -7,14 +7,16 @@ each signal with scipy.signal.savgol_filter (mode "interp": polynomial fits at t
 fixed length is a linear map: savgol_operator builds that (n, n) matrix once per length / window / order /
 derivative, and one matmul filters all K candidates (no per-call least squares, hence no dependence on the BLAS
 thread count). tests/test_scorer_v2.py checks the operators and the thresholded outcomes against scipy. This file
-imports only numpy and simulation.py's state layout.
+imports only numpy.
 """
 import functools
 import math
 
 import numpy as np
 
-from simulation import AX, AY, DT, HEADING, N_STATES, YAW_ACC, YAW_RATE
+# the columns of a state (K, T, 11) that comfort reads (pdm_planner/utils/pdm_enums.py StateIndex, as simulation.py)
+HEADING, AX, AY, YAW_RATE, YAW_ACC = 2, 5, 6, 9, 10
+DT, N_STATES = 0.1, 41                                                          # 10 Hz; 41 simulated states
 
 # pdm_comfort_metrics.py's bounds (all strict): lon. acc min / max, |lat. acc|, |jerk|, |lon. jerk|, |yaw rate|,
 # |yaw acc|; and the extended-comfort thresholds (<=) on the RMS of the acc, jerk, yaw rate, yaw acc differences

@@ -550,6 +550,12 @@ def test_savgol_operators_equal_scipy():
         assert np.abs(got - want).max() < 1e-12 * max(1.0, np.abs(want).max()), (n, w, p, d)
 
 
+def test_comfort_reads_simulations_state_layout():
+    """comfort.py keeps its own copy of the state columns (it imports only numpy): they are simulation.py's."""
+    for name in ("HEADING", "AX", "AY", "YAW_RATE", "YAW_ACC", "DT", "N_STATES"):
+        assert getattr(comfort, name) == getattr(simulation, name), name
+
+
 def _scipy_comfort(lon, lat, mag, heading, acc_w, jerk_w):
     """A straight transcription of pdm_comfort_metrics with scipy's savgol_filter: (K, 6) checks."""
     n = lon.shape[1]
