@@ -925,10 +925,11 @@ def main(cfg: Config):
     human = cands[0]
     prev_ego = np.array([-5.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0])                  # 0.5 s earlier at 10 m/s
     kwargs = {"v1.1": {}, "v2": dict(human=human)}
-    for version in VERSIONS:
-        score(cache, cands[:1], version=version, **kwargs[version])
+    for version in VERSIONS:                                                     # warm-up: prepare, build grids
+        score(cache, cands[:min(cfg.sizes)], version=version, **kwargs[version])
     print(f"scene: {len(cache.obj_tokens)} objects, {len(cache.drivable_polygons) + len(cache.lane_polygons)} map "
-          f"polygons; per-scene preparation (both versions) + PDM-Closed {1e3 * (time.perf_counter() - t0):.0f} ms")
+          f"polygons; per-scene preparation (both versions, grids built by a first call of K = {min(cfg.sizes)}) + "
+          f"PDM-Closed + that call {1e3 * (time.perf_counter() - t0):.0f} ms")
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} (2 cores; one thread used here)")
     for k in cfg.sizes:
         kw = {"v1.1": {}, "v2": dict(kwargs["v2"], previous=(prev_ego, cands[:k]))}
