@@ -613,8 +613,10 @@ def _metrics_in_chunks(cache, sc, traj, history=True, previous=None):
                 simulation.simulate(previous[0], previous[1][i:i + CFG.chunk], cache.ego_wheel_base)
             met["ec"] = comfort.two_frame_extended_comfort(states, prev)[0]
         parts.append(met)
-    keys = parts[0].keys() if parts else ("nc",)
-    return {key: np.concatenate([p[key] for p in parts]) if parts else np.zeros(0) for key in keys}
+    if not parts:                                                                # K = 0
+        keys = ("nc", "dac", "progress", "ttc") + (("c", "ddc") if sc.version == "v1.1" else ("ddc", "tlc", "lk", "hc"))
+        return {key: np.zeros(0) for key in keys + (("ec",) if previous is not None else ())}
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
 def _reference_metrics(cache, sc):

@@ -487,8 +487,11 @@ def test_interface_errors_invalid_rows_and_csv(tmp_path):
         v2(cache, const(10.0), previous=np.zeros(7))
     with pytest.raises(ValueError, match="human"):
         v2(cache, const(10.0), human=np.zeros((7, 3)))
+    prev_ego = np.array([-5.0, 0, 0, 10.0, 0, 0, 0])
+    empty = v2(cache, np.zeros((0, 8, 3)), human=const(10.0), previous=(prev_ego, np.zeros((0, 8, 3))))
+    assert empty.score.shape == empty.unfiltered.two_frame_extended_comfort.shape == (0,)
     cands = [const(10.0), np.full((8, 3), np.nan), braking(10.0, 2.0)]
-    res = scorer.score(cache, cands, version="v2", previous=(np.array([-5.0, 0, 0, 10.0, 0, 0, 0]), const(10.0)))
+    res = scorer.score(cache, cands, version="v2", previous=(prev_ego, const(10.0)))
     alone = v2(cache, np.stack([cands[0], cands[2]]), previous=(np.array([-5.0, 0, 0, 10.0, 0, 0, 0]), const(10.0)))
     assert list(res.valid) == [True, False, True] and res.subscores().shape == (3, 9)
     assert np.isnan(res.subscores()[1]).all() and np.isnan(res.score[1])
