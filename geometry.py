@@ -55,11 +55,11 @@ def crossing_inside(qx, qy, edges):
 
 class Polygon:
     """A map polygon (exterior ring + holes) prepared for strict point-in-polygon tests of many points: its edges,
-    bounding box, and (built on the first large query) a grid of square cells over the box, each known to lie
-    strictly inside (1) or outside (0), or to come near the boundary (2): only points in those get the exact crossing
-    test. A cell is 'near' if it is in the 3 x 3 neighbourhood of a point sampled every h / 2 along an edge, so every
-    other cell keeps >= h / 4 from the boundary and the status of its centre (scanline parity) is that of all its
-    points: the grid changes the cost, never the answer."""
+    bounding box, and (built on the first query of >= 256 points) a grid of square cells over the box, each known to
+    lie strictly inside (1) or outside (0), or to come near the boundary (2): only points in those get the exact
+    crossing test. A cell is 'near' if it is in the 3 x 3 neighbourhood of a point sampled every h / 2 along an
+    edge, so every other cell keeps >= h / 4 from the boundary and the status of its centre (scanline parity) is
+    that of all its points: the grid changes the cost, never the answer."""
 
     def __init__(self, rings, max_cells=4096, min_cell=0.25):
         self.edges = ring_edges(rings)
@@ -98,7 +98,7 @@ class Polygon:
     def inside(self, x, y):
         """(m,) bool: points (strictly within the bounding box) strictly inside the polygon."""
         if self.grid is None:
-            if len(x) < 2048:                                                    # few points: the exact test alone
+            if len(x) < 256:                                                     # few points: the exact test alone
                 return crossing_inside(x, y, self.edges)
             self._build_grid()
         row = ((y - self.bbox[1]) * self.inv_h).astype(np.intp)

@@ -390,7 +390,7 @@ def test_point_in_polygon_matches_shapely_with_holes():
         want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         got_direct = geometry.crossing_inside(pts[:, 0], pts[:, 1], edges)
         gridded = geometry.Polygon([ext] + holes)
-        gridded._build_grid()                                   # (built lazily for >= 2048 points otherwise)
+        gridded._build_grid()                                   # (built lazily for >= 256 points otherwise)
         got_bucketed = geometry.Points(pts).inside(gridded)     # grid + the exact test near edges
         near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-9
         assert not got_direct[:20].any()
