@@ -1,5 +1,6 @@
 """Tests of scorer.py against independent truth: NAVSIM's own v1.1 scorer (golden fixture), hand-built scenes with
-sub-scores derived by hand from the rules (spec §1), shapely cross-checks of the geometry, and invariants.
+sub-scores derived by hand from the rules (NAVSIM v1.1's pdm_scorer.py), shapely cross-checks of the geometry, and
+invariants.
 
     python -m pytest -q tests/test_scorer.py
 """
@@ -15,7 +16,9 @@ import shapely
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import geometry  # noqa: E402
 import scorer  # noqa: E402
+import simulation  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
 from scorer import MetricCache  # noqa: E402
 
@@ -174,7 +177,8 @@ def test_free_road_constant_speed_all_ones():
 
 
 def test_braking_into_stopped_car_ahead_is_at_fault():
-    """Stopped vehicle (STOPPED_TRACK, agent) -> NC 0, hence EP 0 and score 0 (spec §1.6, §1.10 consequence 2)."""
+    """Stopped vehicle (STOPPED_TRACK, agent) -> NC 0, hence EP 0 and score 0 (PDMScorer
+    ._calculate_no_at_fault_collision; _aggregate_scores masks EP with NC * DAC)."""
     cache = road(objects=[obj("stopped_car", "vehicle", 20.0, 0.0)], reference=const(10.0))
     r = one(cache, braking(10.0, 2.0))                     # stops at 25 m: too late
     assert (r["no_at_fault_collisions"], r["ego_progress"], r["score"]) == (0.0, 0.0, 0.0)
@@ -182,7 +186,8 @@ def test_braking_into_stopped_car_ahead_is_at_fault():
 
 def test_rear_ended_in_one_lane_is_not_at_fault():
     """A follower 1 m/s faster hits the ego from behind: ACTIVE_REAR -> not at fault, and at 3 m/s the 0.9 s TTC
-    projection never puts its centroid ahead of the rear axle, so TTC stays 1 (spec §1.6, §1.9)."""
+    projection never puts its centroid ahead of the rear axle, so TTC stays 1 (pdm_scorer_utils.get_collision_type,
+    PDMScorer._calculate_ttc)."""
     follower = obj("follower", "vehicle", -1.127 - 2.4 - 1.0, 0.0, vx=4.0)
     cache = road(objects=[follower], v0=3.0, reference=const(3.0))
     r = one(cache, const(3.0))
@@ -202,7 +207,7 @@ def test_lateral_contact_single_lane_not_at_fault_vs_straddling_at_fault():
     r = one(single, const(8.0))
     assert r["no_at_fault_collisions"] == 1.0                # lateral while the ego is in one lane: ignored
     # TTC looks from the *unshifted* rear axle at the neighbour's centroid 0.9 s later: same speed -> 8.7 m ahead,
-    # about 15 deg off the heading -> "ahead" -> TTC 0 (spec §1.9, §7), and score = (5 + 0 + 2) / 12
+    # about 15 deg off the heading -> "ahead" -> TTC 0 (PDMScorer._calculate_ttc), and score = (5 + 0 + 2) / 12
     assert r["time_to_collision_within_bound"] == 0.0 and r["score"] == pytest.approx(7 / 12)
     straddle = road(lanes=((-3.5, 0.0), (0.0, 3.5)), objects=[_alongside(2.0)], v0=8.0, reference=const(8.0))
     r = one(straddle, const(8.0))
@@ -306,7 +311,7 @@ def test_heading_wrap_across_pi():
 
 def test_human_row_formula():
     """Per-scene formula only: NC 1, DAC 1, EP 0.875, TTC 1, C 0.999 -> 94.8 (the paper's Human row), plus the EP
-    threshold: a best progress of <= 5 m gives EP 1 (spec §1.10, §1.12)."""
+    threshold: a best progress of <= 5 m gives EP 1 (PDMScorer._aggregate_scores)."""
     met = {"nc": np.array([1.0]), "dac": np.array([1.0]), "progress": np.array([0.875 * 6.0]),
            "ttc": np.array([1.0]), "c": np.array([0.999]), "ddc": np.array([1.0])}
     ep, total = scorer._aggregate(met, np.array([6.0]))                 # normaliser 6 m > 5 m: EP = raw / max
@@ -346,7 +351,7 @@ def test_box_box_intersection_matches_shapely():
     ca, cb = rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
     ha, hb = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
     la, wa, lb, wb = (rng.uniform(0.05, 3.0, n) for _ in range(4))
-    got = scorer._boxes_overlap(cb - ca, np.cos(ha), np.sin(ha), la, wa, np.cos(hb), np.sin(hb), lb, wb)
+    got = geometry.boxes_overlap(cb - ca, np.cos(ha), np.sin(ha), la, wa, np.cos(hb), np.sin(hb), lb, wb)
     pa, pb = shapely.polygons(_box_coords(ca, ha, la, wa)), shapely.polygons(_box_coords(cb, hb, lb, wb))
     want = shapely.intersects(pa, pb)
     boundary = np.where(want, shapely.area(shapely.intersection(pa, pb)) < 1e-9, shapely.distance(pa, pb) < 1e-9)
@@ -356,7 +361,7 @@ def test_box_box_intersection_matches_shapely():
     coords = _box_coords(ca, ha, la, wa)
     fl, fr = coords[:, 0], coords[:, 3]
     mid = (fl + fr) / 2
-    got = scorer._boxes_overlap(cb - mid, np.cos(ha), np.sin(ha), 0.0, wa, np.cos(hb), np.sin(hb), lb, wb)
+    got = geometry.boxes_overlap(cb - mid, np.cos(ha), np.sin(ha), 0.0, wa, np.cos(hb), np.sin(hb), lb, wb)
     seg = shapely.linestrings(np.stack([fl, fr], 1))
     want = shapely.intersects(seg, pb)
     near = np.where(want, shapely.length(shapely.intersection(seg, pb)) < 1e-9, shapely.distance(seg, pb) < 1e-9)
@@ -379,13 +384,14 @@ def test_point_in_polygon_matches_shapely_with_holes():
         poly = shapely.Polygon(ext, holes)
         if not poly.is_valid:
             continue
-        edges = scorer._ring_edges([ext] + holes)
+        edges = geometry.ring_edges([ext] + holes)
         pts = c + rng.uniform(-11, 11, (400, 2))
         pts[:20] = ext[rng.integers(0, len(ext), 20)]                      # exactly on vertices -> outside
         want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
-        got_direct = scorer._crossing_inside(pts[:, 0], pts[:, 1], edges)
-        bbox = np.r_[ext.min(0), ext.max(0)]
-        got_bucketed = scorer._Points(pts).inside(edges, bbox)
+        got_direct = geometry.crossing_inside(pts[:, 0], pts[:, 1], edges)
+        gridded = geometry.Polygon([ext] + holes)
+        gridded._build_grid()                                   # (built lazily for >= 256 points otherwise)
+        got_bucketed = geometry.Points(pts).inside(gridded)     # grid + the exact test near edges
         near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-9
         assert not got_direct[:20].any()
         disagreements += np.count_nonzero(((got_direct != want) | (got_bucketed != want)) & ~near)
@@ -394,18 +400,18 @@ def test_point_in_polygon_matches_shapely_with_holes():
 
 
 def test_points_on_axis_aligned_edges_are_outside():
-    edges = scorer._ring_edges([rect(0, 10, 0, 5)])
+    edges = geometry.ring_edges([rect(0, 10, 0, 5)])
     px = np.array([0.0, 10.0, 5.0, 5.0, 5.0, 1e-12])
     py = np.array([2.0, 2.0, 0.0, 5.0, 2.5, 2.5])
-    np.testing.assert_array_equal(scorer._crossing_inside(px, py, edges), [False, False, False, False, True, True])
+    np.testing.assert_array_equal(geometry.crossing_inside(px, py, edges), [False, False, False, False, True, True])
 
 
 
 def test_ego_geometry_fields_take_effect():
-    """MetricCache's ego car. Default = nuPlan's Pacifica (spec §1.2: width 2 * 1.1485, front 4.049 and rear 1.127 m
-    from the rear axle, wheel base 3.089), so NAVSIM's scores stay as they are. A smaller car (the Renault Zoe of the
-    nuScenes logs: 4.084 x 1.730 m, centre 1.385 m ahead, wheel base 2.588) clears a cone beside its path, a cone
-    just ahead of where it stops and a narrow road that the Pacifica touches or leaves."""
+    """MetricCache's ego car. Default = nuPlan's Pacifica (get_pacifica_parameters: width 2 * 1.1485, front 4.049
+    and rear 1.127 m from the rear axle, wheel base 3.089), so NAVSIM's scores stay as they are. A smaller car (the
+    Renault Zoe of the nuScenes logs: 4.084 x 1.730 m, centre 1.385 m ahead, wheel base 2.588) clears a cone beside
+    its path, a cone just ahead of where it stops and a narrow road that the Pacifica touches or leaves."""
     c = road()
     assert (c.ego_length, c.ego_width, c.ego_rear_axle_to_center, c.ego_wheel_base) == (4.049 + 1.127, 2 * 1.1485,
                                                                                       (4.049 + 1.127) / 2 - 1.127, 3.089)
@@ -423,7 +429,8 @@ def test_ego_geometry_fields_take_effect():
     narrow = road(lanes=((-1.0, 1.0),), shoulder=0.0, reference=const(10.0))          # 2.0 m wide roadblock
     assert one(narrow, const(10.0))["drivable_area_compliance"] == 0.0
     assert one(small(narrow), const(10.0))["drivable_area_compliance"] == 1.0
-    # wheel base: the bicycle model's yaw rate is v tan(delta) / L with the cache's L (spec §1.3), on a 30 m arc
+    # wheel base: the bicycle model's yaw rate is v tan(delta) / L with the cache's L (batch_kinematic_bicycle.py), on
+    # a 30 m arc
     s = 6.0 * T8
     arc = np.stack([30 * np.sin(s / 30), 30 * (1 - np.cos(s / 30)), s / 30], -1)[None]
     for cache, L in ((road(v0=6.0), 3.089), (small(road(v0=6.0)), 2.588)):
@@ -445,14 +452,15 @@ def test_lqr_tracking_accuracy():
     cache = road(v0=10.0, ego_extra=(0.0, 0.2, 0.0))
     sim = scorer.simulate(cache, trajs[:3])
     sim = np.concatenate([scorer.simulate(road(v0=10.0), trajs[:3]), scorer.simulate(cache, trajs[3:])])
-    ref = scorer.interpolate_poses(cache.ego, trajs)
+    ref = simulation.interpolate_poses(cache.ego, trajs)
     err = np.hypot(sim[..., 0] - ref[..., 0], sim[..., 1] - ref[..., 1]).max(axis=1)
     assert err[0] < 1e-9 and np.all(err[1:] < 0.2), err
     assert np.abs(sim[0, :, 3] - 10.0).max() < 1e-9
 
 
 def test_simulation_quirks_lateral_acceleration_zero_after_t0():
-    """a_y (and v_y) are the logged values at t=0 only; the bicycle model sets them to 0 afterwards (spec §1.3)."""
+    """a_y (and v_y) are the logged values at t=0 only; the bicycle model sets them to 0 afterwards
+    (batch_kinematic_bicycle.py)."""
     cache = road(v0=10.0, ego_extra=(0.3, 0.5, 1.2))                # vy, ax, ay logged
     sim = scorer.simulate(cache, np.stack([const(10.0), braking(10.0, 2.0)]))
     assert np.all(sim[:, 0, [4, 5, 6]] == [0.3, 0.5, 1.2])
@@ -533,3 +541,53 @@ def test_pdm_closed_stops_at_red_light():
     ref = scorer.pdm_closed(cache)
     sim = scorer.simulate(cache, ref[None])[0]
     assert sim[-1, 0] + 4.049 < 25.5
+
+
+def test_polygon_grid_matches_shapely_in_global_coordinates():
+    """_Polygon's grid (cells known inside / outside, the exact test near edges) on long, thin, rotated and curved
+    polygons at large global offsets (NAVSIM's frame): strict containment equals shapely contains on 60,000 points,
+    including points exactly on vertices."""
+    rng = np.random.default_rng(7)
+    total = disagree = 0
+    for i in range(12):
+        theta, length, width = rng.uniform(-np.pi, np.pi), rng.uniform(20, 200), rng.uniform(2.5, 8.0)
+        s = np.linspace(0, length, 60)
+        bend = rng.uniform(-0.01, 0.01) * s ** 1.5 if i % 2 else 0.0 * s
+        centre = np.stack([s, bend], -1)
+        left, right = centre + [0, width / 2], centre - [0, width / 2]
+        ring = np.concatenate([right, left[::-1]])
+        c, sn = math.cos(theta), math.sin(theta)
+        ring = ring @ np.array([[c, sn], [-sn, c]]) + [664123.0 + 100 * i, 3998765.0]
+        poly = shapely.Polygon(ring)
+        pts = ring[rng.integers(0, len(ring), 5000)] + rng.normal(0, width / 3, (5000, 2))
+        pts[:50] = ring[rng.integers(0, len(ring), 50)]
+        got = geometry.Points(pts).inside(geometry.Polygon([ring]))
+        want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
+        near = shapely.distance(poly.boundary, shapely.points(pts)) < 1e-7
+        assert not got[:50].any() and 0.2 < want.mean() < 0.8
+        disagree += np.count_nonzero((got != want) & ~near)
+        total += len(pts)
+    assert total == 60000 and disagree == 0
+
+
+def test_centerline_projection_matches_shapely():
+    """progress_raw's projection (_Polyline.project: segments hashed into cells, the full scan for points far from
+    the line) equals shapely LineString.project on points near and far (up to 60 m) from curved polylines with
+    uneven and zero-length segments; on a tie (a point equidistant from two segments) the first one wins."""
+    rng = np.random.default_rng(8)
+    worst = 0.0
+    for i in range(8):
+        s = np.cumsum(rng.uniform(0.0 if i % 2 else 0.5, 2.0, 150))
+        offset = np.array([664123.0, 3998765.0]) if i % 3 == 0 else np.zeros(2)
+        pts = np.stack([s, 15 * np.sin(s / (15 + 5 * i))], -1) + offset
+        line = shapely.LineString(pts)
+        spread = 1 + 20 * (rng.random((3000, 1)) < 0.1)                       # 10 % of the points far away
+        q = pts[rng.integers(0, len(pts), 3000)] + rng.normal(0, 1.0, (3000, 2)) * spread
+        got = geometry.Polyline(pts, 0.5).project(q)
+        want = shapely.line_locate_point(line, shapely.points(q))
+        worst = max(worst, np.abs(got - want).max())
+    assert worst < 1e-6, worst
+    # a point on the bisector of a right angle: both legs are 1 m away; the first segment is taken
+    corner = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    assert geometry.Polyline(corner, 0.5).project(np.array([[9.0, 1.0]]))[0] == 9.0
+    assert shapely.line_locate_point(shapely.LineString(corner), shapely.Point(9.0, 1.0)) == 9.0
