@@ -18,6 +18,7 @@ import signal
 import sys
 import tempfile
 import time
+import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -29,7 +30,7 @@ import data
 import model as model_lib
 import real
 import scorer
-from config import flatten, from_dict, to_dict
+from config import ConfigError, check_config, flatten, from_dict, to_dict
 from model import ModelConfig
 
 
@@ -94,6 +95,8 @@ def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, d
 
 def read_checkpoint(path):
     """The checkpoint dict; a missing, truncated or foreign file -> a one-line error naming it."""
+    if Path(path).is_dir():
+        raise SystemExit(f"checkpoint {path} is a folder, not a checkpoint file; name the .pt file")
     if not Path(path).is_file():
         raise SystemExit(f"checkpoint {path} not found (train it first; see the README)")
     try:
@@ -105,13 +108,24 @@ def read_checkpoint(path):
     return ckpt
 
 
-def load_checkpoint(path, device="cpu"):
-    """-> (model in eval mode, checkpoint dict). The model is rebuilt from the checkpoint's own config and anchors."""
-    ckpt = read_checkpoint(path)
+def model_config(path, ckpt) -> ModelConfig:
+    """The checkpoint's model config, checked like a flag (e.g. finite reward weights): a one-line error naming the
+    file otherwise."""
     try:
         mcfg = from_dict(ModelConfig, ckpt["config"]["model"], f"{path}: model config")
     except ValueError as e:
         raise SystemExit(f"checkpoint {path} was written by another version of model.py ({e}); retrain it") from None
+    try:
+        check_config(mcfg, "model.")
+    except ConfigError as e:
+        raise SystemExit(f"checkpoint {path}: impossible model config ({e}); retrain it") from None
+    return mcfg
+
+
+def load_checkpoint(path, device="cpu"):
+    """-> (model in eval mode, checkpoint dict). The model is rebuilt from the checkpoint's own config and anchors."""
+    ckpt = read_checkpoint(path)
+    mcfg = model_config(path, ckpt)
     net = model_lib.build_model(mcfg, ckpt["anchors"])
     try:
         net.load_state_dict(ckpt["model"])
@@ -152,14 +166,69 @@ def restore(ckpt, net, optimizer, gen, anchors=None):
     gen.set_state(ckpt["rng"]["data"])
 
 
-def check_writable(*folders):
-    """Fail before any work when a checkpoint or run folder cannot be written."""
-    for d in folders:
+def check_writable(*folders, flag="--out / --run_dir"):
+    """Fail before any work when a folder cannot be written. Nothing is created here (a failed start leaves no empty
+    folders): the folder, or the nearest one above it that exists, must be a folder that takes a new file."""
+    for d in map(Path, folders):
+        full = Path(os.path.abspath(d))
+        here = next(p for p in (full, *full.parents) if p.exists())          # the root always exists
+        if not here.is_dir():
+            raise SystemExit(f"cannot write to {d}: {here} is a file; choose another {flag}")
         try:
-            Path(d).mkdir(parents=True, exist_ok=True)
-            tempfile.TemporaryFile(dir=d).close()
+            tempfile.TemporaryFile(dir=here).close()
         except OSError as e:
-            raise SystemExit(f"cannot write to {d} ({e.strerror or e}); choose another --out / --run_dir") from None
+            raise SystemExit(f"cannot write to {d} ({e.strerror or e}); choose another {flag}") from None
+
+
+def check_target_file(path, flag):
+    """Before any work: `path` names a file (not a folder) in a folder we can write."""
+    if Path(path).is_dir():
+        raise SystemExit(f"{flag} {path} is a folder; name the file to write (nothing was changed)")
+    check_writable(Path(path).parent, flag=flag)
+
+
+def is_checkpoint(path) -> bool:
+    """A torch.save archive (a zip holding data.pkl), as every checkpoint we write; read without unpickling."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n.endswith("/data.pkl") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def is_run_file(path) -> bool:
+    """config.json, log.json or log.csv as write_config / write_logs write them (the only files of a run folder we
+    overwrite)."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError):
+        return False
+    if path.name == "log.csv":
+        return text.startswith("epoch") or not text.strip()                # no epoch yet: an empty log
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        return False
+    if path.name == "config.json":
+        return isinstance(obj, dict) and {"seed", "out"} <= set(obj)
+    return isinstance(obj, list)
+
+
+def check_run_paths(cfg):
+    """Before any work (rank 0): --out names a file that is absent or one of our checkpoints, --run_dir a folder
+    whose config.json / log.json / log.csv are absent or ours; both writable. A user's file is never overwritten."""
+    check_target_file(cfg.out, "--out")
+    if Path(cfg.out).exists() and not is_checkpoint(cfg.out):
+        raise SystemExit(f"--out {cfg.out} exists and is not a checkpoint of ours; nothing was changed: choose "
+                         "another --out")
+    run = Path(cfg.run_dir)
+    if run.exists() and not run.is_dir():
+        raise SystemExit(f"--run_dir {run} is a file, not a folder; nothing was changed: choose another --run_dir")
+    for name in ("config.json", "log.json", "log.csv"):
+        if (run / name).exists() and not is_run_file(run / name):
+            raise SystemExit(f"--run_dir {run} holds a {name} that is not one of our run logs; nothing was changed: "
+                             "choose another --run_dir")
+    check_writable(run, flag="--run_dir")
 
 
 def check_finite(terms, where, ckpt_path):
@@ -303,6 +372,13 @@ def write_config(run_dir, cfg):
     write_text(Path(run_dir) / "config.json", json.dumps(to_dict(cfg), indent=1))
 
 
+def write_run(run_dir, cfg, history):
+    """config.json and the logs, written with each checkpoint and never before the first, so that the three files
+    of a run folder always describe the checkpoint beside them (a run that fails early leaves the folder as it was)."""
+    write_config(run_dir, cfg)
+    write_logs(run_dir, history)
+
+
 # ----------------------------------------------------------------------------- scoring a split with scorer.py
 
 _CACHES = None  # metric caches of the split being scored, inherited by forked workers
@@ -389,6 +465,8 @@ def build_source(cfg, n_anchors=None, targets=True):
     real.build_cache for NAVSIM logs), with anchors_<n_anchors> and, if `targets`, their S*_sim; returns its root."""
     if cfg.source == "synthetic":
         return data.build_cache(cfg.data, n_anchors, targets)
+    if not data.is_cache(cfg.data.root):                  # a file, a folder not ours: refused before reading the logs
+        data.check_replaceable(cfg.data.root)
     try:
         return real.build_cache("navsim", cfg.navsim_root, cfg.data, real.navsim_splits(cfg.navsim_devkit or None),
                                 n_anchors=n_anchors or 256, maps_root=cfg.navsim_maps or None,

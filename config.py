@@ -102,6 +102,9 @@ def check_config(cfg, prefix=""):
         if is_dataclass(v):
             check_config(v, prefix + f.name + ".")
             continue
+        want_type = _type_error(v, f.default, hints.get(f.name))
+        if want_type:
+            raise ConfigError(f"{name} takes {want_type}, got {v!r}")
         if m.get("choices") is not None and v not in m["choices"]:
             raise ConfigError(f"{name} must be one of {', '.join(map(str, m['choices']))}, got {v!r}")
         items = v if isinstance(v, tuple) else (v,)
@@ -121,6 +124,28 @@ def check_config(cfg, prefix=""):
                 raise ConfigError(f"{name} must be > 0, got {x}")
     for problem in (cfg.check() if hasattr(cfg, "check") else []):
         raise ConfigError(problem if problem.startswith("--") else f"--{prefix}{problem}")
+
+
+def _type_error(v, default, hint):
+    """None if v has the type of the field's default (an int is a float; a tuple's items have its hint's item
+    type), else what the field takes. Catches the values a --config file or a checkpoint may hold: flags are
+    typed by argparse already."""
+    if default is MISSING or default is None:
+        return None
+    if isinstance(default, tuple):
+        item = next((a for a in typing.get_args(hint) if a is not Ellipsis), float)
+        ok = isinstance(v, tuple) and all(_is(x, item) for x in v)
+        return None if ok else f"a list of {item.__name__} values"
+    return None if _is(v, type(default)) else f"a value of type {type(default).__name__}"
+
+
+def _is(x, t):
+    """isinstance for config values: bool is not an int, an int is a float."""
+    if t is float:
+        return isinstance(x, (int, float)) and not isinstance(x, bool)
+    if t is int:
+        return isinstance(x, int) and not isinstance(x, bool)
+    return isinstance(x, t)
 
 
 def _fixed_length(hint):
@@ -198,9 +223,13 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None):
         path = args.pop("config")
         if path:
             try:
-                overlays.append(flatten(json.loads(Path(path).read_text())))
+                saved = json.loads(Path(path).read_text())
             except (OSError, ValueError) as e:
                 raise ConfigError(f"--config {path}: not a readable config.json ({e})") from None
+            if not isinstance(saved, dict):
+                raise ConfigError(f"--config {path}: not a config.json (it holds a {type(saved).__name__}, not an "
+                                  "object of fields)")
+            overlays.append(flatten(saved))
         for overlay in overlays + [args]:
             for k, v in overlay.items():
                 set_field(cfg, k, v)

@@ -14,12 +14,12 @@ beside the target folder and swaps the result in only when complete. Readers (`l
 """
 import contextlib
 import ctypes
+import fnmatch
 import hashlib
 import json
 import multiprocessing
 import os
 import pickle
-import shutil
 import time
 import zipfile
 from dataclasses import asdict, dataclass
@@ -244,6 +244,8 @@ def _write(path, meta, **arrays):
 def read_meta(root):
     """meta.json of a cache (kind, format, config, counts); a missing, damaged or foreign one raises CacheError."""
     p = Path(root) / "meta.json"
+    if Path(root).exists() and not Path(root).is_dir():
+        raise CacheError(f"{root} is a file, not a data folder; pass the folder `python data.py` built")
     if not p.is_file():
         raise CacheError(f"{root}: missing or empty data folder (no meta.json); build it with `python data.py "
                          f"--data.root {root}` (or `python pretrain.py`)")
@@ -274,7 +276,7 @@ def check_cache(root, cfg: DataConfig) -> Path:
 
 
 def is_cache(root) -> bool:
-    """True for a folder holding one of our caches (any format version): the only folders a build may replace."""
+    """True for a folder holding one of our caches (any format version)."""
     try:
         meta = json.loads((Path(root) / "meta.json").read_text())
     except (OSError, ValueError):
@@ -282,42 +284,110 @@ def is_cache(root) -> bool:
     return isinstance(meta, dict) and meta.get("kind") == KIND
 
 
+# ----------------------------------------------------------------------------- what a build may replace or remove
+
+BUILDING = ".emplan-building"        # marker of a <root>.building folder: a build of ours is writing it
+RETIRED = ".emplan-retired"          # marker of a <root>.old folder: our cache, retired by a swap, to be removed
+# every file our writers put into a cache folder (CacheWriter, add_missing, pretrain's dense targets, --show PNGs,
+# the temporary files of their atomic writes); a folder holding anything else is never replaced or removed
+OUR_FILES = ("meta.json", "anchors_*.npy", "anchor_experts.npy", "dense_targets_*.npz", "*.tmp.npy", "*.tmp.npz",
+             "show/*.png", BUILDING, RETIRED, *(f"{sp}/{f}" for sp in SPLITS for f in ("*.npz", "*.tmp.npz")))
+
+
+def is_our_file(rel: Path) -> bool:
+    """Whether a path inside a cache folder matches one of OUR_FILES (part by part: a * never crosses a /)."""
+    for pattern in OUR_FILES:
+        parts = pattern.split("/")
+        if len(parts) == len(rel.parts) and all(fnmatch.fnmatch(a, b) for a, b in zip(rel.parts, parts)):
+            return True
+    return False
+
+
+def foreign_files(folder) -> List[Path]:
+    """Files under folder that none of our writers makes (a user's notes, another tool's output)."""
+    folder = Path(folder)
+    return [p for p in sorted(folder.rglob("*")) if not p.is_dir() and not is_our_file(p.relative_to(folder))]
+
+
+def side_folders(root) -> Tuple[Path, Path]:
+    """<root>.building and <root>.old beside root (absolute, so that a root of "." has a name)."""
+    base = Path(os.path.abspath(root))
+    return base.with_name(base.name + ".building"), base.with_name(base.name + ".old")
+
+
+def check_replaceable(root):
+    """Raise CacheError, with nothing changed, unless every folder a build of `root` replaces or removes is provably
+    ours: root itself (absent, empty, or one of our caches holding only our files), <root>.building (with our
+    BUILDING marker) and <root>.old (with our RETIRED marker). Called before any work and again before the swap."""
+    root = Path(root)
+    parent = next(p for p in Path(os.path.abspath(root)).parents if p.exists())
+    if not parent.is_dir():
+        raise CacheError(f"cannot create {root}: {parent} is a file; nothing was changed: choose another --data.root")
+    building, old = side_folders(root)
+    for folder in (root, building, old):
+        if folder.is_symlink():
+            raise CacheError(f"{folder} is a symbolic link; nothing was changed: pass the folder it points to")
+    if root.exists() and not root.is_dir():
+        raise CacheError(f"{root} is a file, not a folder; nothing was changed: choose another --data.root")
+    if root.is_dir() and any(root.iterdir()) and not is_cache(root):
+        raise CacheError(f"{root} is not empty and holds no dataset cache of ours (no meta.json of ours); "
+                         "nothing was changed: choose another --data.root or empty it")
+    for folder, marker in ((building, BUILDING), (old, RETIRED)):
+        if folder.exists() and not (folder / marker).is_file():
+            raise CacheError(f"{folder} exists and is not ours; nothing was changed: move it away first")
+    for folder in (root, building, old):
+        alien = [str(p.relative_to(folder)) for p in foreign_files(folder)] if folder.is_dir() else []
+        if alien:
+            raise CacheError(f"{folder} holds files that are not ours ({', '.join(alien[:3])}"
+                             f"{', ...' if len(alien) > 3 else ''}); nothing was changed: move them away or choose "
+                             "another --data.root")
+
+
+def remove_ours(folder, marker):
+    """Remove a folder check_replaceable proved ours, its marker last: a kill midway leaves it still marked ours."""
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    for p in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):   # deepest first
+        if p == folder / marker:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            p.rmdir()
+        else:
+            p.unlink()
+    (folder / marker).unlink(missing_ok=True)
+    folder.rmdir()
+
+
 class CacheWriter:
     """The one writer of every cache (synthetic or converted from logs). It builds in <root>.building and swaps the
     result in at `close()`, so a failing or killed build leaves `root` as it was. Only folders that are provably
-    ours are ever replaced or removed: `root` if it holds one of our caches, a `.building` folder holding our marker
-    file, an `.old` folder holding one of our caches; anything else is refused with CacheError before any work.
+    ours are ever replaced or removed (check_replaceable): `root` if it holds one of our caches and nothing else, a
+    `.building` folder holding our BUILDING marker, an `.old` folder holding our RETIRED marker; anything else is
+    refused with CacheError before any work.
 
         with CacheWriter(root, cache_config(cfg)) as w:
             w.add("train", scenes, S_star={256: S})     # shards of `shard_size` scenes, appended
             w.save_anchors(256, A)
             w.close(counts=..., source=...)             # meta.json last, then the swap
     """
-    MARKER = ".emplan-building"
+    MARKER = BUILDING
 
     def __init__(self, root, config: dict, shard_size: int = 256):
         self.final, self.config, self.shard_size = Path(root), config, shard_size
-        self.dir = self.final.with_name(self.final.name + ".building")
-        self.old = self.final.with_name(self.final.name + ".old")
-        if self.final.exists() and not self.final.is_dir():
-            raise CacheError(f"{self.final} is a file, not a folder; nothing was changed: choose another --data.root")
-        if self.final.is_dir() and any(self.final.iterdir()) and not is_cache(self.final):
-            raise CacheError(f"{self.final} is not empty and holds no dataset cache of ours (no meta.json of ours); "
-                             "nothing was changed: choose another --data.root or empty it")
-        for other, ours in ((self.dir, (self.dir / self.MARKER).is_file()), (self.old, is_cache(self.old))):
-            if other.exists() and not ours:
-                raise CacheError(f"{other} exists and is not ours; nothing was changed: move it away first")
+        self.dir, self.old = side_folders(root)
+        check_replaceable(root)
         self.buf, self.n_shards, self.targets, self.closed = {}, {}, {}, False
-        shutil.rmtree(self.dir, ignore_errors=True)                        # an interrupted build of ours
+        remove_ours(self.dir, BUILDING)                                    # an interrupted build of ours
         self.dir.mkdir(parents=True)
-        (self.dir / self.MARKER).write_text(json.dumps({"pid": os.getpid(), "started": time.time()}))
+        (self.dir / BUILDING).write_text(json.dumps({"pid": os.getpid(), "started": time.time()}))
 
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, *exc):
         if exc_type is not None and not self.closed:
-            shutil.rmtree(self.dir, ignore_errors=True)                    # a failed build leaves nothing behind
+            remove_ours(self.dir, BUILDING)                                # a failed build leaves nothing behind
 
     def add(self, split, scenes: List[Scene], S_star: Optional[Dict[int, np.ndarray]] = None):
         """Append scenes to a split (full shards are written at once), with their S*_sim per N ({N: (n, N, 5)})."""
@@ -360,15 +430,18 @@ class CacheWriter:
                 write_targets(self.dir, split, n, np.stack(rows), self.config)
         meta = dict(kind=KIND, format=FORMAT_VERSION, config=self.config, **meta)
         (self.dir / "meta.json").write_text(json.dumps(meta, indent=1))
-        (self.dir / self.MARKER).unlink()
+        check_replaceable(self.final)                                      # again: the build took a while
+        remove_ours(self.old, RETIRED)                                     # a swap of ours that was killed
         if self.final.exists():
-            shutil.rmtree(self.old, ignore_errors=True)                    # ours (checked at the start)
-            self.final.rename(self.old)
+            self.final.rename(self.old)                                    # the complete new cache is ready
+            (self.old / RETIRED).write_text(json.dumps({"pid": os.getpid(), "retired": time.time()}))
             self.dir.rename(self.final)
-            shutil.rmtree(self.old)
+            (self.final / BUILDING).unlink()
+            remove_ours(self.old, RETIRED)
         else:
             self.final.parent.mkdir(parents=True, exist_ok=True)
             self.dir.rename(self.final)
+            (self.final / BUILDING).unlink()
         self.closed = True
         return self.final
 
@@ -439,10 +512,15 @@ def add_missing(root, n_anchors, targets, workers):
     cfg = meta["config"]
     a = root / f"anchors_{n_anchors}.npy"
     have = [sp for sp in SPLITS if (root / sp / f"S_star_{n_anchors}.npz").exists()]
+    dense = sorted(root.glob(f"dense_targets_{n_anchors}_*.npz"))             # pretrain.py --variant dense's targets
     if not a.exists():
-        if have:
-            raise CacheError(f"{root}: S_star_{n_anchors}.npz exists but anchors_{n_anchors}.npy is missing (its "
-                             "targets belong to anchors that are gone); delete the folder and rebuild it")
+        if have or dense:
+            held = f"{have[0]}/S_star_{n_anchors}.npz" if have else dense[0].name
+            raise CacheError(f"{root}: {held} exists but anchors_{n_anchors}.npy is missing (its targets belong to "
+                             "anchors that are gone); delete the folder and rebuild it")
+        if not (root / "anchor_experts.npy").is_file():                       # a cache built before it was kept
+            raise CacheError(f"{root}/anchor_experts.npy is missing, so anchors of N = {n_anchors} cannot be fitted "
+                             "like the others; delete the folder and rebuild it with `python data.py`")
         experts = np.load(root / "anchor_experts.npy")
         np.save(str(a) + ".tmp.npy", fit_anchors(experts, n_anchors, cfg["heading_scale"], cfg["seed"]))
         os.replace(str(a) + ".tmp.npy", a)

@@ -15,6 +15,8 @@ Outputs: results/table1.md (+ table2.md, ablations.md), results/csv/, results/fi
 fig5_rewards,training_curves}.png; with --source real: results/real/ (and results/real/show/ with --show).
 """
 import dataclasses
+import importlib.util
+import io
 import pickle
 import statistics
 import time
@@ -35,8 +37,8 @@ import model as model_lib  # noqa: E402
 import real  # noqa: E402
 import scorer  # noqa: E402
 import world  # noqa: E402
-from common import (check_writable, load_checkpoint, pick_device, predict, read_checkpoint,  # noqa: E402
-                    score_many, summarise, to_device)
+from common import (check_target_file, check_writable, load_checkpoint, model_config, pick_device,  # noqa: E402
+                    predict, read_checkpoint, score_many, summarise, to_device, write_text)
 from config import arg, from_dict, parse_config  # noqa: E402
 
 
@@ -65,6 +67,13 @@ class Config:
     submission: str = arg("", "also write NAVSIM's submission pickle of EMPlan's plans here (needs navsim)")
     submission_meta: str = arg("team,authors,email,institution,country",
                                "team_name, authors, email, institution, country / region of the submission")
+
+    def check(self):
+        """NAVSIM's submission pickle takes five metadata fields."""
+        n = len(self.submission_meta.split(","))
+        if n != 5:
+            return [f"submission_meta takes 5 comma-separated fields, got {n}: {self.submission_meta!r}"]
+        return []
 
 
 # Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it
@@ -529,8 +538,104 @@ def write_submission(path, tokens, trajectories, team_name, authors, email, inst
     preds = {str(t): Trajectory(np.asarray(p, np.float32)) for t, p in zip(tokens, trajectories)}
     sub = {"team_name": team_name, "authors": authors, "email": email, "institution": institution,
            "country / region": country, "predictions": [preds]}
-    Path(path).write_bytes(pickle.dumps(sub))
+    Path(f"{path}.tmp").write_bytes(pickle.dumps(sub))
+    Path(f"{path}.tmp").replace(path)                                         # whole or not at all
     return path
+
+
+# ----------------------------------------------------------------------------- start-up checks
+
+ROLES = {"ego_mlp.pt": "ego_mlp", "transfuser.pt": "single", "hydra_dense.pt": "dense"}   # other files: EMPlan
+
+
+def role(fname):
+    """(stage, variant) the checkpoint file of a METHODS / ABLATIONS row must hold: Stage II only in finetune*.pt."""
+    return ("finetune" if fname.startswith("finetune") else "pretrain"), ROLES.get(fname, "emplan")
+
+
+def planned_checkpoints(cfg, ckdir):
+    """{path: (stage, variant)} of every existing checkpoint this evaluation will read (stage None: any stage)."""
+    if cfg.diagnose:                                                          # EMPlan checkpoints, of any stage
+        asked = {Path(p): (None, "emplan") for p in cfg.diagnose_ckpts}
+        default = {ckdir / n: role(n) for n in ("pretrain.pt", "finetune.pt")}
+        return {p: r for p, r in (asked or default).items() if p.is_file()}
+    names = [how for *_, how, _ in METHODS if how.endswith(".pt")]
+    if cfg.ablations and cfg.source != "real":                               # --source real has no ablation tables
+        names += [fname for spec in ABLATIONS.values() for _, fname, _ in spec["rows"]]
+    paths = {ckdir / n: role(n) for n in names}                              # figures and curves read these too
+    for n in names:
+        paths.update({p: role(n) for p in seed_paths(ckdir, n, cfg.seeds)})
+    return {p: r for p, r in paths.items() if p.is_file()}
+
+
+def input_fields(model_cfg, variant):
+    """The data fields a model's input depends on: the camera strip or the BEV raster (the ego MLP reads neither).
+    Sizes, seeds and splits may differ: any split of the same world is a fair test."""
+    if variant == "ego_mlp":
+        return ()
+    return ("image_hw",) if model_cfg["input_mode"] == "camera" else ("bev_hw", "bev_res")
+
+
+def data_config_here(cfg, root):
+    """The data config of the cache this evaluation reads. --source real: the planners' cache at root, whose BEV
+    grid the real cache gets, and its target folder must be replaceable; else root's own, of the same source."""
+    if cfg.source == "real":
+        conf = data.read_meta(root)["config"] if data.is_cache(root) else data.cache_config(data.DataConfig())
+        target = Path(conf["root"]).parent / "real"
+        if not data.is_cache(target):
+            data.check_replaceable(target)
+        return conf
+    meta = data.read_meta(root)
+    kind = (meta.get("source") or {}).get("kind", "synthetic")
+    if kind != cfg.source:
+        raise data.CacheError(f"{root} holds a {kind} cache, not a {cfg.source} one; nothing was evaluated: pass "
+                              f"--source {kind}")
+    return meta["config"]
+
+
+def check_checkpoint(path, want, source, conf, root):
+    """One checkpoint against its row (stage and variant), its model config, and the inputs the cache holds."""
+    ck = read_checkpoint(path)
+    c, (stage, variant) = ck["config"], want
+    got = c.get("variant") or c["model"]["variant"]                          # Stage II configs have no --variant
+    if got != variant or (stage and ck.get("stage") != stage):
+        takes = f"a {stage} checkpoint" if stage else "a checkpoint"
+        raise SystemExit(f"{path} is a {ck.get('stage')} checkpoint of variant {got}, but its row takes {takes} of "
+                         f"variant {variant}; nothing was evaluated: move it away or pass --ckpt_dir")
+    model_config(path, ck)
+    if source == "real" and c["model"]["input_mode"] == "camera" and got != "ego_mlp":
+        return                                                                # listed as missing: no cameras there
+    diff = [f"{k} {c['data'].get(k)} vs {conf.get(k)}" for k in input_fields(c["model"], got)
+            if c["data"].get(k) != conf.get(k)]
+    if diff:
+        raise SystemExit(f"{path} was trained on other inputs than {root} holds ({'; '.join(diff)}); nothing was "
+                         "evaluated: pass the --data_root it was trained on")
+
+
+def check_inputs(cfg, ckdir, root):
+    """Before any work: the paths, then every checkpoint this evaluation reads against its row and the data."""
+    if ckdir.exists() and not ckdir.is_dir():
+        raise SystemExit(f"--ckpt_dir {ckdir} is a file, not a folder of checkpoints")
+    if cfg.source == "real" and not Path(cfg.source_root).is_dir():
+        raise SystemExit(f"--source_root {cfg.source_root}: no such folder (it holds the real logs: av2/ and "
+                         "nuscenes_scenarionet/)")
+    if cfg.submission:
+        check_target_file(cfg.submission, "--submission")
+        if Path(cfg.submission).exists():                                    # a pickle we cannot prove is ours
+            raise SystemExit(f"--submission {cfg.submission} exists; nothing was changed: delete it first or "
+                             "choose another file")
+        emplan = seed_paths(ckdir, "finetune.pt", cfg.seeds)[0]              # the EMPlan row's plans are submitted
+        if not emplan.is_file():
+            raise SystemExit(f"--submission writes EMPlan's plans, but {emplan} is missing: run `python finetune.py` "
+                             "first")
+        if importlib.util.find_spec("navsim") is None:
+            raise SystemExit(f"--submission needs navsim's Trajectory class: {real.INSTALL_NAVSIM}")
+    try:
+        conf = data_config_here(cfg, root)
+    except data.CacheError as e:
+        raise SystemExit(f"{e} (or pass --data_root)") from None
+    for path, want in planned_checkpoints(cfg, ckdir).items():
+        check_checkpoint(path, want, cfg.source, conf, root)
 
 
 # ----------------------------------------------------------------------------- main
@@ -561,7 +666,7 @@ def diagnose_checkpoints(cfg, ckdir, out, root, scenes, dataset, device, t_start
         d = diagnose(net, dataset, scenes, dataset.expert, S_raw, device, cfg.workers, eps)
         parts.append(diagnosis_text(f"{path} ({ck.get('stage')}, N = {N}; {time.time() - t0:.0f} s)", d))
     text = "\n\n".join(parts) + "\n"
-    (out / "diagnosis.md").write_text(text)
+    write_text(out / "diagnosis.md", text)
     print(text)
     print(f"evaluate.py --diagnose: {time.time() - t_start:.0f} s")
 
@@ -585,6 +690,7 @@ def main(argv=None):
                 root = read_checkpoint(path)["config"]["data"]["root"]
                 break
         root = root or data.DataConfig().root
+    check_inputs(cfg, ckdir, root)
     try:
         if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
             dcfg = from_dict(data.DataConfig, data.read_meta(root)["config"]) if data.is_cache(root) \
@@ -599,11 +705,13 @@ def main(argv=None):
         dataset = data.SceneDataset(root, cfg.split)
     except data.CacheError as e:
         raise SystemExit(f"{e} (or pass --data_root)") from None
+    for d in (out / "csv", out / "figures"):                                 # only now: a failed start makes none
+        d.mkdir(parents=True, exist_ok=True)
     caches, tokens = [s.metric_cache for s in scenes], [s.token for s in scenes]
     print(f"evaluating on {root} / {cfg.split}: {len(scenes)} scenes; device {device}")
     if cfg.diagnose:
         return diagnose_checkpoints(cfg, ckdir, out, root, scenes, dataset, device, t_start)
-    invalid_log = open(out / "invalid_scenes.tsv", "w")  # method, token, reason of every scene with valid=False
+    invalid_log = io.StringIO()  # method, token, reason of every scene with valid=False (written at the end)
 
     cache = {}  # checkpoint path -> (summary, per-scene scores, plans, net)
 
@@ -680,7 +788,7 @@ def main(argv=None):
         notes += real_log_notes(scenes, results_all["Human"], scores_all)
     title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
     text = f"{title}\n\n{table1}\n\n" + "\n".join(notes) + "\n"
-    (out / "table1.md").write_text(text)
+    write_text(out / "table1.md", text)
     print("\n" + text)
     if cfg.source == "real" and cfg.show:
         bad = figure_human_failures(out / "show", scenes, results_all["Human"], cfg.show)
@@ -695,7 +803,7 @@ def main(argv=None):
     if rows2:
         text2 = (f"Table II (efficiency; batch 1, median of {cfg.latency_repeats}, {device.type}, "
                  f"{torch.get_num_threads()} threads)\n\n" + markdown(["Method", "PDMS ↑", "Latency ↓"], rows2) + "\n")
-        (out / "table2.md").write_text(text2)
+        write_text(out / "table2.md", text2)
         print(text2)
 
     # ---- Tables IV, V, VI and the design choices: ablations, every row over the seeds when --seeds is given
@@ -728,7 +836,7 @@ def main(argv=None):
             parts.append(f"Table {tab}: {spec['title']}\n\n" + markdown(head, rows_a)
                          + "\n\n" + "\n".join(comparisons(per_row, spec["pairs"]) + miss))
         text3 = "\n\n".join(parts) + "\n"
-        (out / "ablations.md").write_text(text3)
+        write_text(out / "ablations.md", text3)
         print(text3)
 
     # ---- figures
@@ -762,7 +870,7 @@ def main(argv=None):
             figure_qualitative(out / "figures" / "fig3_qualitative.png", scenes, picks, plans_all, scores_all, V_hat)
             figure_rewards(out / "figures" / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
         print(f"figures in {out / 'figures'}")
-    invalid_log.close()
+    write_text(out / "invalid_scenes.tsv", invalid_log.getvalue())
     print(f"evaluate.py: {time.time() - t_start:.0f} s")
 
 

@@ -28,10 +28,10 @@ from tqdm import tqdm
 
 import data
 import losses
-from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_writable, default_run_dir,
+from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_run_paths, default_run_dir,
                     epoch_batches, load_checkpoint, my_share, open_source, read_checkpoint, restore, run_stage,
                     save_checkpoint, score_candidates, seed_everything, stopped, to_device, val_pdms, wrap_ddp,
-                    write_config, write_logs)
+                    write_run)
 from config import arg, nested, parse_config
 from data import DataConfig
 from losses import LossConfig
@@ -70,7 +70,7 @@ PRESETS = {"cpu": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "rou
 def parse(argv=None):
     """The run's config: flags and preset, over the data and model config of the Stage I checkpoint in --init."""
     cfg = parse_config(Config, argv, __doc__, PRESETS)
-    if not Path(cfg.init).is_file():
+    if not Path(cfg.init).exists():
         raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `python pretrain.py` first (or pass --init)")
     ckpt = read_checkpoint(cfg.init)
     cfg = parse_config(Config, argv, __doc__, PRESETS, base={k: ckpt["config"][k] for k in ("data", "model")})
@@ -83,7 +83,7 @@ def train(cfg, rank, world, device):
     if cfg.batch_size % world:
         raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
     if rank == 0:
-        check_writable(Path(cfg.out).parent, cfg.run_dir)
+        check_run_paths(cfg)
     seed_everything(cfg.seed)
 
     # pi_theta and pi_ref from the Stage I checkpoint (with the model config of this run: its reward weights)
@@ -126,8 +126,6 @@ def train(cfg, rank, world, device):
         history = [{"epoch": 0, **{f"val_{k}": v for k, v in val0.items() if k != "n_invalid"}}]
         log(f"epoch   0/{cfg.epochs} | val PDMS {val0['PDMS']:.1f} (Stage I policy)")
     model = wrap_ddp(pi_theta, device, world)
-    if rank == 0:
-        write_config(cfg.run_dir, cfg)
     catch_stop_signals()
     for epoch in range(start_epoch, cfg.epochs + 1):
         t0, t_round = time.time(), 0.0
@@ -175,6 +173,7 @@ def train(cfg, rank, world, device):
                     save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch - 1, anchors, cfg, history,
                                     torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, means, n),
                                     ref_model=pi_ref.state_dict(), round_model=round_model)
+                    write_run(cfg.run_dir, cfg, history)
                 raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
         start_step = 0
         row = {"epoch": epoch, **{k: float(np.mean(v)) for k, v in means.items()}, **sums, "round_s": t_round}
@@ -193,7 +192,7 @@ def train(cfg, rank, world, device):
         if rank == 0:
             save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch, anchors, cfg, history, gen,
                             ref_model=pi_ref.state_dict(), round_model=round_model)
-            write_logs(cfg.run_dir, history)
+            write_run(cfg.run_dir, cfg, history)                       # with the checkpoint, never before
         if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
             raise stopped(f"after epoch {epoch}", cfg.out)
 

@@ -17,6 +17,7 @@ Nested configs are flags with a dot: --data.* (data.DataConfig), --model.* (mode
 (losses.LossConfig). The run machinery (checkpoints, resume, signals, torchrun, scoring) is in common.py.
 """
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,9 +28,9 @@ from tqdm import tqdm
 import data
 import losses
 import model as model_lib
-from common import (STOP, all_sum, build_source, catch_stop_signals, check_finite, check_resume, check_writable,
+from common import (STOP, all_sum, build_source, catch_stop_signals, check_finite, check_resume, check_run_paths,
                     default_run_dir, epoch_batches, my_share, restore, run_stage, save_checkpoint, score_candidates,
-                    score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp, write_config, write_logs)
+                    score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp, write_run)
 from config import arg, nested, parse_config
 from data import DataConfig
 from losses import LossConfig
@@ -107,6 +108,20 @@ def parse(argv=None):
 
 # ----------------------------------------------------------------------------- dense baseline targets
 
+def read_dense_targets(path, shape):
+    """The dense targets scored by an earlier run; a damaged or stale file is a one-line error naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            S = z["S_star"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise data.CacheError(f"{path}: corrupt or truncated dense targets ({type(e).__name__}); delete it and "
+                              "pretrain.py scores them again") from None
+    if S.shape != shape:
+        raise data.CacheError(f"{path}: dense targets of shape {S.shape}, this run needs {shape}; delete it and "
+                              "pretrain.py scores them again")
+    return S
+
+
 class DenseTargets(torch.utils.data.Dataset):
     """Hydra-MDP-like baseline (8192 anchors): scoring all anchors of every training scene costs 32x EMPlan's targets
     and decoding all of them in every step 16x its compute. So the 8192 anchors are split into random blocks of
@@ -121,7 +136,7 @@ class DenseTargets(torch.utils.data.Dataset):
         self.blocks = perm.reshape(self.n_blocks, block)                      # (n_blocks, block) anchor ids
         self.block_of = np.arange(len(base)) % self.n_blocks                   # (n_scenes,)
         if Path(cache_path).is_file():
-            self.S = np.load(cache_path)["S_star"]
+            self.S = read_dense_targets(cache_path, (len(base), block, 5))
         else:
             t0 = time.time()
             res = score_many(caches, [anchors[self.blocks[b]] for b in self.block_of], workers, "dense targets")
@@ -156,8 +171,10 @@ def train(cfg, rank, world, device):
     log = print if rank == 0 else (lambda *a, **k: None)                      # only rank 0 prints and writes files
     if cfg.batch_size % world:
         raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
+    if cfg.variant == "dense" and cfg.dense_block > cfg.model.n_anchors:
+        raise SystemExit(f"--dense_block {cfg.dense_block} must be at most --model.n_anchors {cfg.model.n_anchors}")
     if rank == 0:
-        check_writable(Path(cfg.out).parent, cfg.run_dir)
+        check_run_paths(cfg)
     ckpt = check_resume(cfg, "pretrain") if cfg.resume else None
     seed_everything(cfg.seed)
 
@@ -204,8 +221,6 @@ def train(cfg, rank, world, device):
     model = wrap_ddp(net, device, world)
     log(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
         f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
-    if rank == 0:
-        write_config(cfg.run_dir, cfg)
     catch_stop_signals()
 
     for epoch in range(start_epoch, cfg.epochs + 1):
@@ -248,6 +263,7 @@ def train(cfg, rank, world, device):
                     save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch - 1, anchors, cfg, history,
                                     torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, n),
                                     refine_model=refine_model)
+                    write_run(cfg.run_dir, cfg, history)
                 raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
         row = {"epoch": epoch, **{k: v / max(n, 1) for k, v in sums.items()}, "train_s": time.time() - t0}
         if rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
@@ -261,7 +277,7 @@ def train(cfg, rank, world, device):
         if rank == 0:
             save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen,
                             refine_model=refine_model)
-            write_logs(cfg.run_dir, history)
+            write_run(cfg.run_dir, cfg, history)                       # with the checkpoint, never before
         start_step = 0
         if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
             raise stopped(f"after epoch {epoch}", cfg.out)

@@ -1,0 +1,543 @@
+"""The bad-input matrix (issue 13): every bad input a new user may give, each as a case that asserts the one-line
+message (no traceback, no newline), the exit status, and the sha1 of every file and folder that existed before (a
+failed start creates nothing either). Cases that held before the issue stay here too, so that none breaks again.
+Also: the readers (finetune.py, evaluate.py, data.py --stats) never write into a cache, a run that fails after
+start-up leaves its run folder as it was, and a rebuild removes only the folders it marked as its own.
+
+All on one tiny cache (8 / 2 / 2 scenes, 32 anchors) and a tiny 1-epoch model, in this process (`main([...])` raises
+SystemExit); two real processes check the exit status as a shell sees it."""
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+import data  # noqa: E402
+import evaluate  # noqa: E402
+import finetune  # noqa: E402
+import pretrain  # noqa: E402
+
+TINY_DATA = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32"]
+TINY_MODEL = ["--model.n_anchors", "32", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
+              "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
+RUN = ["--epochs", "1", "--batch_size", "4", "--workers", "1", "--device", "cpu"]
+MAINS = {"pretrain": pretrain.main, "finetune": finetune.main, "evaluate": evaluate.main, "data": data.main}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """The tiny cache, a Stage I EMPlan checkpoint and a Stage I single-trajectory (TransFuser-like) one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    tmp = tmp_path_factory.mktemp("world")
+    base = [*TINY_DATA, *TINY_MODEL, *RUN, "--data.root", str(tmp / "data")]
+    pretrain.main(base + ["--out", str(tmp / "ck" / "pretrain.pt"), "--run_dir", str(tmp / "runs" / "pretrain")])
+    pretrain.main(base + ["--variant", "single", "--out", str(tmp / "single.pt"), "--run_dir", str(tmp / "runs" / "s")])
+    yield tmp
+    torch.set_num_threads(threads)
+
+
+def snapshot(*folders):
+    """sha1 of every file and 'dir' for every folder under the folders."""
+    return {p: hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+            for f in folders for p in sorted(Path(f).rglob("*"))}
+
+
+def stage1(w, root=None, *extra):
+    """pretrain.py flags of the tiny run on `root` (the world's cache by default)."""
+    return [*TINY_DATA, *TINY_MODEL, *RUN, "--data.root", root or w / "data", *extra]
+
+
+def evaluation(w, ckdir, *extra):
+    """evaluate.py flags on the world's cache (a later --data_root wins)."""
+    return ["--ckpt_dir", ckdir, "--data_root", w / "data", "--workers", "1", "--device", "cpu", "--figures",
+            "false", "--latency_repeats", "1", *extra]
+
+
+def copy_cache(w, dst):
+    shutil.copytree(w / "data", dst)
+    return dst
+
+
+def checkpoint(w, dst, src="ck/pretrain.pt", edit=None):
+    """A copy of a world checkpoint, its config changed by edit(config) (e.g. another image size)."""
+    ck = torch.load(w / src, weights_only=False)
+    if edit:
+        edit(ck["config"])
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ck, dst)
+    return dst
+
+
+def folder(path, **files):
+    """A folder holding the given files (name -> text)."""
+    path.mkdir(parents=True, exist_ok=True)
+    for name, text in files.items():
+        (path / name).write_text(text)
+    return path
+
+
+def outcome(main, argv, capsys):
+    """(exit status, the message) of a failing in-process run; the message must be one line, not a traceback."""
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in argv])
+    code = e.value.code
+    if isinstance(code, str):                                                # SystemExit("...") exits 1 with it
+        status, msg = 1, code
+    else:                                                                    # argparse: status 2, the line on stderr
+        status, msg = code, capsys.readouterr().err.strip()
+    assert msg and "\n" not in msg and "Traceback" not in msg, msg
+    return status, msg
+
+
+# ----------------------------------------------------------------------------- impossible flags: status 2
+
+def safe_flags(script, w, d):
+    """Flags that keep every path of a run in the test's folders, should a bad flag ever be accepted."""
+    if script == "pretrain":
+        return stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")
+    if script == "finetune":
+        return ["--init", w / "ck" / "pretrain.pt", "--out", d / "ft.pt", "--run_dir", d / "run", *RUN]
+    if script == "evaluate":
+        return evaluation(w, w / "ck", "--out_dir", d / "res")
+    return ["--data.root", w / "data", *TINY_DATA]
+
+
+FLAG_CASES = [  # script, flags, what the one line says
+    ("pretrain", ["--epochs", "0"], "--epochs must be >= 1, got 0"),
+    ("pretrain", ["--epochs", "-1"], "--epochs must be >= 1, got -1"),
+    ("pretrain", ["--eval_every", "0"], "--eval_every must be >= 1"),
+    ("pretrain", ["--model.n_anchors", "0"], "--model.n_anchors must be >= 1"),
+    ("pretrain", ["--data.shard_size", "0"], "--data.shard_size must be >= 1"),
+    ("pretrain", ["--data.n_train", "0"], "--data.n_train must be >= 1"),
+    ("pretrain", ["--data.image_hw", "64"], "--data.image_hw takes 2 values"),
+    ("pretrain", ["--model.w", "0.1"], "--model.w takes 4 values"),
+    ("pretrain", ["--loss.lambda_sim", "1"], "--loss.lambda_sim takes 5 values"),
+    ("pretrain", ["--model.w", "nan", "0.5", "0.5", "1"], "--model.w must be a finite number"),
+    ("pretrain", ["--model.w", "inf", "0.5", "0.5", "1"], "--model.w must be a finite number"),
+    ("pretrain", ["--loss.tau_low", "-0.5"], "tau_low -0.5 must be below tau_high -0.6"),
+    ("pretrain", ["--loss.sup", "bogus"], "invalid choice: 'bogus'"),
+    ("finetune", ["--epochs", "0"], "--epochs must be >= 1"),
+    ("finetune", ["--round_every", "0"], "--round_every must be >= 1"),
+    ("finetune", ["--eval_every", "0"], "--eval_every must be >= 1"),
+    ("finetune", ["--loss.sup", "bogus"], "invalid choice: 'bogus'"),
+    ("finetune", ["--loss.set_rule", "bogus"], "invalid choice: 'bogus'"),
+    ("finetune", ["--model.w", "nan", "0.5", "0.5", "1"], "--model.w must be a finite number"),
+    ("evaluate", ["--submission_meta", "team,authors"], "--submission_meta takes 5 comma-separated fields"),
+    ("data", ["--data.n_train", "0"], "--data.n_train must be >= 1"),
+]
+
+
+@pytest.mark.parametrize("script, flags, says", FLAG_CASES, ids=[f"{s}{' '.join(f)}" for s, f, _ in FLAG_CASES])
+def test_impossible_flags(world, tmp_path, capsys, script, flags, says):
+    argv = safe_flags(script, world, tmp_path) + flags                       # the bad flag last: it wins
+    before = snapshot(world, tmp_path)
+    status, msg = outcome(MAINS[script], argv, capsys)
+    assert status == 2 and "error:" in msg and says in msg, msg
+    assert snapshot(world, tmp_path) == before
+
+
+# ----------------------------------------------------------------------------- bad paths and files: status 1 or 2
+# each case: (script, setup(world, case folder) -> argv, status, what the one line says)
+
+def foreign_meta(w, d):                       # another tool's meta.json beside the user's files (issue: deleted)
+    root = folder(d / "data", **{"meta.json": '{"tool": "other"}', "notes.txt": "mine"})
+    return stage1(w, root, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def meta_not_object(w, d):
+    root = folder(d / "data", **{"meta.json": "[1, 2]", "notes.txt": "mine"})
+    return stage1(w, root, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def user_file_in_cache(w, d):                 # our cache with a user's file in it, rebuilt with another seed
+    root = copy_cache(w, d / "data")
+    (root / "notes.txt").write_text("mine")
+    return stage1(w, root, "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def root_is_file(w, d):                       # (issue: built, the file moved to <file>.old, then a traceback)
+    (d / "data").write_text("mine")
+    return stage1(w, d / "data", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def root_under_file(w, d):
+    (d / "file").write_text("mine")
+    return stage1(w, d / "file" / "data", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def root_symlink(w, d):                       # a rebuild would rename the link and fail on it
+    (d / "data").symlink_to(copy_cache(w, d / "real_data"))
+    return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def building_not_ours(w, d):                  # (issue: deleted by the rebuild)
+    copy_cache(w, d / "data")
+    folder(d / "data.building", **{"user.txt": "mine"})
+    return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def old_not_ours(w, d):                       # (issue: deleted by the rebuild)
+    copy_cache(w, d / "data")
+    folder(d / "data.old", **{"user.txt": "mine"})
+    return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def old_user_cache(w, d):                     # a cache the user kept by renaming it <root>.old (was deleted)
+    copy_cache(w, d / "data")
+    copy_cache(w, d / "data.old")
+    return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def navsim_over_synthetic(w, d):              # (issue: meta.json deleted before the devkit error)
+    root = copy_cache(w, d / "data")
+    return stage1(w, root, "--source", "navsim", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def real_bad_source(w, d):                    # the previous real cache stays (issue: its meta.json was deleted)
+    syn = copy_cache(w, d / "syn")
+    meta = json.loads((syn / "meta.json").read_text())
+    meta["config"]["root"] = str(syn)
+    (syn / "meta.json").write_text(json.dumps(meta))
+    copy_cache(w, d / "real")
+    (d / "no_logs").mkdir()
+    return evaluation(w, d / "ck", "--source", "real", "--data_root", syn, "--source_root", d / "no_logs",
+                      "--out_dir", d / "res")
+
+
+def real_source_missing(w, d):
+    return evaluation(w, d / "ck", "--source", "real", "--source_root", d / "missing", "--out_dir", d / "res")
+
+
+def anchors_gone(w, d):                       # (issue: refitted silently, the targets of the old anchors kept)
+    root = copy_cache(w, d / "data")
+    (root / "anchors_32.npy").unlink()
+    return stage1(w, root, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def dense_anchors_gone(w, d):                 # the same for the dense baseline's cached targets
+    root = copy_cache(w, d / "data")
+    np.savez(root / "dense_targets_64_b32_s0.npz", S_star=np.ones((8, 32, 5), np.float32))
+    return stage1(w, root, "--variant", "dense", "--model.n_anchors", "64", "--dense_block", "32",
+                  "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def anchor_experts_gone(w, d):                # a cache from before anchor_experts.npy, asked for a new N
+    root = copy_cache(w, d / "data")
+    (root / "anchor_experts.npy").unlink()
+    return stage1(w, root, "--model.n_anchors", "16", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def diagnose_single(w, d):
+    return evaluation(w, w / "ck", "--diagnose", "--diagnose_ckpts", w / "single.pt", "--out_dir", d / "res")
+
+
+def dense_block_too_big(w, d):                # was a traceback after the data build
+    return stage1(w, None, "--variant", "dense", "--model.n_anchors", "32", "--dense_block", "64", "--out",
+                  d / "ck.pt", "--run_dir", d / "run")
+
+
+def other_camera_size(w, d):                  # (issue: evaluated, exit 0)
+    def small(c):
+        c["data"]["image_hw"] = c["model"]["image_hw"] = [32, 128]
+    checkpoint(w, d / "ck" / "pretrain.pt", edit=small)
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def single_as_finetune(w, d):                 # (issue: reported as "EMPlan", then a crash)
+    checkpoint(w, d / "ck" / "pretrain.pt")
+    checkpoint(w, d / "ck" / "finetune.pt", src="single.pt")
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def pretrain_as_finetune(w, d):
+    checkpoint(w, d / "ck" / "finetune.pt")
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def emplan_as_ego_mlp(w, d):
+    checkpoint(w, d / "ck" / "ego_mlp.pt")
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def nan_weights(c):
+    c["model"]["w"] = [float("nan"), 0.5, 0.5, 1.0]
+
+
+def checkpoint_nan_weights(w, d):             # (issue: every scene picks anchor 0, scored as valid)
+    checkpoint(w, d / "ck" / "pretrain.pt", edit=nan_weights)
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def init_nan_weights(w, d):
+    return ["--init", checkpoint(w, d / "nan.pt", edit=nan_weights), "--out", d / "ft.pt", "--run_dir", d / "run"]
+
+
+def navsim_on_synthetic(w, d):                # --source navsim on a synthetic cache (was evaluated as navsim)
+    checkpoint(w, d / "ck" / "pretrain.pt")
+    return evaluation(w, d / "ck", "--source", "navsim", "--out_dir", d / "res")
+
+
+def old_format(w, d):
+    root = copy_cache(w, d / "data")
+    meta = json.loads((root / "meta.json").read_text())
+    (root / "meta.json").write_text(json.dumps({**meta, "format": 2}))
+    return evaluation(w, d / "ck", "--data_root", root, "--out_dir", d / "res")
+
+
+def data_root_is_file(w, d):
+    (d / "data").write_text("mine")
+    return evaluation(w, d / "ck", "--data_root", d / "data", "--out_dir", d / "res")
+
+
+def truncated_checkpoint(w, d):
+    (d / "ck").mkdir()
+    (d / "ck" / "pretrain.pt").write_bytes((w / "ck" / "pretrain.pt").read_bytes()[:5000])
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def ckpt_dir_is_file(w, d):
+    (d / "ck").write_text("mine")
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def submission_without_navsim(w, d):          # (was: the whole evaluation ran, then this error)
+    if importlib.util.find_spec("navsim"):
+        pytest.skip("navsim is installed here")
+    checkpoint(w, d / "ck" / "finetune.pt")                                  # the submission checks come first
+    return evaluation(w, d / "ck", "--submission", d / "sub.pkl", "--out_dir", d / "res")
+
+
+def submission_exists(w, d):                  # a file we cannot prove is an earlier submission of ours
+    (d / "sub.pkl").write_text("mine")
+    return evaluation(w, w / "ck", "--submission", d / "sub.pkl", "--out_dir", d / "res")
+
+
+def submission_without_emplan(w, d):         # was exit 0 with no submission written (no EMPlan row)
+    return evaluation(w, w / "ck", "--submission", d / "sub.pkl", "--out_dir", d / "res")
+
+
+def submission_is_folder(w, d):
+    (d / "sub").mkdir()
+    return evaluation(w, w / "ck", "--submission", d / "sub", "--out_dir", d / "res")
+
+
+def out_is_folder(w, d):                      # (issue: an epoch trained, then the save raised)
+    (d / "out").mkdir()
+    return stage1(w, None, "--out", d / "out", "--run_dir", d / "run")
+
+
+def finetune_out_is_folder(w, d):
+    (d / "out").mkdir()
+    return ["--init", w / "ck" / "pretrain.pt", "--out", d / "out", "--run_dir", d / "run"]
+
+
+def out_is_user_file(w, d):                   # a file that is not a checkpoint is never overwritten
+    (d / "notes.txt").write_text("mine")
+    return stage1(w, None, "--out", d / "notes.txt", "--run_dir", d / "run")
+
+
+def run_dir_is_file(w, d):
+    (d / "run").write_text("mine")
+    return stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def run_dir_user_config(w, d):                # e.g. --run_dir . in a project with its own config.json
+    run = folder(d / "run", **{"config.json": '{"name": "mine"}'})
+    return stage1(w, None, "--out", d / "ck.pt", "--run_dir", run)
+
+
+def out_under_file(w, d):
+    (d / "file").write_text("mine")
+    return stage1(w, None, "--out", d / "file" / "ck.pt", "--run_dir", d / "run")
+
+
+def init_is_folder(w, d):
+    (d / "init").mkdir()
+    return ["--init", d / "init", "--out", d / "ft.pt", "--run_dir", d / "run"]
+
+
+def config_not_object(w, d):
+    (d / "c.json").write_text("[1, 2]")
+    return ["--config", d / "c.json", *stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")]
+
+
+def config_wrong_type(w, d):                  # was a TypeError after the whole data build
+    (d / "c.json").write_text('{"lr": "fast"}')
+    return ["--config", d / "c.json", *stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")]
+
+
+def stats_corrupt_shard(w, d):
+    root = copy_cache(w, d / "data")
+    shard = root / "test" / "shard_000.npz"
+    shard.write_bytes(shard.read_bytes()[:1000])
+    return ["--data.root", root, *TINY_DATA, "--stats"]
+
+
+def stats_meta_not_object(w, d):
+    root = copy_cache(w, d / "data")
+    (root / "meta.json").write_text("[1, 2]")
+    return ["--data.root", root, *TINY_DATA, "--stats"]
+
+
+def stats_other_config(w, d):
+    return ["--data.root", w / "data", *TINY_DATA, "--data.seed", "1", "--stats"]
+
+
+PATH_CASES = [  # script, setup, status, what the one line says
+    # writers replace or remove only what is provably theirs
+    ("pretrain", foreign_meta, 1, "holds no dataset cache of ours"),
+    ("pretrain", meta_not_object, 1, "holds no dataset cache of ours"),
+    ("pretrain", user_file_in_cache, 1, "holds files that are not ours (notes.txt)"),
+    ("pretrain", root_is_file, 1, "is a file, not a folder"),
+    ("pretrain", root_under_file, 1, "is a file"),
+    ("pretrain", root_symlink, 1, "is a symbolic link"),
+    ("pretrain", building_not_ours, 1, "data.building exists and is not ours"),
+    ("pretrain", old_not_ours, 1, "data.old exists and is not ours"),
+    ("pretrain", old_user_cache, 1, "data.old exists and is not ours"),
+    ("pretrain", navsim_over_synthetic, 1, "--source navsim:"),
+    ("evaluate", real_bad_source, 1, "--source real: no real logs under"),
+    ("evaluate", real_source_missing, 1, "no such folder"),
+    # silently wrong before: stale targets, other inputs, the wrong checkpoint for a row, NaN reward weights
+    ("pretrain", anchors_gone, 1, "anchors_32.npy is missing"),
+    ("pretrain", dense_anchors_gone, 1, "dense_targets_64_b32_s0.npz exists but anchors_64.npy is missing"),
+    ("pretrain", anchor_experts_gone, 1, "anchor_experts.npy is missing"),
+    ("pretrain", dense_block_too_big, 1, "--dense_block 64 must be at most --model.n_anchors 32"),
+    ("evaluate", other_camera_size, 1, "trained on other inputs than"),
+    ("evaluate", single_as_finetune, 1, "is a pretrain checkpoint of variant single, but its row takes a finetune"),
+    ("evaluate", pretrain_as_finetune, 1, "is a pretrain checkpoint of variant emplan, but its row takes a finetune"),
+    ("evaluate", emplan_as_ego_mlp, 1, "its row takes a pretrain checkpoint of variant ego_mlp"),
+    ("evaluate", diagnose_single, 1, "is a pretrain checkpoint of variant single, but its row takes a checkpoint of"),
+    ("evaluate", checkpoint_nan_weights, 1, "--model.w must be a finite number"),
+    ("finetune", init_nan_weights, 2, "--model.w must be a finite number"),
+    ("evaluate", navsim_on_synthetic, 1, "holds a synthetic cache, not a navsim one"),
+    ("evaluate", old_format, 1, "a cache of format 2"),
+    ("evaluate", data_root_is_file, 1, "is a file, not a data folder"),
+    ("evaluate", truncated_checkpoint, 1, "is corrupt or truncated"),
+    ("evaluate", ckpt_dir_is_file, 1, "is a file, not a folder of checkpoints"),
+    # finished work thrown away before: each is refused before any work
+    ("evaluate", submission_without_navsim, 1, "--submission needs navsim"),
+    ("evaluate", submission_without_emplan, 1, "--submission writes EMPlan's plans, but"),
+    ("evaluate", submission_is_folder, 1, "is a folder; name the file"),
+    ("evaluate", submission_exists, 1, "sub.pkl exists; nothing was changed"),
+    ("pretrain", out_is_folder, 1, "is a folder; name the file"),
+    ("finetune", finetune_out_is_folder, 1, "is a folder; name the file"),
+    ("pretrain", out_is_user_file, 1, "exists and is not a checkpoint of ours"),
+    ("pretrain", run_dir_is_file, 1, "is a file, not a folder"),
+    ("pretrain", run_dir_user_config, 1, "holds a config.json that is not one of our run logs"),
+    ("pretrain", out_under_file, 1, "cannot write to"),
+    ("finetune", init_is_folder, 1, "is a folder, not a checkpoint file"),
+    ("pretrain", config_not_object, 2, "not a config.json (it holds a list"),
+    ("pretrain", config_wrong_type, 2, "--lr takes a value of type float, got 'fast'"),
+    # readers name the file they failed on
+    ("data", stats_corrupt_shard, 1, "test/shard_000.npz: corrupt or truncated"),
+    ("data", stats_meta_not_object, 1, "is not the meta.json of one of our dataset caches"),
+    ("data", stats_other_config, 1, "was built with another data config"),
+]
+
+
+@pytest.mark.parametrize("script, setup, status, says", PATH_CASES, ids=[c[1].__name__ for c in PATH_CASES])
+def test_bad_paths(world, tmp_path, capsys, script, setup, status, says):
+    argv = setup(world, tmp_path)
+    before = snapshot(world, tmp_path)
+    got, msg = outcome(MAINS[script], argv, capsys)
+    assert (got, says in msg) == (status, True), msg
+    assert snapshot(world, tmp_path) == before
+
+
+def data_py_root_is_file(w, d):
+    (d / "data").write_text("mine")
+    return ["--data.root", d / "data", *TINY_DATA]
+
+
+@pytest.mark.parametrize("script, setup, says", [("data.py", data_py_root_is_file, "is a file, not a folder"),
+                                                  ("evaluate.py", single_as_finetune, "its row takes a finetune")])
+def test_a_real_process_exits_1_with_one_line(world, tmp_path, script, setup, says):
+    argv = setup(world, tmp_path)
+    before = snapshot(world, tmp_path)
+    proc = subprocess.run([sys.executable, script, *map(str, argv)], cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and len(err) == 1 and says in err[0], proc.stderr[-2000:]
+    assert snapshot(world, tmp_path) == before
+
+
+# ----------------------------------------------------------------------------- readers never write
+
+def reader_cache(w, d):
+    """A copy of the cache without anchors and anchor targets: nothing a reader needs, all a writer would add."""
+    root = copy_cache(w, d / "data")
+    for p in [root / "anchors_32.npy", *root.glob("*/S_star_32.npz")]:
+        p.unlink()
+    return root
+
+
+def as_navsim(root):
+    meta = json.loads((root / "meta.json").read_text())
+    (root / "meta.json").write_text(json.dumps({**meta, "source": {"kind": "navsim"}}))
+
+
+@pytest.mark.parametrize("reader", ["finetune", "evaluate", "evaluate --source navsim", "data --stats"])
+def test_readers_never_write(world, tmp_path, capsys, reader):
+    root = reader_cache(world, tmp_path)
+    ck = checkpoint(world, tmp_path / "ck" / "pretrain.pt", edit=lambda c: c["data"].update(root=str(root)))
+    if reader == "finetune":
+        argv = ["--init", ck, "--out", tmp_path / "ft.pt", "--run_dir", tmp_path / "run", *RUN]
+    elif reader.startswith("evaluate"):
+        argv = evaluation(world, ck.parent, "--data_root", root, "--out_dir", tmp_path / "res")
+        if reader.endswith("navsim"):
+            as_navsim(root)
+            argv += ["--source", "navsim"]
+    else:
+        argv = ["--data.root", root, *TINY_DATA, "--stats"]
+    before = snapshot(root)
+    MAINS[reader.split()[0]]([str(a) for a in argv])
+    assert snapshot(root) == before
+    assert reader != "finetune" or (tmp_path / "ft.pt").is_file()
+
+
+# ----------------------------------------------------------------------------- a run's files stay together
+
+def test_failed_run_leaves_its_run_folder_as_it_was(world, tmp_path, monkeypatch, capsys):
+    """A new run into an earlier run's --out and --run_dir that fails at its first step (a NaN loss) changes
+    neither: config.json, log and checkpoint still describe the earlier run (config.json was written at start-up)."""
+    ck, run = tmp_path / "ck.pt", tmp_path / "run"
+    shutil.copy(world / "ck" / "pretrain.pt", ck)
+    shutil.copytree(world / "runs" / "pretrain", run)
+    loss = pretrain.losses.L_total
+
+    def nan_loss(out, batch, cfg):
+        return loss(out, dict(batch, expert=batch["expert"] * float("nan")), cfg)
+    monkeypatch.setattr(pretrain.losses, "L_total", nan_loss)
+    before = snapshot(tmp_path)
+    status, msg = outcome(pretrain.main, stage1(world, None, "--lr", "3e-4", "--out", ck, "--run_dir", run), capsys)
+    assert status == 1 and "non-finite loss at epoch 1 step 1" in msg, msg
+    assert snapshot(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------- the swap of a rebuild
+
+def test_rebuild_removes_only_the_folders_it_marked(world, tmp_path):
+    """Rebuilding over our cache: the leftovers of an earlier killed swap (a marked .building and .old) are removed,
+    the new cache is swapped in, and no .building / .old is left."""
+    root = copy_cache(world, tmp_path / "data")
+    building, old = data.side_folders(root)
+    folder(building, **{data.BUILDING: "{}", "meta.json": "{}"})
+    copy_cache(world, old)
+    (old / data.RETIRED).write_text("{}")
+    scenes = data.load_scenes(world / "data", "test")
+    conf = {**data.cache_config(data.DataConfig(root=str(root))), "seed": 7}
+    with data.CacheWriter(root, conf, shard_size=1) as w:
+        w.add("test", scenes)
+        w.close(counts={"test": len(scenes)})
+    assert data.read_meta(root)["config"]["seed"] == 7 and len(data.load_scenes(root, "test")) == len(scenes)
+    assert not building.exists() and not old.exists() and not (root / data.BUILDING).exists()
