@@ -24,7 +24,7 @@ import time
 if __name__ == "__main__":                      # single-threaded BLAS for the benchmark (must precede numpy)
     for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import List, Optional
 
 import numpy as np
@@ -144,6 +144,13 @@ class MetricCache:
 
     def __getstate__(self):                      # never pickle the per-scene precomputation
         return {k: v for k, v in self.__dict__.items() if k != "_prep"}
+
+    def __setstate__(self, state):
+        """A cache pickled before a field was added gets that field's default (e.g. the v2 light fields)."""
+        for f in fields(self):
+            if f.name not in state:
+                state[f.name] = f.default_factory() if f.default_factory is not MISSING else f.default
+        self.__dict__.update(state)
 
 
 # The paper's five sub-scores (Eq. 6, Table I) in the project's one order, and the PDMResults field of each. Every

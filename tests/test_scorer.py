@@ -591,3 +591,19 @@ def test_centerline_projection_matches_shapely():
     corner = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
     assert geometry.Polyline(corner, 0.5).project(np.array([[9.0, 1.0]]))[0] == 9.0
     assert shapely.line_locate_point(shapely.LineString(corner), shapely.Point(9.0, 1.0)) == 9.0
+
+
+def test_a_cache_pickled_before_new_fields_gets_their_defaults():
+    """Caches written by an earlier version (without e.g. the v2 light fields) unpickle with the fields' defaults and
+    score as before."""
+    import pickle
+    cache = load_case(load_cases()[0])[0]
+    state = cache.__getstate__()
+    for name in ("light_lane_ids", "light_polygons", "light_red", "past_ego_states", "ego_wheel_base"):
+        state.pop(name)
+    old = object.__new__(scorer.MetricCache)
+    old.__setstate__(state)
+    again = pickle.loads(pickle.dumps(old))
+    assert again.light_polygons == [] and again.past_ego_states is None and again.ego_wheel_base == scorer.WHEEL_BASE
+    traj = np.zeros((1, 8, 3))
+    assert np.array_equal(scorer.score(again, traj).score, scorer.score(cache, traj).score, equal_nan=True)
