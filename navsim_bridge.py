@@ -9,9 +9,10 @@ runs INSIDE the NAVSIM environment and imports nothing of ours (numpy, torch, th
     export PYTHONPATH=$NAVSIM_DEVKIT_ROOT:$NUPLAN_DEVKIT_ROOT:$(pwd)
 
     # 1. per-token plain arrays for real.py (resumable: tokens already written are skipped)
+    SPLITS=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split
     python navsim_bridge.py export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/test \
         --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test --metric-cache $NAVSIM_EXP_ROOT/metric_cache \
-        --scene-filter $NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter/navtest.yaml \
+        --scene-filter $SPLITS/scene_filter/navtest.yaml \
         --out exports/navtest
 
     # 2. our plans (npz: tokens (N,), plans (N, 8, 3)) -> NAVSIM's submission pickle, checked against the split
@@ -234,7 +235,8 @@ def metric_cache_arrays(mc) -> Dict[str, np.ndarray]:
                                  dyn.rear_axle_velocity_2d.y, dyn.rear_axle_acceleration_2d.x,
                                  dyn.rear_axle_acceleration_2d.y], np.float64),
                 obj_tokens=np.array(tokens, dtype=str), obj_types=np.array(types, dtype=str), obj_boxes=boxes,
-                obj_present=present, centerline=cl, route_lane_ids=np.array(list(map(str, mc.route_lane_ids)), dtype=str),
+                obj_present=present, centerline=cl,
+                route_lane_ids=np.array([str(i) for i in mc.route_lane_ids], dtype=str),
                 pdm_closed_states=states, pdm_closed=local, **drivable_map_arrays(mc))
 
 
@@ -291,9 +293,9 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
     if scene_filter.log_names is not None:
         logs = [p for p in logs if p.stem in set(scene_filter.log_names)]
     index_path = out / "index.tsv"
-    indexed = {line.split("\t")[0] for line in index_path.read_text().splitlines()[1:]} if index_path.exists() else set()
     if not index_path.exists():
         index_path.write_text("token\tlog_name\tagent_key\n")
+    indexed = {line.split("\t")[0] for line in index_path.read_text().splitlines()[1:]}
     counts, skipped, done = Counter(), [], 0
     with open(index_path, "a") as index:
         for log in tqdm(logs, desc="logs", unit="log"):
@@ -464,9 +466,11 @@ def read_plans(path):
         z = np.load(path, allow_pickle=False)
         tokens, plans = [str(t) for t in z["tokens"]], np.asarray(z["plans"])
     except (OSError, KeyError, ValueError) as e:
-        raise BridgeError(f"{path}: expected an npz with tokens (N,) and plans (N, 8, 3) ({type(e).__name__})") from None
+        raise BridgeError(f"{path}: expected an npz with tokens (N,) and plans (N, 8, 3) ({type(e).__name__})") \
+            from None
     if plans.shape != (len(tokens), 8, 3):
-        raise BridgeError(f"{path}: plans of shape {plans.shape} for {len(tokens)} tokens, expected ({len(tokens)}, 8, 3)")
+        raise BridgeError(f"{path}: plans of shape {plans.shape} for {len(tokens)} tokens, "
+                          f"expected ({len(tokens)}, 8, 3)")
     if len(set(tokens)) != len(tokens):
         raise BridgeError(f"{path}: {len(tokens) - len(set(tokens))} duplicate tokens")
     bad = np.flatnonzero(~np.isfinite(plans.reshape(len(plans), -1)).all(1))
@@ -518,7 +522,8 @@ SCORE_HINT = """score it before uploading (NAVSIM v1.1, needs the split's metric
 (every metric-cache token must have a plan, or that script stops at its average row)"""
 
 HYDRA_HINT = """NAVSIM's scripts with this agent (this repository's root on PYTHONPATH):
-  S=$NAVSIM_DEVKIT_ROOT/navsim/planning/script; SP='hydra.searchpath=[pkg://navsim.planning.script.config.common,file://{folder}]'
+  S=$NAVSIM_DEVKIT_ROOT/navsim/planning/script
+  SP='hydra.searchpath=[pkg://navsim.planning.script.config.common,file://{folder}]'
   python $S/run_pdm_score.py "$SP" agent=emplan_agent agent.checkpoint_path=emplan_navsim.pt worker=sequential \\
       train_test_split=navtest experiment_name=emplan metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache
   python $S/run_create_submission_pickle.py "$SP" agent=emplan_agent agent.checkpoint_path=emplan_navsim.pt \\

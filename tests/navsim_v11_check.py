@@ -84,7 +84,8 @@ def scene_cache(sc, frame="global"):
     ring = lambda p: np.asarray(p["exterior"], np.float64)
     cache = scorer.MetricCache(
         ego=ego, obj_tokens=[o["token"] for o in objs], obj_types=[o["type"] for o in objs], obj_boxes=boxes,
-        obj_present=present, drivable_polygons=[ring(p) for p in drivable], drivable_types=[p["type"] for p in drivable],
+        obj_present=present, drivable_polygons=[ring(p) for p in drivable],
+        drivable_types=[p["type"] for p in drivable],
         lane_polygons=[ring(p) for p in lanes], lane_ids=[p["id"] for p in lanes],
         route_lane_ids=list(sc["map"]["route_lane_ids"]), centerline=np.asarray(sc["map"]["centerline"], np.float64),
         reference=np.asarray(sc["reference"], np.float64))
@@ -194,25 +195,44 @@ def openscene_frames(sc, log_name, n, t0_us):
         lb = to_local(g, pose)                                      # boxes in this frame's ego frame
         yaw = g[:, 2] - pose[2]                                     # OpenScene: box yaw - ego yaw, not wrapped
         token = sc["token"] if j == 0 else f"{sc['token']}_f{k}"
+        intrinsic = np.array([[1545.0, 0, 960], [0, 1545.0, 560], [0, 0, 1]])
         cams = {c: dict(data_path=f"{log_name}/{c}/{token}.jpg", sensor2lidar_rotation=np.eye(3),
-                        sensor2lidar_translation=np.zeros(3), cam_intrinsic=np.array([[1545.0, 0, 960], [0, 1545.0, 560],
-                                                                                       [0, 0, 1]]),
-                        distortion=np.zeros(5)) for c in CAMS}
+                        sensor2lidar_translation=np.zeros(3), cam_intrinsic=intrinsic, distortion=np.zeros(5))
+                for c in CAMS}
+        sizes = np.array([[o["length"], o["width"], 1.6] for o, _ in rows]).reshape(-1, 3)
+        anns = dict(gt_boxes=np.c_[lb[:, :2], np.full(len(rows), 0.8), sizes, yaw],
+                    gt_names=np.array([o["type"] for o, _ in rows], dtype=str),
+                    gt_velocity_3d=np.c_[rot(v, -pose[2]), np.zeros(len(rows))],
+                    instance_tokens=[f"{o['token']}_{k}" for o, _ in rows],
+                    track_tokens=[o["token"] for o, _ in rows])
         frames.append({
-            "token": token, "frame_idx": k, "timestamp": t0_us + 500_000 * (14 * n + k), "log_name": log_name,
-            "log_token": f"{log_name}_token", "scene_name": f"log-0001-scene-{n:04d}", "scene_token": f"scene_{sc['token']}",
-            "map_location": "las_vegas", "roadblock_ids": ["rb_0", "rb_1"], "vehicle_name": "synthetic", "can_bus": can_bus,
-            "lidar_path": f"{log_name}/MergedPointCloud/{token}.pcd", "lidar2ego_translation": l2e_t,
-            "lidar2ego_rotation": [l2e_q.w, l2e_q.x, l2e_q.y, l2e_q.z], "ego2global_translation": can_bus[:3],
-            "ego2global_rotation": can_bus[3:7], "ego_dynamic_state": dyn, "traffic_lights": [(1234, False), (1235, True)],
-            "driving_command": np.asarray(sc["command"]).astype(int), "cams": cams, "sample_prev": None,
-            "sample_next": None, "ego2global": e2g, "lidar2ego": l2e, "lidar2global": e2g @ l2e,
-            "anns": dict(gt_boxes=np.c_[lb[:, :2], np.full(len(rows), 0.8), [[o["length"], o["width"], 1.6]
-                                                                              for o, _ in rows] or np.zeros((0, 3)), yaw],
-                         gt_names=np.array([o["type"] for o, _ in rows] or [], dtype=str),
-                         gt_velocity_3d=np.c_[rot(v, -pose[2]), np.zeros(len(rows))],
-                         instance_tokens=[f"{o['token']}_{k}" for o, _ in rows],
-                         track_tokens=[o["token"] for o, _ in rows])})
+            "token": token,
+            "frame_idx": k,
+            "timestamp": t0_us + 500_000 * (14 * n + k),
+            "log_name": log_name,
+            "log_token": f"{log_name}_token",
+            "scene_name": f"log-0001-scene-{n:04d}",
+            "scene_token": f"scene_{sc['token']}",
+            "map_location": "las_vegas",
+            "roadblock_ids": ["rb_0", "rb_1"],
+            "vehicle_name": "synthetic",
+            "can_bus": can_bus,
+            "lidar_path": f"{log_name}/MergedPointCloud/{token}.pcd",
+            "lidar2ego_translation": l2e_t,
+            "lidar2ego_rotation": [l2e_q.w, l2e_q.x, l2e_q.y, l2e_q.z],
+            "ego2global_translation": can_bus[:3],
+            "ego2global_rotation": can_bus[3:7],
+            "ego_dynamic_state": dyn,
+            "traffic_lights": [(1234, False), (1235, True)],
+            "driving_command": np.asarray(sc["command"]).astype(int),
+            "cams": cams,
+            "sample_prev": None,
+            "sample_next": None,
+            "ego2global": e2g,
+            "lidar2ego": l2e,
+            "lidar2global": e2g @ l2e,
+            "anns": anns,
+        })
     for a, b in zip(frames[:-1], frames[1:]):
         a["sample_next"], b["sample_prev"] = b["token"], a["token"]
     return frames
@@ -301,12 +321,14 @@ def navsim_step(work: Path):
     scenes, anchors = inputs["scenes"], np.asarray(inputs["anchors"])
     root = work / "navsim"
     shutil.rmtree(root, ignore_errors=True)
-    logs, blobs, cache_dir = root / "navsim_logs" / "synthetic", root / "sensor_blobs" / "synthetic", root / "metric_cache"
+    logs, blobs = root / "navsim_logs" / "synthetic", root / "sensor_blobs" / "synthetic"
+    cache_dir = root / "metric_cache"
     ok, jpeg = cv2.imencode(".jpg", np.full((1080, 1920, 3), 90, np.uint8))
     log_names = write_logs(scenes, logs, blobs, jpeg.tobytes())
     res = dict(versions=dict(python=sys.version.split()[0], numpy=numpy.__version__, shapely=shapely.__version__,
                              scipy=scipy.__version__, torch=torch.__version__, hydra=hydra.__version__,
-                             pytorch_lightning=pytorch_lightning.__version__, navsim=os.environ.get("NAVSIM_COMMIT", ""),
+                             pytorch_lightning=pytorch_lightning.__version__,
+                             navsim=os.environ.get("NAVSIM_COMMIT", ""),
                              nuplan_devkit=os.environ.get("NUPLAN_COMMIT", "")))
 
     # (a) the logs: protocol, the globals their numpy arrays need here, NAVSIM's SceneLoader
@@ -326,15 +348,14 @@ def navsim_step(work: Path):
     for sc in scenes:
         scene = nb.scene_without_map(loader, sc["token"])
         hist, fut = scene.get_history_trajectory().poses, scene.get_future_trajectory(8).poses
-        d = lambda a, b: float(np.abs(np.c_[np.asarray(a)[:, :2] - np.asarray(b)[:, :2], wrap(np.asarray(a)[:, 2] -
-                                                                                              np.asarray(b)[:, 2])]).max())
+        d = lambda a, b: amax(np.c_[np.asarray(a)[:, :2] - np.asarray(b)[:, :2], wrap(np.subtract(a, b)[:, 2])])
         diffs["history"] = max(diffs["history"], d(hist, sc["history"]))
         diffs["human"] = max(diffs["human"], d(fut, sc["human"]))
         ai = loader.get_agent_input_from_token(sc["token"])
         diffs["velocity"] = max(diffs["velocity"], float(np.abs(np.r_[ai.ego_statuses[-1].ego_velocity,
                                                                      ai.ego_statuses[-1].ego_acceleration] -
                                                                np.asarray(sc["ego"][3:7])).max()))
-        diffs["command"] = max(diffs["command"], float(np.abs(ai.ego_statuses[-1].driving_command - sc["command"]).max()))
+        diffs["command"] = max(diffs["command"], amax(ai.ego_statuses[-1].driving_command - np.asarray(sc["command"])))
     img = with_cams.get_agent_input_from_token(tokens[0]).cameras[3].cam_f0.image
     res["scene_loader"] = dict(tokens_equal=sorted(loader.tokens) == sorted(tokens), n_tokens=len(loader.tokens),
                                windows_frame_interval_1=len(navtrain_like.tokens), windows_default=len(loader.tokens),
@@ -410,8 +431,9 @@ def navsim_step(work: Path):
               f"agent.plans_path={root / 'plans.npz'}", f"agent.index_path={out / 'index.tsv'}",
               "train_test_split=synthetic", "experiment_name=check"]
     (root / "theirs").mkdir()
-    rc_sub = run([sys.executable, str(script / "run_create_submission_pickle.py"), *common, f"output_dir={root / 'theirs'}",
-                  "team_name=EMPlan", f"authors='{authors}'", "email=a@b.c", "institution=Inst", "country=Here"],
+    rc_sub = run([sys.executable, str(script / "run_create_submission_pickle.py"), *common,
+                  f"output_dir={root / 'theirs'}", "team_name=EMPlan", f"authors='{authors}'", "email=a@b.c",
+                  "institution=Inst", "country=Here"],
                  env, root / "run_create_submission_pickle.log")
     a = pickle.load(open(ours, "rb"))
     b = pickle.load(open(root / "theirs" / "submission.pkl", "rb")) if rc_sub == 0 else {}
@@ -519,11 +541,12 @@ def fixture(work: Path):
               logs=nv["logs"], scene_loader=nv["scene_loader"], export={k: v for k, v in nv["export"].items()
                                                                          if k != "folder"},
               submission=nv["submission"], scripts=nv["scripts"],
-              pdm_score=dict(seconds=nv["pdm_score"]["seconds"], observation_frames=nv["pdm_score"]["observation_frames"]))
+              pdm_score=dict(seconds=nv["pdm_score"]["seconds"],
+                             observation_frames=nv["pdm_score"]["observation_frames"]))
     FIXTURE.write_text(json.dumps(fx, separators=(",", ":")))
     g = fx["agreement"]["global_frame"]
-    print(f"fixture: {FIXTURE} ({FIXTURE.stat().st_size / 1e3:.0f} kB); {g['n']} candidates, discrete exact {g['discrete_exact']},"
-          f" max |d| {g['max_abs_diff']}")
+    print(f"fixture: {FIXTURE} ({FIXTURE.stat().st_size / 1e3:.0f} kB); {g['n']} candidates, "
+          f"discrete exact {g['discrete_exact']}, max |d| {g['max_abs_diff']}")
 
 
 if __name__ == "__main__":

@@ -56,7 +56,8 @@ def test_recorded_in_env_checks(fx):
     assert {"can_bus", "cams", "lidar2global", "traffic_lights", "sample_next"} <= set(logs["frame_keys"])
     sl = fx["scene_loader"]
     assert sl["tokens_equal"] and sl["windows_default"] == 20 and sl["windows_frame_interval_1"] == 4 * (70 - 13)
-    assert max(sl["max_abs_diff"][k] for k in ("history", "human")) < 1e-8 and sl["camera_image_shape"] == [1080, 1920, 3]
+    assert max(sl["max_abs_diff"][k] for k in ("history", "human")) < 1e-8
+    assert sl["camera_image_shape"] == [1080, 1920, 3]
     ex = fx["export"]
     assert ex["first"]["written"] == 20 and ex["resumed"]["resumed"] == 20 and ex["resumed"]["written"] == 0
     assert ex["broken"]["written"] == 17 and ex["broken"]["skipped"] == {"frame_gap": 1, "missing_sensor_blob": 1,
@@ -111,7 +112,8 @@ def test_live_scene_loader_metric_cache_and_pdm_score(fx, tmp_path):
     mc, sc = MetricCacheLoader(tmp_path / "cache").get_from_token(scenes[0]["token"]), scenes[0]
     for i, cand in enumerate(check.candidates(sc, fx["anchors"])[:4]):
         r = pdm_score(mc, Trajectory(cand), sampling, sim, scorer)
-        assert r.no_at_fault_collisions == sc["navsim"]["nc"][i] and r.time_to_collision_within_bound == sc["navsim"]["ttc"][i]
+        assert r.no_at_fault_collisions == sc["navsim"]["nc"][i]
+        assert r.time_to_collision_within_bound == sc["navsim"]["ttc"][i]
         assert abs(r.score - sc["navsim"]["score"][i]) < 1e-9
     s = nb.export(tmp_path / "logs", tmp_path / "blobs", tmp_path / "cache", filt, tmp_path / "out")
     assert s["written"] == 1 and s["skipped"] == {"no_metric_cache": 1}
