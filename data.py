@@ -275,10 +275,16 @@ class CacheWriter:
             w.add("train", scenes, S_star={256: S})     # shards of `shard_size` scenes, appended
             w.save_anchors(256, A)
             w.close(counts=..., source=...)             # meta.json last, then the swap
+
+    resume (a JSON-able identity of the input, e.g. real.py's source dict): a long conversion that is killed or
+    stopped keeps its `.building` folder, and a new writer with the same config and identity continues it: complete
+    shards are kept (`done`: {split: tokens already written}, which the caller skips), each shard's S*_sim rows are
+    written beside it as it is flushed (so `add` then takes S_star for every scene) and joined at `close`.
     """
     MARKER = ".emplan-building"
+    JOURNAL = ".emplan-journal"                          # resume mode: one JSON line per complete shard
 
-    def __init__(self, root, config: dict, shard_size: int = 256):
+    def __init__(self, root, config: dict, shard_size: int = 256, resume=None):
         self.final, self.config, self.shard_size = Path(root), config, shard_size
         self.dir = self.final.with_name(self.final.name + ".building")
         self.old = self.final.with_name(self.final.name + ".old")
@@ -291,20 +297,51 @@ class CacheWriter:
             if other.exists() and not ours:
                 raise CacheError(f"{other} exists and is not ours; nothing was changed: move it away first")
         self.buf, self.n_shards, self.targets, self.closed = {}, {}, {}, False
+        self.resume, self.done = resume, {}
+        if resume is not None and self._reopen():
+            return
         shutil.rmtree(self.dir, ignore_errors=True)                        # an interrupted build of ours
         self.dir.mkdir(parents=True)
-        (self.dir / self.MARKER).write_text(json.dumps({"pid": os.getpid(), "started": time.time()}))
+        mark = {"pid": os.getpid(), "started": time.time()}
+        (self.dir / self.MARKER).write_text(json.dumps(mark if resume is None else
+                                                       dict(mark, config=config, resume=resume)))
+
+    def _reopen(self) -> bool:
+        """Resume mode: continue an interrupted build of the same config and input (True), keeping the shards its
+        journal lists and removing files written after its last line."""
+        try:
+            mark = json.loads((self.dir / self.MARKER).read_text())
+            lines = (self.dir / self.JOURNAL).read_text().splitlines() if (self.dir / self.JOURNAL).is_file() else []
+        except (OSError, ValueError):
+            return False
+        if not isinstance(mark, dict) or mark.get("config") != self.config or mark.get("resume") != self.resume:
+            return False
+        keep = set()
+        for line in lines:
+            try:
+                row = json.loads(line)
+            except ValueError:                                             # a line cut by the kill
+                break
+            keep.add((row["split"], row["shard"]))
+            self.n_shards[row["split"]] = max(self.n_shards.get(row["split"], 0), row["shard"] + 1)
+            self.done.setdefault(row["split"], set()).update(row["tokens"])
+        for f in list(self.dir.glob("*/shard_*")) + list(self.dir.glob("*/S_star_*.part_*")):
+            if (f.parent.name, int(f.name.split("_")[-1].split(".")[0])) not in keep:
+                f.unlink()
+        return True
 
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, *exc):
-        if exc_type is not None and not self.closed:
-            shutil.rmtree(self.dir, ignore_errors=True)                    # a failed build leaves nothing behind
+        if exc_type is not None and not self.closed and (self.resume is None or not self.n_shards):
+            shutil.rmtree(self.dir, ignore_errors=True)   # a failed build leaves nothing behind (resume: but its shards)
 
     def add(self, split, scenes: List[Scene], S_star: Optional[Dict[int, np.ndarray]] = None):
         """Append scenes to a split (full shards are written at once), with their S*_sim per N ({N: (n, N, 5)})."""
         (self.dir / split).mkdir(exist_ok=True)
+        if self.resume is not None and any(len(S) != len(scenes) for S in (S_star or {}).values()):
+            raise ValueError("CacheWriter(resume=...): add() takes S_star rows for every scene it adds")
         self.buf.setdefault(split, []).extend(scenes)
         for n, S in (S_star or {}).items():
             self.targets.setdefault(split, {}).setdefault(n, []).extend(np.asarray(S, np.float32))
@@ -325,6 +362,16 @@ class CacheWriter:
         light = [{**s.__dict__, "camera": None, "bev": None} for s in part]      # plain dicts: no __main__ classes
         arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
         _write(self.dir / split / f"shard_{j:03d}.npz", dict(format=FORMAT_VERSION, config=self.config), **arrays)
+        if self.resume is not None:                    # this shard's targets beside it, then the journal line
+            for n, rows in self.targets.get(split, {}).items():
+                np.save(self.dir / split / f"S_star_{n}.part_{j:03d}.npy", np.stack(rows[:k]))
+                del rows[:k]
+            with open(self.dir / self.JOURNAL, "a") as fh:
+                fh.write(json.dumps(dict(split=split, shard=j, tokens=[s.token for s in part])) + "\n")
+
+    def write_text(self, name, text):
+        """A text file of the cache (e.g. real.py's skipped.tsv), written with it."""
+        (self.dir / name).write_text(text)
 
     def save_anchors(self, n, anchors):
         np.save(self.dir / f"anchors_{n}.npy", np.asarray(anchors, np.float32))
@@ -336,10 +383,19 @@ class CacheWriter:
                 self._flush(split, len(self.buf[split]))
         for split, by_n in self.targets.items():
             for n, rows in by_n.items():
-                write_targets(self.dir, split, n, np.stack(rows), self.config)
+                if self.resume is None:
+                    write_targets(self.dir, split, n, np.stack(rows), self.config)
+        for split in sorted({p.parent.name for p in self.dir.glob("*/S_star_*.part_*.npy")}):  # resume mode
+            parts = sorted((self.dir / split).glob("S_star_*.part_*.npy"))
+            for n in sorted({int(p.name.split("_")[2].split(".")[0]) for p in parts}):
+                mine = sorted(p for p in parts if p.name.startswith(f"S_star_{n}.part_"))
+                write_targets(self.dir, split, n, np.concatenate([np.load(p) for p in mine]), self.config)
+                for p in mine:
+                    p.unlink()
         meta = dict(kind=KIND, format=FORMAT_VERSION, config=self.config, **meta)
         (self.dir / "meta.json").write_text(json.dumps(meta, indent=1))
         (self.dir / self.MARKER).unlink()
+        (self.dir / self.JOURNAL).unlink(missing_ok=True)
         if self.final.exists():
             shutil.rmtree(self.old, ignore_errors=True)                    # ours (checked at the start)
             self.final.rename(self.old)

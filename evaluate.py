@@ -14,7 +14,6 @@ Outputs: results/table1.md (+ table2.md, ablations.md), results/csv/, results/fi
 fig5_rewards,training_curves}.png; with --source real: results/real/ (and results/real/show/ with --show).
 """
 import dataclasses
-import pickle
 import statistics
 import time
 from dataclasses import dataclass
@@ -56,9 +55,8 @@ class Config:
                       choices=("synthetic", "navsim", "real"))
     source_root: str = arg("../shared/real", "--source real: folder holding av2/ and nuscenes_scenarionet/")
     show: int = arg(0, "--source real: PNGs of this many samples where the human fails NC or DAC (<out>/show)", lo=0)
-    submission: str = arg("", "also write NAVSIM's submission pickle of EMPlan's plans here (needs navsim)")
-    submission_meta: str = arg("team,authors,email,institution,country",
-                               "team_name, authors, email, institution, country / region of the submission")
+    export: str = arg("", "only write the planner export that navsim_bridge.py's EMPlanAgent runs in NAVSIM's own "
+                          "environment (EMPlan of --ckpt_dir: finetune.pt, else pretrain.pt) to this file")
 
 
 # Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it
@@ -348,25 +346,45 @@ def figure_human_failures(out, scenes, human, n):
     return bad
 
 
-def write_submission(path, tokens, trajectories, team_name, authors, email, institution, country):
-    """NAVSIM v1.1 submission pickle {team_name, authors, email, institution, country / region, predictions:
-    [{token: Trajectory}]} (navsim/planning/script/run_create_submission_pickle.py). Needs navsim for its
-    Trajectory class."""
-    try:
-        from navsim.common.dataclasses import Trajectory
-    except ImportError:
-        raise SystemExit(f"writing a NAVSIM submission needs navsim's Trajectory class: {real.INSTALL_NAVSIM}") from None
-    preds = {str(t): Trajectory(np.asarray(p, np.float32)) for t, p in zip(tokens, trajectories)}
-    sub = {"team_name": team_name, "authors": authors, "email": email, "institution": institution,
-           "country / region": country, "predictions": [preds]}
-    Path(path).write_bytes(pickle.dumps(sub))
-    return path
+# ----------------------------------------------------------------------------- the NAVSIM agent's checkpoint (--export)
+
+def export_agent(ckdir, path):
+    """navsim_bridge.py's planner export of EMPlan's checkpoint (finetune.pt, else pretrain.pt, of ckdir): a dict of
+    plain tensors and a string, {state_dict, anchors (N, 8, 3), config (JSON: model config, data sizes, source)},
+    that torch.load(weights_only=True) reads under NAVSIM's torch 2.0.1 / numpy 1.23 (no numpy arrays, no pickled
+    classes). A planner that reads the ground-truth BEV is refused: no NAVSIM agent is given it."""
+    import json
+    import os
+    src = next((Path(ckdir) / n for n in ("finetune.pt", "pretrain.pt") if (Path(ckdir) / n).is_file()), None)
+    if src is None:
+        raise SystemExit(f"--export: no finetune.pt or pretrain.pt in {ckdir} (train one first, see the README; or "
+                         "pass --ckpt_dir)")
+    net, ckpt = load_checkpoint(src)
+    if net.cfg.input_mode == "bev" and net.cfg.variant != "ego_mlp":
+        raise SystemExit(f"--export: {src} reads the ground-truth BEV raster (--model.input_mode bev), a privileged "
+                         "input no NAVSIM agent gets; export a camera-input planner")
+    data_cfg = ckpt["config"].get("data", {})
+    config = dict(format="emplan-navsim-agent/1", model=json.loads(json.dumps(dataclasses.asdict(net.cfg))),
+                  data={k: data_cfg.get(k) for k in ("image_hw", "bev_hw", "bev_res")}, checkpoint=str(src),
+                  stage=ckpt.get("stage"), epoch=ckpt.get("epoch"))
+    anchors = ckpt["anchors"] if ckpt.get("anchors") is not None else torch.zeros(0, 8, 3)
+    export = {"state_dict": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()},
+              "anchors": torch.as_tensor(anchors).float().contiguous(), "config": json.dumps(config)}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save(export, tmp)
+    torch.load(tmp, map_location="cpu", weights_only=True)                  # what the bridge will do
+    os.replace(tmp, path)
+    return src, Path(path)
 
 
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
     cfg = parse_config(Config, argv, __doc__)
+    if cfg.export:  # the NAVSIM agent's checkpoint, and nothing else
+        print("exported {} -> {} (navsim_bridge.EMPlanAgent)".format(*export_agent(cfg.ckpt_dir, cfg.export)))
+        return
     t_start = time.time()
     device = pick_device(cfg.device)
     ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
@@ -473,8 +491,6 @@ def main(argv=None):
         bad = figure_human_failures(out / "show", scenes, results_all["Human"], cfg.show)
         print(f"human NC or DAC failures ({len(bad)}): {', '.join(scenes[i].token for i in bad)}; PNGs of the first "
               f"{min(cfg.show, len(bad))} in {out / 'show'}")
-    if cfg.submission and "EMPlan" in plans_all:
-        print("wrote", write_submission(cfg.submission, tokens, plans_all["EMPlan"], *cfg.submission_meta.split(",")))
 
     # ---- Table II: efficiency of the anchor-based methods
     rows2 = [[n, rows[[r[0] for r in rows].index(n)][-1], f"{lat[n]:.1f} ms"] for n in

@@ -1,43 +1,46 @@
-"""The bridge between a NAVSIM v1.1 environment and this project: plain arrays out, an agent and a submission in.
+"""The bridge between a NAVSIM v1.1 environment and this project: plain arrays out, our planner and a submission in.
 
 NAVSIM v1.1 pins Python 3.9, torch 2.0.1 and numpy 1.23; this project runs on torch 2.13 and numpy 2. Pickles do not
 cross that line (numpy 2 pickles name `numpy._core`, which numpy 1.23 lacks), so the two environments exchange only
 npz files written with allow_pickle=False, JSON, and torch state dicts that load with weights_only=True. This file
-runs INSIDE the NAVSIM environment and imports nothing of ours (numpy, torch, the standard library and NAVSIM only).
+runs INSIDE the NAVSIM environment. Of this project it imports model.py and config.py only (torch, the standard
+library; Python 3.9 / torch 2.0.1 syntax and APIs); everything else is numpy, cv2 and NAVSIM.
 
     # NAVSIM v1.1 + nuplan-devkit v1.2 sources on PYTHONPATH, with this repository's root on it too
     export PYTHONPATH=$NAVSIM_DEVKIT_ROOT:$NUPLAN_DEVKIT_ROOT:$(pwd)
+    F=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter
 
-    # 1. per-token plain arrays for real.py (resumable: tokens already written are skipped)
-    SPLITS=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split
-    python navsim_bridge.py export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/test \
-        --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test --metric-cache $NAVSIM_EXP_ROOT/metric_cache \
-        --scene-filter $SPLITS/scene_filter/navtest.yaml \
-        --out exports/navtest
+    # 1. per-token plain arrays for real.py (NAVSIM's SceneLoader and metric cache; resumable, skip-and-count)
+    python navsim_bridge.py export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/trainval \
+        --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/trainval --metric-cache $NAVSIM_EXP_ROOT/metric_cache_train \
+        --scene-filter $F/navtrain.yaml --out exports/navtrain          # the same for navtest -> exports/navtest
+    #    then, in the project's environment: python pretrain.py --source navsim --navsim_root exports
 
-    # 2. our plans (npz: tokens (N,), plans (N, 8, 3)) -> NAVSIM's submission pickle, checked against the split
-    python navsim_bridge.py submission --plans plans.npz --out submission.pkl --split navtest.yaml \
+    # 2. EMPlan in NAVSIM's own scripts (checkpoint: python evaluate.py --export emplan_navsim.pt, project env)
+    python navsim_bridge.py agent-yaml --out navsim_config               # prints the run_pdm_score.py lines
+
+    # 3. NAVSIM's submission pickle, checked against the split (our planner, or plans npz: tokens, plans (N, 8, 3))
+    python navsim_bridge.py submission --checkpoint emplan_navsim.pt --split $F/navtest.yaml --out submission.pkl \
+        --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/test --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test \
         --team-name EMPlan --authors "A. One, B. Two" --email a@b.c --institution X --country Y
 
-    # 3. NAVSIM's own scripts running EMPlanAgent (the command prints the exact hydra lines)
-    python navsim_bridge.py agent-yaml --out navsim_config
+Export format: `<out>/<log_name>/<token>.npz` per token (np.load(f, allow_pickle=False) reads it), written
+atomically, and index.tsv (token, log_name, timestamp_us), skipped.tsv (log_name, token, reason), summary.json
+(format, counts, the scene filter, the sensor_blobs folder). Frames: "global" = the nuPlan map frame (m, rad, heading
+CCW from +x); "local" = the current (frame 3) rear-axle frame, x forward, y left. Poses are rear-axle poses.
 
-Export format: one `<out>/<token>.npz` per scene token (np.load(f, allow_pickle=False) reads it), written atomically.
-Frames: "global" = the nuPlan map frame (m, rad, heading CCW from +x); "local" = the current (frame 3) rear-axle frame,
-x forward, y left. Poses are rear-axle poses (x, y, heading). Strings are numpy unicode arrays.
-
-    meta                 () str   JSON: format, token, log_name, map_location, scene_token, roadblock_ids, agent_key
-                                  (the AgentInput fingerprint EMPlanAgent looks plans up by), frame_tokens,
-                                  cameras (per history frame {CAM_*: path relative to sensor_blobs}), red_light_ids
+    meta                 () str   JSON: format, token, log_name, map_location, scene_token, roadblock_ids,
+                                  frame_tokens, cameras (per history frame {CAM_*: path relative to sensor_blobs})
     timestamps           (F,)     int64 us of the F = 4 + num_future_frames frames (index 3 = now)
     ego_poses            (F, 3)   global poses of every frame (from ego2global, heading = quaternion yaw)
     history              (4, 3)   local poses at -1.5, -1.0, -0.5, 0 s (NAVSIM get_history_trajectory)
     future               (F-4, 3) local human poses at 0.5 .. 5.0 s (get_future_trajectory; the first 8 = the expert)
-    ego_velocity         (4, 2)   body-frame vx, vy of the history frames (ego_dynamic_state[:2]; last = now)
-    ego_acceleration     (4, 2)   body-frame ax, ay (ego_dynamic_state[2:])
+    ego_velocity         (4, 2)   body-frame vx, vy of the history frames (NAVSIM's float32 EgoStatus; last = now)
+    ego_acceleration     (4, 2)   body-frame ax, ay
     driving_command      (4, 4)   one-hot (left, straight, right, unknown) of the history frames
     camera               (H, W, 3) uint8, only with --image-hw: TransFuser's L0[28:-28, 416:-416] | F0[28:-28] |
-                                  R0[28:-28, 416:-416] strip of frame 3, resized (cv2 INTER_AREA)
+                                  R0[28:-28, 416:-416] strip of frame 3, resized (cv2 INTER_AREA); without it real.py
+                                  stitches the same strip from the sensor blobs
     -- from NAVSIM's metric cache (what pdm_score scores against), global frame --
     mc_ego               (7,)     x, y, heading, vx, vy, ax, ay of the initial EgoState (rear axle; vel/acc body frame)
     obj_tokens           (M,)     track tokens, in order of first appearance
@@ -54,16 +57,14 @@ x forward, y left. Poses are rear-axle poses (x, y, heading). Strings are numpy 
     pdm_closed_states    (41, 3)  PDM-Closed at 0..4 s, 10 Hz, global (as pdm_score samples it)
     pdm_closed           (8, 3)   PDM-Closed at 0.5..4.0 s, local (scorer.MetricCache.reference)
 
-Besides the npz files: index.tsv (token, log_name, agent_key), skipped.tsv (log_name, token, reason) of the latest
-run, summary.json (counts). A token is skipped and counted, never aborting the run, when it has no metric cache
-entry, its metric cache does not load, its window has a frame gap (not 0.5 s apart) or a requested camera blob is
-missing; an unreadable log is skipped as a whole.
+A token is skipped and counted, never aborting the run, when it has no metric cache entry, its metric cache does not
+load, its window has a frame gap (not 0.5 s apart) or a camera blob of the current frame is missing; an unreadable log
+is skipped as a whole.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import lzma
 import os
@@ -72,7 +73,7 @@ import sys
 import tempfile
 from collections import Counter
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -91,10 +92,31 @@ from navsim.planning.simulation.planner.pdm_planner.utils.pdm_geometry_utils imp
     convert_absolute_to_relative_se2_array,
 )
 
-FORMAT = "emplan-navsim-export/1"
+
+def _our_modules():
+    """config.py and model.py of this repository. NAVSIM's scripts run with their own folder first on sys.path, and
+    that folder holds a package named `config` (hydra's configs): this repository goes first while they import."""
+    repo = str(Path(__file__).resolve().parent)
+    sys.path.insert(0, repo)
+    try:
+        import config as our_config
+        import model as our_model
+    finally:
+        sys.path.remove(repo)
+    for m in (our_config, our_model):
+        if Path(m.__file__).resolve().parent != Path(repo):
+            raise ImportError(f"navsim_bridge: `{m.__name__}` resolves to {m.__file__}, not this repository's")
+    return our_config, our_model
+
+
+config_lib, model_lib = _our_modules()
+
+FORMAT = "emplan-navsim-export/2"          # real.py reads every emplan-navsim-export/ version it knows
+AGENT_FORMAT = "emplan-navsim-agent/1"     # evaluate.py --export
 KEYFRAMES = 11                            # 0..5 s at 2 Hz: the metric cache's observation frames 0, 5, .., 50
 TYPE_NAMES = {v: k for k, v in tracked_object_types.items()}
 TRANSFUSER_CAMS = ("CAM_L0", "CAM_F0", "CAM_R0")
+CROPS = (slice(416, -416), slice(None), slice(416, -416))   # TransFuser's columns of L0, F0, R0 (rows 28:-28)
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)   # NAVSIM's 8 poses at 0.5 s
 
 
@@ -134,16 +156,6 @@ def load_scene_filter(path, **overrides) -> SceneFilter:
     return SceneFilter(**{**{k: v for k, v in d.items() if k in fields}, **overrides})
 
 
-def agent_key(agent_input: AgentInput) -> str:
-    """Fingerprint of what an agent sees without sensors (the 4 ego statuses as float32 bytes): AgentInput carries no
-    token, so a plan table reaches the right scene through this key."""
-    h = hashlib.sha1()
-    for s in agent_input.ego_statuses:
-        for a in (s.ego_pose, s.ego_velocity, s.ego_acceleration, s.driving_command):
-            h.update(np.asarray(a, np.float32).tobytes())
-    return h.hexdigest()[:16]
-
-
 def frame_gap(frames) -> Optional[float]:
     """The first spacing (s) of a window's frames that is not 0.5 s (+-0.1 s), or None."""
     dt = np.diff([int(f["timestamp"]) for f in frames]) / 1e6
@@ -151,25 +163,34 @@ def frame_gap(frames) -> Optional[float]:
     return float(dt[bad[0]]) if len(bad) else None
 
 
-def missing_blobs(frames, sensor_root, cameras, history) -> List[str]:
-    """Relative paths of the requested camera blobs of the history frames that are not on disk."""
+def missing_blobs(frame, sensor_root, cameras) -> List[str]:
+    """Relative paths of the requested camera blobs of one frame (the current one: what our planner sees) that are
+    not on disk."""
     out = []
-    for f in frames[:history]:
-        for cam in cameras:
-            rel = f["cams"].get(cam, {}).get("data_path")
-            if rel is None or not (Path(sensor_root) / rel).is_file():
-                out.append(str(rel or f"{cam} (not in the log)"))
+    for cam in cameras:
+        rel = (frame.get("cams") or {}).get(cam, {}).get("data_path")
+        if rel is None or not (Path(sensor_root) / rel).is_file():
+            out.append(str(rel or f"{cam} (not in the log)"))
     return out
 
 
-def stitch_cameras(frame, sensor_root, hw):
-    """TransFuser's camera strip of one frame, as real.stitch_cameras builds it: uint8 (H, W, 3) RGB."""
+def stitch(images: Sequence[np.ndarray], hw) -> np.ndarray:
+    """TransFuser's camera strip from the RGB images of L0, F0, R0: uint8 (H, W, 3), as real.stitch_cameras makes it
+    from the sensor blobs (crop rows 28:-28 and CROPS columns, concatenate, cv2 INTER_AREA resize)."""
     import cv2
-    imgs = []
-    for cam, cols in zip(TRANSFUSER_CAMS, (slice(416, -416), slice(None), slice(416, -416))):
-        img = cv2.imread(str(Path(sensor_root) / frame["cams"][cam]["data_path"]), cv2.IMREAD_COLOR)
-        imgs.append(cv2.cvtColor(img[28:-28, cols], cv2.COLOR_BGR2RGB))
-    return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+    crops = [np.asarray(img)[28:-28, cols, :3] for img, cols in zip(images, CROPS)]
+    return cv2.resize(np.concatenate(crops, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
+def stitch_blobs(frame, sensor_root, hw) -> np.ndarray:
+    """The strip of one frame from its sensor blobs (cv2 decoding, as real.stitch_cameras)."""
+    import cv2
+    imgs = [cv2.imread(str(Path(sensor_root) / frame["cams"][cam]["data_path"]), cv2.IMREAD_COLOR)
+            for cam in TRANSFUSER_CAMS]
+    return stitch([cv2.cvtColor(img, cv2.COLOR_BGR2RGB) for img in imgs], hw)
+
+
+# ------------------------------------------------------------------------------------------------ metric cache
 
 
 # ------------------------------------------------------------------------------------------------ metric cache
@@ -240,35 +261,33 @@ def metric_cache_arrays(mc) -> Dict[str, np.ndarray]:
                 pdm_closed_states=states, pdm_closed=local, **drivable_map_arrays(mc))
 
 
+
 # ------------------------------------------------------------------------------------------------ export
 def export_token(loader: SceneLoader, token, mc, sensor_root, image_hw=None) -> Dict[str, np.ndarray]:
     """One token -> the arrays of the export format (module docstring)."""
     frames = loader.scene_frames_dicts[token]
     scene, f = scene_without_map(loader, token), loader._scene_filter
-    agent_input = loader.get_agent_input_from_token(token)
-    now = f.num_history_frames - 1
-    statuses = agent_input.ego_statuses
+    now, hist = f.num_history_frames - 1, scene.frames[:f.num_history_frames]
     meta = dict(format=FORMAT, token=token, log_name=frames[now]["log_name"], map_location=frames[now]["map_location"],
                 scene_token=frames[now]["scene_token"], roadblock_ids=list(map(str, frames[now]["roadblock_ids"])),
-                agent_key=agent_key(agent_input), frame_tokens=[fr["token"] for fr in frames],
-                cameras=[{c: d["data_path"] for c, d in fr["cams"].items()} for fr in frames[:f.num_history_frames]],
-                red_light_ids=[str(i) for i, red in frames[now]["traffic_lights"] if red])
+                frame_tokens=[fr["token"] for fr in frames],
+                cameras=[{c: d["data_path"] for c, d in fr["cams"].items()} for fr in frames[:f.num_history_frames]])
     out = dict(meta=np.array(json.dumps(meta)), timestamps=np.array([int(fr["timestamp"]) for fr in frames], np.int64),
                ego_poses=np.stack([fr.ego_status.ego_pose for fr in scene.frames]).astype(np.float64),
                history=np.asarray(scene.get_history_trajectory().poses, np.float64),
-               ego_velocity=np.stack([s.ego_velocity for s in statuses]).astype(np.float64),
-               ego_acceleration=np.stack([s.ego_acceleration for s in statuses]).astype(np.float64),
-               driving_command=np.stack([np.asarray(s.driving_command, np.float32) for s in statuses]),
+               ego_velocity=np.stack([fr.ego_status.ego_velocity for fr in hist]).astype(np.float64),
+               ego_acceleration=np.stack([fr.ego_status.ego_acceleration for fr in hist]).astype(np.float64),
+               driving_command=np.stack([np.asarray(fr.ego_status.driving_command, np.float32) for fr in hist]),
                **metric_cache_arrays(mc))
-    if f.num_future_frames:
-        out["future"] = np.asarray(scene.get_future_trajectory().poses, np.float64)
+    out["future"] = np.asarray(scene.get_future_trajectory().poses, np.float64).reshape(-1, 3)
     if image_hw:
-        out["camera"] = stitch_cameras(frames[now], sensor_root, image_hw)
+        out["camera"] = stitch_blobs(frames[now], sensor_root, image_hw)
     return out
 
 
 def save_npz(path: Path, arrays):
     """np.savez without pickles, to a temporary name first, so a killed run never leaves a partial file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     with os.fdopen(fd, "wb") as fh:
         np.savez(fh, **arrays)
@@ -277,8 +296,8 @@ def save_npz(path: Path, arrays):
 
 def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, out, cameras=TRANSFUSER_CAMS,
            image_hw=None, max_tokens=None) -> dict:
-    """Write <out>/<token>.npz for every token of the filtered logs (module docstring). One log is in memory at a
-    time; tokens already in <out> are kept. Returns the counts (also in <out>/summary.json)."""
+    """Write <out>/<log>/<token>.npz for every token of the filtered logs (module docstring). One log is in memory at
+    a time; tokens already in <out> are kept (a killed run continues). Returns the counts (also in summary.json)."""
     navsim_logs, out = Path(navsim_logs), Path(out)
     if not navsim_logs.is_dir():
         raise BridgeError(f"{navsim_logs}: no such folder of OpenScene logs (navsim_logs/<split>)")
@@ -286,15 +305,22 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
         raise BridgeError(f"{metric_cache}: not a NAVSIM metric cache (no metadata/ folder); run run_metric_caching.py")
     if image_hw and tuple(cameras) != TRANSFUSER_CAMS:
         raise BridgeError("--image-hw stitches CAM_L0, CAM_F0, CAM_R0: keep --cameras at its default")
+    if scene_filter.num_history_frames != 4 or scene_filter.num_future_frames < 10:
+        raise BridgeError(f"scene filter with {scene_filter.num_history_frames} history / "
+                          f"{scene_filter.num_future_frames} future frames: the export needs 4 / 10 (a split without "
+                          "futures is for submissions only: use `submission`)")
     out.mkdir(parents=True, exist_ok=True)
-    cache = MetricCacheLoader(Path(metric_cache))
+    try:
+        cache = MetricCacheLoader(Path(metric_cache))
+    except (OSError, IndexError) as e:
+        raise BridgeError(f"{metric_cache}/metadata: no readable metric-cache index ({type(e).__name__})") from None
     cached = set(cache.tokens)
     logs = sorted(p for p in navsim_logs.iterdir() if p.suffix == ".pkl")
     if scene_filter.log_names is not None:
         logs = [p for p in logs if p.stem in set(scene_filter.log_names)]
     index_path = out / "index.tsv"
     if not index_path.exists():
-        index_path.write_text("token\tlog_name\tagent_key\n")
+        index_path.write_text("token\tlog_name\ttimestamp_us\n")
     indexed = {line.split("\t")[0] for line in index_path.read_text().splitlines()[1:]}
     counts, skipped, done = Counter(), [], 0
     with open(index_path, "a") as index:
@@ -307,16 +333,16 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
                 skipped.append((log.stem, "-", f"unreadable_log: {type(e).__name__}"))
                 continue
             for token in tqdm(loader.tokens, desc=log.stem[:40], leave=False, unit="token"):
-                path = out / f"{token}.npz"
+                frames = loader.scene_frames_dicts[token]
+                now = frames[scene_filter.num_history_frames - 1]
+                path = out / log.stem / f"{token}.npz"
                 if path.exists():
                     counts["resumed"] += 1
                     if token not in indexed:      # written, but the run died before its index line
-                        m = json.loads(str(np.load(path, allow_pickle=False)["meta"]))
-                        index.write(f"{token}\t{m['log_name']}\t{m['agent_key']}\n")
+                        index.write(f"{token}\t{log.stem}\t{int(now['timestamp'])}\n")
                     continue
-                frames = loader.scene_frames_dicts[token]
                 gap = frame_gap(frames)
-                lost = missing_blobs(frames, sensor_blobs, cameras, scene_filter.num_history_frames)
+                lost = missing_blobs(now, sensor_blobs, cameras)
                 reason = ("no_metric_cache" if token not in cached else f"frame_gap: {gap:.2f} s" if gap is not None
                           else f"missing_sensor_blob: {lost[0]}" if lost else None)
                 if reason is None:
@@ -328,9 +354,8 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
                     counts[reason.split(":")[0]] += 1
                     skipped.append((log.stem, token, reason))
                     continue
-                arrays = export_token(loader, token, mc, sensor_blobs, image_hw)
-                save_npz(path, arrays)
-                index.write(f"{token}\t{log.stem}\t{json.loads(str(arrays['meta']))['agent_key']}\n")
+                save_npz(path, export_token(loader, token, mc, sensor_blobs, image_hw))
+                index.write(f"{token}\t{log.stem}\t{int(now['timestamp'])}\n")
                 index.flush()
                 counts["written"] += 1
                 done += 1
@@ -342,112 +367,98 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
     with open(out / "skipped.tsv", "w") as fh:
         fh.write("log_name\ttoken\treason\n" + "".join("\t".join(row) + "\n" for row in skipped))
     summary = dict(format=FORMAT, written=counts.pop("written", 0), resumed=counts.pop("resumed", 0),
-                   skipped=dict(sorted(counts.items())), logs=len(logs))
+                   skipped=dict(sorted(counts.items())), logs=len(logs), sensor_blobs=str(Path(sensor_blobs).resolve()),
+                   scene_filter={k: v for k, v in dataclasses.asdict(scene_filter).items() if k not in ("tokens",
+                                                                                                        "log_names")})
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
 # ------------------------------------------------------------------------------------------------ agent
-class EMPlanAgent(AbstractAgent):
-    """EMPlan as a NAVSIM agent, for run_pdm_score.py and run_create_submission_pickle.py.
+def load_agent_checkpoint(path):
+    """The planner export of `python evaluate.py --export` (torch.load(weights_only=True): state_dict, anchors
+    (N, 8, 3), config JSON) -> (model in eval mode, config dict). A BEV-ground-truth-input planner is refused: it
+    would read the privileged BEV raster, which a NAVSIM agent is never given."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:                    # noqa: BLE001 (torch raises many types for a bad file)
+        raise BridgeError(f"{path}: not a weights-only planner export ({type(e).__name__}); write one with "
+                          "`python evaluate.py --export PATH`") from None
+    if not isinstance(ck, dict) or not {"state_dict", "anchors", "config"} <= set(ck):
+        raise BridgeError(f"{path}: expected keys state_dict, anchors, config (python evaluate.py --export)")
+    try:
+        config = json.loads(ck["config"])
+        mcfg = config_lib.from_dict(model_lib.ModelConfig, config["model"], f"{path}: model")
+    except (TypeError, ValueError, KeyError) as e:
+        raise BridgeError(f"{path}: its config does not fit this model.py ({e})") from None
+    if mcfg.input_mode == "bev" and mcfg.variant != "ego_mlp":
+        raise BridgeError(f"{path}: input_mode 'bev' reads the ground-truth BEV raster, a privileged input: not a "
+                          "valid NAVSIM agent (train with --model.input_mode camera)")
+    anchors = ck["anchors"]
+    if mcfg.variant == "emplan" and tuple(anchors.shape) != (mcfg.n_anchors, mcfg.T, 3):
+        raise BridgeError(f"{path}: anchors of shape {tuple(anchors.shape)}, expected ({mcfg.n_anchors}, 8, 3)")
+    net = model_lib.build_model(mcfg, anchors if mcfg.variant == "emplan" else None)
+    try:
+        net.load_state_dict(ck["state_dict"])
+    except RuntimeError as e:
+        raise BridgeError(f"{path}: weights do not fit its model config ({str(e).splitlines()[0]})") from None
+    return net.eval(), config
 
-    Two plan sources:
-    - plans_path + index_path: a table of precomputed plans (npz: tokens (N,), plans (N, 8, 3)) and the export's
-      index.tsv (token -> agent_key); a scene is found by the fingerprint of its AgentInput (agent_key), since NAVSIM
-      hands an agent no token. This is the testable stand-in for the network.
-    - checkpoint_path: the export of the trained planner (torch.load(weights_only=True): state_dict, anchors (N, 8, 3),
-      config JSON). Running the network is the hook `_run_network` below.
-    """
+
+class EMPlanAgent(AbstractAgent):
+    """EMPlan (or a baseline of model.py) as a NAVSIM agent, for run_pdm_score.py and
+    run_create_submission_pickle.py: our network from the planner export, fed what our data feeds it, the stitched
+    L0 | F0 | R0 strip of the current frame (real.stitch_cameras) and the status (command, velocity, acceleration)
+    of the current EgoStatus."""
 
     requires_scene = False
 
-    def __init__(self, checkpoint_path: Optional[str] = None, plans_path: Optional[str] = None,
-                 index_path: Optional[str] = None):
+    def __init__(self, checkpoint_path: str):
         super().__init__(requires_scene=False)
-        if (checkpoint_path is None) == (plans_path is None):
-            raise BridgeError("EMPlanAgent needs exactly one of checkpoint_path and plans_path")
-        if plans_path is not None and index_path is None:
-            raise BridgeError("EMPlanAgent: plans_path needs index_path (the export's index.tsv)")
-        self._checkpoint_path, self._plans_path, self._index_path = checkpoint_path, plans_path, index_path
-        self._plans: Dict[str, np.ndarray] = {}
-        self._checkpoint = None
+        self._checkpoint_path = checkpoint_path
+        self._net, self._config = load_agent_checkpoint(checkpoint_path)
 
     def name(self) -> str:
         return self.__class__.__name__
 
+    def uses_camera(self) -> bool:
+        return self._net.cfg.input_mode == "camera" and self._net.cfg.variant != "ego_mlp"
+
     def get_sensor_config(self) -> SensorConfig:
-        if self._checkpoint_path is None:
+        if not self.uses_camera():
             return SensorConfig.build_no_sensors()
-        # the camera planner sees the L0 | F0 | R0 strip of the current frame (history index 3)
-        cams = {f"cam_{c[4:].lower()}": [3] for c in TRANSFUSER_CAMS}
+        cams = {f"cam_{c[4:].lower()}": [3] for c in TRANSFUSER_CAMS}      # history index 3: the current frame
         return SensorConfig(**{**dataclasses.asdict(SensorConfig.build_no_sensors()), **cams})
 
     def initialize(self) -> None:
-        if self._plans_path is not None:
-            self._plans = plan_table(self._plans_path, self._index_path)
-        else:
-            self._checkpoint = load_checkpoint(self._checkpoint_path)
+        self._net.eval()
+
+    def inputs(self, agent_input: AgentInput) -> Dict[str, torch.Tensor]:
+        """One scene's batch, as data.SceneDataset makes it: status (1, 8) float32, camera (1, 3, H, W) in [0, 1]."""
+        s = agent_input.ego_statuses[-1]
+        status = np.r_[np.asarray(s.driving_command, np.float32), np.asarray(s.ego_velocity, np.float32),
+                       np.asarray(s.ego_acceleration, np.float32)].astype(np.float32)
+        batch = {"status": torch.from_numpy(status)[None]}
+        if self.uses_camera():
+            cams = agent_input.cameras[-1]
+            images = [getattr(cams, f"cam_{c[4:].lower()}").image for c in TRANSFUSER_CAMS]
+            if any(img is None for img in images):
+                raise BridgeError("EMPlanAgent: a camera image of the current frame is missing")
+            strip = stitch(images, self._net.cfg.image_hw)
+            batch["camera"] = torch.from_numpy(np.ascontiguousarray(strip)).permute(2, 0, 1).float()[None] / 255.0
+        return batch
 
     def compute_trajectory(self, agent_input: AgentInput) -> Trajectory:
-        if self._plans_path is not None:
-            key = agent_key(agent_input)
-            if key not in self._plans:
-                raise BridgeError(f"no plan for agent_key {key} in {self._plans_path}")
-            poses = self._plans[key]
-        else:
-            poses = self._run_network(agent_input)
-        return Trajectory(np.asarray(poses, np.float32), SAMPLING)
-
-    def _run_network(self, agent_input: AgentInput) -> np.ndarray:
-        # HOOK: build model.py's network from self._checkpoint["config"], load its state_dict, turn agent_input into
-        # the model's inputs (status = command, velocity, acceleration of ego_statuses[-1]; camera = the stitched
-        # strip of cameras[-1]) and return the chosen anchor + offset as (8, 3) float32 local poses.
-        raise NotImplementedError("EMPlanAgent: running the network is not integrated yet; pass plans_path")
-
-
-def plan_table(plans_path, index_path) -> Dict[str, np.ndarray]:
-    """agent_key -> (8, 3) plan, from a plans npz and an export index; refuses keys shared by differing plans."""
-    tokens, plans = read_plans(plans_path)
-    keys = {}
-    for line in Path(index_path).read_text().splitlines()[1:]:
-        token, _, key = line.split("\t")
-        keys[token] = key
-    table = {}
-    for token, plan in zip(tokens, plans):
-        if token not in keys:
-            raise BridgeError(f"token {token} of {plans_path} is not in {index_path}")
-        key = keys[token]
-        if key in table and not np.array_equal(table[key], plan):
-            raise BridgeError(f"two tokens share agent_key {key} but have different plans (identical ego status)")
-        table[key] = plan
-    return table
-
-
-def load_checkpoint(path) -> dict:
-    """The planner export: {state_dict, anchors (N, 8, 3), config (JSON str)}; a BEV-ground-truth input is refused."""
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:                    # noqa: BLE001 (torch raises many types for a bad file)
-        raise BridgeError(f"{path}: not a weights-only planner export ({type(e).__name__})") from None
-    if not isinstance(ck, dict) or not {"state_dict", "anchors", "config"} <= set(ck):
-        raise BridgeError(f"{path}: expected keys state_dict, anchors, config")
-    anchors, config = ck["anchors"], json.loads(ck["config"])
-    if anchors.ndim != 3 or tuple(anchors.shape[1:]) != (8, 3):
-        raise BridgeError(f"{path}: anchors of shape {tuple(anchors.shape)}, expected (N, 8, 3)")
-    mode = config.get("model", config).get("input_mode")
-    if mode == "bev":
-        raise BridgeError(f"{path}: input_mode 'bev' reads the ground-truth BEV, a privileged input: not a valid "
-                          "NAVSIM agent")
-    return dict(state_dict=ck["state_dict"], anchors=anchors, config=config)
+        with torch.no_grad():
+            poses = self._net.plan(self.inputs(agent_input))[0].numpy()
+        return Trajectory(poses.astype(np.float32), SAMPLING)
 
 
 AGENT_YAML = """\
 # EMPlan in NAVSIM v1.1 (navsim_bridge.EMPlanAgent); this repository's root must be on PYTHONPATH.
 _target_: navsim_bridge.EMPlanAgent
 _convert_: 'all'
-checkpoint_path: null   # the planner export (torch.load weights_only=True), or
-plans_path: null        # npz of precomputed plans (tokens, plans) ...
-index_path: null        # ... with the export's index.tsv
+checkpoint_path: ???   # the planner export: python evaluate.py --export PATH (project environment)
 """
 
 
@@ -468,44 +479,68 @@ def read_plans(path):
     except (OSError, KeyError, ValueError) as e:
         raise BridgeError(f"{path}: expected an npz with tokens (N,) and plans (N, 8, 3) ({type(e).__name__})") \
             from None
-    if plans.shape != (len(tokens), 8, 3):
-        raise BridgeError(f"{path}: plans of shape {plans.shape} for {len(tokens)} tokens, "
-                          f"expected ({len(tokens)}, 8, 3)")
-    if len(set(tokens)) != len(tokens):
-        raise BridgeError(f"{path}: {len(tokens) - len(set(tokens))} duplicate tokens")
-    bad = np.flatnonzero(~np.isfinite(plans.reshape(len(plans), -1)).all(1))
-    if len(bad):
-        raise BridgeError(f"{path}: {len(bad)} plans with NaN or inf (first: token {tokens[bad[0]]})")
-    return tokens, plans.astype(np.float32)
+    return tokens, plans
 
 
-def split_tokens(split=None, navsim_logs=None) -> List[str]:
+def split_tokens(split, navsim_logs=None) -> List[str]:
     """The tokens a submission must cover: NAVSIM's SceneLoader over navsim_logs with the scene-filter YAML `split`
     (what run_create_submission_pickle.py iterates), or, without logs, the YAML's tokens list / a text file's lines."""
     if navsim_logs is not None:
         return list(SceneLoader(Path(navsim_logs), None, load_scene_filter(split)).tokens)
-    text = Path(split).read_text()
+    try:
+        text = Path(split).read_text()
+    except OSError as e:
+        raise BridgeError(f"{split}: not readable ({type(e).__name__})") from None
     if str(split).endswith((".yaml", ".yml")):
         import yaml
         return [str(t) for t in (yaml.safe_load(text) or {}).get("tokens") or []]
     return [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
 
 
+def agent_plans(checkpoint, navsim_logs, sensor_blobs, split) -> tuple:
+    """Our agent over the split's scenes, as run_create_submission_pickle.py runs it -> (tokens, plans (N, 8, 3)).
+    A scene the agent fails on is an error naming it (NAVSIM's script logs it and leaves the token out)."""
+    agent = EMPlanAgent(str(checkpoint))
+    loader = SceneLoader(Path(navsim_logs), Path(sensor_blobs), load_scene_filter(split), agent.get_sensor_config())
+    agent.initialize()
+    tokens, plans = [], []
+    for token in tqdm(loader.tokens, desc="EMPlanAgent", unit="token"):
+        try:
+            plans.append(agent.compute_trajectory(loader.get_agent_input_from_token(token)).poses)
+        except Exception as e:  # noqa: BLE001 (name the token, whatever failed)
+            raise BridgeError(f"EMPlanAgent failed on token {token} ({type(e).__name__}: {e})") from None
+        tokens.append(token)
+    return tokens, np.stack(plans) if plans else np.zeros((0, 8, 3), np.float32)
+
+
 def write_submission(path, tokens, plans, team_name, authors, email, institution, country, expected=None) -> Path:
     """NAVSIM v1.1's submission pickle {team_name, authors, email, institution, country / region, predictions:
-    [{token: Trajectory}]}, as run_create_submission_pickle.py writes it. expected: the split's tokens (must match)."""
-    plans = np.asarray(plans, np.float32)
-    if plans.shape != (len(tokens), 8, 3) or not np.isfinite(plans).all():
-        raise BridgeError(f"plans: expected finite ({len(tokens)}, 8, 3), got {plans.shape}")
-    if expected is not None and set(tokens) != set(expected):
-        missing, extra = sorted(set(expected) - set(tokens)), sorted(set(tokens) - set(expected))
+    [{token: Trajectory}]}, as run_create_submission_pickle.py writes it, after the checks that script does not make:
+    plans (N, 8, 3) and finite, no duplicate token, the token set equal to the split's (`expected`), every metadata
+    field a non-empty string (authors: one string, commas and all, or a list of names joined by ', '). A failed
+    check is a one-line BridgeError and nothing is written."""
+    tokens, plans = [str(t) for t in tokens], np.asarray(plans)
+    if plans.shape != (len(tokens), 8, 3):
+        raise BridgeError(f"plans of shape {plans.shape} for {len(tokens)} tokens, expected ({len(tokens)}, 8, 3)")
+    if len(set(tokens)) != len(tokens):
+        raise BridgeError(f"{len(tokens) - len(set(tokens))} duplicate tokens (e.g. "
+                          f"{next(t for t in tokens if tokens.count(t) > 1)})")
+    bad = np.flatnonzero(~np.isfinite(plans.reshape(len(plans), -1)).all(1))
+    if len(bad):
+        raise BridgeError(f"{len(bad)} plans with NaN or inf (first: token {tokens[bad[0]]})")
+    if expected is not None and set(tokens) != set(map(str, expected)):
+        missing, extra = sorted(set(map(str, expected)) - set(tokens)), sorted(set(tokens) - set(map(str, expected)))
         raise BridgeError(f"token set differs from the split's: {len(missing)} missing (e.g. {missing[:2]}), "
                           f"{len(extra)} not in the split (e.g. {extra[:2]})")
     if not isinstance(authors, str):      # a list of names, however it arrived
         authors = ", ".join(map(str, authors))
+    fields = dict(team_name=team_name, authors=authors, email=email, institution=institution, country=country)
+    empty = [k for k, v in fields.items() if not isinstance(v, str) or not v.strip()]
+    if empty:
+        raise BridgeError(f"submission metadata must be non-empty text: {', '.join(empty)}")
     sub = {"team_name": team_name, "authors": authors, "email": email, "institution": institution,
            "country / region": country,
-           "predictions": [{str(t): Trajectory(p, SAMPLING) for t, p in zip(tokens, plans)}]}
+           "predictions": [{t: Trajectory(p.astype(np.float32), SAMPLING) for t, p in zip(tokens, plans)}]}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -529,7 +564,7 @@ HYDRA_HINT = """NAVSIM's scripts with this agent (this repository's root on PYTH
   python $S/run_create_submission_pickle.py "$SP" agent=emplan_agent agent.checkpoint_path=emplan_navsim.pt \\
       train_test_split=navtest experiment_name=emplan_sub team_name=EMPlan "authors='A. One, B. Two'" \\
       email=a@b.c institution=X country=Y
-  (agent.plans_path=plans.npz agent.index_path=<export>/index.tsv replaces the checkpoint with a plan table)"""
+  (emplan_navsim.pt: python evaluate.py --export emplan_navsim.pt, in the project's environment)"""
 
 
 def main(argv=None):
@@ -541,14 +576,19 @@ def main(argv=None):
     ex.add_argument("--metric-cache", required=True, help="NAVSIM metric cache folder (with metadata/)")
     ex.add_argument("--scene-filter", required=True, help="scene-filter YAML (navtrain.yaml: frame_interval 1)")
     ex.add_argument("--out", required=True, help="output folder")
-    ex.add_argument("--cameras", default=",".join(TRANSFUSER_CAMS), help="blobs that must exist ('' = none)")
+    ex.add_argument("--cameras", default=",".join(TRANSFUSER_CAMS), help="blobs of the current frame that must exist "
+                    "('' = none: a BEV- or ego-status-only export)")
     ex.add_argument("--image-hw", type=int, nargs=2, default=None, help="also write the stitched camera strip (H W)")
     ex.add_argument("--max-tokens", type=int, default=None, help="stop after this many written tokens")
-    sm = sub.add_parser("submission", help="plans npz -> NAVSIM submission pickle")
-    sm.add_argument("--plans", required=True, help="npz with tokens (N,) and plans (N, 8, 3)")
+    sm = sub.add_parser("submission", help="our planner (or a plans npz) -> NAVSIM submission pickle, checked")
+    src = sm.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="planner export (python evaluate.py --export): EMPlanAgent runs it")
+    src.add_argument("--plans", help="npz with tokens (N,) and plans (N, 8, 3)")
     sm.add_argument("--out", required=True, help="submission pickle to write")
-    sm.add_argument("--split", required=True, help="scene-filter YAML or token file of the split")
-    sm.add_argument("--navsim-logs", default=None, help="take the split's tokens from these logs (SceneLoader)")
+    sm.add_argument("--split", required=True, help="scene-filter YAML (or token file) of the split")
+    sm.add_argument("--navsim-logs", default=None, help="the split's logs (the agent's input; with --plans: take the "
+                    "split's tokens from these logs, as NAVSIM's SceneLoader filters them)")
+    sm.add_argument("--sensor-blobs", default=None, help="the split's sensor blobs (with --checkpoint)")
     for name in ("team-name", "authors", "email", "institution", "country"):
         sm.add_argument(f"--{name}", required=True)
     ay = sub.add_parser("agent-yaml", help="write agent/emplan_agent.yaml for NAVSIM's hydra scripts")
@@ -562,7 +602,12 @@ def main(argv=None):
             print(f"export: {s['written']} written, {s['resumed']} already there, skipped {sum(s['skipped'].values())}"
                   f" ({skipped}) -> {a.out}/skipped.tsv")
         elif a.cmd == "submission":
-            tokens, plans = read_plans(a.plans)
+            if a.checkpoint:
+                if not (a.navsim_logs and a.sensor_blobs):
+                    raise BridgeError("--checkpoint needs --navsim-logs and --sensor-blobs (the agent's input)")
+                tokens, plans = agent_plans(a.checkpoint, a.navsim_logs, a.sensor_blobs, a.split)
+            else:
+                tokens, plans = read_plans(a.plans)
             path = write_submission(a.out, tokens, plans, a.team_name, a.authors, a.email, a.institution, a.country,
                                     split_tokens(a.split, a.navsim_logs))
             print(f"submission: {len(tokens)} plans -> {path}\n" + SCORE_HINT.format(sub=path))

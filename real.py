@@ -1,28 +1,38 @@
-"""Readers that turn real logs (NAVSIM OpenScene, Argoverse 2, nuScenes via ScenarioNet) into data.Scene, so every
-later stage runs on them unchanged. A reader only: the caches are written through data.CacheWriter, and the tables
-and figures on these logs come from `python evaluate.py --source real`.
+"""Readers that turn real logs (NAVSIM v1.1, Argoverse 2, nuScenes via ScenarioNet) into data.Scene, so every later
+stage runs on them unchanged. A reader only: the caches are written through data.CacheWriter, and the tables and
+figures on these logs come from `python evaluate.py --source real` (or --source navsim).
 
     real.load_source("real", "../shared/real", cfg=data.DataConfig(image_hw=None))   # 178 Scenes (AV2 + nuScenes)
     real.build_cache("real", "../shared/real", cfg, n_anchors=256)                   # ... as a dataset cache
+    real.build_cache("navsim", "exports", cfg, real.navsim_splits())     # navsim_bridge.py exports of navtrain/navtest
 
 Samples follow NAVSIM (navsim/common/dataclasses.py, navsim/common/dataloader.py): rear-axle frame at the current
 pose, 4 history poses (-1.5..0 s), 8 expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for
 scorer.MetricCache, world.render_bev's BEV raster.
-- "navsim": OpenScene log pickles, 14-frame SceneFilter windows, token = frame 3; the map from the nuPlan map API or
-  NAVSIM's metric cache, both needing the devkits (never a silent fallback).
+- "navsim": NAVSIM v1.1 needs its own environment (torch 2.0.1, numpy 1.23; README "Real data"). There,
+  navsim_bridge.py export writes per-token plain arrays with NAVSIM's own SceneLoader and metric cache, which this
+  file reads with numpy alone (scene_from_export). OpenScene log pickles can be read here too (protocol 5, the
+  scene-filter YAML's windows, token = frame 3), but their map then needs the nuPlan map API or NAVSIM's metric
+  cache, i.e. the devkits (never a silent fallback).
 - "av2", "nuscenes", "real" (both): ../shared/real (its README.md describes the files), bev input only, a sample
   every 0.5 s where 1.5 s of history and 5 s of future exist; no devkit (pyarrow for AV2's feather files).
+Conversions skip and count instead of aborting: a log or token that cannot be read (a frame gap, a missing sensor
+blob or metric-cache entry, a truncated file) is listed in the cache's skipped.tsv and summed up in one printed
+line; the loaders themselves raise LogFormatError naming the file.
 """
+import hashlib
 import json
 import os
 import pickle
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import cv2
 import numpy as np
 from matplotlib.path import Path as MplPath
+from tqdm import tqdm
 
 import data
 import scorer
@@ -55,13 +65,14 @@ SN_TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "bicycl
 SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Closed fallback_target_velocity
 RADIUS = 100.0          # m: objects and map kept around the ego (NAVSIM's metric cache map_radius)
 HIST, FUT, KEY = 4, 8, 11   # history poses (incl. now), expert poses, object keyframes
-CONVERSION = 2              # version of these readers: a cache converted by another version is converted again
-INSTALL_NAVSIM = ("pip install nuplan-devkit (v1.2) and navsim (v1.1, github.com/autonomousvision/navsim) and set "
-                  "NUPLAN_MAPS_ROOT, or pass a NAVSIM metric cache (--navsim_metric_cache)")
+CONVERSION = 3              # version of these readers: a cache converted by another version is converted again
+INSTALL_NAVSIM = ("NAVSIM v1.1 and nuplan-devkit v1.2 live in their own environment (README, 'Real data': git sources, "
+                  "not pip install navsim); run `python navsim_bridge.py export` there and pass the export folder as "
+                  "--navsim_root (reading OpenScene logs here needs the nuPlan map API and NUPLAN_MAPS_ROOT)")
 
 
 class LogFormatError(ValueError):
-    """A malformed log; the message names the log file and the frame."""
+    """A malformed log or export file; the message (one line) names the file and, where it applies, the frame."""
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -250,19 +261,86 @@ def lane_center(left, right, n=None):
 
 # ----------------------------------------------------------------------------- Argoverse 2
 
-def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
-    """One AV2 sensor log (annotations.feather, city_SE3_egovehicle.feather, map/log_map_archive_*.json) -> Scenes
-    at sweeps 15, 20, ... (0.5 s) while 5 s of future sweeps exist. City frame; pose origin = rear axle."""
+# The per-log annotation file, as AV2 releases name it: the sensor dataset (av2-api,
+# src/av2/datasets/sensor/av2_sensor_dataloader.py) and the scenario-mining release split into logs (RefAV,
+# refAV/dataset_conversion.py: separate_scenario_mining_annotations). The first one present is read.
+AV2_ANNOTATIONS = ("annotations.feather", "sm_annotations.feather")
+AV2_COLUMNS = {"annotations": ("timestamp_ns", "track_uuid", "category", "length_m", "width_m", "qw", "qx", "qy",
+                               "qz", "tx_m", "ty_m", "tz_m"),
+               "poses": ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")}
+
+
+def av2_annotations(log_dir) -> Optional[Path]:
+    """The log's annotation file (the first of AV2_ANNOTATIONS present), or None: not an annotated AV2 log."""
+    return next((Path(log_dir) / n for n in AV2_ANNOTATIONS if (Path(log_dir) / n).is_file()), None)
+
+
+def one_line(e) -> str:
+    """'Type: first line of the message' of an exception, for one-line errors."""
+    msg = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {msg[0][:200]}" if msg else type(e).__name__
+
+
+def read_feather(path, columns) -> Dict[str, np.ndarray]:
+    """All columns of a feather file as numpy arrays; a missing, truncated, empty or foreign file, a missing column or
+    a non-numeric one of `columns` raises LogFormatError naming the file."""
+    import pyarrow.feather as feather
+    path = Path(path)
+    if not path.is_file():
+        raise LogFormatError(f"{path}: missing")
     try:
-        import pyarrow.feather as feather
+        table = feather.read_table(path)
+    except Exception as e:  # noqa: BLE001 (pyarrow raises ArrowInvalid, OSError, ... for a damaged file)
+        raise LogFormatError(f"{path}: not a readable feather file ({one_line(e)})") from None
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise LogFormatError(f"{path}: missing column(s) {', '.join(missing)}")
+    if table.num_rows == 0:
+        raise LogFormatError(f"{path}: no rows")
+    out = {k: np.asarray(v) for k, v in table.to_pydict().items()}
+    bad = [c for c in columns if c not in ("track_uuid", "category") and out[c].dtype.kind not in "iuf"]
+    if bad:
+        raise LogFormatError(f"{path}: column(s) {', '.join(bad)} are not numeric")
+    return out
+
+
+def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
+    """One AV2 log (an annotation file of AV2_ANNOTATIONS, city_SE3_egovehicle.feather, map/log_map_archive_*.json)
+    -> Scenes at sweeps 15, 20, ... (0.5 s) while 5 s of future sweeps exist. City frame; pose origin = rear axle.
+    A missing or damaged file raises LogFormatError naming it."""
+    try:
+        import pyarrow.feather  # noqa: F401
     except ImportError:
         raise RuntimeError("reading Argoverse 2 feather files needs pyarrow: pip install pyarrow") from None
     log_dir = Path(log_dir)
+    ann_file = av2_annotations(log_dir)
+    if ann_file is None:
+        raise LogFormatError(f"{log_dir}: no annotation file ({' or '.join(AV2_ANNOTATIONS)})")
+    maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
+    if not maps:
+        raise LogFormatError(f"{log_dir / 'map'}: no log_map_archive_*.json (the log's AV2 vector map)")
+    ann = read_feather(ann_file, AV2_COLUMNS["annotations"])
+    pose = read_feather(log_dir / "city_SE3_egovehicle.feather", AV2_COLUMNS["poses"])
+    if "log_id" in ann:                                          # a file that holds several logs: this one's rows
+        ann = {k: v[ann["log_id"] == log_dir.name] for k, v in ann.items()}
+        if not len(ann["timestamp_ns"]):
+            raise LogFormatError(f"{ann_file}: no rows of log {log_dir.name}")
+    rows = {}
+    for i, key in enumerate(zip(ann["track_uuid"].tolist(), ann["timestamp_ns"].tolist())):
+        rows.setdefault(key, i)
+    if len(rows) < len(ann["timestamp_ns"]):                     # a box listed twice (e.g. once per mining prompt)
+        keep = np.sort(np.fromiter(rows.values(), np.int64))
+        ann = {k: v[keep] for k, v in ann.items()}
+    try:
+        return _av2_scenes(log_dir, ann_file, ann, pose, maps[0], cfg)
+    except LogFormatError:
+        raise
+    except (KeyError, TypeError, IndexError, ValueError) as e:
+        raise LogFormatError(f"{log_dir}: not an AV2 log of the expected layout ({one_line(e)})") from None
 
-    def read(f):
-        return {k: np.asarray(v) for k, v in feather.read_table(log_dir / f).to_pydict().items()}
 
-    ann, pose = read("annotations.feather"), read("city_SE3_egovehicle.feather")
+def _av2_scenes(log_dir, ann_file, ann, pose, map_path, cfg) -> List[Scene]:
+    """load_av2 on read tables."""
     pose = {k: v[np.argsort(pose["timestamp_ns"], kind="stable")] for k, v in pose.items()}
     keep = np.r_[True, np.diff(pose["timestamp_ns"]) > 1000]     # the pose table repeats rows 1-13 ns apart
     tp = pose["timestamp_ns"][keep]
@@ -278,7 +356,7 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
     ts, cat, uuid = ann["timestamp_ns"], ann["category"], ann["track_uuid"]
     row = np.minimum(np.searchsorted(tp, ts), len(tp) - 1)
     if not np.all(tp[row] == ts):
-        raise LogFormatError(f"{log_dir}: a sweep timestamp has no exact row in city_SE3_egovehicle.feather")
+        raise LogFormatError(f"{ann_file}: a sweep timestamp has no exact row in {log_dir}/city_SE3_egovehicle.feather")
     R_ego = quat_matrix(q_ego[row])
     p = np.einsum("nij,nj->ni", R_ego, np.stack([ann[k] for k in ("tx_m", "ty_m", "tz_m")], 1)) + t_ego[row]
     R = R_ego @ quat_matrix(np.stack([ann[k] for k in ("qw", "qx", "qy", "qz")], 1))
@@ -289,7 +367,7 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
         m = m[np.argsort(ts[m])]
         box[m, 5:7] = track_velocity(ts[m] * 1e-9, box[m, :2])
         tracks[uid] = (AV2_TYPES.get(cat[m[0]], "generic_object"), dict(zip(np.searchsorted(sweeps, ts[m]), box[m])))
-    world = av2_map(next(iter(sorted((log_dir / "map").glob("log_map_archive_*.json")))))
+    world = av2_map(map_path)
     route, scenes = at(tp[(tp >= sweeps[0]) & (tp <= sweeps[-1])])[:, :2], []
     for i in range(15, len(sweeps) - 50, 5):
         poses = at(sweeps[i] + 5e8 * np.arange(-3, FUT + 1))          # exact 0.5 s spacing from the pose table
@@ -303,9 +381,19 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
 def av2_map(path) -> dict:
     """AV2 map archive (city frame): drivable areas (open rings -> polygons), lane segments (left + reversed right
     boundary; BIKE lanes left out, nuPlan has none), intersection lanes also as INTERSECTION polygons (TTC's junction
-    rule; they lie inside the drivable area), centrelines = averaged boundaries."""
-    m = json.loads(Path(path).read_text())
+    rule; they lie inside the drivable area), centrelines = averaged boundaries. A truncated or foreign file raises
+    LogFormatError naming it."""
+    try:
+        m = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise LogFormatError(f"{path}: not a readable AV2 map archive ({one_line(e)})") from None
+    try:
+        return _av2_map(m)
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError) as e:
+        raise LogFormatError(f"{path}: not an AV2 map archive of the expected layout ({one_line(e)})") from None
 
+
+def _av2_map(m) -> dict:
     def xy(pts):
         return np.array([[q["x"], q["y"]] for q in pts], np.float64)
 
@@ -329,7 +417,13 @@ def av2_map(path) -> dict:
 
 NUMPY_GLOBALS = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
                  ("numpy", "ndarray"), ("numpy", "dtype")}
-OPENSCENE_GLOBALS = NUMPY_GLOBALS | {("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar")}
+# OpenScene logs are pickled with pickle.HIGHEST_PROTOCOL (5): their arrays come back through numpy's _frombuffer
+# (numpy refuses object arrays from a buffer, so allowing it runs no code); numpy 2 writes the same names as
+# numpy._core.*
+OPENSCENE_GLOBALS = NUMPY_GLOBALS | {("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+                                     ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer")}
+NUMPY_2 = int(np.__version__.split(".")[0]) >= 2
+SN_INDEX = ("dataset_summary.pkl", "dataset_mapping.pkl")    # a ScenarioNet folder's index files, not scenarios
 
 
 class RestrictedUnpickler(pickle.Unpickler):
@@ -339,6 +433,8 @@ class RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module, name):
         if (module, name) not in self.allowed:
             raise pickle.UnpicklingError(f"blocked global {module}.{name} (allowed: numpy arrays only)")
+        if NUMPY_2 and module.startswith("numpy.core."):      # numpy 1.x pickles; numpy 2 keeps them in numpy._core
+            module = "numpy._core." + module[len("numpy.core."):]
         return getattr(__import__(module, fromlist=[name]), name)
 
 
@@ -351,8 +447,21 @@ def safe_load(path, allowed=NUMPY_GLOBALS):
 def load_scenarionet(path, cfg: DataConfig) -> List[Scene]:
     """One ScenarioNet scenario pickle (nuScenes converter of May 2023) -> Scenes at steps 15, 20, ... (keyframes,
     the 10 Hz steps at 0 mod 5 are nuScenes' annotated 2 Hz samples, the others interpolated) while 5 s of future
-    exist and the ego track is CAN-based."""
-    sd = safe_load(path)
+    exist and the ego track is CAN-based. A missing, truncated or foreign file raises LogFormatError naming it."""
+    try:
+        sd = safe_load(path)
+    except Exception as e:  # noqa: BLE001 (a damaged or foreign pickle raises almost anything)
+        raise LogFormatError(f"{path}: not a readable ScenarioNet scenario pickle ({one_line(e)})") from None
+    try:
+        return _scenarionet_scenes(sd, cfg)
+    except LogFormatError:
+        raise
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError) as e:
+        raise LogFormatError(f"{path}: not a ScenarioNet scenario of the expected layout ({one_line(e)})") from None
+
+
+def _scenarionet_scenes(sd, cfg) -> List[Scene]:
+    """load_scenarionet on an unpickled scenario dict."""
     sdc, T, ts = sd["metadata"]["sdc_id"], int(sd["length"]), np.asarray(sd["metadata"]["ts"], np.float64)
     ego = np.c_[sd["tracks"][sdc]["state"]["position"][:, :2], sd["tracks"][sdc]["state"]["heading"]]
     # the last CAN-less ego steps fall back to keyframe interpolation and jump backwards: the log ends there
@@ -393,52 +502,147 @@ def scenarionet_map(features) -> dict:
                      lane_ids=ids, lane_centers=centers + extra, road_from_drivable=True)
 
 
-# ----------------------------------------------------------------------------- NAVSIM OpenScene
+# ----------------------------------------------------------------------------- NAVSIM OpenScene logs
 
 FRAME_KEYS = {"token": None, "timestamp": None, "log_name": None, "map_location": None, "roadblock_ids": None,
               "ego2global_translation": (3,), "ego2global_rotation": (4,), "ego_dynamic_state": (4,),
               "driving_command": (4,)}
+FRAME_TYPES = {"token": str, "log_name": str, "map_location": str, "timestamp": (int, np.integer),
+               "roadblock_ids": (list, tuple, np.ndarray)}
 ANN_KEYS = {"gt_names": (None,), "gt_boxes": (None, 7), "gt_velocity_3d": (None, 3), "track_tokens": (None,)}
 NAVSIM_TYPES = set(scorer.OBJECT_TYPES)          # NAVSIM names; "ego" and unknown names are not scored objects
+TRANSFUSER_CAMS = (("CAM_L0", slice(416, -416)), ("CAM_F0", slice(None)), ("CAM_R0", slice(416, -416)))
+# NAVSIM's SceneFilter fields (navsim/common/dataclasses.py) and their defaults
+SCENE_FILTER = dict(num_history_frames=4, num_future_frames=10, frame_interval=None, has_route=True, max_scenes=None,
+                    log_names=None, tokens=None)
+
+
+class SkipScene(Exception):
+    """One scene that cannot be converted (a frame gap, a missing sensor blob, no metric-cache entry): the readers
+    count it and go on. The message is 'kind: detail'."""
 
 
 def check_log(frames, log) -> List[dict]:
-    """Raise LogFormatError naming the log and frame for a missing key, a wrong shape or a frame gap (2 Hz)."""
+    """Raise LogFormatError naming the log and frame for a missing key, a wrong type or shape, or non-finite values.
+    Frame gaps are not errors: scene_windows skips (and counts) the windows that hold one."""
     if not isinstance(frames, list) or not frames or not all(isinstance(f, dict) for f in frames):
         raise LogFormatError(f"{log}: expected a non-empty list of per-frame dicts")
     for i, f in enumerate(frames):
         where = f"{log} frame {i} (token {f.get('token', '?')})"
+        if "anns" in f and not isinstance(f["anns"], dict):
+            raise LogFormatError(f"{where}: anns is a {type(f['anns']).__name__}, expected a dict")
         keys = [(k, f, s) for k, s in FRAME_KEYS.items()] + [("anns." + k, f["anns"], s) for k, s in ANN_KEYS.items()
                                                                if isinstance(f.get("anns"), dict)]
         for key, d, shape in keys:
-            if key.split(".")[-1] not in d:
+            name = key.split(".")[-1]
+            if name not in d:
                 raise LogFormatError(f"{where}: missing key {key!r}")
-            a = np.asarray(d[key.split(".")[-1]])
+            if name in FRAME_TYPES and not isinstance(d[name], FRAME_TYPES[name]):
+                raise LogFormatError(f"{where}: {key} is a {type(d[name]).__name__}")
+            if not shape:
+                continue
+            a = np.asarray(d[name])
             n = len(f["anns"]["gt_names"]) if key.startswith("anns.") else 0
-            want = shape and tuple(n if x is None else x for x in shape)
-            if shape and (a.shape != want or (a.dtype.kind in "fc" and not np.all(np.isfinite(a)))):
-                raise LogFormatError(f"{where}: {key} has shape {a.shape}, expected {want} (finite)")
-        if i and not 0.4e6 <= f["timestamp"] - frames[i - 1]["timestamp"] <= 0.6e6:
-            raise LogFormatError(f"{where}: frame gap of {(f['timestamp'] - frames[i - 1]['timestamp']) / 1e6:.2f} s "
-                                 f"after the previous frame (OpenScene logs are 2 Hz, 0.5 s)")
+            want = tuple(n if x is None else x for x in shape)
+            numeric = key in ("anns.gt_names", "anns.track_tokens") or a.dtype.kind in "iufb"
+            if a.shape != want or not numeric or (a.dtype.kind in "fc" and not np.all(np.isfinite(a))):
+                raise LogFormatError(f"{where}: {key} has shape {a.shape} and dtype {a.dtype}, expected {want} "
+                                     "(finite numbers)")
     return frames
 
 
 def read_log(path) -> List[dict]:
-    """An OpenScene log pickle (list of plain per-frame dicts), with the restricted unpickler (numpy arrays only)."""
+    """An OpenScene log pickle (list of plain per-frame dicts; protocol 5 as NAVSIM writes it, or older), with the
+    restricted unpickler (numpy arrays only); LogFormatError naming the file for anything else."""
     try:
         return check_log(safe_load(path, OPENSCENE_GLOBALS), path)
-    except (pickle.UnpicklingError, EOFError, OSError) as e:
-        raise LogFormatError(f"{path}: not a readable OpenScene log ({e})") from e
+    except LogFormatError:
+        raise
+    except Exception as e:  # noqa: BLE001 (a damaged or foreign pickle raises almost anything)
+        raise LogFormatError(f"{path}: not a readable OpenScene log ({one_line(e)})") from None
 
 
-def scene_windows(frames, num_history=4, num_future=10, frame_interval=None, has_route=True, tokens=None):
+def _yaml_value(text):
+    """A scalar of NAVSIM's scene-filter YAMLs: null / true / false (any case), an int, or a (quoted) string."""
+    t = text.strip()
+    if t.lower() in ("", "null", "~"):
+        return None
+    if t.lower() in ("true", "false"):
+        return t.lower() == "true"
+    if len(t) > 1 and t[0] == t[-1] and t[0] in "'\"":
+        return t[1:-1]
+    try:
+        return int(t)
+    except ValueError:
+        return t
+
+
+def read_scene_filter(path) -> dict:
+    """NAVSIM's scene-filter YAML (config/common/train_test_split/scene_filter/*.yaml: navtrain has frame_interval
+    1, navtest 1, navmini null) -> SceneFilter's fields (SCENE_FILTER keys; lists for log_names / tokens), read
+    without PyYAML: top-level `key: value  # comment` lines and `  - item` lists, as these files are written."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise FileNotFoundError(f"{path}: no readable NAVSIM scene filter ({one_line(e)}); set NAVSIM_DEVKIT_ROOT "
+                                "(or --navsim_devkit) to the navsim v1.1 repository") from None
+    out, key = {}, None
+    for ln in lines:
+        body = ln.split(" #")[0].rstrip() if not ln.lstrip().startswith("#") else ""
+        if not body.strip():
+            continue
+        if body.lstrip().startswith("- ") and key is not None:
+            if not isinstance(out.get(key), list):
+                out[key] = []
+            out[key].append(str(_yaml_value(body.lstrip()[2:])))
+        elif ":" in body and not body[0].isspace():
+            key, _, value = body.partition(":")
+            key = key.strip()
+            out[key] = _yaml_value(value)
+        else:
+            raise LogFormatError(f"{path}: line {ln!r} is not part of a NAVSIM scene filter")
+    if not set(out) & set(SCENE_FILTER):
+        raise LogFormatError(f"{path}: not a NAVSIM scene filter (none of {', '.join(SCENE_FILTER)})")
+    filt = {**SCENE_FILTER, **{k: v for k, v in out.items() if k in SCENE_FILTER}}
+    for k in ("num_history_frames", "num_future_frames", "frame_interval", "max_scenes"):
+        if filt[k] is not None and (not isinstance(filt[k], int) or isinstance(filt[k], bool) or filt[k] < 0):
+            raise LogFormatError(f"{path}: {k} {filt[k]!r} is not a count")
+    return filt
+
+
+def read_tokens(path) -> set:
+    """Tokens of a NAVSIM scene-filter YAML (the items under `tokens:`) or of a text file (one a line)."""
+    if str(path).endswith((".yaml", ".yml")):
+        return set(read_scene_filter(path)["tokens"] or [])
+    lines = [ln.strip() for ln in Path(path).read_text().splitlines()]
+    return {ln for ln in lines if ln and not ln.startswith("#")}
+
+
+def frame_gap(window) -> Optional[float]:
+    """The first spacing (s) of a window's frames that is not 0.5 s (+-0.1 s; OpenScene logs are 2 Hz), or None."""
+    dt = np.diff([int(f["timestamp"]) for f in window]) / 1e6
+    bad = np.flatnonzero(np.abs(dt - 0.5) > 0.1)
+    return float(dt[bad[0]]) if len(bad) else None
+
+
+def scene_windows(frames, num_history=4, num_future=10, frame_interval=None, has_route=True, tokens=None,
+                  skipped=None):
     """NAVSIM SceneFilter (dataloader.filter_scenes): windows frames[i:i+14] every frame_interval (default 14), dropped
-    if short, without a route at the current frame (index 3) or not in `tokens`. Returns [(token, window)]."""
+    if short, without a route at the current frame (index 3) or not in `tokens`. Windows with a frame gap are left
+    out too (NAVSIM keeps them; their poses are not 0.5 s apart) and listed in `skipped` as (token, reason).
+    Returns [(token, window)]."""
     n, now = num_history + num_future, num_history - 1
     wins = [frames[i:i + n] for i in range(0, len(frames), frame_interval or n)]
-    return [(w[now]["token"], w) for w in wins if len(w) == n and (w[now]["roadblock_ids"] or not has_route)
-            and (tokens is None or w[now]["token"] in tokens)]
+    out = []
+    for w in wins:
+        if len(w) == n and (len(w[now]["roadblock_ids"]) or not has_route) and (tokens is None or
+                                                                              w[now]["token"] in tokens):
+            gap = frame_gap(w)
+            if gap is None:
+                out.append((w[now]["token"], w))
+            elif skipped is not None:
+                skipped.append((w[now]["token"], f"frame_gap: {gap:.2f} s between two frames of the window"))
+    return out
 
 
 def frame_pose(f):
@@ -467,34 +671,46 @@ def window_objects(window, start=HIST - 1):
 def scene_from_window(token, window, cfg: DataConfig, map_provider, sensor_root=None) -> Scene:
     """One NAVSIM scene: ego status of frame 3 (pose, ego_dynamic_state, driving_command), history frames 0..3,
     expert frames 4..11 relative to frame 3, objects of frames 3..13, map (and optionally the PDM-Closed reference)
-    from map_provider(token, window, pose0), cameras L0/F0/R0 of frame 3 when sensor_root is given."""
+    from map_provider(token, window, pose0), cameras L0/F0/R0 of frame 3 when sensor_root is given. A missing sensor
+    blob or map entry raises SkipScene."""
     poses, f0 = np.stack([frame_pose(f) for f in window[:HIST + FUT]]), window[HIST - 1]
     dyn, world = np.asarray(f0["ego_dynamic_state"], np.float64), map_provider(token, window, poses[HIST - 1])
-    camera = stitch_cameras(f0, sensor_root, cfg.image_hw) if sensor_root and cfg.image_hw else None
+    camera = None
+    if sensor_root and cfg.image_hw:
+        try:
+            camera = stitch_cameras(f0, sensor_root, cfg.image_hw)
+        except FileNotFoundError as e:
+            raise SkipScene(f"missing_sensor_blob: {e}") from None
     return make_scene(token, f"navsim-{f0['map_location']}", poses, dyn[:2], dyn[2:4], f0["driving_command"],
                       window_objects(window), world, cfg, reference=world.get("reference"), camera=camera)
 
 
 def stitch_cameras(frame, sensor_root, hw):
-    """TransFuser's camera feature: L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416], resized to (W, H)."""
+    """TransFuser's camera feature: L0[28:-28, 416:-416] | F0[28:-28] | R0[28:-28, 416:-416], resized to (W, H).
+    FileNotFoundError naming the blob when one is missing, unreadable or not in the frame."""
     imgs = []
-    for cam, cols in (("CAM_L0", slice(416, -416)), ("CAM_F0", slice(None)), ("CAM_R0", slice(416, -416))):
-        img = cv2.imread(str(Path(sensor_root) / frame["cams"][cam]["data_path"]), cv2.IMREAD_COLOR)
+    for cam, cols in TRANSFUSER_CAMS:
+        rel = (frame.get("cams") or {}).get(cam, {}).get("data_path")
+        img = cv2.imread(str(Path(sensor_root) / rel), cv2.IMREAD_COLOR) if rel else None
         if img is None:
             raise FileNotFoundError(f"{frame['log_name']} token {frame['token']}: sensor blob "
-                                    f"{Path(sensor_root) / frame['cams'][cam]['data_path']} missing or unreadable")
+                                    f"{Path(sensor_root) / rel if rel else cam + ' (not in the log)'} missing or "
+                                    "unreadable")
         imgs.append(cv2.cvtColor(img[28:-28, cols], cv2.COLOR_BGR2RGB))
     return cv2.resize(np.concatenate(imgs, 1), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
 def static_maps(maps: Dict[str, dict]):
-    """Map provider from world map dicts keyed by token (tests, user maps)."""
-    return lambda token, window, pose0: maps[token]
-
-
+    """Map provider from world map dicts keyed by token (tests, user maps); a token without one is skipped."""
+    def provide(token, window, pose0):
+        if token not in maps:
+            raise SkipScene(f"no_map: no map given for token {token}")
+        return maps[token]
+    return provide
 def _ring(polygon):
     """(P, 2) exterior ring of a shapely polygon, without the closing point."""
     return np.asarray(polygon.exterior.coords)[:-1, :2]
+
 
 
 def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
@@ -545,17 +761,23 @@ def nuplan_maps(maps_root=None, version="nuplan-maps-v1.0", radius=RADIUS):
     return provide
 
 
+
+
 def metric_cache_maps(cache_root):
     """Map provider from NAVSIM's own metric cache (navsim/planning/metric_caching/metric_cache.py): its drivable
     map, route lanes, centerline and the PDM-Closed trajectory NAVSIM scores EP against. Unpickling it needs navsim
-    and nuplan-devkit importable (the pickles hold their classes); untested here."""
+    and nuplan-devkit importable (the pickles hold their classes), which NAVSIM's pins keep out of this environment:
+    navsim_bridge.py export is the way to it (untested here). A token without an entry is skipped."""
     try:
         from navsim.common.dataloader import MetricCacheLoader
     except ImportError:
         raise RuntimeError(f"reading a NAVSIM metric cache needs navsim: {INSTALL_NAVSIM}") from None
     loader = MetricCacheLoader(Path(cache_root))
+    cached = set(loader.tokens)
 
     def provide(token, window, pose0):
+        if token not in cached:
+            raise SkipScene(f"no_metric_cache: token {token} is not in {cache_root}")
         mc = loader.get_from_token(token)
         dm = mc.drivable_area_map
         parts = list(zip(map(str, dm._tokens), [t.name for t in dm._map_types], dm._geometries))
@@ -577,97 +799,450 @@ def metric_cache_maps(cache_root):
     return provide
 
 
-def read_tokens(path) -> set:
-    """Tokens of a NAVSIM split YAML (navtrain.yaml / navtest.yaml: the items under `tokens:`) or of a text file."""
-    lines = [ln.strip() for ln in Path(path).read_text().splitlines()]
-    if not str(path).endswith((".yaml", ".yml")):
-        return {ln for ln in lines if ln and not ln.startswith("#")}
-    start = lines.index("tokens:") + 1
-    stop = next((i for i in range(start, len(lines)) if lines[i] and not lines[i].startswith(("- ", "#"))), len(lines))
-    return {ln[2:].strip("'\" ") for ln in lines[start:stop] if ln.startswith("- ")}
+# ----------------------------------------------------------------------------- NAVSIM through navsim_bridge.py export
+
+EXPORT_FORMAT = "emplan-navsim-export/"          # navsim_bridge.FORMAT's prefix (its version follows)
+EXPORT_KEYS = ("meta", "history", "future", "ego_velocity", "ego_acceleration", "driving_command", "mc_ego",
+               "obj_tokens", "obj_types", "obj_boxes", "obj_present", "map_ids", "map_types", "ring_xy", "ring_sizes",
+               "ring_owner", "ring_is_hole", "centerline", "route_lane_ids", "pdm_closed")
 
 
-def load_navsim(root, split, cfg: DataConfig, maps_root=None, metric_cache=None, tokens=None, sensors=True,
-                frame_interval=None, max_scenes=None, provider=None) -> List[Scene]:
-    """OpenScene logs of `split` (navsim_logs/<split>/*.pkl under root = $OPENSCENE_DATA_ROOT) -> Scenes. tokens: a
-    navtrain/navtest YAML or token file; navtest uses frame_interval 1. Map from `provider`, else metric_cache if
-    given, else the nuPlan map API."""
+def export_summary(folder) -> Optional[dict]:
+    """summary.json of a navsim_bridge.py export folder, or None when `folder` is not one."""
+    try:
+        s = json.loads((Path(folder) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return s if isinstance(s, dict) and str(s.get("format", "")).startswith(EXPORT_FORMAT) else None
+
+
+def export_index(folder) -> List[tuple]:
+    """(token, log_name, timestamp_us) of every exported token (index.tsv), in log and time order."""
+    path = Path(folder) / "index.tsv"
+    try:
+        rows = [ln.split("\t") for ln in path.read_text().splitlines()[1:] if ln.strip()]
+        rows = [(r[0], r[1], int(r[2])) for r in rows]
+    except (OSError, ValueError, IndexError) as e:
+        raise LogFormatError(f"{path}: not a readable export index ({one_line(e)}); rerun navsim_bridge.py export "
+                             "(it resumes)") from None
+    return sorted(dict.fromkeys(rows), key=lambda r: (r[1], r[2], r[0]))
+
+
+def scene_from_export(path, cfg: DataConfig, sensor_root=None) -> Scene:
+    """One exported token (navsim_bridge.py's format: NAVSIM's own SceneLoader and metric cache, global frame) ->
+    a data.Scene in the current rear-axle frame of the metric cache's ego. Everything pdm_score reads is kept as it
+    is (every object of the observation, every drivable polygon, NAVSIM's centerline and PDM-Closed), so scorer.py
+    scores it as NAVSIM does. Camera: the export's strip when it has this size, else stitched from sensor_root (a
+    missing blob raises SkipScene). A truncated or foreign file raises LogFormatError naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        meta = json.loads(str(a["meta"]))
+    except Exception as e:  # noqa: BLE001 (a damaged zip raises OSError, BadZipFile, ValueError, EOFError, ...)
+        raise LogFormatError(f"{path}: not a readable export file ({one_line(e)})") from None
+    missing = [k for k in EXPORT_KEYS if k not in a]
+    if not isinstance(meta, dict) or not str(meta.get("format", "")).startswith(EXPORT_FORMAT) or missing:
+        raise LogFormatError(f"{path}: not a navsim_bridge.py export file (missing {', '.join(missing) or 'format'})")
+    try:
+        return _export_scene(a, meta, cfg, sensor_root)
+    except (SkipScene, LogFormatError):
+        raise
+    except (KeyError, TypeError, IndexError, ValueError) as e:
+        raise LogFormatError(f"{path}: an export file with malformed arrays ({one_line(e)})") from None
+
+
+def _export_scene(a, meta, cfg, sensor_root) -> Scene:
+    p0 = np.asarray(a["mc_ego"], np.float64)[:3]                     # the metric cache's ego: NAVSIM scores from it
+
+    def loc(x):
+        return world_lib.to_local(np.asarray(x, np.float64), p0)
+
+    rings = np.split(a["ring_xy"], np.cumsum(a["ring_sizes"])[:-1]) if len(a["ring_sizes"]) else []
+    ext, holes = {}, {}
+    for ring, owner, is_hole in zip(rings, a["ring_owner"].tolist(), a["ring_is_hole"].tolist()):
+        (holes.setdefault(owner, []).append(ring) if is_hole else ext.setdefault(owner, ring))
+    types, ids = [str(t) for t in a["map_types"]], [str(i) for i in a["map_ids"]]
+    lane = [i for i, t in enumerate(types) if t in ("LANE", "LANE_CONNECTOR")]
+    drv = [i for i, t in enumerate(types) if t not in ("LANE", "LANE_CONNECTOR")]
+    present = np.asarray(a["obj_present"], bool)
+    b = np.asarray(a["obj_boxes"], np.float64)
+    boxes = np.concatenate([loc(b[..., :3]), b[..., 3:5], rotate(b[..., 5:7], -p0[2])], -1) * present[..., None]
+    centerline = np.asarray(a["centerline"], np.float64)
+    cache = MetricCache(ego=np.r_[0.0, 0.0, 0.0, np.asarray(a["mc_ego"], np.float64)[3:7]],
+                        obj_tokens=[str(t) for t in a["obj_tokens"]], obj_types=[str(t) for t in a["obj_types"]],
+                        obj_boxes=boxes.reshape(-1, KEY, 7), obj_present=present.reshape(-1, KEY),
+                        drivable_polygons=[loc(ext[i]) for i in drv], drivable_types=[types[i] for i in drv],
+                        drivable_holes=[[loc(h) for h in holes.get(i, [])] for i in drv],
+                        lane_polygons=[loc(ext[i]) for i in lane], lane_ids=[ids[i] for i in lane],
+                        lane_holes=[[loc(h) for h in holes.get(i, [])] for i in lane],
+                        route_lane_ids=[str(i) for i in a["route_lane_ids"]], centerline=loc(centerline),
+                        reference=np.asarray(a["pdm_closed"], np.float64)).validate()
+    future = np.asarray(a["future"], np.float64)
+    if future.shape[0] < FUT:
+        raise LogFormatError(f"token {meta.get('token')}: {future.shape[0]} future poses, the scorer needs {FUT} "
+                             "(a split without human futures, e.g. private_test_e2e, is for submissions only)")
+    camera = None
+    if cfg.image_hw:
+        if "camera" in a and tuple(a["camera"].shape[:2]) == tuple(cfg.image_hw):
+            camera = np.asarray(a["camera"], np.uint8)
+        else:
+            frame = dict(cams={c: {"data_path": p} for c, p in meta["cameras"][HIST - 1].items()},
+                         log_name=meta["log_name"], token=meta["token"])
+            try:
+                camera = stitch_cameras(frame, sensor_root or "", cfg.image_hw)
+            except FileNotFoundError as e:
+                raise SkipScene(f"missing_sensor_blob: {e}") from None
+    world = _map_dict(drivable=[ext[i] for i in drv], drivable_types=[types[i] for i in drv],
+                      drivable_holes=[holes.get(i, []) for i in drv], lanes=[ext[i] for i in lane],
+                      lane_ids=[ids[i] for i in lane], lane_centers=[centerline],    # BEV class 3: the route only
+                      intersections=[ext[i] for i, t in enumerate(types) if t == "INTERSECTION"],
+                      road_from_drivable=True)
+    return Scene(str(meta["token"]), f"navsim-{meta.get('map_location', 'unknown')}",
+                 np.asarray(a["history"], np.float64)[-HIST:], np.asarray(a["ego_velocity"], np.float64)[-1],
+                 np.asarray(a["ego_acceleration"], np.float64)[-1],
+                 np.asarray(a["driving_command"], np.float32)[-1], future[:FUT], camera,
+                 render_bev(world, p0, cache, cfg), cache, False)
+
+
+# ----------------------------------------------------------------------------- sources, what they skipped, caches
+
+VAL_EVERY = 100          # NAVSIM validation: the navtrain logs with sha1(log name) % 100 == 0 (about 1 %), held out
+
+
+class Report:
+    """What a conversion read and what it skipped, and why. One bad log or token never aborts a conversion: it is
+    counted here, listed in the cache's skipped.tsv and summed up in one line."""
+
+    def __init__(self):
+        self.read, self.rows = {}, []                 # {(split, log): scenes}; [(split, log, token, reason)]
+
+    def ok(self, split, log, n):
+        self.read[(split, str(log))] = self.read.get((split, str(log)), 0) + n
+
+    def skip(self, split, log, token, reason):
+        self.rows.append((split, str(log), str(token), " ".join(str(reason).split())))
+
+    def counts(self) -> Dict[str, int]:
+        out = {}
+        for *_, reason in self.rows:
+            out[reason.split(":")[0]] = out.get(reason.split(":")[0], 0) + 1
+        return dict(sorted(out.items()))
+
+    def line(self, what) -> str:
+        splits = sorted({s for s, _ in self.read})
+        got = ", ".join(f"{sp} {sum(1 for s, _ in self.read if s == sp)} logs / "
+                        f"{sum(n for (s, _), n in self.read.items() if s == sp)} scenes" for sp in splits)
+        whole = [f"{log} ({reason.split(':')[0]})" for _, log, tok, reason in self.rows if tok == "-"]
+        skipped = ", ".join(f"{k} {v}" for k, v in self.counts().items())
+        return (f"{what}: read {got or 'nothing'}; skipped {len(self.rows)} ({skipped or 'none'})"
+                + (f"; skipped logs: {', '.join(whole[:4])}{' ...' if len(whole) > 4 else ''}" if whole else ""))
+
+    def tsv(self) -> str:
+        return "split\tlog\ttoken\treason\n" + "".join("\t".join(r) + "\n" for r in self.rows)
+
+
+@dataclass
+class Unit:
+    """One log of a source: what a conversion converts, reports and writes at a time (bounded memory)."""
+    name: str
+    load: Callable                # load(skip: set of tokens) -> the log's Scenes, minus `skip`; reports what it skips
+    experts: Callable             # () -> (n, 8, 3) the human futures of the log's scenes, cheaply (for the anchors)
+    files: List[Path]             # what it reads (the cache's input fingerprint)
+
+
+def real_units(kind, root, name, cfg, report) -> List[Unit]:
+    """The AV2 log folders and ScenarioNet scenario files under root; every other entry is reported as skipped."""
+    root, units = Path(root), []
+
+    def unit(fn, path, log):
+        memo = {}
+
+        def read():                                   # once per log: experts() keeps the scenes for load()
+            if "scenes" not in memo:
+                try:
+                    memo["scenes"] = fn(path, cfg)
+                except LogFormatError as e:
+                    report.skip(name, log, "-", f"unreadable_log: {e}")
+                    memo["scenes"] = []
+                else:
+                    if not memo["scenes"]:
+                        report.skip(name, log, "-", "too_short: no window of 1.5 s history + 5 s future")
+                    report.ok(name, log, len(memo["scenes"]))
+            return memo["scenes"]
+
+        def load(skip=()):
+            scenes = read()
+            memo["scenes"] = []                       # handed over: not held twice
+            return [s for s in scenes if s.token not in skip]
+        files = sorted(p for p in Path(path).rglob("*") if p.is_file()) if Path(path).is_dir() else [Path(path)]
+        return Unit(log, load, lambda: np.array([s.expert for s in read()]).reshape(-1, FUT, 3), files)
+
+    if kind in ("av2", "real"):
+        for p in sorted((root / "av2").iterdir()) if (root / "av2").is_dir() else []:
+            log = f"av2/{p.name}"
+            if not p.is_dir():
+                report.skip(name, log, "-", "not_a_log_folder: a file")
+            elif av2_annotations(p) is None:
+                report.skip(name, log, "-", f"no_annotations: none of {', '.join(AV2_ANNOTATIONS)}")
+            else:
+                units.append(unit(load_av2, p, log))
+    if kind in ("nuscenes", "real"):
+        d = root / "nuscenes_scenarionet"
+        for p in sorted(d.iterdir()) if d.is_dir() else []:
+            log = f"nuscenes_scenarionet/{p.name}"
+            if p.name in SN_INDEX:
+                report.skip(name, log, "-", "scenarionet_index: an index file, not a scenario")
+            elif p.suffix != ".pkl" or not p.is_file():
+                report.skip(name, log, "-", "not_a_scenario: not a .pkl file")
+            else:
+                units.append(unit(load_scenarionet, p, log))
+    if not units:
+        why = "".join(f"; {log}: {reason}" for _, log, _, reason in report.rows[:3])
+        raise FileNotFoundError(f"no {kind} logs under {root} (expected av2/<log>/ with "
+                                f"{' or '.join(AV2_ANNOTATIONS)}, and nuscenes_scenarionet/*.pkl){why}")
+    return units
+
+
+def _held_out(log, holdout) -> bool:
+    """True when `log` belongs to this part of a held-out split: holdout = ("train" | "val", every)."""
+    if not holdout:
+        return True
+    part, every = holdout
+    return (int(hashlib.sha1(str(log).encode()).hexdigest()[:8], 16) % every == 0) == (part == "val")
+
+
+def navsim_units(root, name, cfg, report, split="test", scene_filter=None, tokens=None, frame_interval=None,
+                 holdout=None, max_scenes=None, maps_root=None, metric_cache=None, provider=None, sensors=True,
+                 sensor_root=None) -> List[Unit]:
+    """NAVSIM v1.1 logs of one split, one Unit per log. root holds navsim_bridge.py exports (root/<filter name>/, e.g.
+    exports/navtrain, or root itself) or OpenScene logs (root/navsim_logs/<split>/*.pkl, root = $OPENSCENE_DATA_ROOT;
+    maps from `provider`, else `metric_cache`, else the nuPlan map API). scene_filter: NAVSIM's scene-filter YAML
+    (frame interval, history / future frames, route, log names, tokens); tokens / frame_interval override it;
+    holdout: ("train" | "val", every) keeps the logs of that part (_held_out)."""
     root = Path(str(root or "") or os.environ.get("OPENSCENE_DATA_ROOT", ""))
-    logs = sorted((root / "navsim_logs" / split).glob("*.pkl"))
+    cand = [root / Path(scene_filter).stem] if scene_filter else []
+    export = next((c for c in cand + [root] if export_summary(c) is not None), None)
+    if export is not None:
+        return export_units(export, name, cfg, report, holdout, sensor_root)
+    filt = dict(SCENE_FILTER, **(read_scene_filter(scene_filter) if scene_filter else {}))
+    if frame_interval is not None:
+        filt["frame_interval"] = frame_interval
+    if tokens is not None:
+        filt["tokens"] = sorted(read_tokens(tokens))
+    if filt["num_history_frames"] != HIST or (filt["num_future_frames"] or 0) < 10:
+        raise LogFormatError(f"{scene_filter}: {filt['num_history_frames']} history / {filt['num_future_frames']} "
+                             f"future frames; our scenes need {HIST} / 10 (a split without futures is for "
+                             "submissions only: navsim_bridge.py submission)")
+    folder = root / "navsim_logs" / split
+    logs = sorted(folder.glob("*.pkl")) if folder.is_dir() else []
+    if filt["log_names"] is not None:
+        logs = [p for p in logs if p.stem in set(filt["log_names"])]
+    logs = [p for p in logs if _held_out(p.stem, holdout)]
     if not logs:
-        raise FileNotFoundError(f"no OpenScene logs in {root / 'navsim_logs' / split} (set OPENSCENE_DATA_ROOT)")
-    provider = provider or (metric_cache_maps(metric_cache) if metric_cache else nuplan_maps(maps_root))
-    keep = read_tokens(tokens) if tokens else None
-    sensor_root = root / "sensor_blobs" / split if sensors and cfg.image_hw else None
-    out = []
-    for log in logs:
-        for token, w in scene_windows(read_log(log), frame_interval=frame_interval, tokens=keep):
-            out.append(scene_from_window(token, w, cfg, provider, sensor_root))
-            if max_scenes and len(out) >= max_scenes:
-                return out
-    return out
+        raise FileNotFoundError(f"no OpenScene logs in {folder} and no navsim_bridge.py export in "
+                                f"{' or '.join(map(str, cand + [root]))} (set --navsim_root / OPENSCENE_DATA_ROOT)")
+    keep = set(filt["tokens"]) if filt["tokens"] is not None else None
+    sensor_root = sensor_root or (root / "sensor_blobs" / split if sensors and cfg.image_hw else None)
+    maps = {}
+
+    def get_provider():                               # made at the first conversion: a cached build needs no devkit
+        if "p" not in maps:
+            maps["p"] = provider or (metric_cache_maps(metric_cache) if metric_cache else nuplan_maps(maps_root))
+        return maps["p"]
+
+    def windows(log, skipped=None):
+        return scene_windows(read_log(log), filt["num_history_frames"], filt["num_future_frames"],
+                             filt["frame_interval"], filt["has_route"], keep, skipped)
+
+    def unit(log):
+        def load(skip=()):
+            skipped = []
+            try:
+                wins = windows(log, skipped)
+            except LogFormatError as e:
+                report.skip(name, log.stem, "-", f"unreadable_log: {e}")
+                return []
+            for token, reason in skipped:
+                report.skip(name, log.stem, token, reason)
+            out, done = [], 0
+            for token, w in wins:
+                if token in skip:
+                    done += 1
+                    continue
+                try:
+                    out.append(scene_from_window(token, w, cfg, get_provider(), sensor_root))
+                except SkipScene as e:
+                    report.skip(name, log.stem, token, str(e))
+            report.ok(name, log.stem, len(out) + done)
+            return out
+
+        def experts():
+            try:
+                wins = windows(log)
+            except LogFormatError:
+                return np.zeros((0, FUT, 3))
+            return np.array([world_lib.to_local(np.stack([frame_pose(f) for f in w[HIST:HIST + FUT]]),
+                                                frame_pose(w[HIST - 1])) for _, w in wins]).reshape(-1, FUT, 3)
+        return Unit(log.stem, load, experts, [log])
+
+    return [unit(log) for log in logs]
 
 
-# ----------------------------------------------------------------------------- sources and their caches
+def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> List[Unit]:
+    """The tokens of a navsim_bridge.py export folder, one Unit per log; what the bridge skipped (its skipped.tsv)
+    is reported with what this reader skips."""
+    folder, summary = Path(folder), export_summary(folder)
+    sensor_root = sensor_root or summary.get("sensor_blobs")
+    by_log = {}
+    for token, log, _ in export_index(folder):
+        if _held_out(log, holdout):
+            by_log.setdefault(log, []).append(token)
+    try:
+        rows = [ln.split("\t") for ln in (folder / "skipped.tsv").read_text().splitlines()[1:] if ln.strip()]
+    except OSError:
+        rows = []
+    for log, token, reason in (r for r in rows if len(r) == 3 and _held_out(r[0], holdout)):
+        kind, _, detail = reason.partition(":")
+        report.skip(name, log, token, f"{kind}:{detail} (skipped by navsim_bridge.py export)")
+    if not by_log:
+        raise FileNotFoundError(f"{folder}: the export holds no token of this split (index.tsv; holdout {holdout})")
 
-def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, **navsim) -> List[Scene]:
-    """Scenes of a real source. kind: navsim (root = OPENSCENE_DATA_ROOT, split = navsim_logs/<split>; keyword
-    arguments of load_navsim) | av2 | nuscenes | real (= av2 + nuscenes from ../shared/real; split ignored)."""
-    cfg = cfg or DataConfig()
+    def unit(log, tokens):
+        def load(skip=()):
+            out, done = [], 0
+            for token in tokens:
+                if token in skip:
+                    done += 1
+                    continue
+                try:
+                    out.append(scene_from_export(folder / log / f"{token}.npz", cfg, sensor_root))
+                except SkipScene as e:
+                    report.skip(name, log, token, str(e))
+                except LogFormatError as e:
+                    report.skip(name, log, token, f"unreadable_export: {e}")
+            report.ok(name, log, len(out) + done)
+            return out
+
+        def experts():
+            out = []
+            for token in tokens:
+                try:
+                    with np.load(folder / log / f"{token}.npz", allow_pickle=False) as z:
+                        out.append(np.asarray(z["future"], np.float64)[:FUT])
+                except Exception:  # noqa: BLE001 (load() reports the file)
+                    continue
+            return np.array([f for f in out if f.shape == (FUT, 3)]).reshape(-1, FUT, 3)
+        return Unit(log, load, experts, [folder / log / f"{t}.npz" for t in tokens])
+
+    return [unit(log, tokens) for log, tokens in sorted(by_log.items())]
+
+
+def source_units(kind, root, name, cfg, report, **kw) -> List[Unit]:
     if kind == "navsim":
-        return load_navsim(root, split, cfg, **navsim)
-    root = Path(root)
+        return navsim_units(root, name, cfg, report, **kw)
     if kind not in ("av2", "nuscenes", "real"):
         raise ValueError(f"unknown source {kind!r}: navsim | av2 | nuscenes | real")
-    logs = sorted(d for d in (root / "av2").glob("*") if (d / "annotations.feather").exists()) \
-        if kind != "nuscenes" else []
-    pkls = sorted((root / "nuscenes_scenarionet").glob("*.pkl")) if kind != "av2" else []
-    if not logs and not pkls:
-        raise FileNotFoundError(f"no {kind} logs under {root} (expected av2/<log>/ and nuscenes_scenarionet/*.pkl)")
-    return [s for d in logs for s in load_av2(d, cfg)] + [s for p in pkls for s in load_scenarionet(p, cfg)]
+    return real_units(kind, root, name, cfg, report)
 
 
-def navsim_splits(devkit=None):
-    """NAVSIM v1.1 splits for build_cache: train = navtrain (trainval logs), test = navtest (test logs, every frame),
-    val = the first 500 navtest scenes (validation curves only: the scripts keep the last epoch, nothing selects)."""
+def load_source(kind, root, split="test", cfg: Optional[DataConfig] = None, report: Optional[Report] = None,
+                **navsim) -> List[Scene]:
+    """Scenes of a real source, in memory (build_cache streams them into a cache instead). kind: navsim (root =
+    exports or OPENSCENE_DATA_ROOT, split = navsim_logs/<split>; keyword arguments of navsim_units) | av2 | nuscenes
+    | real (= av2 + nuscenes from ../shared/real; split ignored). What was skipped goes to `report`."""
+    cfg, report = cfg or DataConfig(), report if report is not None else Report()
+    kw = dict(navsim, split=split) if kind == "navsim" else {}
+    units = source_units(kind, root, split, cfg, report, **kw)
+    scenes = [s for u in tqdm(units, desc=f"{kind} {split}", unit="log", leave=False) for s in u.load()]
+    cap = navsim.get("max_scenes")
+    if not scenes:
+        raise LogFormatError(f"no scene could be read from {kind} {root}: {report.line(kind)}")
+    return scenes[:cap] if cap else scenes
+
+
+def navsim_splits(devkit=None, val_every=VAL_EVERY):
+    """NAVSIM v1.1 splits for build_cache, from NAVSIM's scene-filter YAMLs (navtrain / navtest: every frame,
+    frame_interval 1): train = navtrain minus its held-out logs, val = those held-out navtrain logs (validation
+    curves), test = navtest. navtest never trains or selects anything."""
     d = Path(devkit or os.environ.get("NAVSIM_DEVKIT_ROOT", "")) \
         / "navsim/planning/script/config/common/train_test_split/scene_filter"
-    return {"train": dict(split="trainval", tokens=d / "navtrain.yaml"),
-            "val": dict(split="test", tokens=d / "navtest.yaml", frame_interval=1, max_scenes=500),
-            "test": dict(split="test", tokens=d / "navtest.yaml", frame_interval=1)}
+    return {"train": dict(split="trainval", scene_filter=d / "navtrain.yaml", holdout=("train", val_every)),
+            "val": dict(split="trainval", scene_filter=d / "navtrain.yaml", holdout=("val", val_every)),
+            "test": dict(split="test", scene_filter=d / "navtest.yaml")}
+
+
+def fingerprint(units) -> str:
+    """sha1 of the names and sizes of every input file: a cache of other inputs (a log added, one replaced) is
+    converted again."""
+    h = hashlib.sha1()
+    for u in units:
+        for f in u.files:
+            h.update(f"{f}\t{f.stat().st_size if f.exists() else -1}\n".encode())
+    return h.hexdigest()[:16]
 
 
 def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=None, n_anchors=256,
                 **navsim) -> Path:
     """The scenes of `splits` (names, or {name: load_source keywords}) as a dataset cache in cfg.root (written by
-    data.CacheWriter, read by data.load_scenes / data.SceneDataset). Anchors are copied from anchors_root (e.g. the
-    synthetic cache the planners were trained on) when it has them, else fitted on the train split (else the first
-    split); S*_sim of the n_anchors anchors on cfg.workers processes. Skips the work when cfg.root already holds
-    this source, CONVERSION and config."""
+    data.CacheWriter, read by data.load_scenes / data.SceneDataset), streamed log by log: at most one log's scenes
+    are in memory, and a killed or stopped conversion continues where it stopped when run again (CacheWriter's
+    resume). Anchors are copied from anchors_root (e.g. the synthetic cache the planners were trained on) when it has
+    them, else fitted on the train split's experts (else the first split's); S*_sim of the n_anchors anchors on
+    cfg.workers processes. What was read and skipped is printed in one line and kept in meta.json and skipped.tsv.
+    Skips the work when cfg.root already holds this source, CONVERSION and config."""
     root, conf = Path(cfg.root), data.cache_config(cfg)
     src_root = src_root or (os.environ.get("OPENSCENE_DATA_ROOT", "") if kind == "navsim" else "")
     splits = splits if isinstance(splits, dict) else {sp: dict(split=sp) for sp in splits}
+    report = Report()
+    units = {sp: source_units(kind, src_root, sp, cfg, report, **({**navsim, **kw} if kind == "navsim" else {}))
+             for sp, kw in splits.items()}
     source = json.loads(json.dumps(dict(kind=kind, root=str(Path(src_root).resolve()), splits=splits,
-                                        conversion=CONVERSION, n_anchors=n_anchors, **navsim), default=str))
+                                        conversion=CONVERSION, n_anchors=n_anchors,
+                                        inputs=fingerprint([u for us in units.values() for u in us]), **navsim),
+                                   default=str))
     if data.is_cache(root):
         meta = json.loads((root / "meta.json").read_text())
         if meta.get("config") == conf and meta.get("source") == source and meta.get("format") == data.FORMAT_VERSION:
+            print((meta.get("report") or {}).get("line", f"{root}: cached"))
             return root
     t0 = time.time()
-    scenes = {sp: load_source(kind, src_root, cfg=cfg, **{**navsim, **kw}) for sp, kw in splits.items()}
-    with data.CacheWriter(root, conf, cfg.shard_size) as w:
-        experts = np.stack([s.expert for s in scenes.get("train") or next(iter(scenes.values()))])
-        anchors = {}
-        for n in sorted(set(cfg.anchor_sizes) | {n_anchors}):
+    sizes = sorted(set(cfg.anchor_sizes) | {n_anchors})
+    with data.CacheWriter(root, conf, cfg.shard_size, resume=source) as w:
+        if w.done:
+            print(f"{root}: continuing an interrupted conversion ({sum(map(len, w.done.values()))} scenes kept)")
+        anchors, experts = {}, None
+        for n in sizes:
             src = Path(anchors_root) / f"anchors_{n}.npy" if anchors_root else None
-            anchors[n] = np.load(src) if src and src.exists() else data.fit_anchors(experts, n, cfg.heading_scale,
-                                                                                    cfg.seed)
+            if src and src.exists():
+                anchors[n] = np.load(src)
+            else:
+                if experts is None:                    # the train split's experts (else the first split's)
+                    fit = units.get("train") or next(iter(units.values()))
+                    experts = np.concatenate([u.experts() for u in tqdm(fit, desc="experts for the anchors",
+                                                                        unit="log", leave=False)])
+                anchors[n] = data.fit_anchors(experts, n, cfg.heading_scale, cfg.seed)
             w.save_anchors(n, anchors[n])
+        counts = {}
         # forkserver, not fork: cv2 may already run threads in this process (camera images)
         with data.worker_pool(cfg.workers, start="forkserver") as pool:
-            for split, sc in scenes.items():
-                jobs = [(s.metric_cache, anchors[n_anchors], cfg.ep_mode) for s in sc]
-                S = data.pool_map(pool, data.targets_job, jobs, f"S_star {split} N={n_anchors}")
-                w.add(split, sc, {n_anchors: S})
-        return w.close(counts={k: len(v) for k, v in scenes.items()}, redraws={},
-                       time_s={"total": round(time.time() - t0, 1)}, workers=1, source=source)
+            for split, us in units.items():
+                done, cap = w.done.get(split, set()), splits[split].get("max_scenes")
+                counts[split] = len(done)
+                for u in tqdm(us, desc=f"{kind} {split}", unit="log"):
+                    if cap and counts[split] >= cap:
+                        break
+                    sc = u.load(done)[:cap - counts[split] if cap else None]
+                    if sc:
+                        jobs = [(s.metric_cache, anchors[n_anchors], cfg.ep_mode) for s in sc]
+                        w.add(split, sc, {n_anchors: data.pool_map(pool, data.targets_job, jobs,
+                                                                    f"S_star {u.name[:30]} N={n_anchors}")})
+                        counts[split] += len(sc)
+        line = report.line(f"{kind} {src_root}") + f"; details in {root / 'skipped.tsv'}"
+        print(line)
+        empty = [sp for sp, c in counts.items() if not c]
+        if empty:
+            raise LogFormatError(f"{kind} {src_root}: no scene of split {', '.join(empty)} could be read ({line})")
+        w.write_text("skipped.tsv", report.tsv())
+        return w.close(counts=counts, redraws={}, time_s={"total": round(time.time() - t0, 1)}, workers=1,
+                       source=source, report=dict(line=line, skipped=report.counts(),
+                                                  read={f"{s}/{log}": n for (s, log), n in report.read.items()}))

@@ -23,7 +23,7 @@ import pretrain  # noqa: E402
 import scorer  # noqa: E402
 
 # the pipeline, bottom to top (README "Files"): a file may import only files of a lower layer
-LAYERS = [{"config"}, {"scorer", "model"}, {"world", "losses"}, {"data"}, {"real"}, {"common"},
+LAYERS = [{"config"}, {"scorer", "model"}, {"world", "losses", "navsim_bridge"}, {"data"}, {"real"}, {"common"},
           {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
 

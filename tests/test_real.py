@@ -1,11 +1,16 @@
-"""real.py: OpenScene round trip (synthetic scenes exported as OpenScene logs and read back), malformed logs, the
-restricted unpickler, missing-NAVSIM errors, TransFuser camera stitching, and the real logs in ../shared/real (AV2 and
-ScenarioNet nuScenes; skipped when absent): sample counts, frames checked against the raw files, the recording car as the
-ego, expert NC = DAC = 1."""
+"""real.py: OpenScene round trip (synthetic scenes exported as OpenScene logs, pickle protocol 4 and 5, and read back),
+NAVSIM's scene-filter YAMLs, the navsim_bridge.py export format read back, streamed and resumed conversions, the
+malformed-input matrix (every broken log or file gives a count or a one-line error naming it and changes no file),
+the restricted unpickler, missing-NAVSIM errors, TransFuser camera stitching, and the real logs in ../shared/real (AV2
+and ScenarioNet nuScenes; skipped when absent): sample counts, frames checked against the raw files, the recording car
+as the ego, expert NC = DAC = 1, every log folder accounted for."""
 import dataclasses
+import hashlib
 import importlib.util
+import json
 import os
 import pickle
+import shutil
 import sys
 from pathlib import Path
 
@@ -69,10 +74,12 @@ def synthetic():
     return scenes, frames, maps
 
 
-def test_openscene_round_trip(synthetic, tmp_path):
+@pytest.mark.parametrize("protocol", [4, 5])
+def test_openscene_round_trip(synthetic, tmp_path, protocol):
+    """OpenScene's generator pickles with pickle.HIGHEST_PROTOCOL (5): numpy arrays then need numpy's _frombuffer."""
     scenes, frames, maps = synthetic
     path = tmp_path / "synthetic_log.pkl"
-    path.write_bytes(pickle.dumps(frames))
+    path.write_bytes(pickle.dumps(frames, protocol=protocol))
     windows = real.scene_windows(real.read_log(path))
     assert [t for t, _ in windows] == [s.token for s in scenes]              # SceneFilter: token = frame index 3
     assert len(real.scene_windows(frames, frame_interval=1)) == len(frames) - 13
@@ -100,42 +107,337 @@ def test_openscene_round_trip(synthetic, tmp_path):
         assert got.bev.shape == tuple(CFG.bev_hw) and got.camera is None
 
 
+NAVTEST_YAML = """_target_: navsim.common.dataclasses.SceneFilter
+_convert_: 'all'
+
+num_history_frames: 4 # number of past frames
+num_future_frames: 10
+frame_interval: 1
+has_route: True
+
+max_scenes: Null
+log_names:
+  - 'log'
+# a comment between the lists
+tokens:  
+  - tok02
+  - 'tok00'
+"""
+
+
+def test_scene_filter_yaml(tmp_path):
+    """NAVSIM's scene-filter YAMLs read without PyYAML (their subset: comments, Null / True, quotes, trailing blanks);
+    the same values as PyYAML where it is installed."""
+    (tmp_path / "navtest.yaml").write_text(NAVTEST_YAML)
+    filt = real.read_scene_filter(tmp_path / "navtest.yaml")
+    assert filt == dict(num_history_frames=4, num_future_frames=10, frame_interval=1, has_route=True, max_scenes=None,
+                        log_names=["log"], tokens=["tok02", "tok00"])
+    assert real.read_tokens(tmp_path / "navtest.yaml") == {"tok00", "tok02"}
+    if importlib.util.find_spec("yaml") is not None:
+        import yaml
+        want = yaml.safe_load(NAVTEST_YAML)
+        assert {k: want[k] for k in filt} == filt
+    (tmp_path / "bad.yaml").write_text("num_history_frames: four\n")
+    with pytest.raises(real.LogFormatError, match="bad.yaml: num_history_frames 'four' is not a count"):
+        real.read_scene_filter(tmp_path / "bad.yaml")
+    with pytest.raises(FileNotFoundError, match="NAVSIM_DEVKIT_ROOT"):
+        real.read_scene_filter(tmp_path / "missing.yaml")
+
+
 def test_navsim_source_and_token_lists(synthetic, tmp_path):
-    """load_source("navsim") reads navsim_logs/<split>/*.pkl; build_cache writes them for data.SceneDataset."""
+    """load_source("navsim") reads navsim_logs/<split>/*.pkl with the scene filter's frame interval and tokens;
+    build_cache writes them for data.SceneDataset."""
     scenes, frames, maps = synthetic
     (tmp_path / "navsim_logs" / "test").mkdir(parents=True)
-    (tmp_path / "navsim_logs" / "test" / "log.pkl").write_bytes(pickle.dumps(frames))
-    (tmp_path / "navtest.yaml").write_text("_target_: x\nframe_interval: 1\ntokens:\n  - tok02\n  - 'tok00'\n"
-                                           "log_names:\n  - log\n")
-    assert real.read_tokens(tmp_path / "navtest.yaml") == {"tok00", "tok02"}
-    got = real.load_source("navsim", tmp_path, "test", CFG, tokens=tmp_path / "navtest.yaml", frame_interval=1,
+    (tmp_path / "navsim_logs" / "test" / "log.pkl").write_bytes(pickle.dumps(frames, protocol=5))
+    (tmp_path / "navtest.yaml").write_text(NAVTEST_YAML)
+    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml",
                            provider=real.static_maps(maps))
     assert [s.token for s in got] == ["tok00", "tok02"] and all(s.family == "navsim-synthetic" for s in got)
+    report = real.Report()
+    every = real.load_source("navsim", tmp_path, "test", CFG, frame_interval=14, provider=real.static_maps(maps),
+                             report=report)
+    assert len(every) == 3 and report.counts() == {}
     cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,))
-    root = real.build_cache("navsim", tmp_path, cfg, {"train": dict(split="test"), "test": dict(split="test", tokens=
-                            tmp_path / "navtest.yaml")}, n_anchors=4, provider=real.static_maps(maps))
+    root = real.build_cache("navsim", tmp_path, cfg, {"train": dict(split="test"), "test": dict(
+        split="test", scene_filter=tmp_path / "navtest.yaml")}, n_anchors=4, provider=real.static_maps(maps))
     assert len(data.SceneDataset(root, "train", 4)) == 3 and len(data.load_scenes(root, "test")) == 2
     np.testing.assert_allclose(np.load(root / "anchors_4.npy").shape, (4, 8, 3))      # fitted on the train split
+    meta = json.loads((root / "meta.json").read_text())
+    assert meta["report"]["skipped"] == {} and (root / "skipped.tsv").read_text().startswith("split\tlog")
     if importlib.util.find_spec("nuplan") is None:
-        with pytest.raises(RuntimeError, match="pip install"):
+        with pytest.raises(RuntimeError, match="navsim_bridge.py export"):
             real.load_source("navsim", tmp_path, "test", CFG)                          # no nuPlan: one-line error
 
 
-@pytest.mark.parametrize("breakage, expect", [
-    (lambda f: f[5].pop("ego2global_translation"), "frame 5 (token tok00_f5): missing key 'ego2global_translation'"),
-    (lambda f: f[2].update(ego_dynamic_state=np.zeros(3)), "frame 2 (token tok00_f2): ego_dynamic_state has shape"),
-    (lambda f: f[4]["anns"].update(gt_boxes=np.zeros((len(f[4]["anns"]["gt_names"]), 6))), "frame 4 (token tok00_f4): anns.gt_boxes has shape ("),
-    (lambda f: f[9]["anns"].pop("track_tokens"), "frame 9 (token tok00_f9): missing key 'anns.track_tokens'"),
-    (lambda f: f.pop(7), "frame 7 (token tok00_f8): frame gap of 1.00 s"),
-])
-def test_malformed_logs_name_log_and_frame(synthetic, tmp_path, breakage, expect):
-    frames = [dict(f, anns=dict(f["anns"])) for f in synthetic[1]]
-    breakage(frames)
-    path = tmp_path / "broken_log.pkl"
-    path.write_bytes(pickle.dumps(frames))
+def test_navsim_splits_hold_out_navtrain_logs():
+    """Validation comes from held-out navtrain logs; navtest is only the test split."""
+    sp = real.navsim_splits("/devkit")
+    assert [sp[k]["split"] for k in ("train", "val", "test")] == ["trainval", "trainval", "test"]
+    assert sp["test"]["scene_filter"].name == "navtest.yaml" and "holdout" not in sp["test"]
+    logs = [f"2021.05.12.22.00.38_veh-35_{i:05d}_{i + 9:05d}" for i in range(2000)]
+    val = [lg for lg in logs if real._held_out(lg, sp["val"]["holdout"])]
+    train = [lg for lg in logs if real._held_out(lg, sp["train"]["holdout"])]
+    assert not set(val) & set(train) and len(val) + len(train) == len(logs) and 5 <= len(val) <= 40
+
+
+# ------------------------------------------------------------------------------------------------ malformed inputs
+def sha1_tree(root):
+    """{relative path: sha1} of every file under root: what must not change."""
+    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+            for p in sorted(Path(root).rglob("*")) if p.is_file()}
+
+
+def frames_of(scenes, log_name):
+    frames, maps = export_log(scenes, log_name=log_name)
+    return [dict(f, anns=dict(f["anns"])) for f in frames], maps
+
+
+@pytest.fixture(scope="module")
+def two_logs(synthetic):
+    """Two OpenScene logs of three scenes each (pickle protocol 5), their maps, 4 straight anchors."""
+    more = [data.build_scene(CFG, np.random.default_rng([8, i]), f"tik{i:02d}") for i in range(3)]
+    a, maps_a = frames_of(synthetic[0], "log_a")
+    b, maps_b = frames_of(more, "log_b")
+    return a, b, {**maps_a, **maps_b}
+
+
+def write_tree(root, a, b, maps_dir=True):
+    (root / "navsim_logs" / "test").mkdir(parents=True)
+    for name, frames in (("log_a", a), ("log_b", b)):
+        (root / "navsim_logs" / "test" / f"{name}.pkl").write_bytes(pickle.dumps(frames, protocol=5))
+    (root / "anchors").mkdir()
+    np.save(root / "anchors" / "anchors_4.npy",
+            np.stack([np.stack([np.arange(1, 9) * v, np.zeros(8), np.zeros(8)], 1) for v in (0, 2, 4, 6)]))
+
+
+def shifted(frames, at, by_us=500_000):
+    """A 2 Hz frame lost before frame `at`: the later timestamps move by one frame (the log goes on)."""
+    return [dict(f, timestamp=f["timestamp"] + by_us) if i >= at else f for i, f in enumerate(frames)]
+
+
+def retyped(frames, i, **kw):
+    return [dict(f, **kw) if j == i else f for j, f in enumerate(frames)]
+
+
+def with_anns(frames, i, **kw):
+    return [dict(f, anns=dict(f["anns"], **kw)) if j == i else f for j, f in enumerate(frames)]
+
+
+BLOB = "CAM_F0"
+# (case, what to do to log_b (frames -> frames, or bytes for the file), expected skip counts, text in the TSV)
+LOG_CASES = [
+    ("protocol_4", "protocol 4", {}, None),
+    ("frame_gap", lambda b: shifted(b, 7), {"frame_gap": 1}, "frame_gap: 1.00 s"),
+    ("missing_blob", "blob", {"missing_sensor_blob": 1}, BLOB),
+    ("no_map_entry", "no map", {"no_map": 1}, "tik01"),
+    ("truncated_pickle", lambda b: pickle.dumps(b, protocol=5)[:5000], {"unreadable_log": 1}, "not a readable"),
+    ("not_a_pickle", lambda b: b"token,timestamp\n1,2\n", {"unreadable_log": 1}, "not a readable"),
+    ("blocked_global", lambda b: pickle.dumps(os.system), {"unreadable_log": 1}, "blocked global posix.system"),
+    ("frames_not_a_list", lambda b: {"frames": b}, {"unreadable_log": 1}, "expected a non-empty list"),
+    ("missing_key", lambda b: retyped(b, 5, ego2global_translation=None) and
+     [{k: v for k, v in f.items() if k != "ego2global_translation" or j != 5} for j, f in enumerate(b)],
+     {"unreadable_log": 1}, "frame 5 (token tik00_f5): missing key 'ego2global_translation'"),
+    ("timestamp_a_string", lambda b: retyped(b, 4, timestamp="1600000000000000"), {"unreadable_log": 1},
+     "frame 4 (token tik00_f4): timestamp is a str"),
+    ("pose_wrong_shape", lambda b: retyped(b, 2, ego_dynamic_state=np.zeros(3)), {"unreadable_log": 1},
+     "frame 2 (token tik00_f2): ego_dynamic_state has shape (3,)"),
+    ("pose_not_finite", lambda b: retyped(b, 2, ego2global_translation=np.array([np.nan, 0, 0])),
+     {"unreadable_log": 1}, "ego2global_translation has shape (3,) and dtype float64, expected (3,) (finite"),
+    ("boxes_as_text", lambda b: with_anns(b, 4, gt_boxes=np.full((len(b[4]["anns"]["gt_names"]), 7), "x")),
+     {"unreadable_log": 1}, "frame 4 (token tik00_f4): anns.gt_boxes has shape"),
+    ("boxes_wrong_shape", lambda b: with_anns(b, 4, gt_boxes=np.zeros((len(b[4]["anns"]["gt_names"]), 6))),
+     {"unreadable_log": 1}, "anns.gt_boxes has shape"),
+    ("anns_not_a_dict", lambda b: retyped(b, 9, anns=[1, 2]), {"unreadable_log": 1}, "anns is a list"),
+    ("missing_track_tokens", lambda b: with_anns(b, 9) and [dict(f, anns={k: v for k, v in f["anns"].items()
+                                                                          if k != "track_tokens" or j != 9})
+                                                             for j, f in enumerate(b)],
+     {"unreadable_log": 1}, "missing key 'anns.track_tokens'"),
+]
+
+
+@pytest.mark.parametrize("case, breakage, counts, says", LOG_CASES, ids=[c[0] for c in LOG_CASES])
+def test_malformed_navsim_logs_are_counted(two_logs, tmp_path, case, breakage, counts, says):
+    """Each broken log / window / blob / map entry is skipped and counted (meta.json, skipped.tsv, the printed line);
+    the rest is converted; every file that was there before is byte-identical afterwards."""
+    a, b, maps = two_logs
+    write_tree(tmp_path, a, b)
+    log_b, cfg = tmp_path / "navsim_logs" / "test" / "log_b.pkl", data.DataConfig(
+        root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,), workers=1, shard_size=2)
+    kw = dict(provider=real.static_maps(maps))
+    if breakage == "protocol 4":
+        log_b.write_bytes(pickle.dumps(b, protocol=4))
+    elif breakage == "no map":
+        kw = dict(provider=real.static_maps({k: v for k, v in maps.items() if k != "tik01"}))
+    elif breakage == "blob":                         # camera input: every blob there but one
+        cfg = dataclasses.replace(cfg, image_hw=(16, 64))
+        img = np.zeros((1080, 1920, 3), np.uint8)
+        for f in a + b:
+            for cam in ("CAM_L0", "CAM_F0", "CAM_R0"):
+                f.setdefault("cams", {})[cam] = {"data_path": f"{f['log_name']}/{cam}/{f['token']}.png"}
+        for name, frames in (("log_a", a), ("log_b", b)):
+            (tmp_path / "navsim_logs" / "test" / f"{name}.pkl").write_bytes(pickle.dumps(frames, protocol=5))
+        for f in (f for f in a + b if "_f" not in f["token"]):
+            for cam in ("CAM_L0", "CAM_F0", "CAM_R0"):
+                if not (f["token"] == "tik02" and cam == BLOB):
+                    path = tmp_path / "sensor_blobs" / "test" / f["cams"][cam]["data_path"]
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    cv2.imwrite(str(path), img)
+    else:
+        broken = breakage(b)
+        log_b.write_bytes(broken if isinstance(broken, bytes) else pickle.dumps(broken, protocol=5))
+    before = sha1_tree(tmp_path)
+    root = real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, anchors_root=tmp_path / "anchors",
+                            n_anchors=4, **kw)
+    meta = json.loads((root / "meta.json").read_text())
+    assert meta["report"]["skipped"] == counts, meta["report"]
+    n_lost = {"unreadable_log": 3}.get(next(iter(counts), None), sum(counts.values()))
+    assert meta["counts"]["test"] == 6 - n_lost == len(data.load_scenes(root, "test"))
+    tsv = (root / "skipped.tsv").read_text().splitlines()
+    assert len(tsv) == 1 + sum(counts.values()) and all(len(r.split("\t")) == 4 for r in tsv)
+    if says:
+        assert says in tsv[1], tsv
+    assert "\n" not in meta["report"]["line"] and f"skipped {sum(counts.values())}" in meta["report"]["line"]
+    assert {k: v for k, v in sha1_tree(tmp_path).items() if not k.startswith("cache")} == before
+
+
+@pytest.mark.parametrize("case", [c[0] for c in LOG_CASES if c[2].get("unreadable_log")])
+def test_malformed_log_is_a_one_line_error_naming_it(two_logs, tmp_path, case):
+    """real.read_log on the same broken files: one line naming the file (and the frame where there is one)."""
+    _, b, _ = two_logs
+    breakage, _, says = next(c[1:] for c in LOG_CASES if c[0] == case)
+    broken = breakage(b)
+    path = tmp_path / "log_b.pkl"
+    path.write_bytes(broken if isinstance(broken, bytes) else pickle.dumps(broken, protocol=5))
     with pytest.raises(real.LogFormatError) as e:
         real.read_log(path)
-    assert str(path) in str(e.value) and expect in str(e.value)
+    assert str(e.value).startswith(str(path)) and "\n" not in str(e.value) and says in str(e.value)
+
+
+def test_nothing_readable_is_one_line_and_keeps_the_old_cache(two_logs, tmp_path):
+    """Every log broken: one line naming them; the cache built before from good logs stays byte-identical and no
+    .building folder is left; no logs at all: one line saying where it looked."""
+    a, b, maps = two_logs
+    write_tree(tmp_path, a, b)
+    cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,), workers=1)
+    kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.static_maps(maps))
+    real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    for name in ("log_a", "log_b"):
+        p = tmp_path / "navsim_logs" / "test" / f"{name}.pkl"
+        p.write_bytes(p.read_bytes()[:3000])
+    before = sha1_tree(tmp_path)
+    with pytest.raises(real.LogFormatError) as e:
+        real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    msg = str(e.value)
+    assert "\n" not in msg and "no scene of split test" in msg and "unreadable_log 2" in msg and "log_a" in msg
+    assert sha1_tree(tmp_path) == before and not (tmp_path / "cache.building").exists()
+    with pytest.raises(FileNotFoundError, match="no OpenScene logs in .*nowhere/navsim_logs/test") as e:
+        real.build_cache("navsim", tmp_path / "nowhere", cfg, {"test": dict(split="test")}, **kw)
+    assert "\n" not in str(e.value) and sha1_tree(tmp_path) == before
+
+
+def test_interrupted_conversion_resumes_to_the_same_cache(two_logs, tmp_path, monkeypatch):
+    """A conversion stopped half-way (Ctrl-C) keeps its complete shards; run again, it converts only the rest and ends
+    with the cache an uninterrupted run writes."""
+    a, b, maps = two_logs
+    write_tree(tmp_path, a, b)
+    kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.static_maps(maps))
+    cfg = data.DataConfig(root=str(tmp_path / "ref"), image_hw=None, anchor_sizes=(4,), workers=1, shard_size=2)
+    ref = real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    cfg = dataclasses.replace(cfg, root=str(tmp_path / "cache"))
+    calls, convert = [], real.scene_from_window
+
+    def stop_at_the_fifth(*args, **kwargs):
+        calls.append(args[0])
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+        return convert(*args, **kwargs)
+    monkeypatch.setattr(real, "scene_from_window", stop_at_the_fifth)
+    with pytest.raises(KeyboardInterrupt):
+        real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    building = tmp_path / "cache.building" / "test"                        # log_a's 3 scenes: one shard of 2
+    assert sorted(f.name for f in building.iterdir()) == ["S_star_4.part_000.npy", "shard_000.npz"]
+    assert not (tmp_path / "cache").exists()
+    calls.clear()
+    root = real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    assert len(calls) == 4                                                   # the 2 scenes of the shard were kept
+    got, want = data.SceneDataset(root, "test", 4), data.SceneDataset(ref, "test", 4)
+    for k in ("bev", "status", "expert", "S_star"):
+        np.testing.assert_array_equal(getattr(got, k), getattr(want, k), err_msg=k)
+    assert [s.token for s in data.load_scenes(root, "test")] == [s.token for s in data.load_scenes(ref, "test")]
+    assert not (tmp_path / "cache.building").exists() and not list(Path(root).rglob("*.part_*"))
+
+
+# ------------------------------------------------------------------------------------------------ the bridge's export
+def write_export(folder, scenes, log="log_x", origin=(664_000.0, 3_997_000.0, 0.7)):
+    """Scenes -> navsim_bridge.py's export format (its module docstring; NAVSIM's own output in the recorded run of
+    tests/navsim_v11_check.py): global-frame arrays, one npz per token, index.tsv, summary.json."""
+    folder = Path(folder)
+    (folder / log).mkdir(parents=True, exist_ok=True)
+    rows = []
+    for n, s in enumerate(scenes):
+        c, p0 = s.metric_cache, np.array([origin[0] + 300.0 * n, origin[1] + 40.0 * n, origin[2] - 1.1 * n])
+        g = lambda a: real.to_global(np.asarray(a, np.float64), p0)                  # noqa: E731
+        polys = [(f"d{i}", t, p) for i, (t, p) in enumerate(zip(c.drivable_types, c.drivable_polygons))] + \
+            [(i, "LANE", p) for i, p in zip(c.lane_ids, c.lane_polygons)]
+        boxes = np.concatenate([g(c.obj_boxes[..., :3]), c.obj_boxes[..., 3:5],
+                                real.rotate(c.obj_boxes[..., 5:7], p0[2])], -1) * c.obj_present[..., None]
+        meta = dict(format="emplan-navsim-export/2", token=s.token, log_name=log, map_location="synthetic",
+                    cameras=[{} for _ in range(4)])
+        arrays = dict(meta=np.array(json.dumps(meta)), history=s.ego_history, future=np.r_[s.expert, s.expert[-2:]],
+                      ego_velocity=np.tile(s.velocity, (4, 1)), ego_acceleration=np.tile(s.acceleration, (4, 1)),
+                      driving_command=np.tile(np.asarray(s.command, np.float32), (4, 1)),
+                      mc_ego=np.r_[p0, c.ego[3:7]], obj_tokens=np.array(c.obj_tokens, dtype=str),
+                      obj_types=np.array(c.obj_types, dtype=str), obj_boxes=boxes, obj_present=c.obj_present,
+                      map_ids=np.array([str(i) for i, _, _ in polys]), map_types=np.array([t for _, t, _ in polys]),
+                      ring_xy=np.concatenate([g(p) for *_, p in polys]),
+                      ring_sizes=np.array([len(p) for *_, p in polys]), ring_owner=np.arange(len(polys)),
+                      ring_is_hole=np.zeros(len(polys), bool), centerline=g(c.centerline),
+                      route_lane_ids=np.array(c.route_lane_ids, dtype=str), pdm_closed=c.reference)
+        np.savez(folder / log / f"{s.token}.npz", **arrays)
+        rows.append(f"{s.token}\t{log}\t{1_600_000_000_000_000 + n}\n")
+    with open(folder / "index.tsv", "a") as fh:
+        fh.write("token\tlog_name\ttimestamp_us\n" * (fh.tell() == 0) + "".join(rows))
+    (folder / "summary.json").write_text(json.dumps(dict(format="emplan-navsim-export/2", sensor_blobs="")))
+    return folder
+
+
+def test_export_reads_back_to_the_same_scenes(synthetic, tmp_path):
+    """navsim_bridge.py's export (global frame, every object and polygon NAVSIM scores against) -> real.py -> the
+    scenes it came from, and scorer.py gives the same scores on them."""
+    scenes = [dataclasses.replace(s, metric_cache=dataclasses.replace(s.metric_cache, reference=scorer.pdm_closed(
+        s.metric_cache))) for s in synthetic[0]]
+    write_export(tmp_path / "navtest", scenes)
+    (tmp_path / "navtest" / "skipped.tsv").write_text("log_name\ttoken\treason\nlog_x\tgone\tno_metric_cache\n")
+    report = real.Report()
+    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
+    assert [s.token for s in got] == [s.token for s in scenes]
+    assert report.counts() == {"no_metric_cache": 1} and "navsim_bridge.py export" in report.rows[0][3]
+    for a, b in zip(got, scenes):
+        for k in ("ego_history", "expert", "velocity", "acceleration", "command"):
+            np.testing.assert_allclose(getattr(a, k), getattr(b, k), atol=1e-9, err_msg=k)
+        ca, cb = a.metric_cache, b.metric_cache
+        assert ca.obj_tokens == cb.obj_tokens and ca.lane_ids == cb.lane_ids and ca.drivable_types == cb.drivable_types
+        for x, y in ((ca.obj_boxes, cb.obj_boxes), (ca.centerline, cb.centerline)):
+            d = x - y
+            d[..., 2] = real.wrap(d[..., 2])                                  # headings equal modulo 2 pi
+            np.testing.assert_allclose(d, 0, atol=1e-8)
+        for pa, pb in zip(ca.drivable_polygons + ca.lane_polygons, cb.drivable_polygons + cb.lane_polygons):
+            np.testing.assert_allclose(pa, pb, atol=1e-8)
+        cand = np.stack([b.expert, cb.reference, np.zeros((8, 3))])
+        ra, rb = scorer.score(ca, cand), scorer.score(cb, cand)
+        np.testing.assert_array_equal(ra.subscores()[:, [0, 1, 3, 4]], rb.subscores()[:, [0, 1, 3, 4]])
+        np.testing.assert_allclose(ra.score, rb.score, atol=1e-9)
+        assert a.bev.shape == tuple(CFG.bev_hw) and (a.bev == 1).any() and a.camera is None
+    (tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz").write_bytes(b"PK\x03\x04 cut")
+    report = real.Report()
+    assert len(real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml",
+                                report=report)) == 2
+    assert report.counts() == {"no_metric_cache": 1, "unreadable_export": 1}
+    with pytest.raises(real.LogFormatError, match=f"{scenes[1].token}.npz: not a readable export file"):
+        real.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz", CFG)
+    with pytest.raises(real.SkipScene, match="missing_sensor_blob"):              # camera input, no blobs
+        real.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[0].token}.npz", data.DataConfig())
 
 
 def test_restricted_unpickler(tmp_path):
@@ -153,13 +455,11 @@ def test_restricted_unpickler(tmp_path):
 def test_missing_navsim_gives_one_line_error(tmp_path):
     if importlib.util.find_spec("navsim") is not None:
         pytest.skip("navsim is installed")
-    calls = (lambda: real.nuplan_maps(str(tmp_path)), lambda: real.metric_cache_maps(tmp_path),
-             lambda: evaluate.write_submission(tmp_path / "s.pkl", ["t"], np.zeros((1, 8, 3)), "t", "a", "e", "i", "c"))
-    for call in calls:
-        with pytest.raises((RuntimeError, SystemExit)) as e:
+    for call in (lambda: real.nuplan_maps(str(tmp_path)), lambda: real.metric_cache_maps(tmp_path)):
+        with pytest.raises(RuntimeError) as e:
             call()
         msg = str(e.value)
-        assert "\n" not in msg and "pip install" in msg and "navsim" in msg and "NUPLAN_MAPS_ROOT" in msg
+        assert "\n" not in msg and "navsim_bridge.py export" in msg and "NUPLAN_MAPS_ROOT" in msg
 
 
 def test_missing_pyarrow_gives_install_hint(monkeypatch):
@@ -292,3 +592,102 @@ def test_build_cache_feeds_the_dataset(tmp_path):
     np.testing.assert_allclose(item["S_star"][:, 0].numpy(), r.no_at_fault_collisions, atol=1e-6)
     np.testing.assert_allclose(item["S_star"][:, 2].numpy(), r.ego_progress, atol=1e-6)
     assert real.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16) == root   # cached: no reload
+
+
+# ------------------------------------------------------------------------------------------------ broken real logs
+AV2_LOG = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
+SN_FILE = "sd_nuscenes_v1.0-mini_scene-0796.pkl"
+
+
+def cut(path, n=1000):
+    path.write_bytes(path.read_bytes()[:n])
+
+
+def feather_edit(path, fn):
+    import pyarrow.feather as feather
+    feather.write_feather(fn(feather.read_table(path)), str(path))
+
+
+# (case, breakage of the copied AV2 log folder `d` / ScenarioNet folder `n`, the unit it hits, expected skip kind,
+#  text of the one-line error naming the file: (file, message))
+REAL_CASES = [
+    ("av2_annotations_truncated", lambda d, n: cut(d / "annotations.feather"), "unreadable_log",
+     ("annotations.feather", "not a readable feather file")),
+    ("av2_annotations_empty", lambda d, n: (d / "annotations.feather").write_bytes(b""), "unreadable_log",
+     ("annotations.feather", "not a readable feather file")),
+    ("av2_annotations_no_tx", lambda d, n: feather_edit(d / "annotations.feather", lambda t: t.drop(["tx_m"])),
+     "unreadable_log", ("annotations.feather", "missing column(s) tx_m")),
+    ("av2_annotations_text_tx", lambda d, n: feather_edit(d / "annotations.feather", lambda t: t.set_column(
+        t.column_names.index("tx_m"), "tx_m", __import__("pyarrow").array(["x"] * t.num_rows))), "unreadable_log",
+     ("annotations.feather", "column(s) tx_m are not numeric")),
+    ("av2_poses_truncated", lambda d, n: cut(d / "city_SE3_egovehicle.feather"), "unreadable_log",
+     ("city_SE3_egovehicle.feather", "not a readable feather file")),
+    ("av2_poses_missing", lambda d, n: (d / "city_SE3_egovehicle.feather").unlink(), "unreadable_log",
+     ("city_SE3_egovehicle.feather", "missing")),
+    ("av2_map_truncated", lambda d, n: cut(next((d / "map").iterdir())), "unreadable_log",
+     ("log_map_archive_", "not a readable AV2 map archive (JSONDecodeError")),
+    ("av2_map_not_an_archive", lambda d, n: next((d / "map").iterdir()).write_text('{"lane_segments": 3}'),
+     "unreadable_log", ("log_map_archive_", "not an AV2 map archive of the expected layout")),
+    ("av2_without_map", lambda d, n: shutil.rmtree(d / "map"), "unreadable_log",
+     ("/map", "no log_map_archive_*.json")),
+    ("av2_without_annotations", lambda d, n: (d / "annotations.feather").unlink(), "no_annotations", None),
+    ("av2_stray_file", lambda d, n: (d.parent / "notes.txt").write_text("x"), "not_a_log_folder", None),
+    ("sn_truncated", lambda d, n: cut(n / SN_FILE, 5000), "unreadable_log",
+     (SN_FILE, "not a readable ScenarioNet scenario pickle")),
+    ("sn_not_a_pickle", lambda d, n: (n / SN_FILE).write_text("id,ts\n1,2\n"), "unreadable_log",
+     (SN_FILE, "not a readable ScenarioNet scenario pickle")),
+    ("sn_not_a_scenario", lambda d, n: (n / SN_FILE).write_bytes(pickle.dumps({"id": "x"})), "unreadable_log",
+     (SN_FILE, "not a ScenarioNet scenario of the expected layout (KeyError")),
+    ("sn_index_file", lambda d, n: (n / "dataset_summary.pkl").write_bytes(pickle.dumps({})), "scenarionet_index", None),
+    ("sn_other_file", lambda d, n: (n / "README.txt").write_text("x"), "not_a_scenario", None),
+]
+
+
+@pytest.fixture
+def real_copy(tmp_path):
+    """../shared/real's AV2 log and one ScenarioNet scene, copied (the originals are never touched)."""
+    if not (REAL / "av2").is_dir():
+        pytest.skip(f"real logs not found at {REAL}")
+    shutil.copytree(REAL / "av2" / AV2_LOG, tmp_path / "src" / "av2" / AV2_LOG)
+    (tmp_path / "src" / "nuscenes_scenarionet").mkdir()
+    shutil.copy(REAL / "nuscenes_scenarionet" / SN_FILE, tmp_path / "src" / "nuscenes_scenarionet")
+    return tmp_path / "src"
+
+
+@pytest.mark.parametrize("case, breakage, kind, error", REAL_CASES, ids=[c[0] for c in REAL_CASES])
+def test_broken_real_logs_are_counted_or_named(real_copy, case, breakage, kind, error):
+    """Issue 13's real-log cases: each broken AV2 / ScenarioNet file or folder is reported (skip kind, one line)
+    while the others are read; the loader of that file stops with one line naming it; no file changes."""
+    d, n = real_copy / "av2" / AV2_LOG, real_copy / "nuscenes_scenarionet"
+    breakage(d, n)
+    before = sha1_tree(real_copy)
+    report = real.Report()
+    units = real.real_units("real", real_copy, "test", CFG, report)
+    hit = [u for u in units if (SN_FILE if case.startswith("sn_") else AV2_LOG) in u.name]
+    for u in hit if kind == "unreadable_log" else []:   # the broken log (loading a healthy one costs seconds)
+        assert u.load() == []
+    assert report.counts() == {kind: 1}, report.rows
+    line = report.line("real")
+    assert "\n" not in line and f"{kind} 1" in line
+    if error is not None:
+        load = real.load_scenarionet if case.startswith("sn_") else real.load_av2
+        with pytest.raises(real.LogFormatError) as e:
+            load(n / SN_FILE if case.startswith("sn_") else d, CFG)
+        msg = str(e.value)
+        assert "\n" not in msg and error[0] in msg.split(": ")[0] and error[1] in msg, msg
+    assert sha1_tree(real_copy) == before
+
+
+def test_scenario_mining_annotations_and_every_folder_accounted(real_copy, real_scenes):
+    """AV2's scenario-mining logs name the file sm_annotations.feather: read like annotations.feather; a folder with
+    neither is listed as skipped in the one line build_cache prints, next to what was read."""
+    d = real_copy / "av2" / AV2_LOG
+    (d / "annotations.feather").rename(d / "sm_annotations.feather")
+    (real_copy / "av2" / "not-a-log").mkdir()
+    (real_copy / "nuscenes_scenarionet" / SN_FILE).unlink()
+    report = real.Report()
+    got = real.load_source("real", real_copy, cfg=CFG, report=report)
+    assert [s.token for s in got] == [s.token for s in real_scenes[0]]
+    np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
+    line = report.line("real")
+    assert "read test 1 logs / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
