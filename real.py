@@ -929,9 +929,15 @@ class Report:
         return dict(sorted(out.items()))
 
     def line(self, what) -> str:
-        splits = sorted({s for s, _ in self.read})
-        got = ", ".join(f"{sp} {sum(1 for s, _ in self.read if s == sp)} logs / "
-                        f"{sum(n for (s, _), n in self.read.items() if s == sp)} scenes" for sp in splits)
+        def logs(sp):                              # "7 logs (av2 1, nuscenes_scenarionet 6)" where logs have folders
+            names = [log for s, log in self.read if s == sp]
+            by = {}
+            for log in names:
+                by[log.split("/")[0]] = by.get(log.split("/")[0], 0) + 1
+            sub = ", ".join(f"{k} {v}" for k, v in by.items()) if all("/" in n for n in names) else ""
+            return f"{len(names)} logs" + (f" ({sub})" if sub else "")
+        got = ", ".join(f"{sp} {logs(sp)} / {sum(n for (s, _), n in self.read.items() if s == sp)} scenes"
+                        for sp in dict.fromkeys(s for s, _ in self.read))
         whole = [f"{log} ({reason.split(':')[0]})" for _, log, tok, reason in self.rows if tok == "-"]
         skipped = ", ".join(f"{k} {v}" for k, v in self.counts().items())
         return (f"{what}: read {got or 'nothing'}; skipped {len(self.rows)} ({skipped or 'none'})"
@@ -1003,12 +1009,17 @@ def real_units(kind, root, name, cfg, report) -> List[Unit]:
     return units
 
 
-def _held_out(log, holdout) -> bool:
-    """True when `log` belongs to this part of a held-out split: holdout = ("train" | "val", every)."""
+def held_out(logs, holdout) -> set:
+    """The logs of one part of a held-out split: holdout = ("train" | "val", every); val = the logs whose
+    sha1(name) % every == 0 (at least one when there are two or more, so a small export validates too), train = the
+    others; None keeps every log."""
+    logs = sorted(set(map(str, logs)))
     if not holdout:
-        return True
+        return set(logs)
     part, every = holdout
-    return (int(hashlib.sha1(str(log).encode()).hexdigest()[:8], 16) % every == 0) == (part == "val")
+    key = {lg: int(hashlib.sha1(lg.encode()).hexdigest()[:8], 16) for lg in logs}
+    val = {lg for lg in logs if key[lg] % every == 0} or ({min(logs, key=key.get)} if len(logs) > 1 else set())
+    return val if part == "val" else set(logs) - val
 
 
 def navsim_units(root, name, cfg, report, split="test", scene_filter=None, tokens=None, frame_interval=None,
@@ -1018,7 +1029,7 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
     exports/navtrain, or root itself) or OpenScene logs (root/navsim_logs/<split>/*.pkl, root = $OPENSCENE_DATA_ROOT;
     maps from `provider`, else `metric_cache`, else the nuPlan map API). scene_filter: NAVSIM's scene-filter YAML
     (frame interval, history / future frames, route, log names, tokens); tokens / frame_interval override it;
-    holdout: ("train" | "val", every) keeps the logs of that part (_held_out)."""
+    holdout: ("train" | "val", every) keeps the logs of that part (held_out)."""
     root = Path(str(root or "") or os.environ.get("OPENSCENE_DATA_ROOT", ""))
     cand = [root / Path(scene_filter).stem] if scene_filter else []
     export = next((c for c in cand + [root] if export_summary(c) is not None), None)
@@ -1037,7 +1048,8 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
     logs = sorted(folder.glob("*.pkl")) if folder.is_dir() else []
     if filt["log_names"] is not None:
         logs = [p for p in logs if p.stem in set(filt["log_names"])]
-    logs = [p for p in logs if _held_out(p.stem, holdout)]
+    part = held_out([p.stem for p in logs], holdout)
+    logs = [p for p in logs if p.stem in part]
     if not logs:
         raise FileNotFoundError(f"no OpenScene logs in {folder} and no navsim_bridge.py export in "
                                 f"{' or '.join(map(str, cand + [root]))} (set --navsim_root / OPENSCENE_DATA_ROOT)")
@@ -1093,15 +1105,17 @@ def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> L
     is reported with what this reader skips."""
     folder, summary = Path(folder), export_summary(folder)
     sensor_root = sensor_root or summary.get("sensor_blobs")
-    by_log = {}
-    for token, log, _ in export_index(folder):
-        if _held_out(log, holdout):
-            by_log.setdefault(log, []).append(token)
+    index = export_index(folder)
     try:
-        rows = [ln.split("\t") for ln in (folder / "skipped.tsv").read_text().splitlines()[1:] if ln.strip()]
+        rows = [r for r in (ln.split("\t") for ln in (folder / "skipped.tsv").read_text().splitlines()[1:])
+                if len(r) == 3]
     except OSError:
         rows = []
-    for log, token, reason in (r for r in rows if len(r) == 3 and _held_out(r[0], holdout)):
+    part, by_log = held_out([log for _, log, _ in index] + [r[0] for r in rows], holdout), {}
+    for token, log, _ in index:
+        if log in part:
+            by_log.setdefault(log, []).append(token)
+    for log, token, reason in (r for r in rows if r[0] in part):
         kind, _, detail = reason.partition(":")
         report.skip(name, log, token, f"{kind}:{detail} (skipped by navsim_bridge.py export)")
     if not by_log:

@@ -176,9 +176,11 @@ def test_navsim_splits_hold_out_navtrain_logs():
     assert [sp[k]["split"] for k in ("train", "val", "test")] == ["trainval", "trainval", "test"]
     assert sp["test"]["scene_filter"].name == "navtest.yaml" and "holdout" not in sp["test"]
     logs = [f"2021.05.12.22.00.38_veh-35_{i:05d}_{i + 9:05d}" for i in range(2000)]
-    val = [lg for lg in logs if real._held_out(lg, sp["val"]["holdout"])]
-    train = [lg for lg in logs if real._held_out(lg, sp["train"]["holdout"])]
-    assert not set(val) & set(train) and len(val) + len(train) == len(logs) and 5 <= len(val) <= 40
+    val, train = real.held_out(logs, sp["val"]["holdout"]), real.held_out(logs, sp["train"]["holdout"])
+    assert not val & train and len(val) + len(train) == len(logs) and 5 <= len(val) <= 40
+    assert real.held_out(logs[:1500], sp["val"]["holdout"]) == {lg for lg in val if lg in logs[:1500]}  # per log
+    few = logs[:3]                                         # a small export: still one validation log
+    assert len(real.held_out(few, ("val", 100))) == 1 and len(real.held_out(few, ("train", 100))) == 2
 
 
 # ------------------------------------------------------------------------------------------------ malformed inputs
@@ -690,4 +692,4 @@ def test_scenario_mining_annotations_and_every_folder_accounted(real_copy, real_
     assert [s.token for s in got] == [s.token for s in real_scenes[0]]
     np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
     line = report.line("real")
-    assert "read test 1 logs / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
+    assert "read test 1 logs (av2 1) / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
