@@ -335,7 +335,7 @@ class CacheWriter:
 
     def __exit__(self, exc_type, *exc):
         if exc_type is not None and not self.closed and (self.resume is None or not self.n_shards):
-            shutil.rmtree(self.dir, ignore_errors=True)   # a failed build leaves nothing behind (resume: but its shards)
+            shutil.rmtree(self.dir, ignore_errors=True)   # a failed build leaves nothing (resume mode: but shards)
 
     def add(self, split, scenes: List[Scene], S_star: Optional[Dict[int, np.ndarray]] = None):
         """Append scenes to a split (full shards are written at once), with their S*_sim per N ({N: (n, N, 5)})."""
@@ -388,7 +388,8 @@ class CacheWriter:
         for split in sorted({p.parent.name for p in self.dir.glob("*/S_star_*.part_*.npy")}):  # resume mode
             parts = sorted((self.dir / split).glob("S_star_*.part_*.npy"))
             for n in sorted({int(p.name.split("_")[2].split(".")[0]) for p in parts}):
-                mine = sorted(p for p in parts if p.name.startswith(f"S_star_{n}.part_"))
+                mine = sorted((p for p in parts if p.name.startswith(f"S_star_{n}.part_")),
+                              key=lambda p: int(p.name.split("_")[-1].split(".")[0]))     # shard order
                 write_targets(self.dir, split, n, np.concatenate([np.load(p) for p in mine]), self.config)
                 for p in mine:
                     p.unlink()

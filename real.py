@@ -1033,8 +1033,11 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
     root = Path(str(root or "") or os.environ.get("OPENSCENE_DATA_ROOT", ""))
     cand = [root / Path(scene_filter).stem] if scene_filter else []
     export = next((c for c in cand + [root] if export_summary(c) is not None), None)
-    if export is not None:
-        return export_units(export, name, cfg, report, holdout, sensor_root)
+    if export is not None:                            # its blobs: where the export read them, else the usual place
+        blobs = Path(export_summary(export).get("sensor_blobs") or "/nonexistent")
+        fallback = Path(os.environ.get("OPENSCENE_DATA_ROOT", "")) / "sensor_blobs" / split
+        return export_units(export, name, cfg, report, holdout,
+                            sensor_root or (blobs if blobs.is_dir() else fallback))
     filt = dict(SCENE_FILTER, **(read_scene_filter(scene_filter) if scene_filter else {}))
     if frame_interval is not None:
         filt["frame_interval"] = frame_interval
@@ -1103,8 +1106,7 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
 def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> List[Unit]:
     """The tokens of a navsim_bridge.py export folder, one Unit per log; what the bridge skipped (its skipped.tsv)
     is reported with what this reader skips."""
-    folder, summary = Path(folder), export_summary(folder)
-    sensor_root = sensor_root or summary.get("sensor_blobs")
+    folder = Path(folder)
     index = export_index(folder)
     try:
         rows = [r for r in (ln.split("\t") for ln in (folder / "skipped.tsv").read_text().splitlines()[1:])
@@ -1237,20 +1239,24 @@ def build_cache(kind, src_root, cfg: DataConfig, splits=("test",), anchors_root=
                 anchors[n] = data.fit_anchors(experts, n, cfg.heading_scale, cfg.seed)
             w.save_anchors(n, anchors[n])
         counts = {}
-        # forkserver, not fork: cv2 may already run threads in this process (camera images)
-        with data.worker_pool(cfg.workers, start="forkserver") as pool:
-            for split, us in units.items():
-                done, cap = w.done.get(split, set()), splits[split].get("max_scenes")
-                counts[split] = len(done)
-                for u in tqdm(us, desc=f"{kind} {split}", unit="log"):
-                    if cap and counts[split] >= cap:
-                        break
-                    sc = u.load(done)[:cap - counts[split] if cap else None]
-                    if sc:
-                        jobs = [(s.metric_cache, anchors[n_anchors], cfg.ep_mode) for s in sc]
-                        w.add(split, sc, {n_anchors: data.pool_map(pool, data.targets_job, jobs,
-                                                                    f"S_star {u.name[:30]} N={n_anchors}")})
-                        counts[split] += len(sc)
+        try:
+            # forkserver, not fork: cv2 may already run threads in this process (camera images)
+            with data.worker_pool(cfg.workers, start="forkserver") as pool:
+                for split, us in units.items():
+                    done, cap = w.done.get(split, set()), splits[split].get("max_scenes")
+                    counts[split] = len(done)
+                    for u in tqdm(us, desc=f"{kind} {split}", unit="log"):
+                        if cap and counts[split] >= cap:
+                            break
+                        sc = u.load(done)[:cap - counts[split] if cap else None]
+                        if sc:
+                            jobs = [(s.metric_cache, anchors[n_anchors], cfg.ep_mode) for s in sc]
+                            w.add(split, sc, {n_anchors: data.pool_map(pool, data.targets_job, jobs,
+                                                                        f"S_star {u.name[:30]} N={n_anchors}")})
+                            counts[split] += len(sc)
+        except KeyboardInterrupt:
+            raise RuntimeError(f"conversion of {kind} {src_root} interrupted; its complete shards are kept in "
+                               f"{w.dir}: run the same command again to continue") from None
         line = report.line(f"{kind} {src_root}") + f"; details in {root / 'skipped.tsv'}"
         print(line)
         empty = [sp for sp, c in counts.items() if not c]

@@ -339,8 +339,8 @@ def test_nothing_readable_is_one_line_and_keeps_the_old_cache(two_logs, tmp_path
 
 
 def test_interrupted_conversion_resumes_to_the_same_cache(two_logs, tmp_path, monkeypatch):
-    """A conversion stopped half-way (Ctrl-C) keeps its complete shards; run again, it converts only the rest and ends
-    with the cache an uninterrupted run writes."""
+    """A conversion stopped half-way (Ctrl-C: one line saying so) keeps its complete shards; run again, it converts
+    only the rest and ends with the cache an uninterrupted run writes."""
     a, b, maps = two_logs
     write_tree(tmp_path, a, b)
     kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.static_maps(maps))
@@ -355,7 +355,8 @@ def test_interrupted_conversion_resumes_to_the_same_cache(two_logs, tmp_path, mo
             raise KeyboardInterrupt
         return convert(*args, **kwargs)
     monkeypatch.setattr(real, "scene_from_window", stop_at_the_fifth)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(RuntimeError, match="interrupted; its complete shards are kept in .*cache.building: run the "
+                       "same command again to continue"):
         real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
     building = tmp_path / "cache.building" / "test"                        # log_a's 3 scenes: one shard of 2
     assert sorted(f.name for f in building.iterdir()) == ["S_star_4.part_000.npy", "shard_000.npz"]
@@ -640,7 +641,8 @@ REAL_CASES = [
      (SN_FILE, "not a readable ScenarioNet scenario pickle")),
     ("sn_not_a_scenario", lambda d, n: (n / SN_FILE).write_bytes(pickle.dumps({"id": "x"})), "unreadable_log",
      (SN_FILE, "not a ScenarioNet scenario of the expected layout (KeyError")),
-    ("sn_index_file", lambda d, n: (n / "dataset_summary.pkl").write_bytes(pickle.dumps({})), "scenarionet_index", None),
+    ("sn_index_file", lambda d, n: (n / "dataset_summary.pkl").write_bytes(pickle.dumps({})), "scenarionet_index",
+     None),
     ("sn_other_file", lambda d, n: (n / "README.txt").write_text("x"), "not_a_scenario", None),
 ]
 
