@@ -1038,6 +1038,11 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
         fallback = Path(os.environ.get("OPENSCENE_DATA_ROOT", "")) / "sensor_blobs" / split
         return export_units(export, name, cfg, report, holdout,
                             sensor_root or (blobs if blobs.is_dir() else fallback))
+    folder = root / "navsim_logs" / split
+    logs = sorted(folder.glob("*.pkl")) if folder.is_dir() else []
+    if not logs:
+        raise FileNotFoundError(f"no OpenScene logs in {folder} and no navsim_bridge.py export in "
+                                f"{' or '.join(map(str, cand + [root]))} (set --navsim_root / OPENSCENE_DATA_ROOT)")
     filt = dict(SCENE_FILTER, **(read_scene_filter(scene_filter) if scene_filter else {}))
     if frame_interval is not None:
         filt["frame_interval"] = frame_interval
@@ -1047,15 +1052,13 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
         raise LogFormatError(f"{scene_filter}: {filt['num_history_frames']} history / {filt['num_future_frames']} "
                              f"future frames; our scenes need {HIST} / 10 (a split without futures is for "
                              "submissions only: navsim_bridge.py submission)")
-    folder = root / "navsim_logs" / split
-    logs = sorted(folder.glob("*.pkl")) if folder.is_dir() else []
     if filt["log_names"] is not None:
         logs = [p for p in logs if p.stem in set(filt["log_names"])]
     part = held_out([p.stem for p in logs], holdout)
     logs = [p for p in logs if p.stem in part]
     if not logs:
-        raise FileNotFoundError(f"no OpenScene logs in {folder} and no navsim_bridge.py export in "
-                                f"{' or '.join(map(str, cand + [root]))} (set --navsim_root / OPENSCENE_DATA_ROOT)")
+        raise FileNotFoundError(f"no log of {folder} is in the scene filter {scene_filter} (log_names) or in this "
+                                f"part of the split (holdout {holdout})")
     keep = set(filt["tokens"]) if filt["tokens"] is not None else None
     sensor_root = sensor_root or (root / "sensor_blobs" / split if sensors and cfg.image_hw else None)
     maps = {}
