@@ -7,7 +7,6 @@ start-up leaves its run folder as it was, and a rebuild removes only the folders
 All on one tiny cache (8 / 2 / 2 scenes, 32 anchors) and a tiny 1-epoch model, in this process (`main([...])` raises
 SystemExit); two real processes check the exit status as a shell sees it."""
 import hashlib
-import importlib.util
 import json
 import os
 import shutil
@@ -132,7 +131,6 @@ FLAG_CASES = [  # script, flags, what the one line says
     ("finetune", ["--loss.sup", "bogus"], "invalid choice: 'bogus'"),
     ("finetune", ["--loss.set_rule", "bogus"], "invalid choice: 'bogus'"),
     ("finetune", ["--model.w", "nan", "0.5", "0.5", "1"], "--model.w must be a finite number"),
-    ("evaluate", ["--submission_meta", "team,authors"], "--submission_meta takes 5 comma-separated fields"),
     ("data", ["--data.n_train", "0"], "--data.n_train must be >= 1"),
 ]
 
@@ -310,25 +308,9 @@ def ckpt_dir_is_file(w, d):
     return evaluation(w, d / "ck", "--out_dir", d / "res")
 
 
-def submission_without_navsim(w, d):          # (was: the whole evaluation ran, then this error)
-    if importlib.util.find_spec("navsim"):
-        pytest.skip("navsim is installed here")
-    checkpoint(w, d / "ck" / "finetune.pt")                                  # the submission checks come first
-    return evaluation(w, d / "ck", "--submission", d / "sub.pkl", "--out_dir", d / "res")
-
-
-def submission_exists(w, d):                  # a file we cannot prove is an earlier submission of ours
-    (d / "sub.pkl").write_text("mine")
-    return evaluation(w, w / "ck", "--submission", d / "sub.pkl", "--out_dir", d / "res")
-
-
-def submission_without_emplan(w, d):         # was exit 0 with no submission written (no EMPlan row)
-    return evaluation(w, w / "ck", "--submission", d / "sub.pkl", "--out_dir", d / "res")
-
-
-def submission_is_folder(w, d):
-    (d / "sub").mkdir()
-    return evaluation(w, w / "ck", "--submission", d / "sub", "--out_dir", d / "res")
+def export_without_emplan(w, d):              # the NAVSIM agent's export needs an EMPlan checkpoint
+    (d / "ck").mkdir()
+    return evaluation(w, d / "ck", "--export", d / "agent.pt", "--out_dir", d / "res")
 
 
 def out_is_folder(w, d):                      # (issue: an epoch trained, then the save raised)
@@ -425,10 +407,7 @@ PATH_CASES = [  # script, setup, status, what the one line says
     ("evaluate", truncated_checkpoint, 1, "is corrupt or truncated"),
     ("evaluate", ckpt_dir_is_file, 1, "is a file, not a folder of checkpoints"),
     # finished work thrown away before: each is refused before any work
-    ("evaluate", submission_without_navsim, 1, "--submission needs navsim"),
-    ("evaluate", submission_without_emplan, 1, "--submission writes EMPlan's plans, but"),
-    ("evaluate", submission_is_folder, 1, "is a folder; name the file"),
-    ("evaluate", submission_exists, 1, "sub.pkl exists; nothing was changed"),
+    ("evaluate", export_without_emplan, 1, "--export: no finetune.pt or pretrain.pt in"),
     ("pretrain", out_is_folder, 1, "is a folder; name the file"),
     ("finetune", finetune_out_is_folder, 1, "is a folder; name the file"),
     ("pretrain", out_is_user_file, 1, "exists and is not a checkpoint of ours"),

@@ -21,11 +21,10 @@ import finetune  # noqa: E402
 import losses  # noqa: E402
 import model  # noqa: E402
 import pretrain  # noqa: E402
-import scorer  # noqa: E402
 
 # the pipeline, bottom to top (README "Files"): a file may import only files of a lower layer
-LAYERS = [{"config"}, {"simulation", "geometry", "comfort"}, {"scorer", "model"}, {"world", "losses"}, {"data"},
-          {"real"}, {"common"},
+LAYERS = [{"config"}, {"simulation", "geometry", "comfort"}, {"scorer", "model"}, {"world", "losses", "navsim_bridge"},
+          {"data"}, {"real"}, {"common"},
           {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
 
