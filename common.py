@@ -422,14 +422,14 @@ def summarise(results):
 
 
 @torch.no_grad()
-def predict(net, dataset, device, keys=("plan",)):
+def predict(net, dataset, device, keys=("plan",), desc=None):
     """Run a model over a split in order. keys: "plan" (B, 8, 3) chosen trajectory, and for EMPlan "V_hat" (B, N, 8, 3)
-    and "R" (B, N). Returns {key: numpy array over the split}."""
+    and "R" (B, N). Returns {key: numpy array over the split}. desc: a progress bar with this label."""
     net.eval()
     n_anchors = getattr(net.cfg, "n_anchors", 256) if net.cfg.variant == "emplan" else 1
     loader = torch.utils.data.DataLoader(dataset, batch_size=max(1, 32 * 256 // max(n_anchors, 256)), shuffle=False)
     outs = {k: [] for k in keys}
-    for batch in loader:
+    for batch in tqdm(loader, desc=desc, leave=False, disable=desc is None):
         batch = to_device(batch, device)
         if keys == ("plan",):
             outs["plan"].append(net.plan(batch).cpu())

@@ -389,7 +389,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
       candidates with NC and DAC > 0.5, as Mask_EP), and the expected calibration error;
     - calibration: the reliability table of each head on the candidates it scores;
     - offsets: winner ADE raw -> refined, min-ADE over the vocabulary, how often the chosen anchor is the winner."""
-    out = predict(net, dataset, device, keys=("V_hat", "R", "S_im_logits", "S_sim_logits"))
+    out = predict(net, dataset, device, keys=("V_hat", "R", "S_im_logits", "S_sim_logits"), desc="planning")
     V_hat, R, S_im, S_sim = out["V_hat"], out["R"], out["S_im_logits"], out["S_sim_logits"]
     V = net.V.detach().cpu().numpy()                                           # (N, 8, 3)
     S_ref = np.nan_to_num(np.stack([r.subscores() for r in score_many([s.metric_cache for s in scenes], V_hat,
@@ -718,8 +718,8 @@ def main(argv=None):
         if ckpt_path in cache:
             return cache[ckpt_path]
         net, ckpt = load_checkpoint(ckpt_path, device)
-        plans = predict(net, dataset, device)["plan"]                         # (n, 8, 3)
-        res = score_many(caches, plans[:, None], cfg.workers, robust=True)
+        plans = predict(net, dataset, device, desc=f"planning {csv_name}")["plan"]   # (n, 8, 3)
+        res = score_many(caches, plans[:, None], cfg.workers, desc=f"scoring {csv_name}", robust=True)
         report_invalid(csv_name, tokens, plans, res, {}, invalid_log)
         scorer.write_csv(out / "csv" / f"{csv_name}.csv", tokens, res)
         cache[ckpt_path] = (summarise(res), np.array([float(r.score[0]) for r in res]), plans, net)
@@ -743,7 +743,7 @@ def main(argv=None):
             continue
         if not how.endswith(".pt"):
             plans, failed = rule_plans(how, scenes, anchors)
-            res = score_many(caches, plans[:, None], cfg.workers, robust=True)
+            res = score_many(caches, plans[:, None], cfg.workers, desc=f"scoring {name}", robust=True)
             report_invalid(slug(name), tokens, plans, res, failed, invalid_log)
             scorer.write_csv(out / "csv" / f"{slug(name)}.csv", tokens, res)
             summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
