@@ -37,7 +37,8 @@ from config import arg, nested, parse_config
 from scorer import MetricCache
 from world import FAMILIES
 
-FORMAT_VERSION = 3                                       # of the files below; a cache of another version is refused
+FORMAT_VERSION = 4                                       # of the files below; a cache of another version is refused
+# (4: metric caches with traffic lights and the ego's past, the test split's scenes 0.5 s earlier: NAVSIM v2 inputs)
 KIND = "emplan dataset cache"                            # meta.json's marker: only a folder holding it is ever replaced
 SPLITS = {"train": 1, "val": 2, "test": 3}               # disjoint seed streams
 POOL = 4                                                 # the seed stream of the anchors' pool of expert futures
@@ -62,6 +63,9 @@ class DataConfig:
     heading_scale: float = arg(1.0, "k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE", lo=0.0)
     ep_mode: str = arg("pairwise", "EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token",
                        choices=("pairwise", "batch"))
+    metric: str = arg("v1.1", "the score of the anchor targets S*_sim: v1.1 PDMS (the paper's) | v2 EPDMS sub-scores "
+                              "(human filter with the expert, no previous frame) mapped onto the five heads: NC, "
+                              "DAC * DDC * TLC, EP, TTC, (LK + HC) / 2", choices=("v1.1", "v2"))
     shard_size: int = arg(256, "scenes per shard file", lo=1)
     workers: int = arg(0, "processes (0 = all cores); does not change the data", lo=0)
 
@@ -79,11 +83,16 @@ class Scene:
     bev: np.ndarray              # (Hb, Wb) uint8 TransFuser 7 classes, row = forward, col = left(+)
     metric_cache: MetricCache
     sensor_dependent: bool       # expert behaviour depends on something only sensors show
+    previous: Optional["Scene"] = None   # the same scene 0.5 s earlier, in its own frame (test split; NAVSIM v2's EC)
 
 
-def build_scene(cfg, rng, token) -> Scene:
-    """One scene of the synthetic world (world.build_scene) in the Scene format."""
-    return Scene(**world.build_scene(cfg, rng, token))
+def build_scene(cfg, rng, token, previous=False) -> Scene:
+    """One scene of the synthetic world (world.build_scene) in the Scene format; previous: with the scene 0.5 s
+    earlier as its own Scene (its ego, in the current frame, is the current metric cache's past_ego_states[-1])."""
+    parts = world.build_scene(cfg, rng, token, previous=previous)
+    if previous:
+        parts["previous"] = Scene(**parts["previous"])
+    return Scene(**parts)
 
 
 # ----------------------------------------------------------------------------- anchors: k-means++ over expert futures
@@ -129,9 +138,22 @@ def fit_anchors(experts, n, heading_scale=1.0, seed=0):
 
 # ----------------------------------------------------------------------------- scenes and their anchor targets
 
-def anchor_targets(cache, anchors, ep_mode="pairwise"):
-    """S*_sim (N, 5): NC, DAC, EP, TTC, C of every anchor, scored like a NAVSIM token (scorer.score)."""
-    return scorer.score(cache, anchors, ep_mode).subscores().astype(np.float32)
+def anchor_targets(cache, anchors, ep_mode="pairwise", metric="v1.1", human=None):
+    """S*_sim (N, 5): NC, DAC, EP, TTC, C of every anchor, scored like a NAVSIM token (scorer.score). metric="v2":
+    NAVSIM v2's sub-scores with the human filter (human: the expert's future; no previous frame, so no EC) in the
+    model's five heads (heads_from_v2)."""
+    if metric == "v1.1":
+        return scorer.score(cache, anchors, ep_mode).subscores().astype(np.float32)
+    return heads_from_v2(scorer.score(cache, anchors, ep_mode, version="v2", human=human).subscores())
+
+
+def heads_from_v2(S):
+    """(K, 9) v2 sub-scores (scorer.METRICS_V2) -> (K, 5) targets of the heads NC, DAC, EP, TTC, C, following how
+    EPDMS aggregates them: the other multiplicative metrics join DAC (DAC * DDC * TLC, so log S_DAC of Eq. (6) adds
+    their logs, as the product does), EP and TTC stay, and the comfort head takes the two weighted 0/1 terms LK and
+    HC, which EPDMS weighs equally ((LK + HC) / 2; EPDMS gives them 4 of 14 where Eq. (6) gives C 2 of 12)."""
+    nc, dac, ddc, tlc, ep, ttc, lk, hc = (S[:, j] for j in range(8))
+    return np.stack([nc, dac * ddc * tlc, ep, ttc, (lk + hc) / 2], -1).astype(np.float32)
 
 
 def targets_job(job):
@@ -162,11 +184,16 @@ def make_scene(job):
     navtest's filtering, a draw whose expert does not score NC = DAC = 1 is replaced by the next sub-seed."""
     cfg, split, i, anchors = job
     for attempt in range(50):
-        sc = build_scene(cfg, np.random.default_rng([cfg.seed, SPLITS[split], i, attempt]), _token(cfg, split, i))
+        sc = build_scene(cfg, np.random.default_rng([cfg.seed, SPLITS[split], i, attempt]), _token(cfg, split, i),
+                         previous=split == "test")                           # the test split's previous frames
         sc.metric_cache.reference = scorer.pdm_closed(sc.metric_cache)
         r = scorer.score(sc.metric_cache, sc.expert[None])
         if r.no_at_fault_collisions[0] == 1 and r.drivable_area_compliance[0] == 1:
-            return sc, attempt, None if anchors is None else anchor_targets(sc.metric_cache, anchors, cfg.ep_mode)
+            if sc.previous is not None:                                      # PDM-Closed's plan 0.5 s earlier
+                sc.previous.metric_cache.reference = scorer.pdm_closed(sc.previous.metric_cache)
+            S = None if anchors is None else anchor_targets(sc.metric_cache, anchors, cfg.ep_mode, cfg.metric,
+                                                            sc.expert)
+            return sc, attempt, S
     raise RuntimeError(f"scene {split}/{i}: no valid expert in 50 draws")
 
 
@@ -409,7 +436,17 @@ class CacheWriter:
                       sensor_dependent=np.array([s.sensor_dependent for s in part]))
         if part[0].camera is not None:
             arrays["camera"] = np.stack([s.camera for s in part])
-        light = [{**s.__dict__, "camera": None, "bev": None} for s in part]      # plain dicts: no __main__ classes
+        prev = [s.previous for s in part]
+        if prev[0] is not None:                                              # the scenes 0.5 s earlier (test split)
+            arrays.update(prev_bev=np.stack([p.bev for p in prev]),
+                          prev_expert=np.stack([p.expert for p in prev]).astype(np.float32),
+                          prev_status=np.stack([np.r_[p.command, p.velocity, p.acceleration] for p in prev])
+                          .astype(np.float32))
+            if prev[0].camera is not None:
+                arrays["prev_camera"] = np.stack([p.camera for p in prev])
+        light = [{**s.__dict__, "camera": None, "bev": None,                   # plain dicts: no __main__ classes
+                  "previous": None if s.previous is None else {**s.previous.__dict__, "camera": None, "bev": None}}
+                 for s in part]
         arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
         _write(self.dir / split / f"shard_{j:03d}.npz", dict(format=FORMAT_VERSION, config=self.config), **arrays)
 
@@ -489,8 +526,8 @@ def build_cache(cfg: DataConfig, n_anchors: Optional[int] = 256, targets: bool =
         times["anchors"], t = round(time.time() - t, 1), time.time()
         S = {}
         if A is not None:
-            S = {n_anchors: pool_map(pool, targets_job, [(s.metric_cache, A, cfg.ep_mode) for s in train],
-                                     f"S_star train N={n_anchors}")}
+            S = {n_anchors: pool_map(pool, targets_job, [(s.metric_cache, A, cfg.ep_mode, cfg.metric, s.expert)
+                                                         for s in train], f"S_star train N={n_anchors}")}
         w.add("train", train, S)
         times["S_star_train"] = round(time.time() - t, 1)
         for split in ("val", "test"):
@@ -531,7 +568,8 @@ def add_missing(root, n_anchors, targets, workers):
         for split in SPLITS:
             if split in have:
                 continue
-            jobs = [(s.metric_cache, A, cfg["ep_mode"]) for s in load_scenes(root, split)]
+            jobs = [(s.metric_cache, A, cfg["ep_mode"], cfg.get("metric", "v1.1"), s.expert)
+                    for s in load_scenes(root, split)]
             print(f"{root}/{split}: computing anchor targets for N={n_anchors} (once)")
             write_targets(root, split, n_anchors, np.stack(pool_map(pool, targets_job, jobs,
                                                                     f"S_star {split} N={n_anchors}")), cfg)
@@ -574,7 +612,12 @@ def load_scenes(root, split) -> List[Scene]:
             raise CacheError(f"{f}: corrupt scene records ({type(e).__name__}); delete the folder {root} and rebuild "
                              "it with `python data.py`") from None
         for j, d in enumerate(light):
-            out.append(Scene(**{**d, "camera": z["camera"][j] if "camera" in z else None, "bev": z["bev"][j]}))
+            prev = d.get("previous")
+            if prev is not None:
+                prev = Scene(**{**prev, "camera": z["prev_camera"][j] if "prev_camera" in z else None,
+                                "bev": z["prev_bev"][j]})
+            out.append(Scene(**{**d, "camera": z["camera"][j] if "camera" in z else None, "bev": z["bev"][j],
+                                "previous": prev}))
     return out
 
 
@@ -590,14 +633,21 @@ def load_targets(root, split, n_anchors=256) -> np.ndarray:
 
 class SceneDataset(torch.utils.data.Dataset):
     """Tensors of one split for the model: camera (3, H, W) in [0, 1] (if the cache has cameras), bev (Hb, Wb) int64,
-    status (8,) = command, velocity, acceleration, expert (8, 3), index; S_star (N, 5) when n_anchors is given."""
+    status (8,) = command, velocity, acceleration, expert (8, 3), index; S_star (N, 5) when n_anchors is given.
+    previous=True: the same scenes 0.5 s earlier (camera, bev, status, expert of the previous frame; the test split
+    of a synthetic cache), so a planner can plan there too (NAVSIM v2's extended comfort)."""
 
-    def __init__(self, root, split, n_anchors: Optional[int] = None):
+    def __init__(self, root, split, n_anchors: Optional[int] = None, previous: bool = False):
         meta, shards = _shards(root, split)
+        if previous and "prev_bev" not in shards[0]:
+            raise CacheError(f"{root}/{split}: no scenes 0.5 s earlier in this cache (only the test split of a "
+                             "synthetic cache has them)")
+        pre = "prev_" if previous else ""
 
         def cat(k):
             return np.concatenate([z[k] for z in shards]) if k in shards[0] else None
-        self.camera, self.bev, self.status, self.expert = cat("camera"), cat("bev"), cat("status"), cat("expert")
+        self.camera, self.bev, self.status = cat(pre + "camera"), cat(pre + "bev"), cat(pre + "status")
+        self.expert = cat(pre + "expert")
         self.family = cat("family")
         self.S_star = load_targets(root, split, n_anchors) if n_anchors else None
         if self.S_star is not None and self.S_star.shape != (len(self.bev), n_anchors, 5):

@@ -4,7 +4,8 @@
 
 A small lane graph (roads = a reference line with parallel lanes; junctions = a box with lane connectors), ten scenario
 families on it, other agents as non-reactive IDM path followers (as in NAVSIM's log replay), a privileged IDM expert
-that sees the agents' true futures, three front pinhole cameras and the TransFuser BEV raster. NAVSIM conventions
+that sees the agents' true futures, three front pinhole cameras and the TransFuser BEV raster; for NAVSIM v2 also
+the traffic lights of the lane connectors, the ego's 2 Hz past and (test split) the scene 0.5 s earlier. NAVSIM conventions
 (navsim/common/dataclasses.py): local frame at the current rear axle, x forward, y left, heading CCW in radians; 2 Hz frames.
 """
 from dataclasses import dataclass
@@ -89,7 +90,7 @@ WHITE, YELLOW = (235, 235, 235), (230, 190, 40)
 
 class Map:
     def __init__(self):
-        self.lanes = {}        # id -> dict(pts (P,3) travel direction, w, kind LANE|LANE_CONNECTOR, group)
+        self.lanes = {}        # id -> dict(pts (P,3) travel direction, w, kind LANE|LANE_CONNECTOR, group[, light])
         self.drivable = []     # (polygon, ROADBLOCK|INTERSECTION)
         self.walkways = []     # polygons
         self.ground = []       # (polygon, rgb) drawn in order for the cameras
@@ -161,7 +162,8 @@ def junction(M, arms, n_ew, n_ns, w, r, skew, length=150.0):
                 P = [p0[:2], p0[:2] + c * d0, p0[:2] + 2 * c * d0, p3[:2] - 2 * c * d3, p3[:2] - c * d3, p3[:2]]
                 tb = np.linspace(0, 1, 80)[:, None]
                 curve = sum(comb(5, m) * (1 - tb) ** (5 - m) * tb ** m * P[m] for m in range(6))
-                M.lanes[f"c_{a}{i}_{b}{j}"] = dict(pts=resample(curve), w=w, kind="LANE_CONNECTOR", group=f"c_{a}_{b}")
+                M.lanes[f"c_{a}{i}_{b}{j}"] = dict(pts=resample(curve), w=w, kind="LANE_CONNECTOR", group=f"c_{a}_{b}",
+                                                   light=a)                 # the signal of its arm controls it
 
 
 def route(M, lane_ids):
@@ -628,11 +630,14 @@ def driving_command(centerline, distance=20.0, lateral=2.0):
     return np.eye(4, dtype=np.float32)[0 if y >= lateral else 2 if y <= -lateral else 1]
 
 
-def build_scene(cfg, rng, token, expert_only=False):
+def build_scene(cfg, rng, token, expert_only=False, previous=False):
     """One scene drawn with rng: its parts keyed by the fields of data.Scene (data.build_scene wraps them), so the
     world needs nothing from data.py. cfg: anything with image_hw (None: no cameras), bev_hw, bev_res.
     expert_only: only the expert's future (8, 3) in its rear-axle frame (the anchors' pool: no map polygons,
-    sensors, metric cache or expert check)."""
+    sensors, metric cache or expert check). previous: also the same scene seen 0.5 s earlier (key "previous", the
+    same parts in the rear-axle frame of t = -0.5 s), for NAVSIM v2's two-frame extended comfort. Everything after
+    the draws below is computed from the simulation, so the previous frame, the lights and the ego's past take
+    nothing from rng and leave the rest of the scene as it was."""
     names, p = list(FAMILIES), np.array(list(FAMILIES.values()))
     fam = str(rng.choice(names, p=p / p.sum()))
     M, ego, ents, limit, red = (junction_world if "junction" in fam or fam == "red_light" else road_world)(rng, fam)
@@ -645,35 +650,74 @@ def build_scene(cfg, rng, token, expert_only=False):
     prm = dict(v_des=limit * rng.uniform(0.9, 1.05), T=rng.uniform(1.0, 1.6), a_max=rng.uniform(1.3, 2.0),
                b=rng.uniform(2.0, 3.0), red_s=ego["red_s"])                   # human variation
     EX, EV, EA = drive(path, ego["s"], ego["v"], prm, X, V, ents)
-    pose0 = EX[I0]
     if expert_only:
-        return to_local(EX[I0 + K: I0 + 8 * K + 1: K], pose0)
+        return to_local(EX[I0 + K: I0 + 8 * K + 1: K], EX[I0])
     _, EVb, _ = drive(path, ego["s"], ego["v"], prm, X, V, ents, blind=True)
-    # route centerline: the route lanes from the lane that holds the rear axle at t = 0
+    sim = dict(token=token, M=M, ego=ego, ents=ents, limit=limit, red=red, X=X, V=V, EX=EX, EV=EV, EA=EA, base=base,
+               lc=lc)
+    out = observe(cfg, sim, I0, token)
+    expert = out["expert"]
+    dep = np.abs(EV[I0:I0 + 8 * K + 1] - EVb[I0:I0 + 8 * K + 1]).max() > 1.0 or np.abs(expert[:, 1]).max() > 1.0
+    out.update(family=fam, sensor_dependent=bool(dep))
+    if previous:                                    # the same world one 2 Hz frame earlier (NAVSIM's previous token)
+        out["previous"] = dict(observe(cfg, sim, I0 - K, f"{token}_prev"), family=fam, sensor_dependent=bool(dep))
+    return out
+
+
+def ego_state(sim, j, pose):
+    """The expert's state (7,) at simulation step j, laid out like MetricCache.ego: rear-axle pose in the frame of
+    pose, speed, 0, acceleration, lateral acceleration = speed * yaw rate (central difference, one-sided at T0)."""
+    EX, EV, EA = sim["EX"], sim["EV"], sim["EA"]
+    lo, hi = max(j - 1, 0), min(j + 1, len(TT) - 1)
+    yaw_rate = np.angle(np.exp(1j * (EX[hi, 2] - EX[lo, 2]))) / ((hi - lo) * DT)
+    return np.r_[to_local(EX[j][None], pose)[0], EV[j], 0.0, EA[j], EV[j] * yaw_rate]
+
+
+def light_states(M, lanes):
+    """The signalised lane connectors: every connector of a junction leaves an arm with a light. Returns their ids,
+    polygons (from lanes, in its frame) and red flags (L, 11) per keyframe 0..5 s: a light holds its state for the
+    whole scene, and the two axes alternate (cross traffic flows while the ego's light is red)."""
+    red = {L["group"]: L["red"] for L in M.lights}
+    ids = [i for i, L in M.lanes.items() if L.get("light") in red]
+    flags = np.array([[red[M.lanes[i]["light"]]] * 11 for i in ids], bool).reshape(-1, 11)
+    return ids, [lanes[i] for i in ids], flags
+
+
+def observe(cfg, sim, i, token):
+    """The NAVSIM sample seen at simulation step i (I0: the current frame t = 0), everything in the expert's rear-axle
+    frame at that step: ego history and status, the expert's future, the metric cache (objects within 100 m over
+    11 keyframes from step i, lights, the ego's 2 Hz past), the camera strip and the BEV."""
+    M, ego, ents, X, V, EX, EV, EA = (sim[k] for k in ("M", "ego", "ents", "X", "V", "EX", "EV", "EA"))
+    base, lc, red = sim["base"], sim["lc"], sim["red"]
+    pose0 = EX[i]
+    # route centerline: the route lanes from the lane that holds the rear axle at step i
     q = int(np.argmin(np.hypot(*(base[:, :2] - pose0[:2]).T)))
     dl = lc[-1] if lc is not None and abs(to_local(pose0[None], base[q])[0, 1]) > abs(lc[-1]) / 2 else 0.0
     cl_w = resample(offset(base, dl))
     q = int(np.argmin(np.hypot(*(cl_w[:, :2] - pose0[:2]).T)))
     centerline = to_local(cl_w[max(0, q - 30): q + 200], pose0)
     # objects within 100 m: 11 keyframes 0..5 s at 2 Hz, centre boxes and velocities in the local frame
-    keep = [m for m in range(len(ents)) if np.hypot(*(X[m, I0, :2] - pose0[:2])) < 100]
-    kf = I0 + K * np.arange(11)
+    keep = [m for m in range(len(ents)) if np.hypot(*(X[m, i, :2] - pose0[:2])) < 100]
+    kf = i + K * np.arange(11)
     boxes = np.zeros((len(keep), 11, 7))
     for r, m in enumerate(keep):
         loc = to_local(X[m, kf], pose0)
         boxes[r] = np.c_[loc, np.full(11, ents[m].l), np.full(11, ents[m].w), V[m, kf, None] * np.stack([np.cos(loc[:, 2]), np.sin(loc[:, 2])], 1)]
-    lanes = {i: to_local(lane_polygon(L), pose0) for i, L in M.lanes.items()}
-    groups = {M.lanes[i]["group"] for i in ego["ids"]} | ({M.lanes[ego["ids"][0]]["group"]})
-    yaw_rate = np.angle(np.exp(1j * (EX[I0 + 1, 2] - EX[I0 - 1, 2]))) / (2 * DT)
+    lanes = {j: to_local(lane_polygon(L), pose0) for j, L in M.lanes.items()}
+    groups = {M.lanes[j]["group"] for j in ego["ids"]} | ({M.lanes[ego["ids"][0]]["group"]})
+    yaw_rate = np.angle(np.exp(1j * (EX[i + 1, 2] - EX[i - 1, 2]))) / (2 * DT)
+    light_ids, light_polygons, light_red = light_states(M, lanes)
     cache = MetricCache(
-        ego=np.array([0, 0, 0, EV[I0], 0, EA[I0], EV[I0] * yaw_rate]),
-        obj_tokens=[f"{token}_{m}" for m in keep], obj_types=[ents[m].kind for m in keep], obj_boxes=boxes,
+        ego=np.array([0, 0, 0, EV[i], 0, EA[i], EV[i] * yaw_rate]),
+        obj_tokens=[f"{sim['token']}_{m}" for m in keep], obj_types=[ents[m].kind for m in keep], obj_boxes=boxes,
         obj_present=np.ones((len(keep), 11), bool),
         drivable_polygons=[to_local(p, pose0) for p, _ in M.drivable], drivable_types=[t for _, t in M.drivable],
-        lane_polygons=list(lanes.values()), lane_ids=list(lanes), route_lane_ids=[i for i in M.lanes if M.lanes[i]["group"] in groups],
-        centerline=centerline, speed_limit=float(limit),
-        red_light_polygons=[lanes[i] for i in M.lanes if red and M.lanes[i]["group"] == M.lanes[ego["ids"][1]]["group"]])
-    # sensors at t = 0
+        lane_polygons=list(lanes.values()), lane_ids=list(lanes), route_lane_ids=[j for j in M.lanes if M.lanes[j]["group"] in groups],
+        centerline=centerline, speed_limit=float(sim["limit"]),
+        red_light_polygons=[lanes[j] for j in M.lanes if red and M.lanes[j]["group"] == M.lanes[ego["ids"][1]]["group"]],
+        light_lane_ids=light_ids, light_polygons=light_polygons, light_red=light_red,
+        past_ego_states=np.stack([ego_state(sim, j, pose0) for j in (i - 3 * K, i - 2 * K, i - K)]))  # -1.5, -1.0, -0.5 s
+    # sensors at step i
     near = [(g, c) for g, c in M.ground if np.abs(g[0] - pose0[:2]).max() < 160]
     cut = np.cumsum([len(g) for g, _ in near])[:-1]
     ground = list(zip(np.split(to_local(np.concatenate([g for g, _ in near]), pose0), cut), [c for _, c in near]))
@@ -682,11 +726,10 @@ def build_scene(cfg, rng, token, expert_only=False):
         x, y = to_local(L["xy"][None], pose0)[0]
         objs.append((x, y, L["h"] + np.pi - pose0[2], 0.5, 1.0, 4.6, 5.8, (40, 40, 40), (255, 30, 30) if L["red"] else (40, 220, 80)))
     camera = render_cameras(ground, objs, cfg.image_hw) if cfg.image_hw else None
-    bev = render_bev([lanes[i] for i in M.lanes], [to_local(p, pose0) for p, t in M.drivable if t == "INTERSECTION"],
+    bev = render_bev([lanes[j] for j in M.lanes], [to_local(p, pose0) for p, t in M.drivable if t == "INTERSECTION"],
                      [to_local(p, pose0) for p in M.walkways], [to_local(L["pts"], pose0) for L in M.lanes.values()],
                      boxes[:, 0], cache.obj_types, cfg.bev_hw, cfg.bev_res)
-    expert = to_local(EX[I0 + K: I0 + 8 * K + 1: K], pose0)
-    dep = np.abs(EV[I0:I0 + 8 * K + 1] - EVb[I0:I0 + 8 * K + 1]).max() > 1.0 or np.abs(expert[:, 1]).max() > 1.0
-    return dict(token=token, family=fam, ego_history=to_local(EX[I0 - 3 * K: I0 + 1: K], pose0), velocity=np.array([EV[I0], 0.0]),
+    expert = to_local(EX[i + K: i + 8 * K + 1: K], pose0)
+    return dict(token=token, ego_history=to_local(EX[i - 3 * K: i + 1: K], pose0), velocity=np.array([EV[i], 0.0]),
                 acceleration=cache.ego[5:7].copy(), command=driving_command(centerline), expert=expert, camera=camera,
-                bev=bev, metric_cache=cache, sensor_dependent=bool(dep))
+                bev=bev, metric_cache=cache)
