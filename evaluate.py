@@ -67,6 +67,9 @@ class Config:
     submission: str = arg("", "also write NAVSIM's submission pickle of EMPlan's plans here (needs navsim)")
     submission_meta: str = arg("team,authors,email,institution,country",
                                "team_name, authors, email, institution, country / region of the submission")
+    metric: str = arg("pdms", "Table I's score: pdms (NAVSIM v1.1, the paper's) | epdms (NAVSIM v2: Table I in "
+                              "EPDMS -> table1_epdms.md, csv_v2/) | both (both printed); table1.md is always written",
+                      choices=("pdms", "epdms", "both"))
 
     def check(self):
         """NAVSIM's submission pickle takes five metadata fields."""
@@ -543,6 +546,109 @@ def write_submission(path, tokens, trajectories, team_name, authors, email, inst
     return path
 
 
+# ----------------------------------------------------------------------------- Table I in EPDMS (--metric epdms | both)
+
+COLS_V2 = scorer.METRICS_V2 + ("EPDMS",)
+
+
+def score_v2_job(job):
+    """One scene in NAVSIM v2: the plans (R, 8, 3) of every Table I row in one scorer call (one per-scene
+    preparation; pairwise EP keeps the rows independent), the human filter with the logged expert, EC against each
+    row's plan made 0.5 s earlier (previous None: EC missing). A scene the scorer cannot score gets valid=False and
+    the reason in `.reason`, as in the PDMS table."""
+    cache, plans, human, previous = job
+    try:
+        return scorer.score(cache, plans, version="v2", human=human, previous=previous)
+    except Exception as e:  # noqa: BLE001 (one scene's failure is that scene's row, valid=False)
+        nan = np.full(len(plans), np.nan)
+        res = scorer.EPDMResults(*[nan] * 10, np.zeros(len(plans), bool), nan, nan, nan)
+        res.reason = f"scorer failed: {type(e).__name__}: {e}"
+        return res
+
+
+def row_of(res, r):
+    """Candidate r of a scene's EPDMResults as a one-row result (what write_csv and average take per scene)."""
+    arrays = {f.name: getattr(res, f.name)[r:r + 1] for f in dataclasses.fields(res)
+              if isinstance(getattr(res, f.name), np.ndarray)}
+    out = scorer.EPDMResults(**arrays)
+    out.reason = getattr(res, "reason", None)
+    return out
+
+
+def epdms_table(cfg, out, root, scenes, present, memo, anchors, device, log):
+    """Table I in NAVSIM v2's EPDMS, for the rows Table I has (present: name -> (Input, Supervision, Anchor, how,
+    checkpoint paths)). Every row plans on each scene and on the same scene 0.5 s earlier, for the two-frame
+    extended comfort: a checkpoint on the previous observation (camera, BEV, status), Human's previous plan is the
+    logged future from the previous frame, PDM-Closed re-plans on the previous frame's metric cache, Constant
+    Velocity keeps the previous speed, the nearest anchor is the one nearest the previous expert. The human filter
+    uses the logged expert. memo: Table I's {checkpoint: (summary, scores, plans, net)}. Writes
+    <out>/csv_v2/<method>.csv (NAVSIM v2's columns) and <out>/table1_epdms.md; returns the table's text."""
+    t0 = time.time()
+    prev_scenes = [s.previous for s in scenes]
+    has_prev = all(p is not None for p in prev_scenes)
+    try:
+        prev_set = data.SceneDataset(root, cfg.split, previous=True) if has_prev else None
+    except data.CacheError:
+        prev_set, has_prev = None, False
+    runs = []                                                                  # (name, csv name, plans, previous)
+    for name, (inp, sup, anc, how, paths) in present.items():
+        if not how.endswith(".pt"):
+            plans = rule_plans(how, scenes, anchors)[0]
+            prev = rule_plans(how, prev_scenes, anchors)[0] if has_prev else None
+            runs.append((name, slug(name), plans, prev))
+            continue
+        seeded = bool(cfg.seeds) and how in ("pretrain.pt", "finetune.pt")    # Table I's CSV names
+        for p, s in zip(paths, cfg.seeds or [0]):
+            _, _, plans, net = memo[p]
+            prev = predict(net, prev_set, device)["plan"] if has_prev else None
+            runs.append((name, slug(name) + (f"_seed{s}" if seeded else ""), plans, prev))
+    jobs = []
+    for i, sc in enumerate(scenes):
+        plans = np.stack([r[2][i] for r in runs]).astype(np.float64)
+        previous = (sc.metric_cache.past_ego_states[-1], np.stack([r[3][i] for r in runs])) if has_prev else None
+        jobs.append((sc.metric_cache, plans, sc.expert, previous))
+    with data.worker_pool(cfg.workers) as pool:
+        res = data.pool_map(pool, score_v2_job, jobs, "EPDMS")
+    (out / "csv_v2").mkdir(parents=True, exist_ok=True)                       # only now: after the start-up checks
+    tokens, by_name = [s.token for s in scenes], {}
+    for r, (name, csv_name, plans, _) in enumerate(runs):
+        rows = [row_of(x, r) for x in res]
+        report_invalid(f"{csv_name} (EPDMS)", tokens, plans, rows, {}, log)
+        scorer.write_csv(out / "csv_v2" / f"{csv_name}.csv", tokens, rows)
+        by_name.setdefault(name, []).append(scorer.average(rows))
+    table = []
+    for name, (inp, sup, anc, how, paths) in present.items():
+        avgs = by_name[name]
+        vals = [[100 * a[f] for a in avgs] for f in scorer.METRIC_FIELDS_V2 + ("score",)]
+        table.append([name, inp, sup, anc] + [fmt(v) if np.all(np.isfinite(v)) else "-" for v in vals])
+    header = ["Method", "Input", "Supervision", "Anchor"] + [c + " ↑" for c in COLS_V2]
+    notes = [f"Split {cfg.split} of {root}: {len(scenes)} scenes; NAVSIM v2 extended PDM score (scorer.py, version "
+             "v2), in percent: the mean over valid scenes of each sub-score of NAVSIM v2's CSV "
+             f"({out / 'csv_v2'}), EPDMS the mean of the per-scene scores. Human filter with the logged expert; HC "
+             "over the logged past (-1.5, -1.0, -0.5 s, NAVSIM's 2 Hz history)."]
+    if has_prev:
+        notes.append("EC: each method's plan against its own plan on the same scene 0.5 s earlier (checkpoints on the "
+                     "previous observation; Human: the logged future from the previous frame; PDM-Closed re-planned "
+                     "on the previous frame; Constant Velocity at the previous speed; nearest anchor to the previous "
+                     "expert).")
+    else:
+        notes.append(f"EC: not computed (no scenes 0.5 s earlier in {root} / {cfg.split}; only the test split of a "
+                     "synthetic cache has them): its weight is dropped (/ 14), as NAVSIM does without a previous "
+                     "frame.")
+    if cfg.seeds:
+        notes.append(f"EMPlan rows: mean ± std over seeds {list(cfg.seeds)}.")
+    title = "on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "(our benchmark)"
+    text = f"Table I in EPDMS, NAVSIM v2 {title}\n\n{markdown(header, table)}\n\n" + "\n".join(notes) + "\n"
+    write_text(out / "table1_epdms.md", text)
+    print(f"  EPDMS of {len(runs)} rows: {time.time() - t0:.1f} s")
+    return text
+
+
+def slug(name):
+    """A method's CSV name: 'EMPlan w/o FT' -> 'emplan_wo_ft'."""
+    return name.lower().replace(" ", "_").replace("/", "").replace("-", "_")
+
+
 # ----------------------------------------------------------------------------- start-up checks
 
 ROLES = {"ego_mlp.pt": "ego_mlp", "transfuser.pt": "single", "hydra_dense.pt": "dense"}   # other files: EMPlan
@@ -680,7 +786,7 @@ def main(argv=None):
         out = out / "real" if cfg.out_dir == Config().out_dir else out
         if cfg.ckpt_dir == Config().ckpt_dir and Path("checkpoints/real").is_dir():
             ckdir = Path("checkpoints/real")
-    check_writable(out / "csv", out / "figures")
+    check_writable(out / "csv", out / "figures", *([out / "csv_v2"] if cfg.metric != "pdms" else []))
     torch.manual_seed(0)
 
     root = cfg.data_root
@@ -727,11 +833,9 @@ def main(argv=None):
         cache[ckpt_path] = (summarise(res), np.array([float(r.score[0]) for r in res]), plans, net)
         return cache[ckpt_path]
 
-    def slug(name):
-        return name.lower().replace(" ", "_").replace("/", "").replace("-", "_")
-
     # ---- Table I: every method on the same split
     rows, plans_all, scores_all, results_all, seed_scores, missing = [], {}, {}, {}, {}, []
+    present = {}                                                               # name -> its row, for the EPDMS table
     lat, n_invalid = {}, {}
     emplan = next((p for p in seed_paths(ckdir, "pretrain.pt", cfg.seeds)[:1] if p.is_file()), None)
     try:                                                                       # EMPlan's anchors, else the cache's
@@ -773,6 +877,7 @@ def main(argv=None):
         plans_all[name], scores_all[name] = plans, per_scene
         n_invalid[name] = sum(s["n_invalid"] for s in summ)
         rows.append([name, inp, sup, anc] + [fmt([s[c] for s in summ]) for c in COLS])
+        present[name] = (inp, sup, anc, how, paths if how.endswith(".pt") else [])
         print(f"  {name:20s} PDMS {rows[-1][-1]:>12s}  ({time.time() - t0:.1f} s)")
     header = ["Method", "Input", "Supervision", "Anchor"] + [c + " ↑" for c in COLS]
     table1 = markdown(header, rows)
@@ -789,7 +894,10 @@ def main(argv=None):
     title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
     text = f"{title}\n\n{table1}\n\n" + "\n".join(notes) + "\n"
     write_text(out / "table1.md", text)
-    print("\n" + text)
+    if cfg.metric != "epdms":
+        print("\n" + text)
+    if cfg.metric != "pdms":                                                  # Table I in NAVSIM v2's EPDMS
+        print("\n" + epdms_table(cfg, out, root, scenes, present, cache, anchors, device, invalid_log))
     if cfg.source == "real" and cfg.show:
         bad = figure_human_failures(out / "show", scenes, results_all["Human"], cfg.show)
         print(f"human NC or DAC failures ({len(bad)}): {', '.join(scenes[i].token for i in bad)}; PNGs of the first "

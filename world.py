@@ -5,8 +5,9 @@
 A small lane graph (roads = a reference line with parallel lanes; junctions = a box with lane connectors), ten scenario
 families on it, other agents as non-reactive IDM path followers (as in NAVSIM's log replay), a privileged IDM expert
 that sees the agents' true futures, three front pinhole cameras and the TransFuser BEV raster; for NAVSIM v2 also
-the traffic lights of the lane connectors, the ego's 2 Hz past and (test split) the scene 0.5 s earlier. NAVSIM conventions
-(navsim/common/dataclasses.py): local frame at the current rear axle, x forward, y left, heading CCW in radians; 2 Hz frames.
+the traffic lights of the lane connectors, the ego's 2 Hz past and (test split) the scene 0.5 s earlier. NAVSIM
+conventions (navsim/common/dataclasses.py): local frame at the current rear axle, x forward, y left, heading CCW in
+radians; 2 Hz frames.
 """
 from dataclasses import dataclass
 from math import comb
@@ -716,7 +717,7 @@ def observe(cfg, sim, i, token):
         centerline=centerline, speed_limit=float(sim["limit"]),
         red_light_polygons=[lanes[j] for j in M.lanes if red and M.lanes[j]["group"] == M.lanes[ego["ids"][1]]["group"]],
         light_lane_ids=light_ids, light_polygons=light_polygons, light_red=light_red,
-        past_ego_states=np.stack([ego_state(sim, j, pose0) for j in (i - 3 * K, i - 2 * K, i - K)]))  # -1.5, -1.0, -0.5 s
+        past_ego_states=np.stack([ego_state(sim, j, pose0) for j in (i - 3 * K, i - 2 * K, i - K)]))  # -1.5..-0.5 s
     # sensors at step i
     near = [(g, c) for g, c in M.ground if np.abs(g[0] - pose0[:2]).max() < 160]
     cut = np.cumsum([len(g) for g, _ in near])[:-1]

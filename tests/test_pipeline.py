@@ -1,6 +1,7 @@
 """Smoke test of the main job at a tiny budget: pretrain -> finetune -> evaluate, as a user runs them (subprocesses),
 on a tiny synthetic split in a temporary folder. Checks that the checkpoints, a NAVSIM CSV per method and the table
-are produced, that the checkpoint alone rebuilds the model, and that every score is finite."""
+are produced (PDMS and, with --metric both, EPDMS), that the checkpoint alone rebuilds the model, and that every
+score is finite."""
 import csv
 import math
 import subprocess
@@ -32,7 +33,7 @@ def test_pretrain_finetune_evaluate(tmp_path):
     run("pretrain.py", *common, *TINY_DATA, "--variant", "ego_mlp", "--out", str(ck / "ego_mlp.pt"),
         "--run_dir", str(tmp_path / "runs" / "ego_mlp"))
     out3 = run("evaluate.py", "--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--latency_repeats",
-               "2", "--device", "cpu")
+               "2", "--device", "cpu", "--metric", "both")
 
     # checkpoints: resolved config, anchors, RNG states, history; the file alone rebuilds the model
     sys.path.insert(0, str(REPO))
@@ -65,5 +66,21 @@ def test_pretrain_finetune_evaluate(tmp_path):
         nums = [float(x) for x in line.strip("|").split("|")[-6:]]
         assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
     assert "missing TransFuser-like" in table and "--variant single" in table
+    # --metric both: Table I in EPDMS beside it, NAVSIM v2's CSV columns per method, EC from the previous frames
+    for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft", "emplan"):
+        rows = list(csv.reader(open(res / "csv_v2" / f"{method}.csv")))
+        assert rows[0][1:] == ["token", "valid", "no_at_fault_collisions", "drivable_area_compliance",
+                               "driving_direction_compliance", "traffic_light_compliance", "ego_progress",
+                               "time_to_collision_within_bound", "lane_keeping", "history_comfort",
+                               "two_frame_extended_comfort", "score"]
+        assert len(rows) == 1 + 6 + 1 and rows[-1][1] == "average_all_frames"
+        assert all(math.isfinite(float(x)) and 0 <= float(x) <= 1 for r in rows[1:] for x in r[3:]), method
+    table_v2 = (res / "table1_epdms.md").read_text()
+    assert table_v2.splitlines()[2] in out3 and table.splitlines()[2] in out3   # both printed
+    for method in ("Human", "PDM-Closed", "Constant Velocity", "Ego-status MLP", "EMPlan w/o FT", "| EMPlan |"):
+        start = method if method.startswith("|") else f"| {method} |"
+        line = next(l for l in table_v2.splitlines() if l.startswith(start))
+        nums = [float(x) for x in line.strip("|").split("|")[-10:]]
+        assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
     for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png"):
         assert (res / "figures" / fig).stat().st_size > 10_000
