@@ -200,14 +200,14 @@ def paired_ci(a, b, n_boot=10000, seed=0):
     return float(d.mean()), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
 
 
-def comparisons(per_row, pairs):
+def comparisons(per_row, pairs, score="PDMS"):
     """One line per pair (A, B) with both rows present: the paired difference, its CI, and whether A > B holds."""
     lines = []
     for a, b in pairs:
         if a in per_row and b in per_row:
             m, lo, hi = paired_ci(per_row[a], per_row[b])
             verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "not shown (the CI contains 0)")
-            lines.append(f"- {a} − {b}: {m:+.1f} PDMS, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
+            lines.append(f"- {a} − {b}: {m:+.1f} {score}, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
                          f"{per_row[a].shape[1]} scenes, {per_row[a].shape[0]} / {per_row[b].shape[0]} seeds): "
                          f"{a} > {b} {verdict}")
     return lines
@@ -610,12 +610,13 @@ def epdms_table(cfg, out, root, scenes, present, memo, anchors, device, log):
     with data.worker_pool(cfg.workers) as pool:
         res = data.pool_map(pool, score_v2_job, jobs, "EPDMS")
     (out / "csv_v2").mkdir(parents=True, exist_ok=True)                       # only now: after the start-up checks
-    tokens, by_name = [s.token for s in scenes], {}
+    tokens, by_name, per_scene = [s.token for s in scenes], {}, {}
     for r, (name, csv_name, plans, _) in enumerate(runs):
         rows = [row_of(x, r) for x in res]
         report_invalid(f"{csv_name} (EPDMS)", tokens, plans, rows, {}, log)
         scorer.write_csv(out / "csv_v2" / f"{csv_name}.csv", tokens, rows)
         by_name.setdefault(name, []).append(scorer.average(rows))
+        per_scene.setdefault(name, []).append([float(x.score[0]) for x in rows])
     table = []
     for name, (inp, sup, anc, how, paths) in present.items():
         avgs = by_name[name]
@@ -637,6 +638,7 @@ def epdms_table(cfg, out, root, scenes, present, memo, anchors, device, log):
                      "frame.")
     if cfg.seeds:
         notes.append(f"EMPlan rows: mean ± std over seeds {list(cfg.seeds)}.")
+    notes += comparisons({name: np.array(v) for name, v in per_scene.items()}, TABLE1_PAIRS, "EPDMS")
     title = "on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "(our benchmark)"
     text = f"Table I in EPDMS, NAVSIM v2 {title}\n\n{markdown(header, table)}\n\n" + "\n".join(notes) + "\n"
     write_text(out / "table1_epdms.md", text)
