@@ -4,12 +4,13 @@
     python data.py --stats                  # test split: families, commands, PDMS of Human / PDM-Closed / CV
     python data.py --show 8                 # PNGs (camera strip, BEV map, expert) of 8 test scenes
     python data.py --data.n_train 4000      # another size (into another --data.root, or the old cache is rebuilt)
+    python data.py --data.metric v2 --data.root data/synthetic_v2   # S*_sim from NAVSIM v2's sub-scores
 
 Every scene follows NAVSIM conventions (navsim/common/dataclasses.py): the local frame sits at the current rear axle,
 x forward, y left, heading CCW in radians; 4 history poses (-1.5..0 s) and 8 future poses (0.5..4.0 s) at 2 Hz.
 The scenes come from world.py (a lane graph with ten scenario families, IDM agents, a privileged expert, cameras
-and BEV); this file samples them into train / val / test, fits the anchors, scores them with scorer.py and caches
-it all. One writer (`CacheWriter`) writes every cache, synthetic or converted from real logs (real.py): it builds
+and BEV; for NAVSIM v2 traffic lights, the ego's past and, in the test split, each scene 0.5 s earlier); this file
+samples them into train / val / test, fits the anchors, scores them with scorer.py and caches it all. One writer (`CacheWriter`) writes every cache, synthetic or converted from real logs (real.py): it builds
 beside the target folder and swaps the result in only when complete. Readers (`load_*`, `SceneDataset`) never write.
 """
 import contextlib

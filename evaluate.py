@@ -6,13 +6,15 @@
     python evaluate.py --source real        # the real logs of ../shared/real (BEV-input planners of checkpoints/real)
     python evaluate.py --source real --show 12   # + PNGs of the real-log samples where the human fails NC or DAC
     python evaluate.py --diagnose           # why EMPlan picks what it picks: selection decomposition, head AUCs, offsets
+    python evaluate.py --metric both        # Table I also in NAVSIM v2's EPDMS (table1_epdms.md, csv_v2/)
 
 Every method is scored by scorer.py (NAVSIM v1.1 PDM score) on the same split and writes one NAVSIM-format CSV,
 results/csv/<method>.csv (a row per scene and the `average` row). Table columns are NAVSIM's average row in percent:
 the mean over valid scenes of each sub-score, and PDMS = the mean of the per-scene scores (never recombined).
 A method whose checkpoint is missing is listed with the command that trains it.
-Outputs: results/table1.md (+ table2.md, ablations.md), results/csv/, results/figures/{fig3_qualitative,
-fig5_rewards,training_curves}.png; with --source real: results/real/ (and results/real/show/ with --show).
+Outputs: results/table1.md (+ table1_epdms.md, table2.md, ablations.md), results/csv/ (+ csv_v2/),
+results/figures/{fig3_qualitative,fig5_rewards,training_curves}.png; with --source real: results/real/ (and
+results/real/show/ with --show).
 """
 import dataclasses
 import importlib.util
