@@ -10,8 +10,9 @@ Every scene follows NAVSIM conventions (navsim/common/dataclasses.py): the local
 x forward, y left, heading CCW in radians; 4 history poses (-1.5..0 s) and 8 future poses (0.5..4.0 s) at 2 Hz.
 The scenes come from world.py (a lane graph with ten scenario families, IDM agents, a privileged expert, cameras
 and BEV; for NAVSIM v2 traffic lights, the ego's past and, in the test split, each scene 0.5 s earlier); this file
-samples them into train / val / test, fits the anchors, scores them with scorer.py and caches it all. One writer (`CacheWriter`) writes every cache, synthetic or converted from real logs (real.py): it builds
-beside the target folder and swaps the result in only when complete. Readers (`load_*`, `SceneDataset`) never write.
+samples them into train / val / test, fits the anchors, scores them with scorer.py and caches it all. One writer
+(`CacheWriter`) writes every cache, synthetic or converted from real logs (real.py): it builds beside the target
+folder and swaps the result in only when complete. Readers (`load_*`, `SceneDataset`) never write.
 """
 import contextlib
 import ctypes
