@@ -160,7 +160,6 @@ def box_meets_polygon(center, cos, sin, hl, hw, corners, edges):
     """(n,) bool: oriented boxes meet a polygon (touching counts, as shapely `intersects`): a box corner strictly
     inside it, or a polygon edge (a box of half width 0) meeting the box. center (n, 2), cos / sin (n,), corners
     (n, 4, 2), edges (E, 4) of all rings."""
-    n = len(center)
     inside = crossing_inside(corners[..., 0].ravel(), corners[..., 1].ravel(), edges)       # (4n,) corner flags
     hit = inside.view(np.uint32) != 0                                           # 4 flags = one word per box
     a, b = edges[:, :2], edges[:, 2:]
