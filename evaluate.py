@@ -29,6 +29,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 
@@ -390,6 +391,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     - selection: the mean PDMS (%) of the candidate that each rule picks, on the raw anchors and on the refined
       candidates (oracle, the WTA winner = the anchor nearest the expert, argmax S_im, the model's S_im with the true
       sub-scores, the model's R);
+    - swaps: the PDMS of the model's choice with one head replaced by the truth (and the reverse): which head limits;
     - heads: within-scene AUC of each predicted sub-score against the true one of the same candidates (EP on the
       candidates with NC and DAC > 0.5, as Mask_EP), and the expected calibration error;
     - calibration: the reliability table of each head on the candidates it scores;
@@ -422,6 +424,19 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
                  ("the model's S_im + the true sub-scores", P[rows, with_true(S)].mean()),
                  ("the model's R (EMPlan's choice)", P[rows, chosen].mean())]
         selection += [(name, rule, f"{v:.1f}") for rule, v in picks]
+    # which head limits the choice: the model's R with one head's prediction replaced by the truth, and the true
+    # sub-scores with one head's truth replaced by the prediction (refined candidates)
+    P, log_pred = 100 * pdms(S_ref), F.logsigmoid(torch.from_numpy(S_sim))       # (n, N), (n, N, 5)
+    log_true = model_lib.clip_log(torch.from_numpy(S_ref).float(), eps)
+
+    def pdms_of_choice(log_S):
+        return P[rows, model_lib.reward_R(log_im, log_S, net.cfg.w).argmax(-1).numpy()].mean()
+
+    swaps = []
+    for m, metric in enumerate(scorer.METRICS):
+        one_true, one_pred = log_pred.clone(), log_true.clone()
+        one_true[..., m], one_pred[..., m] = log_true[..., m], log_pred[..., m]
+        swaps.append((metric, f"{pdms_of_choice(one_true):.1f}", f"{pdms_of_choice(one_pred):.1f}"))
     heads, calib = [], []
     prob = 1 / (1 + np.exp(-S_sim))                                            # (n, N, 5)
     for m, metric in enumerate(scorer.METRICS):
@@ -441,7 +456,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
                ("chosen candidate is the WTA winner (% of scenes)", f"{100 * (chosen == winner).mean():.1f}"),
                ("mean offset of the chosen candidate (m)", f"{np.linalg.norm((V_hat[rows, chosen] - V[chosen])[..., :2], axis=-1).mean():.3f}"),
                ("mean offset over all candidates (m)", f"{np.linalg.norm((V_hat - V[None])[..., :2], axis=-1).mean():.3f}")]
-    return dict(selection=selection, heads=heads, calibration=calib, offsets=offsets)
+    return dict(selection=selection, swaps=swaps, heads=heads, calibration=calib, offsets=offsets)
 
 
 def diagnosis_text(name, d):
@@ -450,6 +465,10 @@ def diagnosis_text(name, d):
         f"### {name}",
         "Selection: mean PDMS (%) of the candidate each rule picks\n\n" + markdown(["candidates", "rule", "PDMS"],
                                                                                     d["selection"]),
+        "Which head limits the choice: PDMS (%) of the model's R on the refined candidates with one head's "
+        "prediction replaced by the true sub-score, and of the true sub-scores with only that head predicted\n\n"
+        + markdown(["head", "this head true, the others predicted", "this head predicted, the others true"],
+                   d["swaps"]),
         "Sub-score heads: within-scene AUC against the true sub-scores of the raw anchors and of the refined "
         "candidates (scenes with ordered pairs in brackets; EP on NC, DAC > 0.5, as its loss), and the expected "
         "calibration error against the refined candidates\n\n" + markdown(["head", "AUC (raw)", "AUC (refined)", "ECE"], d["heads"]),

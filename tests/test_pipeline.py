@@ -84,3 +84,13 @@ def test_pretrain_finetune_evaluate(tmp_path):
         assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
     for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png"):
         assert (res / "figures" / fig).stat().st_size > 10_000
+    # the diagnosis of both EMPlan checkpoints: every section, the selection rows within [0, 100], the oracle on top
+    out4 = run("evaluate.py", "--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--device", "cpu",
+               "--diagnose")
+    text = (res / "diagnosis.md").read_text()
+    assert text.strip() in out4 and text.count("### ") == 2
+    for section in ("Selection", "Which head limits", "Sub-score heads", "Reliability", "Offsets"):
+        assert text.count(section) == 2, section
+    rows = [l.split("|") for l in text.splitlines() if l.startswith("| raw anchors |")]
+    pdms = [float(r[3]) for r in rows]
+    assert len(rows) == 10 and all(0 <= v <= 100 for v in pdms) and all(pdms[0] >= v for v in pdms[:5])

@@ -1,0 +1,68 @@
+"""evaluate.py's statistics against independent truth: the within-scene AUC against the Mann-Whitney formula and
+brute-force pair counts, the paired bootstrap CI on constructed differences, the PDMS of sub-scores against the
+scorer's own aggregate, and the reliability table's ECE."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import evaluate  # noqa: E402
+import scorer  # noqa: E402
+from golden import load_case, load_cases  # noqa: E402
+
+
+def mann_whitney_auc(pred, positive):
+    """ROC AUC = (rank sum of the positives - n+ (n+ + 1) / 2) / (n+ n-), average ranks for ties."""
+    order = np.argsort(pred, kind="stable")
+    ranks = np.empty(len(pred))
+    ranks[order] = np.arange(1, len(pred) + 1)
+    for v in np.unique(pred):                                                 # ties share their average rank
+        ranks[pred == v] = ranks[pred == v].mean()
+    n_pos, n_neg = positive.sum(), (~positive).sum()
+    return (ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg)
+
+
+def test_concordance_is_the_roc_auc_for_binary_targets_and_counts_pairs_otherwise():
+    rng = np.random.default_rng(0)
+    pred = np.round(rng.random((5, 40)), 1)                                   # rounded: many ties
+    target = (rng.random((5, 40)) < 0.4).astype(float)
+    auc, n = evaluate.concordance(pred, target)
+    assert n == 5 and auc == pytest.approx(np.mean([mann_whitney_auc(p, t > 0) for p, t in zip(pred, target)]))
+    three = rng.choice([0.0, 0.5, 1.0], (3, 30))                              # NC's levels: brute-force pairs
+    want = []
+    for p, t in zip(pred[:3, :30], three):
+        pairs = [(i, j) for i in range(30) for j in range(30) if t[i] > t[j]]
+        want.append(np.mean([1.0 if p[i] > p[j] else 0.5 if p[i] == p[j] else 0.0 for i, j in pairs]))
+    assert evaluate.concordance(pred[:3, :30], three)[0] == pytest.approx(np.mean(want))
+    assert evaluate.concordance(-three, three)[0] == 0.0 and evaluate.concordance(three, three)[0] == 1.0
+    mask = np.zeros((3, 30), bool)                                            # no ordered pair: the scene is left out
+    assert evaluate.concordance(pred[:3, :30], three, mask) == (pytest.approx(float("nan"), nan_ok=True), 0)
+
+
+def test_paired_ci_on_constructed_differences():
+    rng = np.random.default_rng(1)
+    b = rng.random((3, 400))
+    m, lo, hi = evaluate.paired_ci(b + 0.02, b)                               # +2 points in every scene
+    assert m == pytest.approx(2.0) and lo == pytest.approx(2.0) and hi == pytest.approx(2.0)
+    noise = rng.normal(0, 0.1, (3, 400))
+    m, lo, hi = evaluate.paired_ci(b + noise - noise.mean(), b)               # zero-mean: the CI holds 0
+    assert lo < 0 < hi and abs(m) < 1e-9
+    lines = evaluate.comparisons({"A": b + 0.02, "B": b, "C": b - 0.02}, [("A", "B"), ("C", "B"), ("A", "Z")])
+    assert len(lines) == 2 and lines[0].endswith("A > B holds") and lines[1].endswith("C > B reversed")
+
+
+def test_pdms_of_subscores_is_the_scorers_aggregate():
+    cache, trajs = load_case(load_cases()[3])
+    r = scorer.score(cache, trajs)
+    assert np.allclose(evaluate.pdms(r.subscores())[r.valid], r.score[r.valid], atol=1e-12)
+
+
+def test_calibration_table_and_ece():
+    rng = np.random.default_rng(2)
+    prob = rng.random(20000)
+    rows, ece = evaluate.calibration(prob, (rng.random(20000) < prob).astype(float))   # calibrated by construction
+    assert ece < 0.02 and sum(n for _, _, n in rows) == 20000
+    rows, ece = evaluate.calibration(prob, np.ones(20000))                    # always 1: ECE = 1 - mean prob
+    assert ece == pytest.approx(1 - prob.mean())
