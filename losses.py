@@ -38,6 +38,8 @@ class LossConfig:
                                  "0.25)", hi=1.0)
     sim_gamma: float = arg(2.0, "sigmoid focal gamma of L_sim (paper silent; torchvision/RetinaNet 2.0)", lo=0.0)
     sim_focal: bool = arg(True, "SFLoss for L_sim; false = plain BCE (Table IV 'SFLoss off' rows)")
+    ep_bce: bool = arg(False, "the EP head by plain BCE even with SFLoss: the focal loss's minimiser of a soft target "
+                              "is not the target (t = 0.7 -> p ~ 0.88), BCE's is (paper: SFLoss for all five)")
     tau_im: float = arg(1.0, "temperature (m) of the imitation target softmax(-d/tau) over our d (mean xy distance "
                              "of the 8 poses); paper silent. WoTE's 1.0 divides an L2 norm over all 24 numbers, about "
                              "0.35 m in our d", positive=True)
@@ -142,6 +144,9 @@ def L_sim(S_sim_logits: Tensor, S_star: Tensor, cfg: LossConfig) -> Tuple[Tensor
         loss = sigmoid_focal_loss(S_sim_logits, S_star, cfg.sim_alpha, cfg.sim_gamma)  # (B, N, 5)
     else:
         loss = F.binary_cross_entropy_with_logits(S_sim_logits, S_star, reduction="none")
+    if cfg.ep_bce:                          # EP's continuous target by plain BCE, whose minimiser is the target itself
+        bce = F.binary_cross_entropy_with_logits(S_sim_logits[..., EP], S_star[..., EP], reduction="none")
+        loss = torch.cat([loss[..., :EP], bce[..., None], loss[..., EP + 1:]], -1)
     mask = torch.ones_like(loss)
     mask[..., EP] = ((S_star[..., NC] > 0.5) & (S_star[..., DAC] > 0.5)).float()  # Mask_EP
     L_m = (loss * mask).sum((0, 1)) / mask.sum((0, 1)).clamp_min(1)            # (5,)

@@ -418,3 +418,21 @@ def test_finetune_on_model_output_end_to_end():
     assert abs(t["z0"]) < 1e-6                     # pi_theta = pi_ref at the start: r = 0
     assert pol.scorer_head[-1].weight.grad.abs().sum() > 0
     assert all(p.grad is None for p in ref.parameters())
+
+
+def test_ep_bce_replaces_only_the_ep_column():
+    """ep_bce: the EP term is BCE, whose minimiser over p for a soft target t is p = t (the focal loss's is not);
+    the other four heads keep the focal loss."""
+    torch.manual_seed(0)
+    logits, target = torch.randn(2, 6, 5, dtype=D64), torch.rand(2, 6, 5, dtype=D64)
+    target[..., :2] = 1.0                                                    # Mask_EP keeps every EP entry
+    _, focal = Lo.L_sim(logits, target, Lo.LossConfig())
+    _, mixed = Lo.L_sim(logits, target, Lo.LossConfig(ep_bce=True))
+    bce = F.binary_cross_entropy_with_logits(logits[..., 2], target[..., 2])
+    assert torch.allclose(mixed[[0, 1, 3, 4]], focal[[0, 1, 3, 4]]) and torch.allclose(mixed[2], bce)
+    x = torch.zeros(1, 1, 5, dtype=D64, requires_grad=True)                  # gradient 0 exactly at logit(t)
+    t = torch.tensor([[[1.0, 1.0, 0.7, 1.0, 1.0]]], dtype=D64)
+    with torch.no_grad():
+        x[..., 2] = math.log(0.7 / 0.3)
+    Lo.L_sim(x, t, Lo.LossConfig(ep_bce=True))[1][2].backward()
+    assert abs(x.grad[0, 0, 2].item()) < 1e-12
