@@ -459,6 +459,23 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     return dict(selection=selection, swaps=swaps, heads=heads, calibration=calib, offsets=offsets)
 
 
+def forecast_ceiling(scenes, anchors, workers):
+    """What the scene's state at t = 0 can tell the NC and TTC heads: the within-scene AUC, against the true
+    sub-scores of the anchors, of the same scorer on the true objects frozen where they are at t = 0 (all a single
+    frame shows, seen perfectly) and moved at their true constant velocity (a perfect two-frame view)."""
+    trajs = np.broadcast_to(anchors, (len(scenes),) + anchors.shape)
+    S = {k: np.stack([r.subscores() for r in score_many(caches, trajs, workers, f"anchors, {k} objects")])
+         for k, caches in (("true", [s.metric_cache for s in scenes]),
+                           ("frozen", [scorer.forecast_cache(s.metric_cache, moving=False) for s in scenes]),
+                           ("constant-velocity", [scorer.forecast_cache(s.metric_cache) for s in scenes]))}
+    rows = [[k] + [f"{concordance(S[k][..., m], S['true'][..., m])[0]:.3f}" for m in (0, 3)]
+            for k in ("frozen", "constant-velocity")]
+    return ("What the state at t = 0 can tell the NC and TTC heads: within-scene AUC against the true sub-scores of "
+            "the anchors, of the same scorer on the true objects frozen at t = 0 (one frame, perfect perception) "
+            "or moved at their true constant velocity (discrete predictions: ties count 1/2)\n\n"
+            + markdown(["objects", "NC", "TTC"], rows))
+
+
 def diagnosis_text(name, d):
     bins = [f"{k / 10:.1f}-{(k + 1) / 10:.1f}" for k in range(10)]
     return "\n\n".join([
@@ -786,6 +803,8 @@ def diagnose_checkpoints(cfg, ckdir, out, root, scenes, dataset, device, t_start
             S_raw = np.nan_to_num(np.stack([r.subscores() for r in score_many(
                 [s.metric_cache for s in scenes], np.broadcast_to(V, (len(scenes),) + V.shape), cfg.workers,
                 "scoring the anchors")]))
+        if len(parts) == 1:                                                    # once: the scenes' own ceiling
+            parts.append(forecast_ceiling(scenes, V, cfg.workers))
         eps = ck["config"].get("loss", {}).get("eps", 1e-3)
         d = diagnose(net, dataset, scenes, dataset.expert, S_raw, device, cfg.workers, eps)
         parts.append(diagnosis_text(f"{path} ({ck.get('stage')}, N = {N}; {time.time() - t0:.0f} s)", d))

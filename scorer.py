@@ -763,7 +763,7 @@ def pdm_closed(cache: MetricCache) -> np.ndarray:
     if sc.pdm_closed is None:
         ego, cl = np.asarray(cache.ego, np.float64), np.asarray(cache.centerline, np.float64)
         front_length = cache.ego_rear_axle_to_center + cache.ego_length / 2     # rear axle -> front bumper
-        forecast = _forecast_cache(cache)
+        forecast = forecast_cache(cache)
         b0 = forecast.obj_boxes[:, 0]                                            # (N, 7) objects at t = 0
         lights = [np.r_[p.mean(0), np.ptp(p, 0).max() / 2, 0, 0][None] for p in map(np.asarray,
                                                                                  cache.red_light_polygons)]
@@ -817,12 +817,13 @@ def _to_relative(ego, poses):
     return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap(poses[:, 2] - ego[2])], -1)
 
 
-def _forecast_cache(cache: MetricCache) -> MetricCache:
-    """Copy of the cache whose objects are those present at t = 0, moved at constant velocity (PDM-Closed's view)."""
+def forecast_cache(cache: MetricCache, moving: bool = True) -> MetricCache:
+    """Copy of the cache whose objects are those present at t = 0, moved at constant velocity (PDM-Closed's view), or
+    frozen where they are (moving=False: what one camera frame shows). Its reference is zeros: for NC / TTC only."""
     keep = np.asarray(cache.obj_present, bool)[:, 0]
     agent = np.array([t in AGENT_TYPES for t in cache.obj_types], bool)[keep]
     boxes = np.repeat(np.asarray(cache.obj_boxes, np.float64)[keep, :1], 11, axis=1)
-    boxes[..., 5:7] *= agent[:, None, None]                                      # static objects do not move
+    boxes[..., 5:7] *= agent[:, None, None] * moving                             # static objects do not move
     boxes[..., :2] += boxes[..., 5:7] * (np.arange(11) * 0.5)[None, :, None]
     tokens = [x for x, k in zip(cache.obj_tokens, keep) if k]
     types = [x for x, k in zip(cache.obj_types, keep) if k]
