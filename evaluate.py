@@ -433,9 +433,14 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
         return P[rows, model_lib.reward_R(log_im, log_S, net.cfg.w).argmax(-1).numpy()].mean()
 
     swaps = []
+    safe = torch.from_numpy((S_ref[..., 0] > 0.5) & (S_ref[..., 1] > 0.5))     # where EP is defined (Mask_EP)
     for m, metric in enumerate(scorer.METRICS):
         one_true, one_pred = log_pred.clone(), log_true.clone()
-        one_true[..., m], one_pred[..., m] = log_true[..., m], log_pred[..., m]
+        # the true EP of an unsafe candidate is 0 by NAVSIM's masking: swapping it in would leak NC / DAC, so EP is
+        # swapped only where its head is trained (NC, DAC > 0.5)
+        where = safe if metric == "EP" else torch.ones_like(safe)
+        one_true[..., m] = torch.where(where, log_true[..., m], log_pred[..., m])
+        one_pred[..., m] = torch.where(where, log_pred[..., m], log_true[..., m])
         swaps.append((metric, f"{pdms_of_choice(one_true):.1f}", f"{pdms_of_choice(one_pred):.1f}"))
     heads, calib = [], []
     prob = 1 / (1 + np.exp(-S_sim))                                            # (n, N, 5)
@@ -483,7 +488,8 @@ def diagnosis_text(name, d):
         "Selection: mean PDMS (%) of the candidate each rule picks\n\n" + markdown(["candidates", "rule", "PDMS"],
                                                                                     d["selection"]),
         "Which head limits the choice: PDMS (%) of the model's R on the refined candidates with one head's "
-        "prediction replaced by the true sub-score, and of the true sub-scores with only that head predicted\n\n"
+        "prediction replaced by the true sub-score (EP: on the candidates with NC, DAC > 0.5, where it is defined; "
+        "elsewhere its true 0 would leak NC / DAC), and of the true sub-scores with only that head predicted\n\n"
         + markdown(["head", "this head true, the others predicted", "this head predicted, the others true"],
                    d["swaps"]),
         "Sub-score heads: within-scene AUC against the true sub-scores of the raw anchors and of the refined "
