@@ -66,8 +66,8 @@ class LossConfig:
     lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)", lo=0.0)
     sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table "
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
-    sim_ft: float = arg(0.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
-                             "heads keep their per-metric supervision (0: the paper's Stage II)", lo=0.0)
+    sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
+                             "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:
         """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high."""

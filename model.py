@@ -37,11 +37,12 @@ class ModelConfig:
     n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)", lo=1)
     use_offset: bool = arg(True, "offset head of Eq. (3) (paper: on; Table IV 'offset off' row)")
     anchor_self_attn: bool = arg(True, "self-attention among planning tokens in the decoder (paper silent; WoTE on)")
-    score_refined: bool = arg(False, "the scorer head scores the refined trajectory V_hat (its Fourier encoding is "
-                                     "added to the planning token), as the paper's text says; false = the parallel "
-                                     "head on the planning token alone")
-    traj_bev: bool = arg(False, "the scorer head also sees the BEV along the scored trajectory: fine BEV features and "
-                                "segmentation probabilities sampled at the ego box centre and corners of its 8 poses")
+    score_refined: bool = arg(True, "the scorer head scores the refined trajectory V_hat (its Fourier encoding is "
+                                    "added to the planning token), as the paper's text says; false = the parallel "
+                                    "head on the planning token alone (our form before issue 12)")
+    traj_bev: bool = arg(True, "the scorer head also sees the BEV along the scored trajectory: fine BEV features and "
+                               "segmentation probabilities sampled at the ego box centre and corners of its 8 poses "
+                               "(ours; the paper's scorer sees the planning token only)")
     d_model: int = arg(128, "token width (paper silent; TransFuser/WoTE 256; 128 keeps CPU training cheap)", lo=1)
     n_heads: int = arg(4, "attention heads (paper silent; TransFuser 8)", lo=1)
     n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)", lo=1)
@@ -464,7 +465,7 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     times = {name: ([], []) for name, *_ in models}
     with torch.inference_mode():
-        envs = {name: m.perception(batch)[0] for name, _, m, _ in models}        # E_env of each model
+        envs = {name: m.perception(batch) for name, _, m, _ in models}   # (E_env, BEV logits, fine BEV) of each model
         for it in range(warmup + repeats):
             for name, cfg, m, _ in models:
                 sync()
@@ -472,7 +473,8 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
                 m(batch)
                 sync()
                 t1 = time.perf_counter()
-                m.decode(envs[name], batch["status"])
+                E_env, bev_logits, fine = envs[name]
+                m.decode(E_env, batch["status"], bev=(fine, bev_logits))
                 sync()
                 t2 = time.perf_counter()
                 if it >= warmup:

@@ -55,10 +55,10 @@ class Config:
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)", lo=1)
     workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out: weights, optimiser, epoch and step, data order, RNG states")
-    refine_every: int = arg(0, "every k epochs (from epoch k + 1) score the model's refined candidates V_hat of every "
+    refine_every: int = arg(3, "every k epochs (from epoch k + 1) score the model's refined candidates V_hat of every "
                                "training scene with scorer.py and train the sub-score heads on them: the scorer head "
                                "scores those V_hat, their evaluator scores are its targets (0: the raw anchors and "
-                               "their S*_sim, as the paper)", lo=0)
+                               "their S*_sim, the paper's reading)", lo=0)
     # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
     dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)",
                            lo=1)
@@ -85,15 +85,17 @@ PRESETS = {
               "data.image_hw": (256, 1024), "data.bev_hw": (128, 256), "data.bev_res": 0.25,
               **{"model." + k: v for k, v in model_lib.PRESETS["paper"].items()}},
 }
-# --variant dense: the Hydra-MDP-like scorer's own defaults (flags given still win)
-DENSE = {"model": {"n_anchors": 8192, "use_offset": False, "anchor_self_attn": False}}
+# --variant: the baselines' own defaults (flags given still win). Only EMPlan refines: the dense scorer has no offsets
+# and the single-trajectory baselines no scorer head.
+DENSE = {"model": {"n_anchors": 8192, "use_offset": False, "anchor_self_attn": False}, "refine_every": 0}
+VARIANT_BASE = {"dense": DENSE, "single": {"refine_every": 0}, "ego_mlp": {"refine_every": 0}}
 
 
 def parse(argv=None):
-    """The run's config: flags, preset, the dense variant's defaults, then the fields derived from others."""
+    """The run's config: flags, preset, the variant's defaults, then the fields derived from others."""
     cfg = parse_config(Config, argv, __doc__, PRESETS)
-    if cfg.variant == "dense":
-        cfg = parse_config(Config, argv, __doc__, PRESETS, base=DENSE)
+    if cfg.variant in VARIANT_BASE:
+        cfg = parse_config(Config, argv, __doc__, PRESETS, base=VARIANT_BASE[cfg.variant])
     m = cfg.model
     m.image_hw, m.bev_hw = tuple(cfg.data.image_hw), tuple(cfg.data.bev_hw)   # the model sees the data's sizes
     m.bev_res = cfg.data.bev_res

@@ -44,7 +44,8 @@ LOG_SCENES = 5                    # scenes per synthetic log (14 frames each, ba
 CAMS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 STRIP_CAMS = ("CAM_L0", "CAM_F0", "CAM_R0")      # TransFuser's strip: 1088 | 1920 | 1088 columns of rows 28:-28
 SPLIT = "synthetic"                               # the scene filter's name: exports/<SPLIT>/ for real.py
-TINY = ["--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "20", "--data.anchor_sizes", "256",
+TINY = ["--data.anchor_pool", "64",
+        "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "20", "--data.anchor_sizes", "256",
         "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
         "--model.cnn_channels", "8", "16", "16", "32", "--epochs", "20", "--lr", "1e-3", "--batch_size", "8",
         "--workers", "1", "--device", "cpu"]
@@ -156,7 +157,8 @@ def make(work: Path, n_scenes=20):
     import pretrain
     import scorer
     torch.set_num_threads(1)
-    cfg = data.DataConfig(root=str(work / "tiny"), n_train=24, n_val=6, n_test=n_scenes, anchor_sizes=(256,), workers=1)
+    cfg = data.DataConfig(root=str(work / "tiny"), n_train=24, n_val=6, n_test=n_scenes, anchor_sizes=(256,), workers=1,
+                          anchor_pool=64)
     root = data.build_cache(cfg)
     pretrain.main(["--data.root", str(root), *TINY, "--out", str(work / "ck" / "pretrain.pt"),
                    "--run_dir", str(work / "runs" / "pretrain")])

@@ -96,7 +96,8 @@ def flag_args(dotted, value):
 def stage1(tmp_path_factory):
     """A tiny cache and a one-epoch Stage I checkpoint (the --init of the Stage II runs below)."""
     tmp = tmp_path_factory.mktemp("cli")
-    args = ["--data.root", tmp / "data", "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
+    args = ["--data.root", tmp / "data", "--data.anchor_pool", "64",
+            "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
             "--data.anchor_sizes", "32", "--model.n_anchors", "32", "--model.d_model", "32", "--model.n_heads", "2",
             "--model.n_layers", "1", "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32",
             "--epochs", "1", "--batch_size", "4", "--workers", "1", "--device", "cpu",

@@ -236,7 +236,8 @@ def test_sample_bev_reads_the_raster_where_the_world_drew_it():
         assert got[0, 5] == 1.0 and got[1, 5] == 0.0 and got[2].sum() == 0.0, (x, y, got)
 
 
-@pytest.mark.parametrize("flags", [dict(score_refined=True), dict(traj_bev=True), dict()])
+@pytest.mark.parametrize("flags", [dict(score_refined=True, traj_bev=False), dict(score_refined=False, traj_bev=True),
+                                   dict(score_refined=True, traj_bev=True), dict(score_refined=False, traj_bev=False)])
 def test_scorer_sees_the_trajectory_it_scores(flags):
     """With score_refined / traj_bev the scores depend on the trajectories passed as `scored` (and by default on this
     pass's refined V_hat); the paper's parallel heads ignore them. The offsets never depend on `scored`."""
@@ -251,4 +252,4 @@ def test_scorer_sees_the_trajectory_it_scores(flags):
     assert torch.equal(out["V_hat"], base["V_hat"])
     assert torch.equal(m(dict(batch, scored=base["V_hat"]))["S_sim_logits"], base["S_sim_logits"])
     changed = not torch.allclose(out["S_sim_logits"], base["S_sim_logits"])
-    assert changed == bool(flags), flags
+    assert changed == (flags["score_refined"] or flags["traj_bev"]), flags

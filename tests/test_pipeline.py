@@ -11,7 +11,8 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_DATA = ["--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "256"]
+TINY_DATA = ["--data.anchor_pool", "64",
+             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "256"]
 TINY_MODEL = ["--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
               "--model.cnn_channels", "8", "16", "16", "32"]
 
