@@ -89,17 +89,24 @@ METHODS = [
 ]
 # Ablation tables: title, rows (label, checkpoint file, command that trains it), the pairs whose per-scene difference
 # is reported with its bootstrap CI, and (Table IV) the checkpoint whose offsets are also taken away at test time.
+PAPER_FORM = ("--model.score_refined false --model.traj_bev false --refine_every 0 --data.anchor_pool 0 "
+              "--data.root data/synthetic_paper_form")
 ABLATIONS = {
     "IV": dict(title="offset refinement and SFLoss (Stage I models, w/o fine-tuning)", rows=[
         ("offset off, SFLoss off", "abl_nooffset_nosf.pt",
          "python pretrain.py --model.use_offset false --loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt"),
         ("offset on, SFLoss off", "abl_nosf.pt",
          "python pretrain.py --loss.sim_focal false --out checkpoints/abl_nosf.pt"),
-        ("offset on, SFLoss on", "pretrain.pt", "python pretrain.py")],
-        pairs=[("offset on, SFLoss off", "offset off, SFLoss off"), ("offset on, SFLoss on", "offset on, SFLoss off"),
-               ("offset on, SFLoss on", "offset on, SFLoss on; offsets removed at test")],
+        ("offset on, SFLoss off, BCE at the focal loss's gradient scale", "abl_nosf_matched.pt",
+         "python pretrain.py --loss.sim_focal false --loss.lambda_sim 1.14 1.36 0.68 0.68 0.23 "
+         "--out checkpoints/abl_nosf_matched.pt"),
+        ("offset on, SFLoss on (default)", "pretrain.pt", "python pretrain.py")],
+        pairs=[("offset on, SFLoss off", "offset off, SFLoss off"),
+               ("offset on, SFLoss on (default)", "offset on, SFLoss off"),
+               ("offset on, SFLoss on (default)", "offset on, SFLoss off, BCE at the focal loss's gradient scale"),
+               ("offset on, SFLoss on (default)", "offset on, SFLoss on (default); offsets removed at test")],
         no_offsets="pretrain.pt"),
-    "V": dict(title="number of anchors N (Stage I models)", rows=[
+    "V": dict(title="number of anchors N, every vocabulary fitted on the same pool (Stage I models)", rows=[
         ("N = 128", "abl_n128.pt", "python pretrain.py --model.n_anchors 128 --out checkpoints/abl_n128.pt"),
         ("N = 256", "pretrain.pt", "python pretrain.py"),
         ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
@@ -108,8 +115,39 @@ ABLATIONS = {
         ("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
         ("KTO + Score Sup.", "finetune_scoresup.pt",
          "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
-        ("KTO + Reward Sup. (paper; default)", "finetune.pt", "python finetune.py")],
-        pairs=[("KTO + Score Sup.", "w/o Fine-tuning"), ("KTO + Reward Sup. (paper; default)", "KTO + Score Sup.")]),
+        ("KTO + Reward Sup., no L_sim (the paper's Stage II)", "finetune_nosimft.pt",
+         "python finetune.py --loss.sim_ft 0 --out checkpoints/finetune_nosimft.pt"),
+        ("KTO + Reward Sup., balanced lambda_D = 3.2", "finetune_balanced.pt",
+         "python finetune.py --loss.lambda_D 3.2 --out checkpoints/finetune_balanced.pt"),
+        ("KTO + Reward Sup. + L_sim (default)", "finetune.pt", "python finetune.py")],
+        pairs=[("KTO + Score Sup.", "w/o Fine-tuning"),
+               ("KTO + Reward Sup., no L_sim (the paper's Stage II)", "KTO + Score Sup."),
+               ("KTO + Reward Sup. + L_sim (default)", "KTO + Reward Sup., no L_sim (the paper's Stage II)"),
+               ("KTO + Reward Sup. + L_sim (default)", "KTO + Reward Sup., balanced lambda_D = 3.2")]),
+    "D": dict(name="Design choices", title="ours against the paper's form (Stage I unless noted)", rows=[
+        ("paper form: parallel scorer on raw anchors, training-set anchors", "paper_pretrain.pt",
+         f"python pretrain.py {PAPER_FORM} --out checkpoints/paper_pretrain.pt"),
+        ("paper form, fine-tuned as the paper (no L_sim)", "paper_finetune.pt",
+         "python finetune.py --init checkpoints/paper_pretrain.pt --loss.sim_ft 0 --out checkpoints/paper_finetune.pt"),
+        ("no BEV along the trajectory", "abl_notrajbev.pt",
+         "python pretrain.py --model.traj_bev false --out checkpoints/abl_notrajbev.pt"),
+        ("no refined targets (raw anchors' S*_sim)", "abl_norefine.pt",
+         "python pretrain.py --refine_every 0 --out checkpoints/abl_norefine.pt"),
+        ("anchors fitted on the training experts", "abl_trainanchors.pt",
+         "python pretrain.py --data.anchor_pool 0 --data.root data/synthetic_train_anchors "
+         "--out checkpoints/abl_trainanchors.pt"),
+        ("tau_im = 0.35 m (WoTE's temperature in our d)", "abl_tau035.pt",
+         "python pretrain.py --loss.tau_im 0.35 --out checkpoints/abl_tau035.pt"),
+        ("tau_im = 0.5 m", "abl_tau05.pt", "python pretrain.py --loss.tau_im 0.5 --out checkpoints/abl_tau05.pt"),
+        ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
+        ("default (EMPlan)", "finetune.pt", "python finetune.py")],
+        pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
+               ("default (EMPlan)", "paper form, fine-tuned as the paper (no L_sim)"),
+               ("default (w/o FT)", "no BEV along the trajectory"),
+               ("default (w/o FT)", "no refined targets (raw anchors' S*_sim)"),
+               ("default (w/o FT)", "anchors fitted on the training experts"),
+               ("default (w/o FT)", "tau_im = 0.35 m (WoTE's temperature in our d)"),
+               ("default (w/o FT)", "tau_im = 0.5 m")]),
 }
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
@@ -985,7 +1023,7 @@ def main(argv=None):
                     per_row[label] = np.stack([[float(r.score[0]) for r in rs] for rs in res])
                     rows_a.append([label] + [fmt([summarise(rs)[c] for rs in res]) for c in COLS] + extra)
             head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
-            parts.append(f"Table {tab}: {spec['title']}\n\n" + markdown(head, rows_a)
+            parts.append(f"{spec.get('name', 'Table ' + tab)}: {spec['title']}\n\n" + markdown(head, rows_a)
                          + "\n\n" + "\n".join(comparisons(per_row, spec["pairs"]) + miss))
         text3 = "\n\n".join(parts) + "\n"
         write_text(out / "ablations.md", text3)

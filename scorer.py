@@ -597,8 +597,17 @@ def _row(r):
         return np.full((8, 3), np.nan)
 
 
+def _shape(x):
+    try:
+        return np.shape(x)
+    except ValueError:                     # a ragged list of rows
+        return None
+
+
 def _check_rows(trajectories):
     """(K, 8, 3) float array with invalid rows zeroed, and the (K,) validity mask (wrong shape or non-finite)."""
+    if _shape(trajectories) == (8, 3):     # one trajectory, not 8 candidates of 3 numbers: the caller means K = 1
+        raise ValueError("score() takes K candidates (K, 8, 3); got one (8, 3) trajectory: pass trajectory[None]")
     arr = _row(trajectories)                                                    # fast path: a (K, 8, 3) array
     if arr.ndim != 3 or arr.shape[1:] != (8, 3):                                # else row by row
         arr = np.array([r if r.shape == (8, 3) else np.full((8, 3), np.nan) for r in map(_row, trajectories)])

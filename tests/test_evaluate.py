@@ -66,3 +66,26 @@ def test_calibration_table_and_ece():
     assert ece < 0.02 and sum(n for _, _, n in rows) == 20000
     rows, ece = evaluate.calibration(prob, np.ones(20000))                    # always 1: ECE = 1 - mean prob
     assert ece == pytest.approx(1 - prob.mean())
+
+
+def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
+    """Each row's command parses with its script's own CLI and writes the file the row reads; every compared pair
+    names rows of its table."""
+    import shlex
+
+    import finetune
+    import pretrain
+    from config import parse_config
+    for tab, spec in evaluate.ABLATIONS.items():
+        labels = {label for label, _, _ in spec["rows"]}
+        for label, fname, cmd in spec["rows"]:
+            python, script, *argv = shlex.split(cmd)
+            assert python == "python" and script in ("pretrain.py", "finetune.py"), cmd
+            cfg = pretrain.parse(argv) if script == "pretrain.py" else \
+                parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS)
+            assert Path(cfg.out).name == fname, (tab, label, cmd)
+        if spec.get("no_offsets"):
+            no_off = next(label for label, fname, _ in spec["rows"] if fname == spec["no_offsets"])
+            labels.add(f"{no_off}; offsets removed at test")
+        for a, b in spec["pairs"]:
+            assert a in labels and b in labels, (tab, a, b)

@@ -490,6 +490,16 @@ def test_nan_trajectory_in_batch_of_256():
     res = scorer.score(cache, [cands[0], np.zeros((7, 3)), np.full((8, 3), np.inf), cands[1]])
     assert list(res.valid) == [True, False, False, True]
     assert res.score[0] == base.score[0] and res.score[3] == base.score[1]
+    # a coordinate too large to square (>= 1e154) invalidates its own row only
+    huge = cands[:3].copy()
+    huge[1, 3, 0] = 1e154
+    res = scorer.score(cache, huge)
+    assert list(res.valid) == [True, False, True]
+    assert res.score[0] == base.score[0] and res.score[2] == base.score[2]
+    # a lone (8, 3) trajectory is not 8 candidates: a clear error, and [None] scores it
+    with pytest.raises(ValueError, match=r"pass trajectory\[None\]"):
+        scorer.score(cache, cands[0])
+    assert scorer.score(cache, cands[0][None]).score[0] == base.score[0]
 
 
 @pytest.mark.parametrize("field,value", [
