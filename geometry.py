@@ -118,7 +118,7 @@ class Points:
         x, y = np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
         self.hull = np.array([np.fmin.reduce(x), np.fmin.reduce(y), np.fmax.reduce(x), np.fmax.reduce(y)])  # NaN-safe
         self.x0 = self.hull[0] if np.isfinite(self.hull[0]) else 0.0
-        if np.isfinite(self.hull).all():                                         # x - x0 >= 0
+        if np.isfinite(x).all() and np.isfinite(self.hull).all():               # x - x0 >= 0
             key = np.minimum(x - self.x0, 65535.0).astype(np.uint16)
         else:                                                                    # NaN / inf rows: last bin
             key = np.nan_to_num(x - self.x0, nan=65535.0, posinf=65535.0, neginf=0.0)
