@@ -127,8 +127,8 @@ ABLATIONS = {
     "D": dict(name="Design choices", title="ours against the paper's form (Stage I unless noted)", rows=[
         ("paper form: parallel scorer on raw anchors, training-set anchors", "paper_pretrain.pt",
          f"python pretrain.py {PAPER_FORM} --out checkpoints/paper_pretrain.pt"),
-        ("paper form, fine-tuned as the paper (no L_sim)", "paper_finetune.pt",
-         "python finetune.py --init checkpoints/paper_pretrain.pt --loss.sim_ft 0 --out checkpoints/paper_finetune.pt"),
+        ("paper form, fine-tuned as the paper (no L_sim)", "finetune_paper.pt",
+         "python finetune.py --init checkpoints/paper_pretrain.pt --loss.sim_ft 0 --out checkpoints/finetune_paper.pt"),
         ("no BEV along the trajectory", "abl_notrajbev.pt",
          "python pretrain.py --model.traj_bev false --out checkpoints/abl_notrajbev.pt"),
         ("no refined targets (raw anchors' S*_sim)", "abl_norefine.pt",

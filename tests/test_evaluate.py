@@ -84,6 +84,7 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
             cfg = pretrain.parse(argv) if script == "pretrain.py" else \
                 parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS)
             assert Path(cfg.out).name == fname, (tab, label, cmd)
+            assert evaluate.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
         if spec.get("no_offsets"):
             no_off = next(label for label, fname, _ in spec["rows"] if fname == spec["no_offsets"])
             labels.add(f"{no_off}; offsets removed at test")
