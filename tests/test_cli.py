@@ -1,7 +1,6 @@
 """The project's layout and its one command line: no file imports a file above it (no script imports a script),
 every flag a script shows reaches its config, and each Eq. (6) / Stage I / Stage II knob set on the command line
 arrives where it is used (the losses, the model's reward, the optimiser) in tiny real runs."""
-import ast
 import json
 import math
 import sys
@@ -21,23 +20,14 @@ import finetune  # noqa: E402
 import losses  # noqa: E402
 import model  # noqa: E402
 import pretrain  # noqa: E402
+sys.path.insert(0, str(REPO / "tests"))
+from test_navsim_bridge import imports as imported_modules  # noqa: E402  (every module a file imports)
 
 # the pipeline, bottom to top (README "Files"): a file may import only files of a lower layer
 LAYERS = [{"config"}, {"simulation", "geometry", "comfort"}, {"scorer", "model"}, {"world", "losses", "navsim_bridge"},
           {"data"}, {"real"}, {"common"},
           {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
-
-
-def imported_modules(path):
-    """Every module a file imports, at top level or inside functions."""
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
-    return names
 
 
 def test_no_file_imports_a_file_above_it():
