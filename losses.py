@@ -68,6 +68,8 @@ class LossConfig:
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
     sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
                              "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
+    im_ft: float = arg(0.0, "Stage II: weight of L_im (Eq. 3, Stage I's target on the anchors), so S_im stays an "
+                            "imitation score (ours; 0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:
         """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high."""
@@ -287,8 +289,10 @@ def L_score_sup(out: Dict[str, Tensor], S_eval: Tensor, log_S_im_star: Tensor, c
 
 def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval: Tensor, expert: Tensor,
                w: Tuple[float, ...], cfg: LossConfig) -> Tuple[Tensor, Dict[str, float]]:
-    """Stage II loss = lambda_kto L_KTO + lambda_sup L_sup (+ sim_ft L_sim on the candidates' evaluator scores).
-    out: current policy output with "R" (B, K), "S_im_logits" (B, K), "S_sim_logits" (B, K, 5) (K = N anchors);
+    """Stage II loss = lambda_kto L_KTO + lambda_sup L_sup (+ sim_ft L_sim on the candidates' evaluator scores,
+    + im_ft L_im against the expert).
+    out: current policy output with "R" (B, K), "S_im_logits" (B, K), "S_sim_logits" (B, K, 5) (K = N anchors), and
+    "V" (K, T, 3), the anchors, when im_ft > 0;
     R_ref (B, K): the frozen reference policy's R on the same batch (no gradient flows into it);
     candidates (B, K, T, 3): the refined trajectories the evaluator scored; S_eval (B, K, 5): their sub-scores
     (NC, DAC, EP, TTC, C from scorer.py); expert (B, T, 3); w: the reward weights of Eq. (6) (the model's, so that
@@ -317,6 +321,9 @@ def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval
     if cfg.sim_ft:                                                             # per-metric supervision kept
         l_sim = L_sim(out["S_sim_logits"], S_eval, cfg)[0]
         loss = loss + cfg.sim_ft * l_sim
+    if cfg.im_ft:  # imitation kept: else the reward's residual, with the rule heads pinned by L_sim, flows into S_im
+        l_im = L_im(out["S_im_logits"], imitation_target(out["V"], expert, cfg.tau_im))
+        loss = loss + cfg.im_ft * l_im
 
     def masked_mean(x, m):
         return x[m].mean().item() if m.any() else float("nan")
@@ -333,4 +340,6 @@ def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval
     terms["margin"] = terms["rewards_desirable"] - terms["rewards_undesirable"]
     if cfg.sim_ft:
         terms["L_sim"] = l_sim.item()
+    if cfg.im_ft:
+        terms["L_im"] = l_im.item()
     return loss, terms

@@ -341,6 +341,25 @@ def test_finetune_pi_ref_gets_no_gradient_and_terms_are_logged(sup):
     assert t["R_star_pos"] > -0.9 > -2.0 > t["R_star_neg"]
 
 
+def test_im_ft_adds_stage_I_imitation_loss_by_hand():
+    """im_ft adds im_ft x Eq. (3) with Stage I's target (softmax over the anchors of -d / tau_im), hand-written here;
+    with sup none and no KTO samples it is the only gradient S_im gets."""
+    out, R_ref, cand, S_eval, expert = make_stage2()
+    V = M.fan_anchors(16).double()
+    out["V"] = V
+    base = kto_cfg(top_frac=1.0, tau_high=50.0, tau_low=-50.0, sup="none", sim_ft=0.0)   # every set term off
+    loss0, t0 = Lo.L_finetune(out, R_ref, cand, S_eval, expert, W, base)
+    loss1, t1 = Lo.L_finetune(out, R_ref, cand, S_eval, expert, W, kto_cfg(
+        top_frac=1.0, tau_high=50.0, tau_low=-50.0, sup="none", sim_ft=0.0, im_ft=0.5))
+    d = (V[None] - expert[:, None])[..., :2].norm(dim=-1).mean(-1)            # (B, K) mean xy distance
+    target = torch.softmax(-d / base.tau_im, -1)
+    hand = -(target * torch.log_softmax(out["S_im_logits"], -1)).sum(-1).mean()
+    assert "L_im" not in t0 and t1["L_im"] == pytest.approx(hand.item(), rel=1e-12)
+    assert (loss1 - loss0).item() == pytest.approx(0.5 * hand.item(), rel=1e-12)
+    loss1.backward()
+    assert out["S_im_logits"].grad.abs().sum() > 0 and out["S_sim_logits"].grad is None
+
+
 def test_reward_mse_pulls_R_toward_the_evaluator():
     R = torch.zeros(1, 3, dtype=D64, requires_grad=True)
     R_star = torch.tensor([[-1.0, 0.0, 1.0]], dtype=D64, requires_grad=True)
