@@ -3,8 +3,8 @@
     from common import load_checkpoint, predict, score_many, summarise   # e.g. scoring a checkpoint on a split
 
 Seeding and devices; checkpoints (atomic writes, resume, config checks); SIGINT / SIGTERM handling; torchrun
-(DistributedDataParallel) helpers; run logs; scoring a split with scorer.py on worker processes; running a model
-over a split (`predict`); opening the dataset cache of a run's source (`build_source`, `open_source`); and the
+(DistributedDataParallel) helpers; run logs and Markdown tables; scoring a split with scorer.py on worker processes;
+running a model over a split (`predict`); opening the dataset cache of a run's source (`build_source`, `open_source`); and the
 `main()` both stages share (`run_stage`). The training loops themselves, with their `loss.backward()` and
 `optimizer.step()`, stay in the stage files.
 """
@@ -355,6 +355,12 @@ def write_text(path, text):
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(f"{path}.tmp").write_text(text)
     os.replace(f"{path}.tmp", path)
+
+
+def markdown(header, rows):
+    """A Markdown table: header (k,), rows of k cells each."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
 
 
 def write_logs(run_dir, history):

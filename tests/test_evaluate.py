@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import diagnosis  # noqa: E402
 import evaluate  # noqa: E402
 import scorer  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
@@ -28,17 +29,17 @@ def test_concordance_is_the_roc_auc_for_binary_targets_and_counts_pairs_otherwis
     rng = np.random.default_rng(0)
     pred = np.round(rng.random((5, 40)), 1)                                   # rounded: many ties
     target = (rng.random((5, 40)) < 0.4).astype(float)
-    auc, n = evaluate.concordance(pred, target)
+    auc, n = diagnosis.concordance(pred, target)
     assert n == 5 and auc == pytest.approx(np.mean([mann_whitney_auc(p, t > 0) for p, t in zip(pred, target)]))
     three = rng.choice([0.0, 0.5, 1.0], (3, 30))                              # NC's levels: brute-force pairs
     want = []
     for p, t in zip(pred[:3, :30], three):
         pairs = [(i, j) for i in range(30) for j in range(30) if t[i] > t[j]]
         want.append(np.mean([1.0 if p[i] > p[j] else 0.5 if p[i] == p[j] else 0.0 for i, j in pairs]))
-    assert evaluate.concordance(pred[:3, :30], three)[0] == pytest.approx(np.mean(want))
-    assert evaluate.concordance(-three, three)[0] == 0.0 and evaluate.concordance(three, three)[0] == 1.0
+    assert diagnosis.concordance(pred[:3, :30], three)[0] == pytest.approx(np.mean(want))
+    assert diagnosis.concordance(-three, three)[0] == 0.0 and diagnosis.concordance(three, three)[0] == 1.0
     mask = np.zeros((3, 30), bool)                                            # no ordered pair: the scene is left out
-    assert evaluate.concordance(pred[:3, :30], three, mask) == (pytest.approx(float("nan"), nan_ok=True), 0)
+    assert diagnosis.concordance(pred[:3, :30], three, mask) == (pytest.approx(float("nan"), nan_ok=True), 0)
 
 
 def test_paired_ci_on_constructed_differences():
@@ -56,15 +57,15 @@ def test_paired_ci_on_constructed_differences():
 def test_pdms_of_subscores_is_the_scorers_aggregate():
     cache, trajs = load_case(load_cases()[3])
     r = scorer.score(cache, trajs)
-    assert np.allclose(evaluate.pdms(r.subscores())[r.valid], r.score[r.valid], atol=1e-12)
+    assert np.allclose(diagnosis.pdms(r.subscores())[r.valid], r.score[r.valid], atol=1e-12)
 
 
 def test_calibration_table_and_ece():
     rng = np.random.default_rng(2)
     prob = rng.random(20000)
-    rows, ece = evaluate.calibration(prob, (rng.random(20000) < prob).astype(float))   # calibrated by construction
+    rows, ece = diagnosis.calibration(prob, (rng.random(20000) < prob).astype(float))   # calibrated by construction
     assert ece < 0.02 and sum(n for _, _, n in rows) == 20000
-    rows, ece = evaluate.calibration(prob, np.ones(20000))                    # always 1: ECE = 1 - mean prob
+    rows, ece = diagnosis.calibration(prob, np.ones(20000))                    # always 1: ECE = 1 - mean prob
     assert ece == pytest.approx(1 - prob.mean())
 
 
