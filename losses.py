@@ -68,7 +68,7 @@ class LossConfig:
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
     sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
                              "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
-    im_ft: float = arg(0.0, "Stage II: weight of L_im (Eq. 3, Stage I's target on the anchors), so S_im stays an "
+    im_ft: float = arg(1.0, "Stage II: weight of L_im (Eq. 3, Stage I's target on the anchors), so S_im stays an "
                             "imitation score (ours; 0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:

@@ -316,7 +316,7 @@ def make_stage2(K=16, B=3, seed=6):
     expert = V[torch.randint(0, K, (B,), generator=g)] + 0.1
     out = {"R": torch.randn(B, K, generator=g, dtype=D64, requires_grad=True),
            "S_im_logits": torch.randn(B, K, generator=g, dtype=D64, requires_grad=True),
-           "S_sim_logits": torch.randn(B, K, 5, generator=g, dtype=D64, requires_grad=True)}
+           "S_sim_logits": torch.randn(B, K, 5, generator=g, dtype=D64, requires_grad=True), "V": V}
     R_ref = (out["R"].detach() + 0.3 * torch.randn(B, K, generator=g, dtype=D64)).requires_grad_()
     cand = V.expand(B, -1, -1, -1) + 0.05 * torch.randn(B, K, 8, 3, generator=g, dtype=D64)
     S_eval = (torch.rand(B, K, 5, generator=g, dtype=D64) > 0.3).to(D64)
@@ -345,9 +345,8 @@ def test_im_ft_adds_stage_I_imitation_loss_by_hand():
     """im_ft adds im_ft x Eq. (3) with Stage I's target (softmax over the anchors of -d / tau_im), hand-written here;
     with sup none and no KTO samples it is the only gradient S_im gets."""
     out, R_ref, cand, S_eval, expert = make_stage2()
-    V = M.fan_anchors(16).double()
-    out["V"] = V
-    base = kto_cfg(top_frac=1.0, tau_high=50.0, tau_low=-50.0, sup="none", sim_ft=0.0)   # every set term off
+    V = out["V"]
+    base = kto_cfg(top_frac=1.0, tau_high=50.0, tau_low=-50.0, sup="none", sim_ft=0.0, im_ft=0.0)  # all terms off
     loss0, t0 = Lo.L_finetune(out, R_ref, cand, S_eval, expert, W, base)
     loss1, t1 = Lo.L_finetune(out, R_ref, cand, S_eval, expert, W, kto_cfg(
         top_frac=1.0, tau_high=50.0, tau_low=-50.0, sup="none", sim_ft=0.0, im_ft=0.5))
