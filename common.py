@@ -4,9 +4,9 @@
 
 Seeding and devices; checkpoints (atomic writes, resume, config checks); SIGINT / SIGTERM handling; torchrun
 (DistributedDataParallel) helpers; run logs and Markdown tables; scoring a split with scorer.py on worker processes;
-running a model over a split (`predict`); opening the dataset cache of a run's source (`build_source`, `open_source`); and the
-`main()` both stages share (`run_stage`). The training loops themselves, with their `loss.backward()` and
-`optimizer.step()`, stay in the stage files.
+running a model over a split (`predict`); opening the dataset cache of a run's source (`build_source`,
+`open_source`); and the `main()` both stages share (`run_stage`). The training loops themselves, with their
+`loss.backward()` and `optimizer.step()`, stay in the stage files.
 """
 import csv
 import io

@@ -101,8 +101,11 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     def pdms_of_choice(log_S):
         return P[rows, model_lib.reward_R(log_im, log_S, net.cfg.w).argmax(-1).numpy()].mean()
 
+    def ep_defined(S):                                                         # Mask_EP: NC, DAC > 0.5; (n, N)
+        return (S[..., 0] > 0.5) & (S[..., 1] > 0.5)
+
     swaps = []
-    safe = torch.from_numpy((S_ref[..., 0] > 0.5) & (S_ref[..., 1] > 0.5))     # where EP is defined (Mask_EP)
+    safe = torch.from_numpy(ep_defined(S_ref))                                 # where EP is defined
     for m, metric in enumerate(scorer.METRICS):
         one_true, one_pred = log_pred.clone(), log_true.clone()
         # the true EP of an unsafe candidate is 0 by NAVSIM's masking: swapping it in would leak NC / DAC, so EP is
@@ -116,10 +119,10 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     for m, metric in enumerate(scorer.METRICS):
         row = [metric]
         for S in (S_raw, S_ref):
-            mask = (S[..., 0] > 0.5) & (S[..., 1] > 0.5) if metric == "EP" else None
+            mask = ep_defined(S) if metric == "EP" else None
             auc, k = concordance(S_sim[..., m], S[..., m], mask)
             row.append(f"{auc:.3f} ({k})")
-        keep = ((S_ref[..., 0] > 0.5) & (S_ref[..., 1] > 0.5)).ravel() if metric == "EP" else slice(None)
+        keep = ep_defined(S_ref).ravel() if metric == "EP" else slice(None)
         table, ece = calibration(prob[..., m].ravel()[keep], S_ref[..., m].ravel()[keep])
         heads.append(row + [f"{ece:.3f}"])
         calib.append([metric] + [f"{t:.2f} ({c})" if c else "-" for _, t, c in table])
@@ -128,8 +131,10 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
                ("min-ADE over the vocabulary, raw -> refined (m)", f"{d_raw.min(1).mean():.3f} -> "
                                                                     f"{d_ref.min(1).mean():.3f}"),
                ("chosen candidate is the WTA winner (% of scenes)", f"{100 * (chosen == winner).mean():.1f}"),
-               ("mean offset of the chosen candidate (m)", f"{np.linalg.norm((V_hat[rows, chosen] - V[chosen])[..., :2], axis=-1).mean():.3f}"),
-               ("mean offset over all candidates (m)", f"{np.linalg.norm((V_hat - V[None])[..., :2], axis=-1).mean():.3f}")]
+               ("mean offset of the chosen candidate (m)",
+                f"{np.linalg.norm((V_hat[rows, chosen] - V[chosen])[..., :2], axis=-1).mean():.3f}"),
+               ("mean offset over all candidates (m)",
+                f"{np.linalg.norm((V_hat - V[None])[..., :2], axis=-1).mean():.3f}")]
     return dict(selection=selection, swaps=swaps, heads=heads, calibration=calib, offsets=offsets)
 
 
@@ -163,7 +168,8 @@ def diagnosis_text(name, d):
                    d["swaps"]),
         "Sub-score heads: within-scene AUC against the true sub-scores of the raw anchors and of the refined "
         "candidates (scenes with ordered pairs in brackets; EP on NC, DAC > 0.5, as its loss), and the expected "
-        "calibration error against the refined candidates\n\n" + markdown(["head", "AUC (raw)", "AUC (refined)", "ECE"], d["heads"]),
+        "calibration error against the refined candidates\n\n"
+        + markdown(["head", "AUC (raw)", "AUC (refined)", "ECE"], d["heads"]),
         "Reliability: mean true sub-score (count) of the refined candidates per bin of predicted probability\n\n"
         + markdown(["head"] + bins, d["calibration"]),
         "Offsets\n\n" + markdown(["statistic", "value"], d["offsets"])])
