@@ -68,7 +68,7 @@ class LossConfig:
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
     sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
                              "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
-    im_ft: float = arg(1.0, "Stage II: weight of L_im (Eq. 3, Stage I's target on the anchors), so S_im stays an "
+    im_ft: float = arg(1.0, "Stage II: weight of L_im (Sec. III-B, in Eq. 5; Stage I's target), so S_im stays an "
                             "imitation score (ours; 0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:
@@ -131,6 +131,7 @@ def imitation_target(trajs: Tensor, expert: Tensor, tau: float) -> Tensor:
     return (-trajectory_distance(trajs, expert[:, None]) / tau).softmax(-1)    # (B, N)
 
 
+# L_im (Sec. III-B, the imitation term of Eq. (5)): -sum_k softmax_k(-d(V_k, expert) / tau_im) log S_im,k
 def L_im(S_im_logits: Tensor, target: Tensor) -> Tensor:
     """Soft cross-entropy -sum_k target_k log S_im,k with S_im = softmax over anchors, mean over the batch."""
     return -(target * S_im_logits.log_softmax(-1)).sum(-1).mean()

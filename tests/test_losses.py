@@ -342,8 +342,8 @@ def test_finetune_pi_ref_gets_no_gradient_and_terms_are_logged(sup):
 
 
 def test_im_ft_adds_stage_I_imitation_loss_by_hand():
-    """im_ft adds im_ft x Eq. (3) with Stage I's target (softmax over the anchors of -d / tau_im), hand-written here;
-    with sup none and no KTO samples it is the only gradient S_im gets."""
+    """im_ft adds im_ft x L_im (a term of Eq. (5)) with Stage I's target (softmax over the anchors of -d / tau_im),
+    hand-written here; with sup none and no KTO samples it is the only gradient S_im gets."""
     out, R_ref, cand, S_eval, expert = make_stage2()
     V = out["V"]
     base = kto_cfg(top_frac=1.0, tau_high=50.0, tau_low=-50.0, sup="none", sim_ft=0.0, im_ft=0.0)  # all terms off
