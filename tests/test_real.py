@@ -498,6 +498,8 @@ needs_real = pytest.mark.skipif(not (REAL / "av2").is_dir(), reason=f"real logs 
 
 @pytest.fixture(scope="module")
 def real_scenes():
+    if not (REAL / "av2").is_dir():           # module scope: set up before real_copy's own skip could run
+        pytest.skip(f"real logs not found at {REAL}")
     av2 = real.load_av2(next((REAL / "av2").iterdir()), CFG)
     nus = {n: real.load_scenarionet(REAL / "nuscenes_scenarionet" / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl", CFG)
            for n in ("0103", "0553")}
