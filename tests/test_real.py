@@ -496,10 +496,15 @@ def test_transfuser_camera_stitch(tmp_path):
 needs_real = pytest.mark.skipif(not (REAL / "av2").is_dir(), reason=f"real logs not found at {REAL}")
 
 
+def skip_without_real():
+    """For fixtures, which a skipif mark does not reach (a module-scoped one is set up before the test's marks)."""
+    if not (REAL / "av2").is_dir():
+        pytest.skip(f"real logs not found at {REAL}")
+
+
 @pytest.fixture(scope="module")
 def real_scenes():
-    if not (REAL / "av2").is_dir():           # module scope: set up before real_copy's own skip could run
-        pytest.skip(f"real logs not found at {REAL}")
+    skip_without_real()
     av2 = real.load_av2(next((REAL / "av2").iterdir()), CFG)
     nus = {n: real.load_scenarionet(REAL / "nuscenes_scenarionet" / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl", CFG)
            for n in ("0103", "0553")}
@@ -652,8 +657,7 @@ REAL_CASES = [
 @pytest.fixture
 def real_copy(tmp_path):
     """../shared/real's AV2 log and one ScenarioNet scene, copied (the originals are never touched)."""
-    if not (REAL / "av2").is_dir():
-        pytest.skip(f"real logs not found at {REAL}")
+    skip_without_real()
     shutil.copytree(REAL / "av2" / AV2_LOG, tmp_path / "src" / "av2" / AV2_LOG)
     (tmp_path / "src" / "nuscenes_scenarionet").mkdir()
     shutil.copy(REAL / "nuscenes_scenarionet" / SN_FILE, tmp_path / "src" / "nuscenes_scenarionet")
