@@ -66,6 +66,9 @@ class LossConfig:
     lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)", lo=0.0)
     sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table "
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
+    sup_heads: str = arg("all", "heads that reward supervision trains: all (paper) | im (the rule heads' log S_sim "
+                                "detached in R, so only L_sim moves them) | rules (log S_im detached)",
+                         choices=("all", "im", "rules"))
     sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
                              "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
     im_ft: float = arg(1.0, "Stage II: weight of L_im (Sec. III-B, in Eq. 5; Stage I's target), so S_im stays an "
@@ -274,6 +277,20 @@ def L_reward_sup(R: Tensor, R_star: Tensor) -> Tensor:
     return -(pi_theta(R_star.detach()) * log_pi_theta(R)).sum(-1).mean()
 
 
+def R_supervised(out: Dict[str, Tensor], w: Tuple[float, ...], cfg: LossConfig) -> Tensor:
+    """The R (B, K) that reward supervision sees: the model's R (Eq. 6) with one group of heads detached when
+    cfg.sup_heads is "im" (rule heads) or "rules" (S_im). Same value as out["R"]; only the gradient path differs."""
+    if cfg.sup_heads == "all":
+        return out["R"]
+    log_S_im = out["S_im_logits"].log_softmax(-1)                              # (B, K)
+    log_S_sim = F.logsigmoid(out["S_sim_logits"])                              # (B, K, 5)
+    if cfg.sup_heads == "im":
+        return reward_R(log_S_im, log_S_sim.detach(), w)
+    if cfg.sup_heads == "rules":
+        return reward_R(log_S_im.detach(), log_S_sim, w)
+    raise ValueError(f"sup_heads must be 'all', 'im' or 'rules', got {cfg.sup_heads!r}")
+
+
 def L_reward_mse(R: Tensor, R_star: Tensor) -> Tensor:
     """Our first form of reward supervision (--loss.sup reward_mse): mean squared error between R (B, K) and R* (B, K).
     It starts near 24 against L_KTO ~0.5 and drags every head toward R*'s clipped scale; on our benchmark it made
@@ -309,9 +326,9 @@ def L_finetune(out: Dict[str, Tensor], R_ref: Tensor, candidates: Tensor, S_eval
     z0 = z0_reference_point(r, D_ref, cfg)                                     # (B, 1)   Eq. (9)
     l_kto = L_KTO(r, z0, D_pos, D_neg, cfg)                                    # Eq. (10)
     if cfg.sup == "reward":
-        l_sup = L_reward_sup(out["R"], R_star)
+        l_sup = L_reward_sup(R_supervised(out, w, cfg), R_star)
     elif cfg.sup == "reward_mse":
-        l_sup = L_reward_mse(out["R"], R_star)
+        l_sup = L_reward_mse(R_supervised(out, w, cfg), R_star)
     elif cfg.sup == "score":
         l_sup = L_score_sup(out, S_eval, log_S_im_star, cfg)
     elif cfg.sup == "none":

@@ -438,6 +438,33 @@ def test_finetune_on_model_output_end_to_end():
     assert all(p.grad is None for p in ref.parameters())
 
 
+@pytest.mark.parametrize("heads", ["im", "rules"])
+def test_sup_heads_detaches_one_group_of_heads_from_reward_supervision(heads):
+    """sup_heads im / rules: the R that reward supervision sees equals the model's R (Eq. 6 on a real forward pass),
+    but its gradient reaches only S_im (im) or only the rule heads (rules); with sup_heads all both move."""
+    torch.manual_seed(0)
+    cfg = M.ModelConfig(input_mode="bev", n_anchors=32)
+    V = M.fan_anchors(32)
+    pol = M.build_model(cfg, V)
+    out = pol({"bev": torch.randint(0, 7, (2, *cfg.bev_hw)), "status": torch.randn(2, 8)})
+    for k in ("S_im_logits", "S_sim_logits"):
+        out[k].retain_grad()
+    R_star = torch.randn(2, 32)
+    grads = {}
+    for h in ("all", heads):
+        lc = Lo.LossConfig(sup_heads=h)
+        R = Lo.R_supervised(out, cfg.w, lc)
+        assert torch.allclose(R, out["R"], atol=1e-6)
+        out["S_im_logits"].grad, out["S_sim_logits"].grad = None, None
+        Lo.L_reward_sup(R, R_star).backward(retain_graph=True)
+        grads[h] = {k: 0.0 if out[k].grad is None else out[k].grad.abs().sum().item()   # None: nothing reached it
+                    for k in ("S_im_logits", "S_sim_logits")}
+    assert grads["all"]["S_im_logits"] > 0 and grads["all"]["S_sim_logits"] > 0
+    dead, alive = ("S_sim_logits", "S_im_logits") if heads == "im" else ("S_im_logits", "S_sim_logits")
+    assert grads[heads][dead] == 0.0
+    assert grads[heads][alive] == pytest.approx(grads["all"][alive], rel=1e-5)
+
+
 def test_ep_bce_replaces_only_the_ep_column():
     """ep_bce: the EP term is BCE, whose minimiser over p for a soft target t is p = t (the focal loss's is not);
     the other four heads keep the focal loss."""
