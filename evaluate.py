@@ -126,6 +126,8 @@ ABLATIONS = {
          "python finetune.py --loss.sup none --out checkpoints/finetune_nosup.pt"),
         ("KTO + Reward Sup. + L_sim + L_im, new candidates every epoch", "finetune_r1.pt",
          "python finetune.py --round_every 1 --out checkpoints/finetune_r1.pt"),
+        ("KTO + Reward Sup. through S_im only + L_sim + L_im", "finetune_supim.pt",
+         "python finetune.py --loss.sup_heads im --out checkpoints/finetune_supim.pt"),
         ("KTO + Reward Sup. + L_sim + L_im (default)", "finetune.pt", "python finetune.py")],
         pairs=[("KTO + Score Sup.", "w/o Fine-tuning"),
                ("KTO + Reward Sup. (the paper's Stage II: no L_sim, no L_im)", "KTO + Score Sup."),
@@ -137,7 +139,8 @@ ABLATIONS = {
                ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + L_sim + L_im, no reward sup."),
                ("KTO + L_sim + L_im, no reward sup.", "w/o Fine-tuning"),
                ("KTO + Reward Sup. + L_sim + L_im, new candidates every epoch",
-                "KTO + Reward Sup. + L_sim + L_im (default)")]),
+                "KTO + Reward Sup. + L_sim + L_im (default)"),
+               ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + Reward Sup. through S_im only + L_sim + L_im")]),
     "D": dict(name="Design choices", title="ours against the paper's form (Stage I unless noted)", rows=[
         ("paper form: parallel scorer on raw anchors, training-set anchors", "paper_pretrain.pt",
          f"python pretrain.py {PAPER_FORM} --out checkpoints/paper_pretrain.pt"),
