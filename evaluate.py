@@ -140,7 +140,8 @@ ABLATIONS = {
                ("KTO + L_sim + L_im, no reward sup.", "w/o Fine-tuning"),
                ("KTO + Reward Sup. + L_sim + L_im, new candidates every epoch",
                 "KTO + Reward Sup. + L_sim + L_im (default)"),
-               ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + Reward Sup. through S_im only + L_sim + L_im")]),
+               ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + Reward Sup. through S_im only + L_sim + L_im"),
+               ("KTO + Reward Sup. through S_im only + L_sim + L_im", "KTO + L_sim + L_im, no reward sup.")]),
     "D": dict(name="Design choices", title="ours against the paper's form (Stage I unless noted)", rows=[
         ("paper form: parallel scorer on raw anchors, training-set anchors", "paper_pretrain.pt",
          f"python pretrain.py {PAPER_FORM} --out checkpoints/paper_pretrain.pt"),
