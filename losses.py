@@ -66,21 +66,25 @@ class LossConfig:
     lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)", lo=0.0)
     sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table "
                              "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
-    sup_heads: str = arg("all", "heads that reward supervision trains: all (paper) | im (the rule heads' log S_sim "
-                                "detached in R, so only L_sim moves them) | rules (log S_im detached)",
-                         choices=("all", "im", "rules"))
+    sup_heads: str = arg("all", "heads that reward supervision (sup reward / reward_mse) trains: all (paper) | im "
+                                "(the rule heads' log S_sim detached in its R; L_sim and KTO still reach them) | rules "
+                                "(log S_im detached)", choices=("all", "im", "rules"))
     sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
                              "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
     im_ft: float = arg(1.0, "Stage II: weight of L_im (Sec. III-B, in Eq. 5; Stage I's target), so S_im stays an "
                             "imitation score (ours; 0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:
-        """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high."""
+        """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high; sup_heads only
+        with a reward supervision."""
         problems = []
         if not self.tau_low < self.tau_high:
             problems.append(f"tau_low {self.tau_low} must be below tau_high {self.tau_high}")
         if not self.q_low < self.q_high:
             problems.append(f"q_low {self.q_low} must be below q_high {self.q_high}")
+        if self.sup_heads != "all" and self.sup not in ("reward", "reward_mse"):
+            problems.append(f"sup_heads {self.sup_heads} needs sup reward or reward_mse (sup {self.sup} has no R to "
+                            f"detach heads from)")
         return problems
 
 

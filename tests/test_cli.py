@@ -122,6 +122,7 @@ def test_impossible_values_stop_before_any_work(capsys):
     for argv, says in ((["--epochs", "0"], "--epochs must be >= 1"), (["--batch_size", "0"], "--batch_size"),
                        (["--model.n_anchors", "0"], "--model.n_anchors must be >= 1"),
                        (["--loss.q_low", "0.9"], "q_low 0.9 must be below q_high"),
+                       (["--loss.sup", "none", "--loss.sup_heads", "im"], "sup_heads im needs sup reward"),
                        (["--data.image_hw", "64"], "--data.image_hw takes 2 values"),
                        (["--model.w", "0.1", "0.5"], "--model.w takes 4 values"),
                        (["--loss.sup", "bogus"], "invalid choice: 'bogus'"),
@@ -191,6 +192,7 @@ def test_stage2_knobs_and_reward_weights_arrive(stage1, monkeypatch):
     tmp, _ = stage1
     knobs = non_default(losses.LossConfig)
     knobs["sup"] = "score"                                                    # the knob that uses the most fields
+    del knobs["sup_heads"]      # only with a reward supervision (LossConfig.check); its effect: test_losses.py
     w = (0.2, 0.4, 0.6, 0.8)
     seen = capture(monkeypatch, losses, "L_finetune")
     flags = [a for k, v in knobs.items() for a in flag_args("loss." + k, v)] + flag_args("model.w", w)
