@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from config import arg
-from model import clip_log, log_pi_theta, pi_theta, reward_R
+from model import clip_log, log_pi_theta, pi_theta, reward_from_logits, reward_R
 from scorer import METRICS
 
 NC, DAC, EP = (METRICS.index(m) for m in ("NC", "DAC", "EP"))  # columns of S_sim / S_star / S_eval
@@ -286,12 +286,11 @@ def R_supervised(out: Dict[str, Tensor], w: Tuple[float, ...], cfg: LossConfig) 
     cfg.sup_heads is "im" (rule heads) or "rules" (S_im). Same value as out["R"]; only the gradient path differs."""
     if cfg.sup_heads == "all":
         return out["R"]
-    log_S_im = out["S_im_logits"].log_softmax(-1)                              # (B, K)
-    log_S_sim = F.logsigmoid(out["S_sim_logits"])                              # (B, K, 5)
+    S_im_logits, S_sim_logits = out["S_im_logits"], out["S_sim_logits"]      # (B, K), (B, K, 5)
     if cfg.sup_heads == "im":
-        return reward_R(log_S_im, log_S_sim.detach(), w)
+        return reward_from_logits(S_im_logits, S_sim_logits.detach(), w)
     if cfg.sup_heads == "rules":
-        return reward_R(log_S_im.detach(), log_S_sim, w)
+        return reward_from_logits(S_im_logits.detach(), S_sim_logits, w)
     raise ValueError(f"sup_heads must be 'all', 'im' or 'rules', got {cfg.sup_heads!r}")
 
 

@@ -251,6 +251,13 @@ def reward_R(log_S_im: Tensor, log_S_sim: Tensor, w=(0.1, 0.5, 0.5, 1.0)) -> Ten
     return w[0] * log_S_im + w[1] * lNC + w[2] * lDAC + w[3] * log_pdm
 
 
+def reward_from_logits(S_im_logits: Tensor, S_sim_logits: Tensor, w=(0.1, 0.5, 0.5, 1.0)) -> Tensor:
+    """Eq. (6) on the scorer head's logits: log S_im = log-softmax over the N candidates (B, N), log S_sim =
+    log-sigmoid (B, N, 5) -> R (B, N). The policy's R (EMPlan.decode) and the R that reward supervision trains
+    (losses.R_supervised, which may pass one group of logits detached)."""
+    return reward_R(S_im_logits.log_softmax(-1), F.logsigmoid(S_sim_logits), w)
+
+
 def clip_log(S: Tensor, eps: float) -> Tensor:
     """log(max(S, eps)): every log 0 of a failed sub-score becomes log(eps)."""
     return torch.log(S.clamp_min(eps))
@@ -348,7 +355,7 @@ class EMPlan(nn.Module):
             h = E_plan_hat                                                   # the paper's parallel heads
         scores = self.scorer_head(h)                                         # (B, N, 6)
         S_im_logits, S_sim_logits = scores[..., 0], scores[..., 1:]          # (B, N), (B, N, 5)
-        R = reward_R(S_im_logits.log_softmax(-1), F.logsigmoid(S_sim_logits), cfg.w)  # (B, N)  Eq. (6)
+        R = reward_from_logits(S_im_logits, S_sim_logits, cfg.w)                # (B, N)  Eq. (6)
         return {"V_hat": V_hat, "S_im_logits": S_im_logits, "S_sim_logits": S_sim_logits, "R": R, "V": V}
 
     def forward(self, batch: Dict[str, Tensor], anchor_idx: Tensor = None) -> Dict[str, Tensor]:
