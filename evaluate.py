@@ -24,22 +24,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Tuple
 
-import matplotlib
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
-from matplotlib.path import Path as MplPath  # noqa: E402
+import numpy as np
+import torch
+from matplotlib.path import Path as MplPath
 
-import data  # noqa: E402
-import diagnosis  # noqa: E402
-import real  # noqa: E402
-import scorer  # noqa: E402
-import world  # noqa: E402
-from common import (check_writable, load_checkpoint, markdown, model_config, pick_device,  # noqa: E402
+import data
+import diagnosis
+import figures
+import real
+import scorer
+import world
+from common import (check_writable, load_checkpoint, markdown, model_config, pick_device,
                     predict, read_checkpoint, score_many, summarise, to_device, write_text)
-from config import arg, from_dict, parse_config  # noqa: E402
+from config import arg, from_dict, parse_config
 
 
 @dataclass
@@ -287,122 +284,6 @@ def fmt(vals):
     return f"{np.mean(vals):.1f} ± {np.std(vals):.1f}"
 
 
-# ----------------------------------------------------------------------------- figures
-
-OBJ_COLORS = {"vehicle": "tab:blue", "pedestrian": "tab:orange", "bicycle": "tab:cyan"}
-
-
-def draw_scene(ax, scene, extent=(-10.0, 50.0, -22.0, 22.0)):
-    """BEV of a scene in its rear-axle frame, drawn with forward = up and left = left (plot x = -y, plot y = x)."""
-    c = scene.metric_cache
-    for poly in c.drivable_polygons:
-        ax.add_patch(Polygon(np.c_[-poly[:, 1], poly[:, 0]], closed=True, fc="0.88", ec="none", zorder=0))
-    for poly in c.lane_polygons:
-        ax.add_patch(Polygon(np.c_[-poly[:, 1], poly[:, 0]], closed=True, fc="none", ec="0.7", lw=0.4, zorder=1))
-    if len(c.centerline):
-        ax.plot(-c.centerline[:, 1], c.centerline[:, 0], "--", c="0.55", lw=0.8, zorder=1)
-    for m, typ in enumerate(c.obj_types):
-        if not c.obj_present[m, 0]:
-            continue
-        x, y, h, length, width = c.obj_boxes[m, 0, :5]
-        corners = world.box_corners(np.asarray(x), np.asarray(y), np.asarray(h), length, width)
-        col = OBJ_COLORS.get(typ, "0.35")
-        ax.add_patch(Polygon(np.c_[-corners[:, 1], corners[:, 0]], closed=True, fc=col, ec="k", lw=0.4, alpha=0.8,
-                             zorder=3))
-        fut = c.obj_boxes[m, 1:9][c.obj_present[m, 1:9]]                     # positions 0.5..4 s
-        ax.plot(-fut[:, 1], fut[:, 0], ".", c=col, ms=2, alpha=0.6, zorder=3)
-    ego = world.box_corners(np.asarray(c.ego_rear_axle_to_center), np.asarray(0.0), np.asarray(0.0), c.ego_length,
-                             c.ego_width)                          # the scored car
-    ax.add_patch(Polygon(np.c_[-ego[:, 1], ego[:, 0]], closed=True, fc="w", ec="k", lw=1.0, zorder=4))
-    x0, x1, y0, y1 = extent
-    ax.set_xlim(-y1, -y0)
-    ax.set_ylim(x0, x1)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-
-
-def line(ax, traj, **kw):
-    t = np.vstack([[0, 0, 0], traj])
-    ax.plot(-t[:, 1], t[:, 0], **kw)
-
-
-def figure_qualitative(path, scenes, picks, plans, scores, candidates):
-    """Fig. 3 style: map, objects, expert, candidates (EMPlan's refined anchors) and each method's chosen trajectory."""
-    styles = {"TransFuser-like": dict(c="tab:purple", ls="--"), "Hydra-MDP-like": dict(c="tab:orange", ls=":"),
-              "EMPlan w/o FT": dict(c="tab:blue", ls="-."), "EMPlan": dict(c="tab:red", ls="-")}
-    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 5.6), squeeze=False)
-    for ax, i in zip(axes[0], picks):
-        draw_scene(ax, scenes[i])
-        if candidates is not None:
-            for cand in candidates[i]:
-                line(ax, cand, c="tab:gray", lw=0.3, alpha=0.25, zorder=2)
-        line(ax, scenes[i].expert, c="tab:green", lw=2.5, label="Human (expert)", zorder=5)
-        for name, st in styles.items():
-            if name in plans:
-                line(ax, plans[name][i], lw=1.8, zorder=6, label=f"{name} ({100 * scores[name][i]:.0f})", **st)
-        ax.set_title(f"{scenes[i].family}\n{scenes[i].token}", fontsize=9)
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, fontsize=6.5, frameon=False)
-    fig.suptitle("Chosen trajectories on challenging test scenes (per-scene PDMS in brackets; grey: EMPlan's "
-                 "refined candidates)", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=130, bbox_inches="tight")
-    plt.close(fig)
-
-
-def figure_rewards(path, scenes, picks, V_hat, R, unsafe):
-    """Fig. 5 style: candidates coloured by predicted reward R; unsafe ones (scorer NC = 0 or DAC = 0) marked."""
-    fig, axes = plt.subplots(1, len(picks), figsize=(4.6 * len(picks), 5.6), squeeze=False)
-    vmin, vmax = np.percentile(R[picks], 5), R[picks].max()
-    cmap, norm = plt.get_cmap("viridis"), plt.Normalize(vmin, vmax)
-    for ax, i in zip(axes[0], picks):
-        draw_scene(ax, scenes[i])
-        for k in np.argsort(R[i]):                                            # high rewards drawn last (on top)
-            line(ax, V_hat[i, k], c=cmap(norm(R[i, k])), lw=0.9, alpha=0.9, zorder=2)
-        bad = np.flatnonzero(unsafe[i])
-        ax.scatter(-V_hat[i, bad, -1, 1], V_hat[i, bad, -1, 0], marker="x", c="red", s=12, lw=0.8, zorder=5,
-                   label=f"unsafe (NC or DAC = 0): {len(bad)}")
-        line(ax, scenes[i].expert, c="tab:green", lw=2.0, ls="--", zorder=6, label="expert")
-        best = int(R[i].argmax())
-        line(ax, V_hat[i, best], c="red", lw=2.0, zorder=7, label="chosen (max R)")
-        ax.set_title(f"{scenes[i].family}\n{scenes[i].token}", fontsize=9)
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, fontsize=6.5, frameon=False)
-    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[0].tolist(), shrink=0.8,
-                 label="predicted reward R (Eq. 6)")
-    fig.suptitle("EMPlan: candidates coloured by predicted reward", fontsize=10)
-    fig.savefig(path, dpi=130, bbox_inches="tight")
-    plt.close(fig)
-
-
-def figure_curves(path, hist1, hist2):
-    """Training curves of Stage I (losses, val PDMS) and Stage II (losses, z0, rewards of D+/D-, set sizes, val PDMS)."""
-    fig, ax = plt.subplots(2, 3, figsize=(14, 7))
-
-    def plot(a, hist, keys, title, log=False):
-        for k in keys:
-            pts = [(r["epoch"], r[k]) for r in hist if k in r and np.isfinite(r[k])]
-            if pts:
-                a.plot(*zip(*pts), "o-", ms=3, label=k)
-        a.set_title(title, fontsize=10)
-        a.set_xlabel("epoch")
-        if log:
-            a.set_yscale("log")
-        a.legend(fontsize=7)
-        a.grid(alpha=0.3)
-    if hist1:
-        plot(ax[0, 0], hist1, ["loss", "L_map", "L_traj", "L_im", "L_sim"], "Stage I losses (Eq. 5)", log=True)
-        plot(ax[0, 1], hist1, ["val_PDMS"], "Stage I validation PDMS (%)")
-    if hist2:
-        plot(ax[0, 2], hist2, ["val_PDMS"], "Stage II validation PDMS (%)")
-        plot(ax[1, 0], hist2, ["loss", "L_KTO", "L_sup"], "Stage II losses")
-        plot(ax[1, 1], hist2, ["z0", "rewards_desirable", "rewards_undesirable", "R_star_pos", "R_star_neg"],
-             "Stage II: z0, beta*r and evaluator reward R* of D+ / D-")
-        plot(ax[1, 2], hist2, ["n_pos", "n_neg", "n_ref"], "Stage II: |D+|, |D-|, |D_ref| per epoch")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 # ----------------------------------------------------------------------------- the real logs (--source real)
 
 def boxes_overlap(a, b):
@@ -442,29 +323,6 @@ def real_log_notes(scenes, human, scores):
                      f"footprint (no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} "
                      f"poses; PDMS {pdms}")
     return lines
-
-
-def figure_human_failures(out, scenes, human, n):
-    """PNGs of the first n samples where the human fails NC or DAC: map, objects at t = 0, the logged expert and the
-    scorer's re-simulated human (LQR + bicycle) with its ego box every 0.4 s. Returns the failing indices."""
-    out.mkdir(parents=True, exist_ok=True)
-    bad = [i for i, r in enumerate(human) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
-    for i in bad[:n]:
-        s, r = scenes[i], human[i]
-        sim = scorer.simulate(s.metric_cache, s.expert[None])[0][::4]         # (11, 11) states every 0.4 s
-        fig, ax = plt.subplots(figsize=(5, 6))
-        draw_scene(ax, s)
-        line(ax, s.expert, c="tab:green", marker="o", ms=3, label="logged expert")
-        c, h = s.metric_cache, sim[:, 2]
-        centre = sim[:, :2] + c.ego_rear_axle_to_center * np.c_[np.cos(h), np.sin(h)]
-        for k, b in enumerate(world.box_corners(*centre.T, h, c.ego_length, c.ego_width)):
-            ax.fill(-b[:, 1], b[:, 0], fc="none", ec="tab:red", lw=0.6, label=None if k else "re-simulated (scored)")
-        ax.set_title(f"{s.token}: NC {r.no_at_fault_collisions[0]:g}, DAC {r.drivable_area_compliance[0]:g}",
-                     fontsize=9)
-        ax.legend(fontsize=7, loc="lower left")
-        fig.savefig(out / f"{s.token}.png", dpi=110)
-        plt.close(fig)
-    return bad
 
 
 # ----------------------------------------------------------------------------- the NAVSIM agent's checkpoint (--export)
@@ -821,7 +679,7 @@ def main(argv=None):
     if cfg.metric != "pdms":                                                  # Table I in NAVSIM v2's EPDMS
         print("\n" + epdms_table(cfg, out, root, scenes, present, cache, anchors, device, invalid_log))
     if cfg.source == "real" and cfg.show:
-        bad = figure_human_failures(out / "show", scenes, results_all["Human"], cfg.show)
+        bad = figures.human_failures(out / "show", scenes, results_all["Human"], cfg.show)
         print(f"human NC or DAC failures ({len(bad)}): {', '.join(scenes[i].token for i in bad)}; PNGs of the first "
               f"{min(cfg.show, len(bad))} in {out / 'show'}")
 
@@ -872,7 +730,7 @@ def main(argv=None):
         emplan = ckdir / "finetune.pt" if (ckdir / "finetune.pt").is_file() else ckdir / "pretrain.pt"
         hist = {n: read_checkpoint(ckdir / n)["history"]
                 for n in ("pretrain.pt", "finetune.pt") if (ckdir / n).is_file()}
-        figure_curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
+        figures.curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
         if emplan.is_file():
             # challenging scenes: lowest TransFuser-like (else EMPlan w/o FT) score, one per scenario family
             ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT", "EMPlan") if n in scores_all), None)
@@ -895,8 +753,8 @@ def main(argv=None):
             unsafe = np.zeros(R.shape, bool)
             unsafe[picks] = np.stack([(r.no_at_fault_collisions == 0) | (r.drivable_area_compliance == 0)
                                       | ~r.valid for r in res])
-            figure_qualitative(out / "figures" / "fig3_qualitative.png", scenes, picks, plans_all, scores_all, V_hat)
-            figure_rewards(out / "figures" / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
+            figures.qualitative(out / "figures" / "fig3_qualitative.png", scenes, picks, plans_all, scores_all, V_hat)
+            figures.rewards(out / "figures" / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
         print(f"figures in {out / 'figures'}")
     write_text(out / "invalid_scenes.tsv", invalid_log.getvalue())
     print(f"evaluate.py: {time.time() - t_start:.0f} s")

@@ -25,7 +25,7 @@ from test_navsim_bridge import imports as imported_modules  # noqa: E402  (every
 
 # the pipeline, bottom to top (README "Files"): a file may import only files of a lower layer
 LAYERS = [{"config"}, {"simulation", "geometry", "comfort"}, {"scorer", "model"}, {"world", "losses", "navsim_bridge"},
-          {"data"}, {"real"}, {"common"}, {"diagnosis"},
+          {"data"}, {"real"}, {"common"}, {"diagnosis", "figures"},
           {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
 

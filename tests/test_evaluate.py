@@ -1,6 +1,6 @@
 """evaluate.py's statistics against independent truth: the within-scene AUC against the Mann-Whitney formula and
 brute-force pair counts, the paired bootstrap CI on constructed differences, the PDMS of sub-scores against the
-scorer's own aggregate, and the reliability table's ECE."""
+scorer's own aggregate, the reliability table's ECE, and which samples the real-log figures draw."""
 import sys
 from pathlib import Path
 
@@ -91,3 +91,21 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
             labels.add(f"{no_off}; offsets removed at test")
         for a, b in spec["pairs"]:
             assert a in labels and b in labels, (tab, a, b)
+
+
+def test_human_failure_figures_are_the_scenes_the_scorer_fails(tmp_path):
+    """figures.human_failures (`--show`): one PNG for each of the first n samples whose human plan the scorer gives
+    NC < 1 or DAC < 1, and every such index returned. One plan is driven 30 m to the left, off every road."""
+    import dataclasses
+    import data
+    import figures
+    cfg = data.DataConfig(image_hw=None)
+    scenes = [data.build_scene(cfg, np.random.default_rng([7, i]), f"tok{i:02d}") for i in range(3)]
+    off = scenes[1].expert.copy()
+    off[:, 1] += 30.0
+    scenes[1] = dataclasses.replace(scenes[1], expert=off)
+    human = [scorer.score(s.metric_cache, s.expert[None]) for s in scenes]
+    fails = [i for i, r in enumerate(human) if r.no_at_fault_collisions[0] < 1 or r.drivable_area_compliance[0] < 1]
+    assert 1 in fails and human[1].drivable_area_compliance[0] == 0
+    assert figures.human_failures(tmp_path, scenes, human, n=1) == fails
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == [f"{scenes[fails[0]].token}.png"]
