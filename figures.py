@@ -4,8 +4,7 @@ curves of both stages, and the real-log samples where the logged human fails NC 
     python evaluate.py                          # results/figures/{fig3_qualitative,fig5_rewards,training_curves}.png
     python evaluate.py --source real --show 12  # results/real/show/<token>.png
 
-Every view is the scene's rear-axle frame drawn with forward = up and left = left (plot x = -y, plot y = x), the
-frame NAVSIM's own BEV plots use.
+Every view is the scene's rear-axle frame drawn with forward = up and left = left (plot x = -y, plot y = x).
 """
 import matplotlib
 matplotlib.use("Agg")
