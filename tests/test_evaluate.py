@@ -1,6 +1,7 @@
 """evaluate.py's statistics against independent truth: the within-scene AUC against the Mann-Whitney formula and
 brute-force pair counts, the paired bootstrap CI on constructed differences, the PDMS of sub-scores against the
 scorer's own aggregate, the reliability table's ECE, and which samples the real-log figures draw."""
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import data  # noqa: E402
 import diagnosis  # noqa: E402
 import evaluate  # noqa: E402
+import figures  # noqa: E402
 import scorer  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
 
@@ -96,9 +99,6 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
 def test_human_failure_figures_are_the_scenes_the_scorer_fails(tmp_path):
     """figures.human_failures (`--show`): one PNG for each of the first n samples whose human plan the scorer gives
     NC < 1 or DAC < 1, and every such index returned. One plan is driven 30 m to the left, off every road."""
-    import dataclasses
-    import data
-    import figures
     cfg = data.DataConfig(image_hw=None)
     scenes = [data.build_scene(cfg, np.random.default_rng([7, i]), f"tok{i:02d}") for i in range(3)]
     off = scenes[1].expert.copy()
