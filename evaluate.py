@@ -155,6 +155,9 @@ ABLATIONS = {
         ("tau_im = 0.35 m (WoTE's temperature in our d)", "abl_tau035.pt",
          "python pretrain.py --loss.tau_im 0.35 --out checkpoints/abl_tau035.pt"),
         ("tau_im = 0.5 m", "abl_tau05.pt", "python pretrain.py --loss.tau_im 0.5 --out checkpoints/abl_tau05.pt"),
+        ("2,400 training scenes, 6 epochs (the default's steps)", "abl_n2400.pt",
+         "python pretrain.py --data.n_train 2400 --data.root data/synthetic_n2400 --epochs 6 --refine_every 2 "
+         "--out checkpoints/abl_n2400.pt"),
         ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
         ("default (EMPlan)", "finetune.pt", "python finetune.py")],
         pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
@@ -163,7 +166,8 @@ ABLATIONS = {
                ("default (w/o FT)", "no refined targets (raw anchors' S*_sim)"),
                ("default (w/o FT)", "anchors fitted on the training experts"),
                ("default (w/o FT)", "tau_im = 0.35 m (WoTE's temperature in our d)"),
-               ("default (w/o FT)", "tau_im = 0.5 m")]),
+               ("default (w/o FT)", "tau_im = 0.5 m"),
+               ("2,400 training scenes, 6 epochs (the default's steps)", "default (w/o FT)")]),
 }
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
