@@ -31,6 +31,7 @@ from matplotlib.path import Path as MplPath
 import data
 import diagnosis
 import figures
+import geometry
 import real
 import scorer
 import world
@@ -290,26 +291,24 @@ def fmt(vals):
 
 # ----------------------------------------------------------------------------- the real logs (--source real)
 
-def boxes_overlap(a, b):
-    """Separating-axis test of two convex quadrilaterals (4, 2)."""
-    normals = [np.array([-e[1], e[0]]) for q in (a, b) for e in np.diff(np.r_[q, q[:1]], axis=0)]
-    return not any((a @ n).max() < (b @ n).min() or (b @ n).max() < (a @ n).min() for n in normals)
-
-
 def footprint_ok(scene):
     """Expert poses 0.5..4 s with the scene's ego car: all corners in the drivable area and no overlap with an
     object box of the same keyframe (the logged-footprint check of the README's real-data section; no
     re-simulation). -> (8,) bool."""
     c, e = scene.metric_cache, scene.expert
     L, W, C = c.ego_length, c.ego_width, c.ego_rear_axle_to_center
-    corners = world.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2], L, W)  # (8, 4, 2)
+    centre = e[:, :2] + C * np.stack([np.cos(e[:, 2]), np.sin(e[:, 2])], -1)  # (8, 2) box centres
+    corners = world.box_corners(centre[:, 0], centre[:, 1], e[:, 2], L, W)   # (8, 4, 2)
     inside = np.zeros(32, bool)
     for p, holes in zip(c.drivable_polygons, c.drivable_holes or [[]] * len(c.drivable_polygons)):
         crossings = sum(MplPath(r).contains_points(corners.reshape(-1, 2)) for r in [p, *holes])
         inside |= crossings % 2 == 1                                          # even-odd rule
     ok = inside.reshape(8, 4).all(1)
-    for m, k in zip(*np.nonzero(c.obj_present[:, 1:9])):
-        ok[k] &= not boxes_overlap(corners[k], world.box_corners(*c.obj_boxes[m, k + 1, :5]))
+    m, k = np.nonzero(c.obj_present[:, 1:9])                                  # (object, pose) pairs present
+    ob = c.obj_boxes[m, k + 1]                                                # (n, 7) x, y, heading, length, width, ..
+    hit = geometry.boxes_overlap(ob[:, :2] - centre[k], np.cos(e[k, 2]), np.sin(e[k, 2]), L / 2, W / 2,
+                                 np.cos(ob[:, 2]), np.sin(ob[:, 2]), ob[:, 3] / 2, ob[:, 4] / 2)
+    ok[k[hit]] = False
     return ok
 
 

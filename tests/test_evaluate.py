@@ -109,3 +109,49 @@ def test_human_failure_figures_are_the_scenes_the_scorer_fails(tmp_path):
     assert 1 in fails and human[1].drivable_area_compliance[0] == 0
     assert figures.human_failures(tmp_path, scenes, human, n=1) == fails
     assert sorted(p.name for p in tmp_path.glob("*.png")) == [f"{scenes[fails[0]].token}.png"]
+
+
+def test_footprint_check_matches_shapely():
+    """evaluate.footprint_ok (the real-log footprint check) against shapely: a pose passes when its four box corners
+    lie in the drivable area and its box meets no object box of the same keyframe. Scenes with the expert as driven,
+    moved sideways (30 m: off every road), and with a car parked on its fourth pose."""
+    from shapely.geometry import Point, Polygon
+    from shapely.ops import unary_union
+
+    import world
+    cfg = data.DataConfig(image_hw=None)
+    cases = []
+    for i in range(4):
+        sc = data.build_scene(cfg, np.random.default_rng([11, i]), f"tok{i}")
+        for dy in (0.0, 3.5, 30.0):
+            moved = sc.expert.copy()
+            moved[:, 1] += dy
+            cases.append(dataclasses.replace(sc, expert=moved))
+        c, e = sc.metric_cache, sc.expert
+        x, y, h = e[3] + np.r_[c.ego_rear_axle_to_center * np.cos(e[3, 2]),
+                               c.ego_rear_axle_to_center * np.sin(e[3, 2]), 0.0]
+        box = np.zeros((1, 11, 7))
+        box[0, 4, :5] = x + 3.0, y + 1.0, h + 0.5, 4.5, 1.9                   # overlaps the ego box at pose 3 only
+        present = np.zeros((1, 11), bool)
+        present[0, 4] = True
+        parked = dataclasses.replace(c, obj_boxes=np.concatenate([c.obj_boxes, box]),
+                                     obj_present=np.concatenate([c.obj_present, present]))
+        cases.append(dataclasses.replace(sc, metric_cache=parked))
+    n_fail = 0
+    for sc in cases:
+        c, e = sc.metric_cache, sc.expert
+        holes = c.drivable_holes or [[]] * len(c.drivable_polygons)
+        road = unary_union([Polygon(p, h) for p, h in zip(c.drivable_polygons, holes)])
+        C = c.ego_rear_axle_to_center
+        corners = world.box_corners(e[:, 0] + C * np.cos(e[:, 2]), e[:, 1] + C * np.sin(e[:, 2]), e[:, 2],
+                                    c.ego_length, c.ego_width)                 # (8, 4, 2)
+        want = np.array([all(road.contains(Point(q)) for q in corners[k]) for k in range(8)])
+        for m in range(len(c.obj_boxes)):
+            for k in range(8):
+                if c.obj_present[m, k + 1]:
+                    ob = Polygon(world.box_corners(*c.obj_boxes[m, k + 1, :5]))
+                    want[k] &= not Polygon(corners[k]).intersects(ob)
+        np.testing.assert_array_equal(evaluate.footprint_ok(sc), want)
+        n_fail += (~want).sum()
+    parked_ok = [evaluate.footprint_ok(sc) for sc in cases[3::4]]
+    assert n_fail >= 4 * 8 + 4 and not any(ok[3] for ok in parked_ok)
