@@ -159,6 +159,8 @@ ABLATIONS = {
         ("2,400 training scenes, 6 epochs (the default's steps)", "abl_n2400.pt",
          "python pretrain.py --data.n_train 2400 --data.root data/synthetic_n2400 --epochs 6 --refine_every 2 "
          "--out checkpoints/abl_n2400.pt"),
+        ("2,400 training scenes, both stages at the default's steps (EMPlan)", "finetune_n2400.pt",
+         "python finetune.py --init checkpoints/abl_n2400.pt --epochs 5 --out checkpoints/finetune_n2400.pt"),
         ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
         ("default (EMPlan)", "finetune.pt", "python finetune.py")],
         pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
@@ -168,7 +170,8 @@ ABLATIONS = {
                ("default (w/o FT)", "anchors fitted on the training experts"),
                ("default (w/o FT)", "tau_im = 0.35 m (WoTE's temperature in our d)"),
                ("default (w/o FT)", "tau_im = 0.5 m"),
-               ("2,400 training scenes, 6 epochs (the default's steps)", "default (w/o FT)")]),
+               ("2,400 training scenes, 6 epochs (the default's steps)", "default (w/o FT)"),
+               ("2,400 training scenes, both stages at the default's steps (EMPlan)", "default (EMPlan)")]),
 }
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
