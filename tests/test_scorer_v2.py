@@ -495,7 +495,9 @@ def test_interface_errors_invalid_rows_and_csv(tmp_path):
     alone = v2(cache, np.stack([cands[0], cands[2]]), previous=(np.array([-5.0, 0, 0, 10.0, 0, 0, 0]), const(10.0)))
     assert list(res.valid) == [True, False, True] and res.subscores().shape == (3, 9)
     assert np.isnan(res.subscores()[1]).all() and np.isnan(res.score[1])
-    np.testing.assert_array_equal(res.score[[0, 2]], alone.score)
+    # equal up to rounding: batched NumPy kernels may round the last bit differently for 2 and 3 rows (seen on one
+    # 2-core AMD EPYC machine: 6.7e-16); a leak from the invalid row would be many orders larger
+    np.testing.assert_allclose(res.score[[0, 2]], alone.score, rtol=1e-12, atol=0)
     path = tmp_path / "v2.csv"
     no_ec = v2(cache, np.stack([const(10.0)]))
     per_scene = [dataclasses.replace(res, **{f: getattr(res, f)[i:i + 1] for f in scorer.CSV_COLUMNS_V2[1:]})
