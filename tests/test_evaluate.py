@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shapely.geometry import Point, Polygon
+from shapely.ops import unary_union
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
@@ -14,6 +16,7 @@ import diagnosis  # noqa: E402
 import evaluate  # noqa: E402
 import figures  # noqa: E402
 import scorer  # noqa: E402
+import world  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
 
 
@@ -115,10 +118,6 @@ def test_footprint_check_matches_shapely():
     """evaluate.footprint_ok (the real-log footprint check) against shapely: a pose passes when its four box corners
     lie in the drivable area and its box meets no object box of the same keyframe. Scenes with the expert as driven,
     moved sideways (30 m: off every road), and with a car parked on its fourth pose."""
-    from shapely.geometry import Point, Polygon
-    from shapely.ops import unary_union
-
-    import world
     cfg = data.DataConfig(image_hw=None)
     cases = []
     for i in range(4):
@@ -137,7 +136,7 @@ def test_footprint_check_matches_shapely():
         parked = dataclasses.replace(c, obj_boxes=np.concatenate([c.obj_boxes, box]),
                                      obj_present=np.concatenate([c.obj_present, present]))
         cases.append(dataclasses.replace(sc, metric_cache=parked))
-    n_fail = 0
+    n_fail, got = 0, []
     for sc in cases:
         c, e = sc.metric_cache, sc.expert
         holes = c.drivable_holes or [[]] * len(c.drivable_polygons)
@@ -151,7 +150,7 @@ def test_footprint_check_matches_shapely():
                 if c.obj_present[m, k + 1]:
                     ob = Polygon(world.box_corners(*c.obj_boxes[m, k + 1, :5]))
                     want[k] &= not Polygon(corners[k]).intersects(ob)
-        np.testing.assert_array_equal(evaluate.footprint_ok(sc), want)
+        got.append(evaluate.footprint_ok(sc))
+        np.testing.assert_array_equal(got[-1], want)
         n_fail += (~want).sum()
-    parked_ok = [evaluate.footprint_ok(sc) for sc in cases[3::4]]
-    assert n_fail >= 4 * 8 + 4 and not any(ok[3] for ok in parked_ok)
+    assert n_fail >= 4 * 8 + 4 and not any(ok[3] for ok in got[3::4])      # every parked car is seen
