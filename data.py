@@ -69,6 +69,9 @@ class DataConfig:
     metric: str = arg("v1.1", "the score of the anchor targets S*_sim: v1.1 PDMS (the paper's) | v2 EPDMS sub-scores "
                               "(human filter with the expert, no previous frame) mapped onto the five heads: NC, "
                               "DAC * DDC * TLC, EP, TTC, (LK + HC) / 2", choices=("v1.1", "v2"))
+    past_frame: bool = arg(False, "also keep every sample's camera strip and BEV 0.5 s earlier, seen from the ego's "
+                                  "pose then, for --model.past_frame (ours: the paper and TransFuser see the current "
+                                  "frame only; NAVSIM keeps 4 past frames)")
     shard_size: int = arg(256, "scenes per shard file", lo=1)
     workers: int = arg(0, "processes (0 = all cores); does not change the data", lo=0)
 
@@ -87,12 +90,15 @@ class Scene:
     metric_cache: MetricCache
     sensor_dependent: bool       # expert behaviour depends on something only sensors show
     previous: Optional["Scene"] = None   # the same scene 0.5 s earlier, in its own frame (test split; NAVSIM v2's EC)
+    past_camera: Optional[np.ndarray] = None   # (H, W, 3) the camera strip 0.5 s earlier (--data.past_frame)
+    past_bev: Optional[np.ndarray] = None      # (Hb, Wb) the BEV 0.5 s earlier, in the ego's frame then
 
 
 def build_scene(cfg, rng, token, previous=False) -> Scene:
     """One scene of the synthetic world (world.build_scene) in the Scene format; previous: with the scene 0.5 s
-    earlier as its own Scene (its ego, in the current frame, is the current metric cache's past_ego_states[-1])."""
-    parts = world.build_scene(cfg, rng, token, previous=previous)
+    earlier as its own Scene (its ego, in the current frame, is the current metric cache's past_ego_states[-1]).
+    cfg.past_frame: with the sensors 0.5 s before each frame (Scene.past_camera, past_bev)."""
+    parts = world.build_scene(cfg, rng, token, previous=previous, past_frame=getattr(cfg, "past_frame", False))
     if previous:
         parts["previous"] = Scene(**parts["previous"])
     return Scene(**parts)
@@ -246,6 +252,15 @@ def cache_config(cfg: DataConfig) -> dict:
     return json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
 
 
+def config_changes(old: dict, new: dict) -> List[str]:
+    """The fields (but root: a cache may be moved or copied) where a cache's config `old` and `new` differ, as
+    "field old -> new". A field that `old` lacks counts at its default, so a cache written before the field existed
+    stays valid at the default."""
+    default = cache_config(DataConfig())
+    return [f"{k} {old.get(k, default.get(k))} -> {new.get(k)}" for k in sorted(set(old) | set(new))
+            if k != "root" and old.get(k, default.get(k)) != new.get(k, default.get(k))]
+
+
 def _read(path, root_meta=None):
     """All arrays of an npz file; a corrupt, truncated or foreign file raises CacheError naming it."""
     try:
@@ -296,9 +311,7 @@ def check_cache(root, cfg: DataConfig) -> Path:
     """A reader's check: root holds one of our caches, built with this data config (the root itself may differ: a
     cache may be moved or copied). Returns the root; CacheError naming the differing fields otherwise."""
     meta = read_meta(root)
-    old, new = meta.get("config") or {}, cache_config(cfg)
-    diff = [f"{k} {old.get(k)} -> {new.get(k)}" for k in sorted(set(old) | set(new))
-            if k != "root" and old.get(k) != new.get(k)]
+    diff = config_changes(meta.get("config") or {}, cache_config(cfg))
     if diff:
         raise CacheError(f"{root} was built with another data config ({'; '.join(diff[:4])}); nothing was changed: "
                          "pass the --data.* flags it was built with, or another --data.root")
@@ -477,6 +490,7 @@ class CacheWriter:
                       sensor_dependent=np.array([s.sensor_dependent for s in part]))
         if part[0].camera is not None:
             arrays["camera"] = np.stack([s.camera for s in part])
+        arrays.update(sensors_before(part, ""))
         prev = [s.previous for s in part]
         if prev[0] is not None:                                              # the scenes 0.5 s earlier (test split)
             arrays.update(prev_bev=np.stack([p.bev for p in prev]),
@@ -485,8 +499,10 @@ class CacheWriter:
                           .astype(np.float32))
             if prev[0].camera is not None:
                 arrays["prev_camera"] = np.stack([p.camera for p in prev])
-        light = [{**s.__dict__, "camera": None, "bev": None,                   # plain dicts: no __main__ classes
-                  "previous": None if s.previous is None else {**s.previous.__dict__, "camera": None, "bev": None}}
+            arrays.update(sensors_before(prev, "prev_"))
+        no_images = dict(camera=None, bev=None, past_camera=None, past_bev=None)
+        light = [{**s.__dict__, **no_images,                                   # plain dicts: no __main__ classes
+                  "previous": None if s.previous is None else {**s.previous.__dict__, **no_images}}
                  for s in part]
         arrays["scenes"] = np.frombuffer(pickle.dumps(light, protocol=pickle.HIGHEST_PROTOCOL), np.uint8)
         _write(self.dir / split / f"shard_{j:03d}.npz", dict(format=FORMAT_VERSION, config=self.config), **arrays)
@@ -544,6 +560,16 @@ class CacheWriter:
         return self.final
 
 
+def sensors_before(scenes, prefix):
+    """The shard arrays of the frames 0.5 s earlier (--data.past_frame): <prefix>past_bev, <prefix>past_camera."""
+    out = {}
+    if scenes[0].past_bev is not None:
+        out[prefix + "past_bev"] = np.stack([s.past_bev for s in scenes])
+    if scenes[0].past_camera is not None:
+        out[prefix + "past_camera"] = np.stack([s.past_camera for s in scenes])
+    return out
+
+
 def write_targets(root, split, n_anchors, S, config):
     """<root>/<split>/S_star_<N>.npz: S*_sim (n, N, 5) of every anchor of every scene of the split, atomically."""
     _write(Path(root) / split / f"S_star_{n_anchors}.npz", dict(format=FORMAT_VERSION, config=config,
@@ -561,9 +587,7 @@ def build_cache(cfg: DataConfig, n_anchors: Optional[int] = 256, targets: bool =
     root = Path(cfg.root)
     if is_cache(root):
         meta = json.loads((root / "meta.json").read_text())
-        old, new = meta.get("config") or {}, cache_config(cfg)
-        diff = [f"{k} {old.get(k)} -> {new.get(k)}" for k in sorted(set(old) | set(new))
-                if k != "root" and old.get(k) != new.get(k)]                  # a cache may be moved or copied
+        diff = config_changes(meta.get("config") or {}, cache_config(cfg))
         if meta.get("format") == FORMAT_VERSION and not diff and meta.get("source") is None:
             add_missing(root, n_anchors, targets, cfg.workers)
             return root
@@ -672,13 +696,14 @@ def load_scenes(root, split) -> List[Scene]:
         except Exception as e:  # noqa: BLE001 (a damaged pickle raises almost anything)
             raise CacheError(f"{f}: corrupt scene records ({type(e).__name__}); delete the folder {root} and rebuild "
                              "it with `python data.py`") from None
+        def images(pre, j):                                                  # the arrays of one frame
+            get = {k: z[pre + k][j] if pre + k in z else None for k in ("camera", "past_camera", "past_bev")}
+            return dict(get, bev=z[pre + "bev"][j])
         for j, d in enumerate(light):
             prev = d.get("previous")
             if prev is not None:
-                prev = Scene(**{**prev, "camera": z["prev_camera"][j] if "prev_camera" in z else None,
-                                "bev": z["prev_bev"][j]})
-            out.append(Scene(**{**d, "camera": z["camera"][j] if "camera" in z else None, "bev": z["bev"][j],
-                                "previous": prev}))
+                prev = Scene(**{**prev, **images("prev_", j)})
+            out.append(Scene(**{**d, **images("", j), "previous": prev}))
     return out
 
 
@@ -694,7 +719,8 @@ def load_targets(root, split, n_anchors=256) -> np.ndarray:
 
 class SceneDataset(torch.utils.data.Dataset):
     """Tensors of one split for the model: camera (3, H, W) in [0, 1] (if the cache has cameras), bev (Hb, Wb) int64,
-    status (8,) = command, velocity, acceleration, expert (8, 3), index; S_star (N, 5) when n_anchors is given.
+    status (8,) = command, velocity, acceleration, expert (8, 3), index; S_star (N, 5) when n_anchors is given;
+    past_camera, past_bev (the frame 0.5 s earlier) when the cache has them (--data.past_frame).
     previous=True: the same scenes 0.5 s earlier (camera, bev, status, expert of the previous frame; the test split
     of a synthetic cache), so a planner can plan there too (NAVSIM v2's extended comfort)."""
 
@@ -708,6 +734,7 @@ class SceneDataset(torch.utils.data.Dataset):
         def cat(k):
             return np.concatenate([z[k] for z in shards]) if k in shards[0] else None
         self.camera, self.bev, self.status = cat(pre + "camera"), cat(pre + "bev"), cat(pre + "status")
+        self.past_camera, self.past_bev = cat(pre + "past_camera"), cat(pre + "past_bev")
         self.expert = cat(pre + "expert")
         self.family = cat("family")
         self.S_star = load_targets(root, split, n_anchors) if n_anchors else None
@@ -725,6 +752,10 @@ class SceneDataset(torch.utils.data.Dataset):
             out["S_star"] = torch.from_numpy(self.S_star[i])
         if self.camera is not None:
             out["camera"] = torch.from_numpy(self.camera[i]).permute(2, 0, 1).float() / 255.0
+        if self.past_bev is not None:
+            out["past_bev"] = torch.from_numpy(self.past_bev[i].astype(np.int64))
+        if self.past_camera is not None:
+            out["past_camera"] = torch.from_numpy(self.past_camera[i]).permute(2, 0, 1).float() / 255.0
         return out
 
 

@@ -161,6 +161,10 @@ ABLATIONS = {
          "--out checkpoints/abl_n2400.pt"),
         ("2,400 training scenes, both stages at the default's steps (EMPlan)", "finetune_n2400.pt",
          "python finetune.py --init checkpoints/abl_n2400.pt --epochs 5 --out checkpoints/finetune_n2400.pt"),
+        ("the frame 0.5 s earlier as input", "abl_pastframe.pt",
+         "python pretrain.py --data.past_frame true --data.root data/synthetic_past --out checkpoints/abl_pastframe.pt"),
+        ("the frame 0.5 s earlier as input, both stages (EMPlan)", "finetune_pastframe.pt",
+         "python finetune.py --init checkpoints/abl_pastframe.pt --out checkpoints/finetune_pastframe.pt"),
         ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
         ("default (EMPlan)", "finetune.pt", "python finetune.py")],
         pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
@@ -171,7 +175,9 @@ ABLATIONS = {
                ("default (w/o FT)", "tau_im = 0.35 m (WoTE's temperature in our d)"),
                ("default (w/o FT)", "tau_im = 0.5 m"),
                ("2,400 training scenes, 6 epochs (the default's steps)", "default (w/o FT)"),
-               ("2,400 training scenes, both stages at the default's steps (EMPlan)", "default (EMPlan)")]),
+               ("2,400 training scenes, both stages at the default's steps (EMPlan)", "default (EMPlan)"),
+               ("the frame 0.5 s earlier as input", "default (w/o FT)"),
+               ("the frame 0.5 s earlier as input, both stages (EMPlan)", "default (EMPlan)")]),
 }
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
@@ -498,7 +504,8 @@ def input_fields(model_cfg, variant):
     Sizes, seeds and splits may differ: any split of the same world is a fair test."""
     if variant == "ego_mlp":
         return ()
-    return ("image_hw",) if model_cfg["input_mode"] == "camera" else ("bev_hw", "bev_res")
+    past = ("past_frame",) if model_cfg.get("past_frame") else ()
+    return (("image_hw",) if model_cfg["input_mode"] == "camera" else ("bev_hw", "bev_res")) + past
 
 
 def data_config_here(cfg, root):
@@ -530,6 +537,8 @@ def check_checkpoint(path, want, source, conf, root):
     model_config(path, ck)
     if source == "real" and c["model"]["input_mode"] == "camera" and got != "ego_mlp":
         return                                                                # listed as missing: no cameras there
+    if c["model"].get("past_frame") and not conf.get("past_frame"):
+        return                                                                # listed as missing: no past frames
     diff = [f"{k} {c['data'].get(k)} vs {conf.get(k)}" for k in input_fields(c["model"], got)
             if c["data"].get(k) != conf.get(k)]
     if diff:
@@ -654,6 +663,15 @@ def main(argv=None):
                 missing.append((name, [f"{paths[0]} has camera input (none in the real logs)"],
                                 f"{bev}; then --ckpt_dir checkpoints/real"))
                 continue
+            if cfg.source == "real" and mc.get("past_frame"):
+                missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier (the real-log readers keep the "
+                                       "current frame only)"], f"{cmd} without --data.past_frame"))
+                continue
+            if mc.get("past_frame") and dataset.past_bev is None:
+                missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier, which {root} lacks"],
+                                "python evaluate.py --data_root " + read_checkpoint(paths[0])["config"]["data"]["root"]
+                                + " (the same test scenes, with their past frames)"))
+                continue
             got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
             summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
             seed_scores[name] = np.stack([g[1] for g in got])                 # (seeds, scenes)
@@ -708,6 +726,12 @@ def main(argv=None):
                 if not all(p.is_file() for p in paths):
                     miss.append(f"missing {label}: {', '.join(str(p) for p in paths if not p.is_file())} (train "
                                 f"with `{cmd}`{' per seed' if cfg.seeds else ''})")
+                    continue
+                trained = read_checkpoint(paths[0])["config"]
+                if dataset.past_bev is None and trained["model"].get("past_frame"):
+                    past_root = trained["data"]["root"]
+                    miss.append(f"not read {label}: it takes the frame 0.5 s earlier, which {root} lacks (the same "
+                                f"test scenes with past frames: `python evaluate.py --data_root {past_root}`)")
                     continue
                 got = [run(p, Path(fname).stem + (f"_seed{s}" if cfg.seeds else "")) for p, s in
                        zip(paths, cfg.seeds or [0])]

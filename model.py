@@ -54,6 +54,8 @@ class ModelConfig:
     bev_hw: Tuple[int, int] = arg((64, 128), "BEV raster rows (forward) x cols (lateral) (NAVSIM 128 x 256; must "
                                              "match the data)", lo=1)
     bev_res: float = arg(0.5, "m per BEV pixel (TransFuser 0.25; must match the data)", positive=True)
+    past_frame: bool = arg(False, "also read the camera strip / BEV 0.5 s earlier, stacked on the input channels "
+                                  "(early fusion; ours, the paper's input is one frame; follows --data.past_frame)")
     n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)", lo=1)
     cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)",
                                         lo=1, length=4)
@@ -155,7 +157,8 @@ class Perception(nn.Module):
         self.cfg, n_env = cfg, cfg.env_hw[0] * cfg.env_hw[1]
         if cfg.input_mode == "camera":
             # image backbone: stem (stride 2) + stride-2 basic blocks, pooled to a fixed token grid
-            blocks = [conv_bn_relu(3, c[0], 2)] + [BasicBlock(c[i], c[i + 1], 2) for i in range(len(c) - 1)]
+            frames = 2 if cfg.past_frame else 1                             # stacked on the channels: 3 per frame
+            blocks = [conv_bn_relu(3 * frames, c[0], 2)] + [BasicBlock(c[i], c[i + 1], 2) for i in range(len(c) - 1)]
             self.backbone = nn.Sequential(*blocks, nn.AdaptiveAvgPool2d(cfg.img_tokens_hw), nn.Conv2d(c[-1], d, 1))
             n_img = cfg.img_tokens_hw[0] * cfg.img_tokens_hw[1]
             self.img_pos = nn.Parameter(0.02 * torch.randn(1, n_img, d))
@@ -165,7 +168,8 @@ class Perception(nn.Module):
                                       for _ in range(cfg.view_layers))
         elif cfg.input_mode == "bev":
             # one-hot GT raster -> stride-2 CNN -> coarse grid
-            self.bev_encoder = nn.Sequential(conv_bn_relu(cfg.n_bev_classes, c[0], 2), BasicBlock(c[0], c[1], 2),
+            frames = 2 if cfg.past_frame else 1                             # one-hot per frame
+            self.bev_encoder = nn.Sequential(conv_bn_relu(cfg.n_bev_classes * frames, c[0], 2), BasicBlock(c[0], c[1], 2),
                                              BasicBlock(c[1], d, 2), nn.AdaptiveAvgPool2d(cfg.env_hw))
         else:
             raise ValueError(f"input_mode must be 'camera' or 'bev', got {cfg.input_mode!r}")
@@ -180,8 +184,14 @@ class Perception(nn.Module):
 
     def forward(self, batch: Dict[str, Tensor]) -> Tuple[Tensor, Tensor]:
         cfg = self.cfg
+        key = "camera" if cfg.input_mode == "camera" else "bev"
+        if cfg.past_frame and "past_" + key not in batch:
+            raise ValueError(f"this model reads the {key} 0.5 s earlier too (--data.past_frame), and the data has "
+                             "none: build a cache with --data.past_frame true")
         if cfg.input_mode == "camera":
             img = batch["camera"]                                           # (B, 3, H, W) in [0, 1]
+            if cfg.past_frame:
+                img = torch.cat([img, batch["past_camera"]], 1)             # (B, 6, H, W)
             B = img.shape[0]
             tok = self.backbone(img).flatten(2).transpose(1, 2) + self.img_pos   # (B, n_img, d)
             q = self.bev_queries.expand(B, -1, -1)                          # (B, n_env, d)
@@ -190,6 +200,9 @@ class Perception(nn.Module):
             coarse = q.transpose(1, 2).reshape(B, -1, *cfg.env_hw)         # (B, d, Hc, Wc)
         else:
             onehot = F.one_hot(batch["bev"].long(), cfg.n_bev_classes)      # (B, Hb, Wb, 7)
+            if cfg.past_frame:
+                past = F.one_hot(batch["past_bev"].long(), cfg.n_bev_classes)
+                onehot = torch.cat([onehot, past], -1)                      # (B, Hb, Wb, 14)
             coarse = self.bev_encoder(onehot.permute(0, 3, 1, 2).float())   # (B, d, Hc, Wc)
         fine = self.fine(coarse)                                            # (B, 64, Hf, Wf)
         bev_logits = F.interpolate(self.seg_head(fine), size=tuple(cfg.bev_hw), mode="bilinear",
@@ -464,6 +477,7 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
     batch = {"camera": torch.rand(1, 3, H, W, device=device),
              "bev": torch.randint(0, base.n_bev_classes, (1, *base.bev_hw), device=device),
              "status": torch.randn(1, 8, device=device)}
+    batch.update(past_camera=batch["camera"], past_bev=batch["bev"])          # read only by --data.past_frame models
     models = []
     for name, kw, paper_ms in rows:
         cfg = dataclasses.replace(base, variant="emplan", **kw)

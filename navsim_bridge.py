@@ -394,6 +394,9 @@ def load_agent_checkpoint(path):
     if mcfg.input_mode == "bev" and mcfg.variant != "ego_mlp":
         raise BridgeError(f"{path}: input_mode 'bev' reads the ground-truth BEV raster, a privileged input: not a "
                           "valid NAVSIM agent (train with --model.input_mode camera)")
+    if mcfg.past_frame:
+        raise BridgeError(f"{path}: reads the camera strip 0.5 s earlier too (--data.past_frame), which this agent "
+                          "does not feed yet; export a planner trained without it")
     anchors = ck["anchors"]
     if mcfg.variant == "emplan" and tuple(anchors.shape) != (mcfg.n_anchors, mcfg.T, 3):
         raise BridgeError(f"{path}: anchors of shape {tuple(anchors.shape)}, expected ({mcfg.n_anchors}, 8, 3)")

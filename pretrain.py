@@ -72,9 +72,10 @@ class Config:
                                        "itself)")
     navsim_devkit: str = arg("", "--source navsim: navsim repository with navtrain/navtest token lists (default "
                                  "$NAVSIM_DEVKIT_ROOT)")
-    # --- nested configs of the other stage files (model.variant / image_hw / bev_hw / bev_res follow --variant, --data.*)
+    # --- nested configs of the other stage files (model.variant / image_hw / bev_hw / bev_res / past_frame follow
+    # --variant, --data.*)
     data: DataConfig = nested(DataConfig)
-    model: ModelConfig = nested(ModelConfig, exclude=("variant", "image_hw", "bev_hw", "bev_res"))
+    model: ModelConfig = nested(ModelConfig, exclude=("variant", "image_hw", "bev_hw", "bev_res", "past_frame"))
     loss: LossConfig = nested(LossConfig)
 
 
@@ -98,7 +99,7 @@ def parse(argv=None):
         cfg = parse_config(Config, argv, __doc__, PRESETS, base=VARIANT_BASE[cfg.variant])
     m = cfg.model
     m.image_hw, m.bev_hw = tuple(cfg.data.image_hw), tuple(cfg.data.bev_hw)   # the model sees the data's sizes
-    m.bev_res = cfg.data.bev_res
+    m.bev_res, m.past_frame = cfg.data.bev_res, cfg.data.past_frame
     m.variant = "emplan" if cfg.variant == "dense" else cfg.variant
     if cfg.refine_every and cfg.variant != "emplan":
         raise SystemExit(f"--refine_every: only for --variant emplan (got {cfg.variant})")

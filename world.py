@@ -631,12 +631,14 @@ def driving_command(centerline, distance=20.0, lateral=2.0):
     return np.eye(4, dtype=np.float32)[0 if y >= lateral else 2 if y <= -lateral else 1]
 
 
-def build_scene(cfg, rng, token, expert_only=False, previous=False):
+def build_scene(cfg, rng, token, expert_only=False, previous=False, past_frame=False):
     """One scene drawn with rng: its parts keyed by the fields of data.Scene (data.build_scene wraps them), so the
     world needs nothing from data.py. cfg: anything with image_hw (None: no cameras), bev_hw, bev_res.
     expert_only: only the expert's future (8, 3) in its rear-axle frame (the anchors' pool: no map polygons,
     sensors, metric cache or expert check). previous: also the same scene seen 0.5 s earlier (key "previous", the
-    same parts in the rear-axle frame of t = -0.5 s), for NAVSIM v2's two-frame extended comfort. Everything after
+    same parts in the rear-axle frame of t = -0.5 s), for NAVSIM v2's two-frame extended comfort. past_frame: also
+    the camera strip and BEV 0.5 s before each returned frame, seen from the ego's pose then (keys "past_camera",
+    "past_bev"), a temporal input the paper does not use. Everything after
     the draws below is computed from the simulation, so the previous frame, the lights and the ego's past take
     nothing from rng and leave the rest of the scene as it was."""
     names, p = list(FAMILIES), np.array(list(FAMILIES.values()))
@@ -660,8 +662,12 @@ def build_scene(cfg, rng, token, expert_only=False, previous=False):
     expert = out["expert"]
     dep = np.abs(EV[I0:I0 + 8 * K + 1] - EVb[I0:I0 + 8 * K + 1]).max() > 1.0 or np.abs(expert[:, 1]).max() > 1.0
     out.update(family=fam, sensor_dependent=bool(dep))
+    if past_frame:                                  # the sensors one 2 Hz frame earlier, in their own frame
+        out["past_camera"], out["past_bev"] = sensors(cfg, sim, I0 - K)
     if previous:                                    # the same world one 2 Hz frame earlier (NAVSIM's previous token)
         out["previous"] = dict(observe(cfg, sim, I0 - K, f"{token}_prev"), family=fam, sensor_dependent=bool(dep))
+        if past_frame:
+            out["previous"]["past_camera"], out["previous"]["past_bev"] = sensors(cfg, sim, I0 - 2 * K)
     return out
 
 
@@ -682,6 +688,28 @@ def light_states(M, lanes):
     ids = [i for i, L in M.lanes.items() if L.get("light") in red]
     flags = np.array([[red[M.lanes[i]["light"]]] * 11 for i in ids], bool).reshape(-1, 11)
     return ids, [lanes[i] for i in ids], flags
+
+
+def sensors(cfg, sim, i):
+    """The camera strip (None without image_hw) and the BEV raster at simulation step i, in the ego's rear-axle frame
+    at that step: the objects within 100 m at their poses then, the lights, the map."""
+    M, ents, X, pose0 = sim["M"], sim["ents"], sim["X"], sim["EX"][i]
+    keep = [m for m in range(len(ents)) if np.hypot(*(X[m, i, :2] - pose0[:2])) < 100]
+    boxes = np.array([to_local(X[m, i][None], pose0)[0] for m in keep]).reshape(-1, 3)     # (n, 3) x, y, heading
+    lanes = [to_local(lane_polygon(L), pose0) for L in M.lanes.values()]
+    near = [(g, c) for g, c in M.ground if np.abs(g[0] - pose0[:2]).max() < 160]
+    cut = np.cumsum([len(g) for g, _ in near])[:-1]
+    ground = list(zip(np.split(to_local(np.concatenate([g for g, _ in near]), pose0), cut), [c for _, c in near]))
+    objs = [(b[0], b[1], b[2], ents[m].l, ents[m].w, 0.0, ents[m].h, ents[m].color, None) for b, m in zip(boxes, keep)]
+    for L in M.lights:
+        x, y = to_local(L["xy"][None], pose0)[0]
+        objs.append((x, y, L["h"] + np.pi - pose0[2], 0.5, 1.0, 4.6, 5.8, (40, 40, 40), (255, 30, 30) if L["red"] else (40, 220, 80)))
+    camera = render_cameras(ground, objs, cfg.image_hw) if cfg.image_hw else None
+    sized = np.c_[boxes, [ents[m].l for m in keep], [ents[m].w for m in keep]].reshape(-1, 5)
+    bev = render_bev(lanes, [to_local(p, pose0) for p, t in M.drivable if t == "INTERSECTION"],
+                     [to_local(p, pose0) for p in M.walkways], [to_local(L["pts"], pose0) for L in M.lanes.values()],
+                     sized, [ents[m].kind for m in keep], cfg.bev_hw, cfg.bev_res)
+    return camera, bev
 
 
 def observe(cfg, sim, i, token):
@@ -718,18 +746,7 @@ def observe(cfg, sim, i, token):
         red_light_polygons=[lanes[j] for j in M.lanes if red and M.lanes[j]["group"] == M.lanes[ego["ids"][1]]["group"]],
         light_lane_ids=light_ids, light_polygons=light_polygons, light_red=light_red,
         past_ego_states=np.stack([ego_state(sim, j, pose0) for j in (i - 3 * K, i - 2 * K, i - K)]))  # -1.5..-0.5 s
-    # sensors at step i
-    near = [(g, c) for g, c in M.ground if np.abs(g[0] - pose0[:2]).max() < 160]
-    cut = np.cumsum([len(g) for g, _ in near])[:-1]
-    ground = list(zip(np.split(to_local(np.concatenate([g for g, _ in near]), pose0), cut), [c for _, c in near]))
-    objs = [(b[0, 0], b[0, 1], b[0, 2], ents[m].l, ents[m].w, 0.0, ents[m].h, ents[m].color, None) for b, m in zip(boxes, keep)]
-    for L in M.lights:
-        x, y = to_local(L["xy"][None], pose0)[0]
-        objs.append((x, y, L["h"] + np.pi - pose0[2], 0.5, 1.0, 4.6, 5.8, (40, 40, 40), (255, 30, 30) if L["red"] else (40, 220, 80)))
-    camera = render_cameras(ground, objs, cfg.image_hw) if cfg.image_hw else None
-    bev = render_bev([lanes[j] for j in M.lanes], [to_local(p, pose0) for p, t in M.drivable if t == "INTERSECTION"],
-                     [to_local(p, pose0) for p in M.walkways], [to_local(L["pts"], pose0) for L in M.lanes.values()],
-                     boxes[:, 0], cache.obj_types, cfg.bev_hw, cfg.bev_res)
+    camera, bev = sensors(cfg, sim, i)
     expert = to_local(EX[i + K: i + 8 * K + 1: K], pose0)
     return dict(token=token, ego_history=to_local(EX[i - 3 * K: i + 1: K], pose0), velocity=np.array([EV[i], 0.0]),
                 acceleration=cache.ego[5:7].copy(), command=driving_command(centerline), expert=expert, camera=camera,

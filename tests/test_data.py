@@ -253,3 +253,35 @@ def test_world_never_imports_data():
     import subprocess
     code = "import sys, world; sys.exit(int('data' in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1]).returncode == 0
+
+def test_past_frame_is_the_previous_observation_and_round_trips(tmp_path):
+    """--data.past_frame: a sample's past camera strip and BEV are what the ego saw one 2 Hz frame earlier, so they
+    equal the sensors of the same scene's previous observation (NAVSIM v2's previous token, built by world.observe
+    at that step). Moving agents make them differ from the current frame. The cache keeps them per split (and for
+    the previous observations), SceneDataset serves them, and the current frame is the same as without the flag."""
+    cfg = data.DataConfig(root=str(tmp_path / "past"), workers=1, past_frame=True, **TINY)
+    plain = data.DataConfig(image_hw=cfg.image_hw)
+    s = data.build_scene(cfg, np.random.default_rng([0, 3, 5, 0]), "x", previous=True)
+    s0 = data.build_scene(plain, np.random.default_rng([0, 3, 5, 0]), "x", previous=True)
+    assert np.array_equal(s.past_camera, s.previous.camera) and np.array_equal(s.past_bev, s.previous.bev)
+    assert np.array_equal(s.camera, s0.camera) and np.array_equal(s.bev, s0.bev) and s0.past_bev is None
+    assert s.previous.past_bev is not None and not np.array_equal(s.previous.past_bev, s.previous.bev)
+    assert not np.array_equal(s.past_camera, s.camera)
+    root = data.build_cache(cfg, n_anchors=16)
+    for split in ("train", "test"):
+        scenes, ds = data.load_scenes(root, split), data.SceneDataset(root, split)
+        assert np.array_equal(scenes[2].past_bev, ds.past_bev[2]) and ds[2]["past_camera"].shape == (3, *cfg.image_hw)
+        assert ds[2]["past_bev"].shape == tuple(cfg.bev_hw) and ds[2]["past_bev"].dtype == ds[2]["bev"].dtype
+    prev = data.SceneDataset(root, "test", previous=True)
+    assert np.array_equal(prev.past_bev[1], data.load_scenes(root, "test")[1].previous.past_bev)
+
+
+def test_a_field_added_later_keeps_old_caches_at_its_default(tiny):
+    """A cache whose meta.json predates a config field (past_frame) reads as built at the field's default."""
+    cfg, (root, _) = tiny
+    meta = json.loads((Path(root) / "meta.json").read_text())
+    old = {k: v for k, v in meta["config"].items() if k != "past_frame"}
+    assert data.config_changes(old, data.cache_config(cfg)) == []
+    assert data.config_changes(old, data.cache_config(data.DataConfig(**{**cfg.__dict__, "past_frame": True}))) \
+        == ["past_frame False -> True"]
+    assert data.config_changes(old, {**old, "n_test": 9}) == [f"n_test {old['n_test']} -> 9"]

@@ -253,3 +253,22 @@ def test_scorer_sees_the_trajectory_it_scores(flags):
     assert torch.equal(m(dict(batch, scored=base["V_hat"]))["S_sim_logits"], base["S_sim_logits"])
     changed = not torch.allclose(out["S_sim_logits"], base["S_sim_logits"])
     assert changed == (flags["score_refined"] or flags["traj_bev"]), flags
+
+
+@pytest.mark.parametrize("mode", ["camera", "bev"])
+def test_past_frame_input_is_read_only_when_asked(mode):
+    """--data.past_frame: the frame 0.5 s earlier enters the perception stem beside the current one. With the flag the
+    output changes when only the past frame changes; without it the past frame is ignored; a flagged model given no
+    past frame stops with a clear error."""
+    key = "camera" if mode == "camera" else "bev"
+    for past_frame in (True, False):
+        torch.manual_seed(0)
+        cfg = M.ModelConfig(input_mode=mode, n_anchors=16, past_frame=past_frame)
+        m = M.build_model(cfg, M.fan_anchors(16)).eval()
+        batch, other = make_batch(cfg, seed=1), make_batch(cfg, seed=2)
+        a = m({**batch, "past_" + key: batch[key]})["R"]
+        b = m({**batch, "past_" + key: other[key]})["R"]
+        assert (not torch.allclose(a, b)) == past_frame, (mode, past_frame)
+    with pytest.raises(ValueError, match="past_frame"):
+        m_past = M.build_model(M.ModelConfig(input_mode=mode, n_anchors=16, past_frame=True), M.fan_anchors(16))
+        m_past(make_batch(cfg))
