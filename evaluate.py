@@ -609,6 +609,11 @@ def main(argv=None):
                                                            if (ckdir / n).is_file()]
         if not paths:
             raise SystemExit(f"--diagnose: no EMPlan checkpoint in {ckdir} (pass --diagnose_ckpts)")
+        for p in paths:
+            trained = read_checkpoint(p)["config"]
+            if trained["model"].get("past_frame") and dataset.past_bev is None:
+                raise SystemExit(f"--diagnose: {p} reads the frame 0.5 s earlier, which {root} lacks; nothing was "
+                                 f"diagnosed: pass --data_root {trained['data']['root']}")
         diagnosis.diagnose_checkpoints(paths, root, cfg.split, scenes, dataset, device, cfg.workers, out)
         print(f"evaluate.py --diagnose: {time.time() - t_start:.0f} s")
         return
@@ -665,12 +670,11 @@ def main(argv=None):
                 continue
             if cfg.source == "real" and mc.get("past_frame"):
                 missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier (the real-log readers keep the "
-                                       "current frame only)"], f"{cmd} without --data.past_frame"))
+                                       "current frame only)"], cmd))
                 continue
             if mc.get("past_frame") and dataset.past_bev is None:
                 missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier, which {root} lacks"],
-                                "python evaluate.py --data_root " + read_checkpoint(paths[0])["config"]["data"]["root"]
-                                + " (the same test scenes, with their past frames)"))
+                                "python evaluate.py --data_root " + read_checkpoint(paths[0])["config"]["data"]["root"]))
                 continue
             got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
             summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
@@ -691,7 +695,8 @@ def main(argv=None):
     notes += [f"{name}: {k} invalid scene(s) (valid=False, left out of the averages; reasons in "
               f"{out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
     for name, paths, cmd in missing:
-        notes.append(f"missing {name}: {', '.join(paths)} (train with `{cmd}`)")
+        verb = "read it with" if cmd.startswith("python evaluate.py") else "train with"   # a checkpoint on other data
+        notes.append(f"missing {name}: {', '.join(paths)} ({verb} `{cmd}`)")
     notes += comparisons(seed_scores, TABLE1_PAIRS)
     if cfg.source == "real":
         notes += real_log_notes(scenes, results_all["Human"], scores_all)

@@ -95,3 +95,24 @@ def test_pretrain_finetune_evaluate(tmp_path):
     rows = [l.split("|") for l in text.splitlines() if l.startswith("| raw anchors |")]
     pdms = [float(r[3]) for r in rows]
     assert len(rows) == 10 and all(0 <= v <= 100 for v in pdms) and all(pdms[0] >= v for v in pdms[:5])
+
+
+def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path):
+    """--data.past_frame true trains on its own cache; evaluate.py scores that checkpoint there, names it as not
+    readable (with the command that reads it) on a cache without past frames, and --diagnose refuses it there."""
+    ck, past, plain = tmp_path / "checkpoints", tmp_path / "past", tmp_path / "plain"
+    run("pretrain.py", "--data.root", str(past), "--data.past_frame", "true", "--epochs", "1", "--batch_size", "8",
+        "--workers", "1", "--device", "cpu", *TINY_DATA, *TINY_MODEL, "--out", str(ck / "pretrain.pt"),
+        "--run_dir", str(tmp_path / "runs"))
+    run("data.py", "--data.root", str(plain), "--data.workers", "1", *TINY_DATA)
+    common = ["--ckpt_dir", str(ck), "--workers", "1", "--latency_repeats", "2", "--device", "cpu", "--figures",
+              "false"]
+    run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_past"))
+    assert (tmp_path / "res_past" / "csv" / "emplan_wo_ft.csv").is_file()
+    out = run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_plain"), "--data_root", str(plain))
+    assert not (tmp_path / "res_plain" / "csv" / "emplan_wo_ft.csv").exists()
+    assert f"reads the frame 0.5 s earlier, which {plain} lacks (read it with `python evaluate.py --data_root " \
+           f"{past}`)" in out
+    proc = subprocess.run([sys.executable, "evaluate.py", *common, "--out_dir", str(tmp_path / "res_d"), "--diagnose",
+                           "--data_root", str(plain)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and f"pass --data_root {past}" in proc.stderr
