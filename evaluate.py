@@ -165,6 +165,10 @@ ABLATIONS = {
          "python pretrain.py --data.past_frame true --data.root data/synthetic_past --out checkpoints/abl_pastframe.pt"),
         ("the frame 0.5 s earlier as input, both stages (EMPlan)", "finetune_pastframe.pt",
          "python finetune.py --init checkpoints/abl_pastframe.pt --out checkpoints/finetune_pastframe.pt"),
+        ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "abl_fine2.pt",
+         "python pretrain.py --model.bev_fine_up 2 --out checkpoints/abl_fine2.pt"),
+        ("fine BEV grid 32 x 64, both stages (EMPlan)", "finetune_fine2.pt",
+         "python finetune.py --init checkpoints/abl_fine2.pt --out checkpoints/finetune_fine2.pt"),
         ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
         ("default (EMPlan)", "finetune.pt", "python finetune.py")],
         pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
@@ -177,7 +181,9 @@ ABLATIONS = {
                ("2,400 training scenes, 6 epochs (the default's steps)", "default (w/o FT)"),
                ("2,400 training scenes, both stages at the default's steps (EMPlan)", "default (EMPlan)"),
                ("the frame 0.5 s earlier as input", "default (w/o FT)"),
-               ("the frame 0.5 s earlier as input, both stages (EMPlan)", "default (EMPlan)")]),
+               ("the frame 0.5 s earlier as input, both stages (EMPlan)", "default (EMPlan)"),
+               ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "default (w/o FT)"),
+               ("fine BEV grid 32 x 64, both stages (EMPlan)", "default (EMPlan)")]),
 }
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
