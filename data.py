@@ -70,8 +70,8 @@ class DataConfig:
                               "(human filter with the expert, no previous frame) mapped onto the five heads: NC, "
                               "DAC * DDC * TLC, EP, TTC, (LK + HC) / 2", choices=("v1.1", "v2"))
     past_frame: bool = arg(False, "also keep every sample's camera strip and BEV 0.5 s earlier, seen from the ego's "
-                                  "pose then, for --model.past_frame (ours: the paper and TransFuser see the current "
-                                  "frame only; NAVSIM keeps 4 past frames)")
+                                  "pose then; a model trained on it reads both frames (ours: the paper and TransFuser "
+                                  "see the current frame only; NAVSIM keeps 4 past frames)")
     shard_size: int = arg(256, "scenes per shard file", lo=1)
     workers: int = arg(0, "processes (0 = all cores); does not change the data", lo=0)
 

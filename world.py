@@ -638,9 +638,9 @@ def build_scene(cfg, rng, token, expert_only=False, previous=False, past_frame=F
     sensors, metric cache or expert check). previous: also the same scene seen 0.5 s earlier (key "previous", the
     same parts in the rear-axle frame of t = -0.5 s), for NAVSIM v2's two-frame extended comfort. past_frame: also
     the camera strip and BEV 0.5 s before each returned frame, seen from the ego's pose then (keys "past_camera",
-    "past_bev"), a temporal input the paper does not use. Everything after
-    the draws below is computed from the simulation, so the previous frame, the lights and the ego's past take
-    nothing from rng and leave the rest of the scene as it was."""
+    "past_bev"), a temporal input the paper does not use. Everything after the draws below is computed from the
+    simulation, so the previous frame, the past sensors, the lights and the ego's past take nothing from rng and leave
+    the rest of the scene as it was."""
     names, p = list(FAMILIES), np.array(list(FAMILIES.values()))
     fam = str(rng.choice(names, p=p / p.sum()))
     M, ego, ents, limit, red = (junction_world if "junction" in fam or fam == "red_light" else road_world)(rng, fam)
