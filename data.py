@@ -98,7 +98,7 @@ def build_scene(cfg, rng, token, previous=False) -> Scene:
     """One scene of the synthetic world (world.build_scene) in the Scene format; previous: with the scene 0.5 s
     earlier as its own Scene (its ego, in the current frame, is the current metric cache's past_ego_states[-1]).
     cfg.past_frame: with the sensors 0.5 s before each frame (Scene.past_camera, past_bev)."""
-    parts = world.build_scene(cfg, rng, token, previous=previous, past_frame=getattr(cfg, "past_frame", False))
+    parts = world.build_scene(cfg, rng, token, previous=previous, past_frame=cfg.past_frame)
     if previous:
         parts["previous"] = Scene(**parts["previous"])
     return Scene(**parts)

@@ -514,6 +514,13 @@ def input_fields(model_cfg, variant):
     return (("image_hw",) if model_cfg["input_mode"] == "camera" else ("bev_hw", "bev_res")) + past
 
 
+def past_frame_root(path, dataset) -> str:
+    """The data root a checkpoint was trained on when it reads the frame 0.5 s earlier (--data.past_frame) and the
+    evaluated dataset has none (the same test scenes with past frames are there); "" when it can be read here."""
+    trained = read_checkpoint(path)["config"]
+    return trained["data"]["root"] if trained["model"].get("past_frame") and dataset.past_bev is None else ""
+
+
 def data_config_here(cfg, root):
     """The data config of the cache this evaluation reads. --source real: the planners' cache at root, whose BEV
     grid the real cache gets, and its target folder must be replaceable; else root's own, of the same source."""
@@ -616,10 +623,9 @@ def main(argv=None):
         if not paths:
             raise SystemExit(f"--diagnose: no EMPlan checkpoint in {ckdir} (pass --diagnose_ckpts)")
         for p in paths:
-            trained = read_checkpoint(p)["config"]
-            if trained["model"].get("past_frame") and dataset.past_bev is None:
+            if past_root := past_frame_root(p, dataset):
                 raise SystemExit(f"--diagnose: {p} reads the frame 0.5 s earlier, which {root} lacks; nothing was "
-                                 f"diagnosed: pass --data_root {trained['data']['root']}")
+                                 f"diagnosed: pass --data_root {past_root}")
         diagnosis.diagnose_checkpoints(paths, root, cfg.split, scenes, dataset, device, cfg.workers, out)
         print(f"evaluate.py --diagnose: {time.time() - t_start:.0f} s")
         return
@@ -678,9 +684,9 @@ def main(argv=None):
                 missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier (the real-log readers keep the "
                                        "current frame only)"], cmd))
                 continue
-            if mc.get("past_frame") and dataset.past_bev is None:
+            if past_root := past_frame_root(paths[0], dataset):
                 missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier, which {root} lacks"],
-                                "python evaluate.py --data_root " + read_checkpoint(paths[0])["config"]["data"]["root"]))
+                                f"python evaluate.py --data_root {past_root}"))
                 continue
             got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
             summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
@@ -738,9 +744,7 @@ def main(argv=None):
                     miss.append(f"missing {label}: {', '.join(str(p) for p in paths if not p.is_file())} (train "
                                 f"with `{cmd}`{' per seed' if cfg.seeds else ''})")
                     continue
-                trained = read_checkpoint(paths[0])["config"]
-                if dataset.past_bev is None and trained["model"].get("past_frame"):
-                    past_root = trained["data"]["root"]
+                if past_root := past_frame_root(paths[0], dataset):
                     miss.append(f"not read {label}: it takes the frame 0.5 s earlier, which {root} lacks (the same "
                                 f"test scenes with past frames: `python evaluate.py --data_root {past_root}`)")
                     continue

@@ -254,6 +254,7 @@ def test_world_never_imports_data():
     code = "import sys, world; sys.exit(int('data' in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1]).returncode == 0
 
+
 def test_past_frame_is_the_previous_observation_and_round_trips(tmp_path):
     """--data.past_frame: a sample's past camera strip and BEV are what the ego saw one 2 Hz frame earlier, so they
     equal the sensors of the same scene's previous observation (NAVSIM v2's previous token, built by world.observe
