@@ -6,9 +6,10 @@
 For each checkpoint, with every candidate scored by scorer.py: the mean PDMS of the candidate each selection rule
 picks (the oracle, the WTA winner, argmax S_im, the model's S_im with the true sub-scores, the model's R; on the raw
 anchors and on the refined candidates), which head limits the choice (each head swapped for the truth, and the
-reverse), the within-scene AUC and calibration of every sub-score head, and the offset statistics; once per split,
-the t = 0 ceiling of the NC / TTC heads (the scorer on the true objects frozen at t = 0 or moved at constant
-velocity). evaluate.py parses the command line and opens the data; this file holds the measurements.
+reverse), NC and TTC against what the state at t = 0 shows, the within-scene AUC and calibration of every sub-score
+head, and the offset statistics; once per split, the t = 0 ceiling of the NC / TTC heads' AUC (the scorer on the
+true objects frozen at t = 0 or moved at constant velocity). evaluate.py parses the command line and opens the data;
+this file holds the measurements.
 """
 import time
 
@@ -61,6 +62,8 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
       candidates (oracle, the WTA winner = the anchor nearest the expert, argmax S_im, the model's S_im with the true
       sub-scores, the model's R);
     - swaps: the PDMS of the model's choice with one head replaced by the truth (and the reverse): which head limits;
+    - forecast: the same choice with DAC, EP and C true and NC and TTC from the heads, from the scorer on the true
+      objects frozen at t = 0 or moved at constant velocity, or true: are the NC / TTC heads below what t = 0 shows;
     - heads: within-scene AUC of each predicted sub-score against the true one of the same candidates (EP on the
       candidates with NC and DAC > 0.5, as Mask_EP), and the expected calibration error;
     - calibration: the reliability table of each head on the candidates it scores;
@@ -96,7 +99,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     # which head limits the choice: the model's R with one head's prediction replaced by the truth, and the true
     # sub-scores with one head's truth replaced by the prediction (refined candidates)
     P, log_pred = 100 * pdms(S_ref), F.logsigmoid(torch.from_numpy(S_sim))       # (n, N), (n, N, 5)
-    log_true = model_lib.clip_log(torch.from_numpy(S_ref).float(), eps)
+    log_true = model_lib.clip_log(torch.from_numpy(S_ref), eps)                 # float64, as with_true's
 
     def pdms_of_choice(log_S):
         return P[rows, model_lib.reward_R(log_im, log_S, net.cfg.w).argmax(-1).numpy()].mean()
@@ -114,6 +117,20 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
         one_true[..., m] = torch.where(where, log_true[..., m], log_pred[..., m])
         one_pred[..., m] = torch.where(where, log_pred[..., m], log_true[..., m])
         swaps.append((metric, f"{pdms_of_choice(one_true):.1f}", f"{pdms_of_choice(one_pred):.1f}"))
+    # the NC / TTC heads against what the state at t = 0 can tell them: the other heads true, and NC and TTC from the
+    # heads, from the scorer on the true objects frozen at t = 0 or moved at constant velocity, or true
+    t0 = [("the model's NC and TTC heads", log_pred)]
+    for name, moving in (("the objects frozen at t = 0 (one frame, perfect perception)", False),
+                         ("the objects at their true constant velocity", True)):
+        S_f = np.nan_to_num(np.stack([r.subscores() for r in score_many(
+            [scorer.forecast_cache(s.metric_cache, moving) for s in scenes], V_hat, workers, f"refined, {name}")]))
+        t0.append((name, model_lib.clip_log(torch.from_numpy(S_f), eps)))
+    t0.append(("the true NC and TTC", log_true))
+    forecast = []
+    for name, log_S in t0:
+        mixed = log_true.clone()
+        mixed[..., [0, 3]] = log_S[..., [0, 3]].to(mixed.dtype)
+        forecast.append((name, f"{pdms_of_choice(mixed):.1f}"))
     heads, calib = [], []
     prob = 1 / (1 + np.exp(-S_sim))                                            # (n, N, 5)
     for m, metric in enumerate(scorer.METRICS):
@@ -135,7 +152,8 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
                 f"{np.linalg.norm((V_hat[rows, chosen] - V[chosen])[..., :2], axis=-1).mean():.3f}"),
                ("mean offset over all candidates (m)",
                 f"{np.linalg.norm((V_hat - V[None])[..., :2], axis=-1).mean():.3f}")]
-    return dict(selection=selection, swaps=swaps, heads=heads, calibration=calib, offsets=offsets)
+    return dict(selection=selection, swaps=swaps, forecast=forecast, heads=heads, calibration=calib,
+                offsets=offsets)
 
 
 def forecast_ceiling(scenes, anchors, workers):
@@ -166,6 +184,8 @@ def diagnosis_text(name, d):
         "elsewhere its true 0 would leak NC / DAC), and of the true sub-scores with only that head predicted\n\n"
         + markdown(["head", "this head true, the others predicted", "this head predicted, the others true"],
                    d["swaps"]),
+        "NC and TTC against what t = 0 shows: PDMS (%) of the model's R on the refined candidates with DAC, EP and C "
+        "true, and NC and TTC from\n\n" + markdown(["NC and TTC from", "PDMS"], d["forecast"]),
         "Sub-score heads: within-scene AUC against the true sub-scores of the raw anchors and of the refined "
         "candidates (scenes with ordered pairs in brackets; EP on NC, DAC > 0.5, as its loss), and the expected "
         "calibration error against the refined candidates\n\n"

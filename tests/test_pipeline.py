@@ -90,11 +90,17 @@ def test_pretrain_finetune_evaluate(tmp_path):
                "--diagnose")
     text = (res / "diagnosis.md").read_text()
     assert text.strip() in out4 and text.count("### ") == 2
-    for section in ("Selection", "Which head limits", "Sub-score heads", "Reliability", "Offsets"):
+    for section in ("Selection", "Which head limits", "NC and TTC against what t = 0 shows", "Sub-score heads",
+                    "Reliability", "Offsets"):
         assert text.count(section) == 2, section
     rows = [l.split("|") for l in text.splitlines() if l.startswith("| raw anchors |")]
     pdms = [float(r[3]) for r in rows]
     assert len(rows) == 10 and all(0 <= v <= 100 for v in pdms) and all(pdms[0] >= v for v in pdms[:5])
+    # with NC and TTC true too, the forecast table's last row is the selection's "S_im + the true sub-scores"
+    true_rows = [l.split("|")[2] for l in text.splitlines() if l.startswith("| the true NC and TTC |")]
+    sel_rows = [l.split("|")[3] for l in text.splitlines()
+                if l.startswith("| refined candidates | the model's S_im + the true sub-scores |")]
+    assert len(true_rows) == 2 and true_rows == sel_rows
 
 
 def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path):
