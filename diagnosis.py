@@ -67,6 +67,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     - heads: within-scene AUC of each predicted sub-score against the true one of the same candidates (EP on the
       candidates with NC and DAC > 0.5, as Mask_EP), and the expected calibration error;
     - calibration: the reliability table of each head on the candidates it scores;
+    - dac_extent: the DAC head on the candidates within the model's BEV and on those reaching past it;
     - offsets: winner ADE raw -> refined, min-ADE over the vocabulary, how often the chosen anchor is the winner."""
     out = predict(net, dataset, device, keys=("V_hat", "R", "S_im_logits", "S_sim_logits"), desc="planning")
     V_hat, R, S_im, S_sim = out["V_hat"], out["R"], out["S_im_logits"], out["S_sim_logits"]
@@ -143,6 +144,19 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
         table, ece = calibration(prob[..., m].ravel()[keep], S_ref[..., m].ravel()[keep])
         heads.append(row + [f"{ece:.3f}"])
         calib.append([metric] + [f"{t:.2f} ({c})" if c else "-" for _, t, c in table])
+    # the DAC head where the model's BEV ends: candidates whose ego box reaches past the BEV's forward or side edge
+    # (behind the rear axle is not counted) against those that stay within it
+    cfg = net.cfg
+    pts = model_lib.box_points(torch.from_numpy(V_hat)).numpy()                 # (n, N, T, 5, 2)
+    ahead, aside = cfg.bev_hw[0] * cfg.bev_res, cfg.bev_hw[1] * cfg.bev_res / 2
+    beyond = ((pts[..., 0] >= ahead) | (np.abs(pts[..., 1]) >= aside)).any((-1, -2))   # (n, N)
+    fails = S_ref[rows, chosen, 1] == 0                                        # (n,) EMPlan's pick leaves the road
+    dac_extent = []
+    for name, where in ((f"within the BEV ({ahead:g} m ahead, {aside:g} m aside)", ~beyond),
+                        ("reaching past it", beyond)):
+        auc, k = concordance(S_sim[..., 1], S_ref[..., 1], where)
+        dac_extent.append((name, f"{100 * where.mean():.1f}", f"{100 * (S_ref[..., 1][where] == 0).mean():.1f}",
+                           f"{auc:.3f} ({k})", f"{int((fails & where[rows, chosen]).sum())}"))
     offsets = [("winner ADE to the expert, raw anchor -> refined (m)", f"{d_raw[rows, winner].mean():.3f} -> "
                                                                          f"{d_ref[rows, winner].mean():.3f}"),
                ("min-ADE over the vocabulary, raw -> refined (m)", f"{d_raw.min(1).mean():.3f} -> "
@@ -153,7 +167,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
                ("mean offset over all candidates (m)",
                 f"{np.linalg.norm((V_hat - V[None])[..., :2], axis=-1).mean():.3f}")]
     return dict(selection=selection, swaps=swaps, forecast=forecast, heads=heads, calibration=calib,
-                offsets=offsets)
+                dac_extent=dac_extent, offsets=offsets)
 
 
 def forecast_ceiling(scenes, anchors, workers):
@@ -192,6 +206,10 @@ def diagnosis_text(name, d):
         + markdown(["head", "AUC (raw)", "AUC (refined)", "ECE"], d["heads"]),
         "Reliability: mean true sub-score (count) of the refined candidates per bin of predicted probability\n\n"
         + markdown(["head"] + bins, d["calibration"]),
+        "The DAC head where the BEV ends: refined candidates within the model's BEV and reaching past it (% of all "
+        "candidates, % of them off the road, within-scene AUC among them, and how many of the model's picks fail "
+        "DAC there)\n\n" + markdown(["candidates", "share (%)", "DAC = 0 (%)", "DAC AUC", "picks with DAC = 0"],
+                                     d["dac_extent"]),
         "Offsets\n\n" + markdown(["statistic", "value"], d["offsets"])])
 
 

@@ -169,6 +169,11 @@ ABLATIONS = {
          "python pretrain.py --model.bev_fine_up 2 --out checkpoints/abl_fine2.pt"),
         ("fine BEV grid 32 x 64, both stages (EMPlan)", "finetune_fine2.pt",
          "python finetune.py --init checkpoints/abl_fine2.pt --out checkpoints/finetune_fine2.pt"),
+        ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "abl_bev64.pt",
+         "python pretrain.py --data.bev_hw 128 128 --data.root data/synthetic_bev64 --model.env_hw 16 16 "
+         "--out checkpoints/abl_bev64.pt"),
+        ("BEV 64 m ahead, both stages (EMPlan)", "finetune_bev64.pt",
+         "python finetune.py --init checkpoints/abl_bev64.pt --out checkpoints/finetune_bev64.pt"),
         ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
         ("default (EMPlan)", "finetune.pt", "python finetune.py")],
         pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
@@ -183,7 +188,9 @@ ABLATIONS = {
                ("the frame 0.5 s earlier as input", "default (w/o FT)"),
                ("the frame 0.5 s earlier as input, both stages (EMPlan)", "default (EMPlan)"),
                ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "default (w/o FT)"),
-               ("fine BEV grid 32 x 64, both stages (EMPlan)", "default (EMPlan)")]),
+               ("fine BEV grid 32 x 64, both stages (EMPlan)", "default (EMPlan)"),
+               ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "default (w/o FT)"),
+               ("BEV 64 m ahead, both stages (EMPlan)", "default (EMPlan)")]),
 }
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),

@@ -91,7 +91,7 @@ def test_pretrain_finetune_evaluate(tmp_path):
     text = (res / "diagnosis.md").read_text()
     assert text.strip() in out4 and text.count("### ") == 2
     for section in ("Selection", "Which head limits", "NC and TTC against what t = 0 shows", "Sub-score heads",
-                    "Reliability", "Offsets"):
+                    "Reliability", "The DAC head where the BEV ends", "Offsets"):
         assert text.count(section) == 2, section
     rows = [l.split("|") for l in text.splitlines() if l.startswith("| raw anchors |")]
     pdms = [float(r[3]) for r in rows]
@@ -101,6 +101,13 @@ def test_pretrain_finetune_evaluate(tmp_path):
     sel_rows = [l.split("|")[3] for l in text.splitlines()
                 if l.startswith("| refined candidates | the model's S_im + the true sub-scores |")]
     assert len(true_rows) == 2 and true_rows == sel_rows
+    # every refined candidate is within the BEV or reaches past it; the DAC failures of the picks are counted once
+    extent = [l.split("|") for l in text.splitlines() if l.startswith(("| within the BEV (32 m ahead, 32 m aside) |",
+                                                                         "| reaching past it |"))]
+    assert len(extent) == 4
+    for within, past in (extent[:2], extent[2:]):
+        assert abs(float(within[2]) + float(past[2]) - 100) <= 0.11
+        assert 0 <= int(within[5]) + int(past[5]) <= 6
 
 
 def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path):
