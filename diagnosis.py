@@ -170,15 +170,15 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
                 dac_extent=dac_extent, offsets=offsets)
 
 
-def forecast_ceiling(scenes, anchors, workers):
+def forecast_ceiling(scenes, anchors, S_raw, workers):
     """What the scene's state at t = 0 can tell the NC and TTC heads: the within-scene AUC, against the true
-    sub-scores of the anchors, of the same scorer on the true objects frozen where they are at t = 0 (all a single
-    frame shows, seen perfectly) and moved at their true constant velocity (a perfect two-frame view)."""
+    sub-scores S_raw (n, N, 5) of the anchors, of the same scorer on the true objects frozen where they are at t = 0
+    (all a single frame shows, seen perfectly) and moved at their true constant velocity (a perfect two-frame view)."""
     trajs = np.broadcast_to(anchors, (len(scenes),) + anchors.shape)
     S = {k: np.stack([r.subscores() for r in score_many(caches, trajs, workers, f"anchors, {k} objects")])
-         for k, caches in (("true", [s.metric_cache for s in scenes]),
-                           ("frozen", [scorer.forecast_cache(s.metric_cache, moving=False) for s in scenes]),
+         for k, caches in (("frozen", [scorer.forecast_cache(s.metric_cache, moving=False) for s in scenes]),
                            ("constant-velocity", [scorer.forecast_cache(s.metric_cache) for s in scenes]))}
+    S["true"] = S_raw
     rows = [[k] + [f"{concordance(S[k][..., m], S['true'][..., m])[0]:.3f}" for m in (0, 3)]
             for k in ("frozen", "constant-velocity")]
     return ("What the state at t = 0 can tell the NC and TTC heads: within-scene AUC against the true sub-scores of "
@@ -233,7 +233,7 @@ def diagnose_checkpoints(paths, root, split, scenes, dataset, device, workers, o
                 [s.metric_cache for s in scenes], np.broadcast_to(V, (len(scenes),) + V.shape), workers,
                 "scoring the anchors")]))
         if len(parts) == 1:                                                    # once: the scenes' own ceiling
-            parts.append(forecast_ceiling(scenes, V, workers))
+            parts.append(forecast_ceiling(scenes, V, S_raw, workers))
         eps = ck["config"].get("loss", {}).get("eps", 1e-3)
         d = diagnose(net, dataset, scenes, dataset.expert, S_raw, device, workers, eps)
         parts.append(diagnosis_text(f"{path} ({ck.get('stage')}, N = {N}; {time.time() - t0:.0f} s)", d))
