@@ -178,8 +178,7 @@ def forecast_ceiling(scenes, anchors, S_raw, workers):
     S = {k: np.stack([r.subscores() for r in score_many(caches, trajs, workers, f"anchors, {k} objects")])
          for k, caches in (("frozen", [scorer.forecast_cache(s.metric_cache, moving=False) for s in scenes]),
                            ("constant-velocity", [scorer.forecast_cache(s.metric_cache) for s in scenes]))}
-    S["true"] = S_raw
-    rows = [[k] + [f"{concordance(S[k][..., m], S['true'][..., m])[0]:.3f}" for m in (0, 3)]
+    rows = [[k] + [f"{concordance(S[k][..., m], S_raw[..., m])[0]:.3f}" for m in (0, 3)]
             for k in ("frozen", "constant-velocity")]
     return ("What the state at t = 0 can tell the NC and TTC heads: within-scene AUC against the true sub-scores of "
             "the anchors, of the same scorer on the true objects frozen at t = 0 (one frame, perfect perception) "
