@@ -7,7 +7,11 @@
 Every script with flags (scorer.py, data.py, model.py, pretrain.py, finetune.py, evaluate.py) declares one
 @dataclass of fields made with `arg` (a default and a one-line help each; the paper's value where it has one) and
 calls `parse_config`. Values are taken in this order, later ones winning:
-    dataclass default < --preset < the script's own base (e.g. a checkpoint's config) < --config FILE < flags.
+    dataclass default < --preset < --recipe < the script's own base (e.g. a checkpoint's config) < --config FILE
+    < flags.
+A preset sets sizes (cpu / paper); a recipe sets the method (paper: EMPlan as the paper states it, the dataclass
+defaults; ours: the departures listed in the README). The recipe's name is the --recipe flag, else the --config
+file's, else the base's (Stage II: the Stage I checkpoint's), else the field's default.
 Impossible values (out of range, not among the choices, tuples of the wrong length, thresholds out of order) stop
 the script before any work with one line (argparse's status 2). This file sits at the bottom of the project: it
 imports only the standard library, so every other file may use it.
@@ -170,18 +174,18 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _add_flags(p, obj, prefix, presets, only=None, exclude=()):
+def _add_flags(p, obj, prefix, overlays, only=None, exclude=()):
+    """overlays: {"preset cpu": {dotted field: value}, "recipe ours": {...}, ...}, shown in each field's help."""
     hints = typing.get_type_hints(type(obj))
     for f in fields(obj):
         v, name = getattr(obj, f.name), prefix + f.name
         if (only is not None and f.name not in only) or f.name in exclude:
             continue
         if is_dataclass(v):
-            _add_flags(p, v, name + ".", presets, f.metadata.get("only"), f.metadata.get("exclude", ()))
+            _add_flags(p, v, name + ".", overlays, f.metadata.get("only"), f.metadata.get("exclude", ()))
             continue
-        shown = "; ".join(f"preset {k}: {presets[k][name]}" for k in presets if name in presets[k])
-        default = " ".join(map(str, v)) if isinstance(v, tuple) else v
-        help_ = f"{f.metadata.get('help', '')} [default {default}{'; ' + shown if shown else ''}]"
+        shown = "; ".join(f"{k}: {_show(o[name])}" for k, o in overlays.items() if name in o)
+        help_ = f"{f.metadata.get('help', '')} [default {_show(v)}{'; ' + shown if shown else ''}]"
         kw = dict(default=argparse.SUPPRESS, dest=name, help=help_.replace("%", "%%"))
         if f.metadata.get("choices") is not None:
             kw["choices"] = f.metadata["choices"]
@@ -195,6 +199,10 @@ def _add_flags(p, obj, prefix, presets, only=None, exclude=()):
         p.add_argument("--" + name, **kw)
 
 
+def _show(v):
+    return " ".join(map(str, v)) if isinstance(v, (tuple, list)) else v
+
+
 def flag_names(cls):
     """The dotted field names `parse_config(cls)` takes as flags (for --help listings and tests)."""
     p = _Parser(allow_abbrev=False)
@@ -202,11 +210,12 @@ def flag_names(cls):
     return [a.dest for a in p._actions if a.dest != "help"]
 
 
-def parse_config(cls, argv=None, doc=None, presets=None, base=None):
+def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None):
     """The script's config from the command line (see the module docstring for the order of precedence).
-    presets: {name: {dotted field: value}}, the first one is the default; base: a nested dict of values the script
-    supplies (e.g. the data and model config of a Stage I checkpoint). Returns an instance of `cls`."""
-    presets = presets or {}
+    presets: {name: {dotted field: value}}, the first one is the default; recipes: {name: {dotted field: value}}
+    for a `recipe` field of `cls` (its choices); base: a nested dict of values the script supplies (e.g. the data
+    and model config of a Stage I checkpoint). Returns an instance of `cls`."""
+    presets, recipes = presets or {}, recipes or {}
     p = _Parser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
                 usage="%(prog)s [--preset NAME] [--config FILE] [--field value ...] (fields below)" if presets else
                 "%(prog)s [--config FILE] [--field value ...] (fields below)")
@@ -215,11 +224,12 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None):
                        help=f"size preset applied before the flags [default {next(iter(presets))}]")
     p.add_argument("--config", default="", metavar="FILE", help="replay the config.json of an earlier run (its "
                    "values replace the defaults and the preset; flags given here still win)")
-    _add_flags(p, cls(), "", presets)
+    _add_flags(p, cls(), "", {**{f"preset {k}": v for k, v in presets.items()},
+                              **{f"recipe {k}": v for k, v in recipes.items() if v}})
     args = vars(p.parse_args(argv))
     cfg = cls()
     try:
-        overlays = [presets.get(args.pop("preset", None), {}), flatten(base or {})]
+        overlays, saved = [presets.get(args.pop("preset", None), {}), flatten(base or {})], {}
         path = args.pop("config")
         if path:
             try:
@@ -230,6 +240,11 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None):
                 raise ConfigError(f"--config {path}: not a config.json (it holds a {type(saved).__name__}, not an "
                                   "object of fields)")
             overlays.append(flatten(saved))
+        if recipes:                                   # the recipe's values: after the preset, before the base
+            name = args.get("recipe") or saved.get("recipe") or (base or {}).get("recipe") or cfg.recipe
+            if name not in recipes:
+                raise ConfigError(f"--recipe must be one of {', '.join(recipes)}, got {name!r}")
+            overlays.insert(1, recipes[name])
         for overlay in overlays + [args]:
             for k, v in overlay.items():
                 set_field(cfg, k, v)

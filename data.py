@@ -59,10 +59,10 @@ class DataConfig:
     bev_res: float = arg(0.5, "m per BEV pixel (TransFuser: 0.25)", positive=True)
     anchor_sizes: Tuple[int, ...] = arg((128, 256, 512), "anchor vocabularies fitted with the data (others, e.g. "
                                                          "8192, when a run first asks for them)", lo=1)
-    anchor_pool: int = arg(4096, "fit the anchors on this many expert futures of their own seed stream (drawn "
-                                 "without cameras or scoring; the same pool for every N), not on the training experts "
-                                 "(ours; 0: the paper's k-means on the training set; real logs always use their own "
-                                 "training experts)", lo=0)
+    anchor_pool: int = arg(0, "ours (--recipe ours: 4096): fit the anchors on this many expert futures of their own "
+                              "seed stream (drawn without cameras or scoring; the same pool for every N); 0 = the "
+                              "paper's k-means over the training split's experts (real logs always use their own "
+                              "training experts)", lo=0)
     heading_scale: float = arg(1.0, "k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE", lo=0.0)
     ep_mode: str = arg("pairwise", "EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token",
                        choices=("pairwise", "batch"))

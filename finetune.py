@@ -1,6 +1,7 @@
 """Stage II of EMPlan (paper Sec. III-C): reward-guided fine-tuning, reward supervision + L_KTO (Eq. 6-10).
 
     python finetune.py                                   # checkpoints/pretrain.pt -> checkpoints/finetune.pt, runs/finetune/
+    python finetune.py --recipe ours                     # checkpoints/ours_pretrain.pt -> checkpoints/ours_finetune.pt
     python finetune.py --preset paper                    # new candidates every epoch, 16 scoring workers (GPU)
     python finetune.py --epochs 4 --loss.sup score --out checkpoints/finetune_scoresup.pt   # Table VI 'KTO + Score Sup.'
     python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt   # Table VI, our first form
@@ -15,7 +16,7 @@ The Stage I checkpoint becomes pi_theta (trained) and a frozen copy pi_ref. Each
   3. then train: losses.L_finetune computes the evaluator reward R* (Eq. 6), the sets D+ / D- / D_ref, r_theta
      (Eq. 7-8), z0 (Eq. 9), L_KTO (Eq. 10) and the reward supervision, batch by batch.
 The data and model configs come from the Stage I checkpoint (of the model only the reward weights --model.w may be
-changed); --loss.* flags set Stage II's losses.
+changed), and so does the recipe unless --recipe is given; --loss.* flags set Stage II's losses.
 """
 import copy
 import time
@@ -42,6 +43,9 @@ from model import ModelConfig
 class Config:
     # --- run
     seed: int = arg(0, "seed of the one seeding block (data order)")
+    recipe: str = arg("paper", "paper: Stage II as the paper states it, reward supervision + L_KTO | ours: also L_sim "
+                               "and L_im (README, 'Where we differ from the paper'); default: the Stage I "
+                               "checkpoint's recipe; flags given still win", choices=("paper", "ours"))
     init: str = arg("checkpoints/pretrain.pt", "Stage I checkpoint: pi_theta starts from it, pi_ref is a frozen copy")
     out: str = arg("checkpoints/finetune.pt", "checkpoint path")
     run_dir: str = arg("", "folder for config.json and the log (default runs/<out file stem>)")
@@ -65,15 +69,25 @@ class Config:
 
 
 PRESETS = {"cpu": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
+# --recipe: "paper" is the dataclass defaults; "ours" keeps Stage I's per-metric and imitation losses beside them
+RECIPES = {
+    "paper": {},
+    "ours": {"loss.sim_ft": 1.0, "loss.im_ft": 1.0, "init": "checkpoints/ours_pretrain.pt",
+             "out": "checkpoints/ours_finetune.pt"},
+}
 
 
 def parse(argv=None):
-    """The run's config: flags and preset, over the data and model config of the Stage I checkpoint in --init."""
-    cfg = parse_config(Config, argv, __doc__, PRESETS)
+    """The run's config: flags, preset and recipe (the Stage I checkpoint's unless --recipe is given), over the data
+    and model config of the Stage I checkpoint in --init."""
+    cfg = parse_config(Config, argv, __doc__, PRESETS, recipes=RECIPES)
     if not Path(cfg.init).exists():
-        raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `python pretrain.py` first (or pass --init)")
+        pre = "python pretrain.py" + (f" --recipe {cfg.recipe}" if cfg.recipe != "paper" else "")
+        raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `{pre}` first (or pass --init)")
     ckpt = read_checkpoint(cfg.init)
-    cfg = parse_config(Config, argv, __doc__, PRESETS, base={k: ckpt["config"][k] for k in ("data", "model")})
+    stage1 = {k: ckpt["config"][k] for k in ("data", "model")}
+    stage1.update(recipe=ckpt["config"].get("recipe", "paper"), init=cfg.init)   # the checkpoint just read
+    cfg = parse_config(Config, argv, __doc__, PRESETS, base=stage1, recipes=RECIPES)
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
 

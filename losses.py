@@ -69,10 +69,11 @@ class LossConfig:
     sup_heads: str = arg("all", "heads that reward supervision (sup reward / reward_mse) trains: all (paper) | im "
                                 "(the rule heads' log S_sim detached in its R; L_sim and KTO still reach them) | rules "
                                 "(log S_im detached)", choices=("all", "im", "rules"))
-    sim_ft: float = arg(1.0, "Stage II: weight of L_sim (Eq. 4) on the evaluator's sub-scores of the candidates, so the "
-                             "heads keep their per-metric supervision (ours; 0: the paper's Stage II)", lo=0.0)
-    im_ft: float = arg(1.0, "Stage II: weight of L_im (Sec. III-B, in Eq. 5; Stage I's target), so S_im stays an "
-                            "imitation score (ours; 0: the paper's Stage II)", lo=0.0)
+    sim_ft: float = arg(0.0, "ours (--recipe ours: 1): Stage II weight of L_sim (Eq. 4) on the evaluator's sub-scores "
+                             "of the candidates, so the rule heads keep their per-metric supervision (0: the paper's "
+                             "Stage II, reward supervision + L_KTO)", lo=0.0)
+    im_ft: float = arg(0.0, "ours (--recipe ours: 1): Stage II weight of L_im (Sec. III-B, Stage I's target), so S_im "
+                            "stays an imitation score (0: the paper's Stage II)", lo=0.0)
 
     def check(self) -> List[str]:
         """Thresholds in order: tau_low < tau_high (else D_ref is empty and z0 = 0), q_low < q_high; sup_heads only

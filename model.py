@@ -37,12 +37,12 @@ class ModelConfig:
     n_anchors: int = arg(256, "number of anchors N (paper 256; Table V 128/256/512; Hydra-MDP 8192)", lo=1)
     use_offset: bool = arg(True, "offset head of Eq. (3) (paper: on; Table IV 'offset off' row)")
     anchor_self_attn: bool = arg(True, "self-attention among planning tokens in the decoder (paper silent; WoTE on)")
-    score_refined: bool = arg(True, "the scorer head scores the refined trajectory V_hat (its Fourier encoding is "
-                                    "added to the planning token), as the paper's text says; false = the parallel "
-                                    "head on the planning token alone (our form before issue 12)")
-    traj_bev: bool = arg(True, "the scorer head also sees the BEV along the scored trajectory: fine BEV features and "
-                               "segmentation probabilities sampled at the ego box centre and corners of its 8 poses "
-                               "(ours; the paper's scorer sees the planning token only)")
+    score_refined: bool = arg(False, "ours (--recipe ours): the scorer head also reads the Fourier encoding of the "
+                                     "trajectory it scores, added to the planning token; false = the paper's scorer "
+                                     "head, in parallel with the offset head on E_plan_hat alone (Sec. III-A)")
+    traj_bev: bool = arg(False, "ours (--recipe ours): the scorer head also reads the BEV along the trajectory it "
+                                "scores (fine BEV features and segmentation probabilities at the ego box centre and "
+                                "corners of its 8 poses); false = the paper's scorer head on E_plan_hat alone")
     d_model: int = arg(128, "token width (paper silent; TransFuser/WoTE 256; 128 keeps CPU training cheap)", lo=1)
     n_heads: int = arg(4, "attention heads (paper silent; TransFuser 8)", lo=1)
     n_layers: int = arg(2, "Planning Transformer decoder layers of Eq. (2) (paper silent; TransFuser/WoTE 3)", lo=1)

@@ -1,7 +1,9 @@
 """Stage I of EMPlan (paper Sec. III-B): score-based policy learning with L_total (Eq. 5).
 
-    python pretrain.py                                   # CPU default (--preset cpu): builds data/synthetic if
-                                                         # missing, trains, writes checkpoints/pretrain.pt, runs/pretrain/
+    python pretrain.py                                   # the paper's recipe, CPU sizes (--preset cpu): builds
+                                                         # data/synthetic if missing, trains, writes
+                                                         # checkpoints/pretrain.pt and runs/pretrain/
+    python pretrain.py --recipe ours                     # our recipe: data/synthetic_ours, checkpoints/ours_pretrain.pt
     python pretrain.py --preset paper                    # the paper's sizes and 35 epochs (GPU)
     python pretrain.py --seed 1 --out checkpoints/seed1/pretrain.pt        # seeds for evaluate.py --seeds 0 1 2
     python pretrain.py --variant ego_mlp --out checkpoints/ego_mlp.pt       # Table I baselines, same data and budget
@@ -44,8 +46,11 @@ class Config:
     out: str = arg("checkpoints/pretrain.pt", "checkpoint path")
     run_dir: str = arg("", "folder for config.json and the log (default runs/<out file stem>)")
     device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda", choices=("auto", "cpu", "cuda"))
+    recipe: str = arg("paper", "paper: EMPlan as the paper states it (the defaults below) | ours: our departures, "
+                               "shown as 'recipe ours' in each field's help (README, 'Where we differ from the "
+                               "paper'); flags given still win", choices=("paper", "ours"))
     variant: str = arg("emplan", "emplan (paper) | single (TransFuser-like) | ego_mlp | dense (Hydra-MDP-like: "
-                                 "8192 anchors, no offset, no anchor self-attention)",
+                                 "8192 anchors, no offset, no anchor self-attention, the paper's parallel scorer)",
                        choices=("emplan", "single", "ego_mlp", "dense"))
     # --- optimisation (paper Sec. IV-A)
     epochs: int = arg(35, "Stage I epochs (paper 35)", lo=1)
@@ -55,10 +60,10 @@ class Config:
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)", lo=1)
     workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out: weights, optimiser, epoch and step, data order, RNG states")
-    refine_every: int = arg(3, "every k epochs (from epoch k + 1) score the model's refined candidates V_hat of every "
-                               "training scene with scorer.py and train the sub-score heads on them: the scorer head "
-                               "scores those V_hat, their evaluator scores are its targets (0: the raw anchors and "
-                               "their S*_sim, the paper's reading)", lo=0)
+    refine_every: int = arg(0, "ours (--recipe ours: 3): every k epochs (from epoch k + 1) score the model's refined "
+                               "candidates V_hat of every training scene with scorer.py; the scorer head then scores "
+                               "those V_hat against their evaluator scores; 0 = the paper's S*_sim, precomputed for "
+                               "the anchors (Sec. III-B)", lo=0)
     # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
     dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)",
                            lo=1)
@@ -86,25 +91,34 @@ PRESETS = {
               "data.image_hw": (256, 1024), "data.bev_hw": (128, 256), "data.bev_res": 0.25,
               **{"model." + k: v for k, v in model_lib.PRESETS["paper"].items()}},
 }
-# --variant: the baselines' own defaults (flags given still win). Only EMPlan refines: the dense scorer has no offsets
-# and the single-trajectory baselines no scorer head.
-DENSE = {"model": {"n_anchors": 8192, "use_offset": False, "anchor_self_attn": False}, "refine_every": 0}
+# --recipe: "paper" is the dataclass defaults; "ours" the four Stage I departures of README "Where we differ from the
+# paper" (Stage II's two are finetune.RECIPES). Its anchors differ, so its cache has a folder of its own.
+RECIPES = {
+    "paper": {},
+    "ours": {"model.score_refined": True, "model.traj_bev": True, "refine_every": 3, "data.anchor_pool": 4096,
+             "data.root": "data/synthetic_ours", "out": "checkpoints/ours_pretrain.pt"},
+}
+# --variant: the baselines' own defaults, over the recipe (flags given still win). Only EMPlan refines: the dense
+# scorer has no offsets and the single-trajectory baselines no scorer head. The Hydra-MDP-like scorer reads the
+# planning token alone, as Hydra-MDP's does, whatever the recipe.
+DENSE = {"model": {"n_anchors": 8192, "use_offset": False, "anchor_self_attn": False, "score_refined": False,
+                   "traj_bev": False}, "refine_every": 0}
 VARIANT_BASE = {"dense": DENSE, "single": {"refine_every": 0}, "ego_mlp": {"refine_every": 0}}
 
 
 def parse(argv=None):
-    """The run's config: flags, preset, the variant's defaults, then the fields derived from others."""
-    cfg = parse_config(Config, argv, __doc__, PRESETS)
+    """The run's config: flags, preset, recipe, the variant's defaults, then the fields derived from others."""
+    cfg = parse_config(Config, argv, __doc__, PRESETS, recipes=RECIPES)
     if cfg.variant in VARIANT_BASE:
-        cfg = parse_config(Config, argv, __doc__, PRESETS, base=VARIANT_BASE[cfg.variant])
+        cfg = parse_config(Config, argv, __doc__, PRESETS, base=VARIANT_BASE[cfg.variant], recipes=RECIPES)
     m = cfg.model
     m.image_hw, m.bev_hw = tuple(cfg.data.image_hw), tuple(cfg.data.bev_hw)   # the model sees the data's sizes
     m.bev_res, m.past_frame = cfg.data.bev_res, cfg.data.past_frame
     m.variant = "emplan" if cfg.variant == "dense" else cfg.variant
     if cfg.refine_every and cfg.variant != "emplan":
         raise SystemExit(f"--refine_every: only for --variant emplan (got {cfg.variant})")
-    if cfg.source != "synthetic" and cfg.data.root == DataConfig().root:
-        cfg.data.root = f"data/{cfg.source}"                                  # never write into the synthetic cache
+    if cfg.source != "synthetic" and cfg.data.root == RECIPES[cfg.recipe].get("data.root", DataConfig().root):
+        cfg.data.root = cfg.data.root.replace("synthetic", cfg.source)      # never write into the synthetic cache
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
 
@@ -245,7 +259,10 @@ def train(cfg, rank, world, device):
                          disable=rank > 0):
             idx = my_share(batches[step], rank, world)
             batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
-            if refined is not None:                                           # score V_hat, against their scores
+            # ours (--refine_every k): from epoch k + 1 the scorer head reads the round's V_hat and learns their
+            # evaluator scores. Before the first round it reads this pass's V_hat (score_refined / traj_bev) against
+            # the anchors' S*_sim: the offsets start at zero, so V_hat = V at first and drifts from it slowly.
+            if refined is not None:
                 batch["scored"], batch["S_star"] = refined[0][idx].to(device), refined[1][idx].to(device)
             if cfg.variant == "dense":                                        # only this batch's block of anchors
                 out = model(batch, anchor_idx=torch.as_tensor(train_set.blocks[int(batch["block"][0])], device=device))
