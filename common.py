@@ -4,8 +4,8 @@
 
 Seeding and devices; checkpoints (atomic writes, resume, config checks); SIGINT / SIGTERM handling; torchrun
 (DistributedDataParallel) helpers; run logs and Markdown tables; scoring a split with scorer.py on worker processes;
-running a model over a split (`predict`); opening the dataset cache of a run's source (`build_source`,
-`open_source`); and the `main()` both stages share (`run_stage`). The training loops themselves, with their
+running a model over a split (`predict`); opening a run's dataset cache to read it (`open_source`); and the `main()`
+both stages share (`run_stage`). The training loops themselves, with their
 `loss.backward()` and `optimizer.step()`, stay in the stage files.
 """
 import csv
@@ -28,7 +28,6 @@ from tqdm import tqdm
 
 import data
 import model as model_lib
-import real
 import scorer
 from config import ConfigError, check_config, flatten, from_dict, to_dict
 from model import ModelConfig
@@ -465,21 +464,6 @@ def val_pdms(net, dataset, scenes, device, workers=1):
 
 
 # ----------------------------------------------------------------------------- the dataset of a run
-
-def build_source(cfg, n_anchors=None, targets=True):
-    """Stage I: the dataset cache of the run's source, built if missing (data.build_cache for the synthetic world,
-    real.build_cache for NAVSIM logs), with anchors_<n_anchors> and, if `targets`, their S*_sim; returns its root."""
-    if cfg.source == "synthetic":
-        return data.build_cache(cfg.data, n_anchors, targets)
-    if not data.is_cache(cfg.data.root):                  # a file, a folder not ours: refused before reading the logs
-        data.check_replaceable(cfg.data.root)
-    try:
-        return real.build_cache("navsim", cfg.navsim_root, cfg.data, real.navsim_splits(cfg.navsim_devkit or None),
-                                n_anchors=n_anchors or 256, maps_root=cfg.navsim_maps or None,
-                                metric_cache=cfg.navsim_metric_cache or None)
-    except (FileNotFoundError, ImportError, RuntimeError, real.LogFormatError) as e:  # what to install or point to
-        raise SystemExit(f"--source navsim: {e}") from None
-
 
 def open_source(data_cfg):
     """Stages that only read (Stage II, evaluation): the cache at data_cfg.root, which must have been built with this

@@ -11,7 +11,7 @@ x forward, y left, heading CCW in radians; 4 history poses (-1.5..0 s) and 8 fut
 The scenes come from world.py (a lane graph with ten scenario families, IDM agents, a privileged expert, cameras
 and BEV; for NAVSIM v2 traffic lights, the ego's past and, in the test split, each scene 0.5 s earlier); this file
 samples them into train / val / test, fits the anchors, scores them with scorer.py and caches it all. One writer
-(`CacheWriter`) writes every cache, synthetic or converted from real logs (real.py): it builds beside the target
+(`CacheWriter`) writes every cache, synthetic or converted from real logs (real/logs.py): it builds beside the target
 folder and swaps the result in only when complete. Readers (`load_*`, `SceneDataset`) never write.
 """
 import contextlib
@@ -226,7 +226,7 @@ def init_worker():
 @contextlib.contextmanager
 def worker_pool(workers, start="fork"):
     """One process pool for a whole build (None for one worker: everything runs in this process). start="forkserver"
-    where this process may already run cv2 threads (real.py reads camera images): a fork then can hang (seen)."""
+    where this process may already run cv2 threads (real/logs.py reads camera images): a fork then can hang (seen)."""
     n = workers or os.cpu_count() or 1
     if n == 1:
         yield None
@@ -415,7 +415,7 @@ class CacheWriter:
             w.save_anchors(256, A)
             w.close(counts=..., source=...)             # meta.json last, then the swap
 
-    resume (a JSON-able identity of the input, e.g. real.py's source dict): a long conversion that is killed or
+    resume (a JSON-able identity of the input, e.g. real/logs.py's source dict): a long conversion that is killed or
     stopped keeps its `.building` folder, and a new writer with the same config and identity continues it: complete
     shards are kept (`done`: {split: tokens already written}, which the caller skips), each shard's S*_sim rows are
     written beside it as it is flushed (so `add` then takes S_star for every scene) and joined at `close`.
@@ -514,7 +514,7 @@ class CacheWriter:
                 fh.write(json.dumps(dict(split=split, shard=j, tokens=[s.token for s in part])) + "\n")
 
     def write_text(self, name, text):
-        """A text file of the cache (e.g. real.py's skipped.tsv), written with it."""
+        """A text file of the cache (e.g. real/logs.py's skipped.tsv), written with it."""
         (self.dir / name).write_text(text)
 
     def save_anchors(self, n, anchors):
@@ -820,6 +820,20 @@ def stats(root):
     print("| agent | " + " | ".join(scorer.METRICS) + " | PDMS |\n|---|---|---|---|---|---|---|")
     for name, r in zip(("Human (expert)", "PDM-Closed", "Constant Velocity"), pdms_table(scenes)):
         print(f"| {name} | " + " | ".join(f"{x:.1f}" for x in r) + " |")
+    fitted = "the training experts" if not meta["config"].get("anchor_pool") else \
+        f"{meta['config']['anchor_pool']} pool experts"
+    print(f"\nanchor coverage, mean min-ADE (m) of the expert futures to the nearest anchor (k-means on {fitted}):\n"
+          "\n| N | test | train |\n|---|---|---|")
+    train = np.stack([s.expert for s in load_scenes(root, "train")])
+    for n in sorted(int(p.stem.split("_")[1]) for p in Path(root).glob("anchors_*.npy")):
+        A = load_anchors(root, n)
+        print(f"| {n} | {min_ade(A, np.stack([s.expert for s in scenes])):.3f} | {min_ade(A, train):.3f} |")
+
+
+def min_ade(anchors, experts):
+    """Mean over the experts (n, 8, 3) of the xy distance, averaged over the 8 poses, to the nearest anchor (N, 8, 3)."""
+    d = np.linalg.norm(experts[:, None, :, :2] - anchors[None, :, :, :2], axis=-1).mean(-1)   # (n, N)
+    return float(d.min(1).mean())
 
 
 # ----------------------------------------------------------------------------- main

@@ -1,8 +1,9 @@
 """Evaluation on the test split: the paper's Tables I, II (and IV, V, VI) on our benchmark, NAVSIM CSVs, figures.
 
     python evaluate.py                      # Table I + Table II + figures, for every method whose checkpoint exists
-    python evaluate.py --seeds 0 1 2        # EMPlan rows as mean +- std over checkpoints/seed{s}/{pretrain,finetune}.pt
-    python evaluate.py --ablations          # also Tables IV (offset, SFLoss), V (N, latency), VI (fine-tuning objective)
+    python evaluate.py --seeds 0 1 2        # EMPlan rows (both recipes) as mean +- std over checkpoints/seed{s}/
+    python evaluate.py --ablations          # also Tables IV (offset, SFLoss), V (N, latency), VI (fine-tuning
+                                            # objective) on the paper's recipe, and each departure of our recipe
     python evaluate.py --source real        # the real logs of ../shared/real (BEV-input planners of checkpoints/real)
     python evaluate.py --source real --show 12   # + PNGs of the real-log samples where the human fails NC or DAC
     python evaluate.py --diagnose           # why EMPlan picks what it picks: selection decomposition, head AUCs, offsets
@@ -11,13 +12,16 @@
 Every method is scored by scorer.py (NAVSIM v1.1 PDM score) on the same split and writes one NAVSIM-format CSV,
 results/csv/<method>.csv (a row per scene and the `average` row). Table columns are NAVSIM's average row in percent:
 the mean over valid scenes of each sub-score, and PDMS = the mean of the per-scene scores (never recombined).
-A method whose checkpoint is missing is listed with the command that trains it.
+A method whose checkpoint is missing is listed with the command that trains it. EMPlan has four rows: the paper's
+recipe (pretrain.pt, finetune.pt) and ours (ours_pretrain.pt, ours_finetune.pt: --recipe ours), each w/o and with
+fine-tuning; rows are compared by their paired per-scene difference with a bootstrap CI over the scenes.
 Outputs: results/table1.md (+ table1_epdms.md, table2.md, ablations.md), results/csv/ (+ csv_v2/),
 results/figures/{fig3_qualitative,fig5_rewards,training_curves}.png; with --source real: results/real/ (and
 results/real/show/ with --show).
 """
 import dataclasses
 import io
+import re
 import statistics
 import time
 from dataclasses import dataclass
@@ -29,15 +33,13 @@ import torch
 from matplotlib.path import Path as MplPath
 
 import data
-import diagnosis
-import figures
-import geometry
-import real
 import scorer
 import world
+from analysis import figures
 from common import (check_writable, load_checkpoint, markdown, model_config, pick_device,
                     predict, read_checkpoint, score_many, summarise, to_device, write_text)
 from config import arg, from_dict, parse_config
+from pdm import geometry
 
 
 @dataclass
@@ -46,8 +48,8 @@ class Config:
     out_dir: str = arg("results", "tables, CSVs and figures are written here")
     data_root: str = arg("", "dataset folder (default: the one stored in the EMPlan checkpoint)")
     split: str = arg("test", "split to evaluate", choices=("test", "val"))
-    seeds: Tuple[int, ...] = arg((), "EMPlan rows over checkpoints/seed{s}/pretrain.pt and finetune.pt (mean +- std)")
-    ablations: bool = arg(False, "also Tables IV, V, VI from the ablation checkpoints")
+    seeds: Tuple[int, ...] = arg((), "EMPlan and ablation rows over checkpoints/seed{s}/ (mean +- std)")
+    ablations: bool = arg(False, "also Tables IV, V, VI (the paper's recipe) and our recipe's departures (D, E)")
     figures: bool = arg(True, "write the figures")
     n_scenes: int = arg(4, "test scenes per figure", lo=1)
     latency_repeats: int = arg(30, "timed batch-1 forward passes per model (median reported)", lo=1)
@@ -62,14 +64,16 @@ class Config:
                                 "and calibration of every sub-score head, offset statistics) -> <out>/diagnosis.md")
     diagnose_ckpts: Tuple[str, ...] = arg((), "--diagnose: these checkpoints (default: pretrain.pt and finetune.pt of "
                                               "--ckpt_dir)")
-    export: str = arg("", "only write the planner export that navsim_bridge.py's EMPlanAgent runs in NAVSIM's own "
+    export: str = arg("", "only write the planner export that real/navsim_bridge.py's EMPlanAgent runs in NAVSIM's own "
                           "environment (EMPlan of --ckpt_dir: finetune.pt, else pretrain.pt) to this file")
     metric: str = arg("pdms", "Table I's score: pdms (NAVSIM v1.1, the paper's) | epdms (NAVSIM v2: Table I in "
                               "EPDMS -> table1_epdms.md, csv_v2/) | both (both printed); table1.md is always written",
                       choices=("pdms", "epdms", "both"))
 
 
-# Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it
+# Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it. EMPlan in
+# both recipes: the paper's (the defaults) and ours (--recipe ours), each without and with Stage II.
+PAPER, OURS = "EMPlan (paper recipe)", "EMPlan (--recipe ours)"
 METHODS = [
     ("Human", "-", "-", "-", "expert", None),
     ("PDM-Closed", "Perception GT", "-", "-", "pdm_closed", None),
@@ -81,15 +85,21 @@ METHODS = [
      "python pretrain.py --variant single --out checkpoints/transfuser.pt"),
     ("Hydra-MDP-like", "C", "Human & Rule", "8192", "hydra_dense.pt",
      "python pretrain.py --variant dense --out checkpoints/hydra_dense.pt"),
-    ("EMPlan w/o FT", "C", "Human & Rule", "256", "pretrain.pt", "python pretrain.py"),
-    ("EMPlan", "C", "Human & Rule", "256", "finetune.pt", "python finetune.py"),
+    ("EMPlan w/o FT (paper recipe)", "C", "Human & Rule", "256", "pretrain.pt", "python pretrain.py"),
+    (PAPER, "C", "Human & Rule", "256", "finetune.pt", "python finetune.py"),
+    ("EMPlan w/o FT (--recipe ours)", "C", "Human & Rule", "256", "ours_pretrain.pt",
+     "python pretrain.py --recipe ours"),
+    (OURS, "C", "Human & Rule", "256", "ours_finetune.pt", "python finetune.py --recipe ours"),
 ]
+EMPLAN_FILES = ("pretrain.pt", "finetune.pt", "ours_pretrain.pt", "ours_finetune.pt")   # the rows --seeds reads
 # Ablation tables: title, rows (label, checkpoint file, command that trains it), the pairs whose per-scene difference
 # is reported with its bootstrap CI, and (Table IV) the checkpoint whose offsets are also taken away at test time.
-PAPER_FORM = ("--model.score_refined false --model.traj_bev false --refine_every 0 --data.anchor_pool 0 "
-              "--data.root data/synthetic_paper_form")
+# Tables IV-VI test the paper's claims on the paper's recipe; table D tests each of our departures on our recipe;
+# table E holds further design rows of our recipe (read when present; docs/experiments.md lists them).
+W_O_FT, KTO_RS = "w/o Fine-tuning", "KTO + Reward Sup. (paper recipe)"
+OURS_1, OURS_2 = "ours, w/o FT (--recipe ours)", "ours, EMPlan (--recipe ours)"
 ABLATIONS = {
-    "IV": dict(title="offset refinement and SFLoss (Stage I models, w/o fine-tuning)", rows=[
+    "IV": dict(title="offset refinement and SFLoss (paper recipe, Stage I models)", rows=[
         ("offset off, SFLoss off", "abl_nooffset_nosf.pt",
          "python pretrain.py --model.use_offset false --loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt"),
         ("offset on, SFLoss off", "abl_nosf.pt",
@@ -97,104 +107,96 @@ ABLATIONS = {
         ("offset on, SFLoss off, BCE at the focal loss's gradient scale", "abl_nosf_matched.pt",
          "python pretrain.py --loss.sim_focal false --loss.lambda_sim 1.14 1.36 0.68 0.68 0.23 "
          "--out checkpoints/abl_nosf_matched.pt"),
-        ("offset on, SFLoss on (default)", "pretrain.pt", "python pretrain.py")],
+        ("offset on, SFLoss on (paper recipe)", "pretrain.pt", "python pretrain.py")],
         pairs=[("offset on, SFLoss off", "offset off, SFLoss off"),
-               ("offset on, SFLoss on (default)", "offset on, SFLoss off"),
-               ("offset on, SFLoss on (default)", "offset on, SFLoss off, BCE at the focal loss's gradient scale"),
-               ("offset on, SFLoss on (default)", "offset on, SFLoss on (default); offsets removed at test")],
+               ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss off"),
+               ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss off, BCE at the focal loss's gradient scale"),
+               ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss on (paper recipe); offsets removed at test")],
         no_offsets="pretrain.pt"),
-    "V": dict(title="number of anchors N, every vocabulary fitted on the same pool (Stage I models)", rows=[
+    "V": dict(title="number of anchors N (paper recipe, Stage I models; each vocabulary k-means on the training "
+                    "experts)", rows=[
         ("N = 128", "abl_n128.pt", "python pretrain.py --model.n_anchors 128 --out checkpoints/abl_n128.pt"),
         ("N = 256", "pretrain.pt", "python pretrain.py"),
         ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
         pairs=[("N = 256", "N = 128"), ("N = 512", "N = 256")]),
-    "VI": dict(title="the fine-tuning objective", rows=[
-        ("w/o Fine-tuning", "pretrain.pt", "python pretrain.py"),
+    "VI": dict(title="the fine-tuning objective (paper recipe; every Stage II row from the same Stage I models)", rows=[
+        (W_O_FT, "pretrain.pt", "python pretrain.py"),
         ("KTO + Score Sup.", "finetune_scoresup.pt",
          "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
-        ("KTO + Reward Sup. (the paper's Stage II: no L_sim, no L_im)", "finetune_nosimft.pt",
-         "python finetune.py --loss.sim_ft 0 --loss.im_ft 0 --out checkpoints/finetune_nosimft.pt"),
-        ("KTO + Reward Sup. + L_sim", "finetune_noimft.pt",
-         "python finetune.py --loss.im_ft 0 --out checkpoints/finetune_noimft.pt"),
-        ("KTO + Reward Sup. + L_sim + L_im, balanced lambda_D = 3.2", "finetune_balanced.pt",
-         "python finetune.py --loss.lambda_D 3.2 --out checkpoints/finetune_balanced.pt"),
-        ("Reward Sup. + L_sim + L_im, no KTO", "finetune_nokto.pt",
+        (KTO_RS, "finetune.pt", "python finetune.py"),
+        ("Reward Sup. alone (no KTO)", "finetune_nokto.pt",
          "python finetune.py --loss.lambda_kto 0 --out checkpoints/finetune_nokto.pt"),
-        ("KTO + L_sim + L_im, no reward sup.", "finetune_nosup.pt",
-         "python finetune.py --loss.sup none --out checkpoints/finetune_nosup.pt"),
-        ("KTO + Reward Sup. + L_sim + L_im, new candidates every epoch", "finetune_r1.pt",
-         "python finetune.py --round_every 1 --out checkpoints/finetune_r1.pt"),
-        ("KTO + Reward Sup. through S_im only + L_sim + L_im", "finetune_supim.pt",
-         "python finetune.py --loss.sup_heads im --out checkpoints/finetune_supim.pt"),
-        ("KTO + Reward Sup. + L_sim + L_im (default)", "finetune.pt", "python finetune.py")],
-        pairs=[("KTO + Score Sup.", "w/o Fine-tuning"),
-               ("KTO + Reward Sup. (the paper's Stage II: no L_sim, no L_im)", "KTO + Score Sup."),
-               ("KTO + Reward Sup. + L_sim", "KTO + Reward Sup. (the paper's Stage II: no L_sim, no L_im)"),
-               ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + Reward Sup. + L_sim"),
-               ("KTO + Reward Sup. + L_sim + L_im (default)",
-                "KTO + Reward Sup. + L_sim + L_im, balanced lambda_D = 3.2"),
-               ("KTO + Reward Sup. + L_sim + L_im (default)", "Reward Sup. + L_sim + L_im, no KTO"),
-               ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + L_sim + L_im, no reward sup."),
-               ("KTO + L_sim + L_im, no reward sup.", "w/o Fine-tuning"),
-               ("KTO + Reward Sup. + L_sim + L_im, new candidates every epoch",
-                "KTO + Reward Sup. + L_sim + L_im (default)"),
-               ("KTO + Reward Sup. + L_sim + L_im (default)", "KTO + Reward Sup. through S_im only + L_sim + L_im"),
-               ("KTO + Reward Sup. through S_im only + L_sim + L_im", "KTO + L_sim + L_im, no reward sup.")]),
-    "D": dict(name="Design choices", title="ours against the paper's form (Stage I unless noted)", rows=[
-        ("paper form: parallel scorer on raw anchors, training-set anchors", "paper_pretrain.pt",
-         f"python pretrain.py {PAPER_FORM} --out checkpoints/paper_pretrain.pt"),
-        ("paper form, fine-tuned as the paper (no L_sim, no L_im)", "finetune_paper.pt",
-         "python finetune.py --init checkpoints/paper_pretrain.pt --loss.sim_ft 0 --loss.im_ft 0 "
-         "--out checkpoints/finetune_paper.pt"),
-        ("no BEV along the trajectory", "abl_notrajbev.pt",
-         "python pretrain.py --model.traj_bev false --out checkpoints/abl_notrajbev.pt"),
-        ("no refined targets (raw anchors' S*_sim)", "abl_norefine.pt",
-         "python pretrain.py --refine_every 0 --out checkpoints/abl_norefine.pt"),
-        ("anchors fitted on the training experts", "abl_trainanchors.pt",
-         "python pretrain.py --data.anchor_pool 0 --data.root data/synthetic_train_anchors "
-         "--out checkpoints/abl_trainanchors.pt"),
-        ("tau_im = 0.35 m (WoTE's temperature in our d)", "abl_tau035.pt",
-         "python pretrain.py --loss.tau_im 0.35 --out checkpoints/abl_tau035.pt"),
-        ("tau_im = 0.5 m", "abl_tau05.pt", "python pretrain.py --loss.tau_im 0.5 --out checkpoints/abl_tau05.pt"),
-        ("2,400 training scenes, 6 epochs (the default's steps)", "abl_n2400.pt",
-         "python pretrain.py --data.n_train 2400 --data.root data/synthetic_n2400 --epochs 6 --refine_every 2 "
-         "--out checkpoints/abl_n2400.pt"),
-        ("2,400 training scenes, both stages at the default's steps (EMPlan)", "finetune_n2400.pt",
-         "python finetune.py --init checkpoints/abl_n2400.pt --epochs 5 --out checkpoints/finetune_n2400.pt"),
-        ("the frame 0.5 s earlier as input", "abl_pastframe.pt",
-         "python pretrain.py --data.past_frame true --data.root data/synthetic_past --out checkpoints/abl_pastframe.pt"),
-        ("the frame 0.5 s earlier as input, both stages (EMPlan)", "finetune_pastframe.pt",
-         "python finetune.py --init checkpoints/abl_pastframe.pt --out checkpoints/finetune_pastframe.pt"),
-        ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "abl_fine2.pt",
-         "python pretrain.py --model.bev_fine_up 2 --out checkpoints/abl_fine2.pt"),
-        ("fine BEV grid 32 x 64, both stages (EMPlan)", "finetune_fine2.pt",
-         "python finetune.py --init checkpoints/abl_fine2.pt --out checkpoints/finetune_fine2.pt"),
-        ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "abl_bev64.pt",
-         "python pretrain.py --data.bev_hw 128 128 --data.root data/synthetic_bev64 --model.env_hw 16 16 "
-         "--out checkpoints/abl_bev64.pt"),
-        ("BEV 64 m ahead, both stages (EMPlan)", "finetune_bev64.pt",
-         "python finetune.py --init checkpoints/abl_bev64.pt --out checkpoints/finetune_bev64.pt"),
-        ("default (w/o FT)", "pretrain.pt", "python pretrain.py"),
-        ("default (EMPlan)", "finetune.pt", "python finetune.py")],
-        pairs=[("default (w/o FT)", "paper form: parallel scorer on raw anchors, training-set anchors"),
-               ("default (EMPlan)", "paper form, fine-tuned as the paper (no L_sim, no L_im)"),
-               ("default (w/o FT)", "no BEV along the trajectory"),
-               ("default (w/o FT)", "no refined targets (raw anchors' S*_sim)"),
-               ("default (w/o FT)", "anchors fitted on the training experts"),
-               ("default (w/o FT)", "tau_im = 0.35 m (WoTE's temperature in our d)"),
-               ("default (w/o FT)", "tau_im = 0.5 m"),
-               ("2,400 training scenes, 6 epochs (the default's steps)", "default (w/o FT)"),
-               ("2,400 training scenes, both stages at the default's steps (EMPlan)", "default (EMPlan)"),
-               ("the frame 0.5 s earlier as input", "default (w/o FT)"),
-               ("the frame 0.5 s earlier as input, both stages (EMPlan)", "default (EMPlan)"),
-               ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "default (w/o FT)"),
-               ("fine BEV grid 32 x 64, both stages (EMPlan)", "default (EMPlan)"),
-               ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "default (w/o FT)"),
-               ("BEV 64 m ahead, both stages (EMPlan)", "default (EMPlan)")]),
+        ("KTO alone (no reward sup.)", "finetune_nosup.pt",
+         "python finetune.py --loss.sup none --out checkpoints/finetune_nosup.pt")],
+        pairs=[("KTO + Score Sup.", W_O_FT), (KTO_RS, W_O_FT), (KTO_RS, "KTO + Score Sup."),
+               (KTO_RS, "Reward Sup. alone (no KTO)"), (KTO_RS, "KTO alone (no reward sup.)"),
+               ("KTO alone (no reward sup.)", W_O_FT)]),
+    "D": dict(name="Our recipe", title="each departure from the paper taken away alone (--recipe ours)", rows=[
+        ("w/o FT, the paper's recipe", "pretrain.pt", "python pretrain.py"),
+        ("w/o FT, without the scored trajectory's Fourier input", "ours_scoreraw.pt",
+         "python pretrain.py --recipe ours --model.score_refined false --out checkpoints/ours_scoreraw.pt"),
+        ("w/o FT, without the BEV along the trajectory", "ours_notrajbev.pt",
+         "python pretrain.py --recipe ours --model.traj_bev false --out checkpoints/ours_notrajbev.pt"),
+        ("w/o FT, without refined targets (the anchors' S*_sim)", "ours_norefine.pt",
+         "python pretrain.py --recipe ours --refine_every 0 --out checkpoints/ours_norefine.pt"),
+        ("w/o FT, anchors by k-means on the training experts", "ours_trainanchors.pt",
+         "python pretrain.py --recipe ours --data.anchor_pool 0 --data.root data/synthetic "
+         "--out checkpoints/ours_trainanchors.pt"),
+        (OURS_1, "ours_pretrain.pt", "python pretrain.py --recipe ours"),
+        ("EMPlan, the paper's recipe", "finetune.pt", "python finetune.py"),
+        ("EMPlan, Stage II without L_sim", "ours_finetune_nosim.pt",
+         "python finetune.py --recipe ours --loss.sim_ft 0 --out checkpoints/ours_finetune_nosim.pt"),
+        ("EMPlan, Stage II without L_im", "ours_finetune_noim.pt",
+         "python finetune.py --recipe ours --loss.im_ft 0 --out checkpoints/ours_finetune_noim.pt"),
+        (OURS_2, "ours_finetune.pt", "python finetune.py --recipe ours")],
+        pairs=[(OURS_1, "w/o FT, the paper's recipe"),
+               (OURS_1, "w/o FT, without the scored trajectory's Fourier input"),
+               (OURS_1, "w/o FT, without the BEV along the trajectory"),
+               (OURS_1, "w/o FT, without refined targets (the anchors' S*_sim)"),
+               (OURS_1, "w/o FT, anchors by k-means on the training experts"),
+               (OURS_2, "EMPlan, the paper's recipe"),
+               (OURS_2, "EMPlan, Stage II without L_sim"),
+               (OURS_2, "EMPlan, Stage II without L_im")]),
+    "E": dict(name="Further design rows", title="of our recipe (--recipe ours; Stage I unless noted)", optional=True,
+              rows=[
+        ("tau_im = 0.35 m (WoTE's temperature in our d)", "ours_tau035.pt",
+         "python pretrain.py --recipe ours --loss.tau_im 0.35 --out checkpoints/ours_tau035.pt"),
+        ("tau_im = 0.5 m", "ours_tau05.pt",
+         "python pretrain.py --recipe ours --loss.tau_im 0.5 --out checkpoints/ours_tau05.pt"),
+        ("2,400 training scenes, 6 epochs (the same steps)", "ours_n2400.pt",
+         "python pretrain.py --recipe ours --data.n_train 2400 --data.root data/synthetic_ours_n2400 --epochs 6 "
+         "--refine_every 2 --out checkpoints/ours_n2400.pt"),
+        ("the frame 0.5 s earlier as input", "ours_pastframe.pt",
+         "python pretrain.py --recipe ours --data.past_frame true --data.root data/synthetic_ours_past "
+         "--out checkpoints/ours_pastframe.pt"),
+        ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "ours_fine2.pt",
+         "python pretrain.py --recipe ours --model.bev_fine_up 2 --out checkpoints/ours_fine2.pt"),
+        ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "ours_bev64.pt",
+         "python pretrain.py --recipe ours --data.bev_hw 128 128 --data.root data/synthetic_ours_bev64 "
+         "--model.env_hw 16 16 --out checkpoints/ours_bev64.pt"),
+        (OURS_1, "ours_pretrain.pt", "python pretrain.py --recipe ours"),
+        ("EMPlan, balanced lambda_D = 3.2", "ours_finetune_balanced.pt",
+         "python finetune.py --recipe ours --loss.lambda_D 3.2 --out checkpoints/ours_finetune_balanced.pt"),
+        ("EMPlan, no KTO", "ours_finetune_nokto.pt",
+         "python finetune.py --recipe ours --loss.lambda_kto 0 --out checkpoints/ours_finetune_nokto.pt"),
+        ("EMPlan, new candidates every epoch", "ours_finetune_r1.pt",
+         "python finetune.py --recipe ours --round_every 1 --out checkpoints/ours_finetune_r1.pt"),
+        ("EMPlan, reward sup. through S_im only", "ours_finetune_supim.pt",
+         "python finetune.py --recipe ours --loss.sup_heads im --out checkpoints/ours_finetune_supim.pt"),
+        (OURS_2, "ours_finetune.pt", "python finetune.py --recipe ours")],
+        pairs=[(OURS_1, "tau_im = 0.35 m (WoTE's temperature in our d)"), (OURS_1, "tau_im = 0.5 m"),
+               ("2,400 training scenes, 6 epochs (the same steps)", OURS_1),
+               ("the frame 0.5 s earlier as input", OURS_1),
+               ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", OURS_1),
+               ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", OURS_1),
+               (OURS_2, "EMPlan, balanced lambda_D = 3.2"), (OURS_2, "EMPlan, no KTO"),
+               ("EMPlan, new candidates every epoch", OURS_2), (OURS_2, "EMPlan, reward sup. through S_im only")]),
 }
 # Table I directions reported with their paired CI
-TABLE1_PAIRS = [("EMPlan", "EMPlan w/o FT"), ("EMPlan", "Hydra-MDP-like"), ("EMPlan w/o FT", "TransFuser-like"),
-                ("EMPlan", "Anchor nearest the expert")]
+TABLE1_PAIRS = [(PAPER, "EMPlan w/o FT (paper recipe)"), (OURS, "EMPlan w/o FT (--recipe ours)"), (OURS, PAPER),
+                ("EMPlan w/o FT (--recipe ours)", "EMPlan w/o FT (paper recipe)"), (PAPER, "Hydra-MDP-like"),
+                ("EMPlan w/o FT (paper recipe)", "TransFuser-like"), (PAPER, "Anchor nearest the expert"),
+                (OURS, "Anchor nearest the expert")]
 COLS = scorer.METRICS + ("PDMS",)
 
 
@@ -315,7 +317,7 @@ def fmt(vals):
 
 def footprint_ok(scene):
     """Expert poses 0.5..4 s with the scene's ego car: all corners in the drivable area and no overlap with an
-    object box of the same keyframe (the logged-footprint check of the README's real-data section; no
+    object box of the same keyframe (the logged-footprint check of docs/real-data.md; no
     re-simulation). -> (8,) bool."""
     c, e = scene.metric_cache, scene.expert
     L, W, C = c.ego_length, c.ego_width, c.ego_rear_axle_to_center
@@ -353,7 +355,7 @@ def real_log_notes(scenes, human, scores):
 # ----------------------------------------------------------------------------- the NAVSIM agent's checkpoint (--export)
 
 def export_agent(ckdir, path):
-    """navsim_bridge.py's planner export of EMPlan's checkpoint (finetune.pt, else pretrain.pt, of ckdir): a dict of
+    """real/navsim_bridge.py's planner export of EMPlan's checkpoint (finetune.pt, else pretrain.pt, of ckdir): a dict of
     plain tensors and a string, {state_dict, anchors (N, 8, 3), config (JSON: model config, data sizes, source)},
     that torch.load(weights_only=True) reads under NAVSIM's torch 2.0.1 / numpy 1.23 (no numpy arrays, no pickled
     classes). A planner that reads the ground-truth BEV is refused: no NAVSIM agent is given it."""
@@ -433,7 +435,7 @@ def epdms_table(cfg, out, root, scenes, present, memo, anchors, device, log):
             prev = rule_plans(how, prev_scenes, anchors)[0] if has_prev else None
             runs.append((name, slug(name), plans, prev))
             continue
-        seeded = bool(cfg.seeds) and how in ("pretrain.pt", "finetune.pt")    # Table I's CSV names
+        seeded = bool(cfg.seeds) and how in EMPLAN_FILES                      # Table I's CSV names
         for p, s in zip(paths, cfg.seeds or [0]):
             _, _, plans, net = memo[p]
             prev = predict(net, prev_set, device)["plan"] if has_prev else None
@@ -483,8 +485,8 @@ def epdms_table(cfg, out, root, scenes, present, memo, anchors, device, log):
 
 
 def slug(name):
-    """A method's CSV name: 'EMPlan w/o FT' -> 'emplan_wo_ft'."""
-    return name.lower().replace(" ", "_").replace("/", "").replace("-", "_")
+    """A method's CSV name: 'EMPlan w/o FT (--recipe ours)' -> 'emplan_wo_ft_recipe_ours'."""
+    return "_".join(re.findall(r"[a-z0-9]+", name.lower().replace("/", "")))
 
 
 # ----------------------------------------------------------------------------- start-up checks
@@ -494,7 +496,7 @@ ROLES = {"ego_mlp.pt": "ego_mlp", "transfuser.pt": "single", "hydra_dense.pt": "
 
 def role(fname):
     """(stage, variant) the checkpoint file of a METHODS / ABLATIONS row must hold: Stage II only in finetune*.pt."""
-    return ("finetune" if fname.startswith("finetune") else "pretrain"), ROLES.get(fname, "emplan")
+    return ("finetune" if "finetune" in fname else "pretrain"), ROLES.get(fname, "emplan")
 
 
 def planned_checkpoints(cfg, ckdir):
@@ -608,12 +610,13 @@ def main(argv=None):
     check_inputs(cfg, ckdir, root)
     try:
         if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
+            from real import logs
             dcfg = from_dict(data.DataConfig, data.read_meta(root)["config"]) if data.is_cache(root) \
                 else data.DataConfig()
             try:
-                root = real.build_cache("real", cfg.source_root, dataclasses.replace(
+                root = logs.build_cache("real", cfg.source_root, dataclasses.replace(
                     dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
-            except (FileNotFoundError, RuntimeError, real.LogFormatError) as e:
+            except (FileNotFoundError, RuntimeError, logs.LogFormatError) as e:
                 raise SystemExit(f"--source real: {e}") from None
             cfg.figures, cfg.ablations = False, False
         scenes = data.load_scenes(root, cfg.split)
@@ -633,6 +636,7 @@ def main(argv=None):
             if past_root := past_frame_root(p, dataset):
                 raise SystemExit(f"--diagnose: {p} reads the frame 0.5 s earlier, which {root} lacks; nothing was "
                                  f"diagnosed: pass --data_root {past_root}")
+        from analysis import diagnosis
         diagnosis.diagnose_checkpoints(paths, root, cfg.split, scenes, dataset, device, cfg.workers, out)
         print(f"evaluate.py --diagnose: {time.time() - t_start:.0f} s")
         return
@@ -674,7 +678,7 @@ def main(argv=None):
             summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
             results_all[name], seed_scores[name] = res, per_scene[None]
         else:
-            seeded = cfg.seeds and how in ("pretrain.pt", "finetune.pt")
+            seeded = cfg.seeds and how in EMPLAN_FILES
             paths = [ckdir / f"seed{s}" / how for s in cfg.seeds] if seeded else [ckdir / how]
             if not all(p.is_file() for p in paths):
                 missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
@@ -744,6 +748,10 @@ def main(argv=None):
     if cfg.ablations:
         parts = []
         for tab, spec in ABLATIONS.items():
+            own = [f for _, f, _ in spec["rows"] if f not in EMPLAN_FILES]          # the table's own checkpoints
+            if spec.get("optional") and not any(p.is_file() for f in own for p in seed_paths(ckdir, f, cfg.seeds)):
+                parts.append(f"{spec['name']} {spec['title']}: none trained (their commands: docs/experiments.md)")
+                continue
             rows_a, miss, per_row = [], [], {}
             for label, fname, cmd in spec["rows"]:
                 paths = seed_paths(ckdir, fname, cfg.seeds)
@@ -785,7 +793,8 @@ def main(argv=None):
         figures.curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
         if emplan.is_file():
             # challenging scenes: lowest TransFuser-like (else EMPlan w/o FT) score, one per scenario family
-            ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT", "EMPlan") if n in scores_all), None)
+            ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT (paper recipe)", PAPER) if n in scores_all),
+                       None)
             order = np.lexsort((np.arange(len(scenes)), scores_all[ref]))
             picks, fams = [], set()
             for i in order:

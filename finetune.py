@@ -3,8 +3,8 @@
     python finetune.py                                   # checkpoints/pretrain.pt -> checkpoints/finetune.pt, runs/finetune/
     python finetune.py --recipe ours                     # checkpoints/ours_pretrain.pt -> checkpoints/ours_finetune.pt
     python finetune.py --preset paper                    # new candidates every epoch, 16 scoring workers (GPU)
-    python finetune.py --epochs 4 --loss.sup score --out checkpoints/finetune_scoresup.pt   # Table VI 'KTO + Score Sup.'
-    python finetune.py --epochs 4 --loss.sup reward_mse --out checkpoints/finetune_mse.pt   # Table VI, our first form
+    python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt   # Table VI "KTO + Score Sup."
+    python finetune.py --loss.sup reward_mse --out checkpoints/finetune_mse.pt   # reward supervision by MSE instead
     python finetune.py --seed 1 --init checkpoints/seed1/pretrain.pt --out checkpoints/seed1/finetune.pt
     python finetune.py --model.w 0.2 0.5 0.5 1.0         # other reward weights of Eq. (6) for R and R*
     python finetune.py --resume                          # continue an interrupted run from its --out checkpoint
@@ -144,7 +144,7 @@ def train(cfg, rank, world, device):
     for epoch in range(start_epoch, cfg.epochs + 1):
         t0, t_round = time.time(), 0.0
         if (epoch - 1) % cfg.round_every == 0 and not (epoch == start_epoch and start_step):
-            # a new round: the candidates of the current policy, scored offline
+            # a round: the current policy's refined candidates of every training scene, scored by the offline evaluator
             round_model = copy.deepcopy(pi_theta.state_dict())
             V_hat, S_eval = score_candidates(pi_theta, train_set, train_caches, device, cfg.workers)
             t_round = time.time() - t0
@@ -162,20 +162,26 @@ def train(cfg, rank, world, device):
         (sums, means, n), partial = partial, ({}, {}, 0)
         for step in tqdm(range(start_step, len(batches)), desc=f"epoch {epoch}/{cfg.epochs}", leave=False,
                          disable=rank > 0):
+            # data: this process's share of the global batch and the round's candidates of its scenes
             idx = my_share(batches[step], rank, world)
             batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
-            batch["scored"] = V_hat[idx].to(device)                          # R of the candidates the evaluator scored
+            batch["scored"] = V_hat[idx].to(device)                          # ours: the scorer reads them
+            # forward: R of pi_theta and of the frozen pi_ref (Eq. 6)
             out = model(batch)
             with torch.no_grad():
-                R_ref = pi_ref(batch)["R"]                                     # (B, N) frozen reference policy
+                R_ref = pi_ref(batch)["R"]                                     # (B, N)
+            # loss: R* and D+ / D- / D_ref from the evaluator, r_theta, z0, L_KTO and reward supervision (Eq. 6-10)
             loss, terms = losses.L_finetune(out, R_ref, V_hat[idx].to(device), S_eval[idx].to(device),
                                             batch["expert"], cfg.model.w, cfg.loss)
+            # bookkeeping: the terms over the processes, a stop request, a non-finite loss stops before the update
             *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
             terms = {k: v if k.startswith("n_") else v / world for k, v in zip(terms, vals)}  # set sizes: totals
             check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
+            # backward, update
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            # logging and checkpoints
             for k, v in terms.items():
                 if k.startswith("n_"):
                     sums[k] = sums.get(k, 0) + int(v)                         # set sizes: totals over the epoch

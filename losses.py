@@ -64,8 +64,9 @@ class LossConfig:
     z0_clamp: bool = arg(False, "clamp z0 >= 0 as TRL / HALOs do for their KL estimate (paper: no clamp)")
     lambda_kto: float = arg(1.0, "weight of L_KTO (paper silent)", lo=0.0)
     lambda_sup: float = arg(1.0, "weight of the auxiliary supervision (paper silent)", lo=0.0)
-    sup: str = arg("reward", "reward (paper, Table VI best; cross-entropy to softmax R*) | reward_mse | score (Table "
-                             "VI 'KTO + Score Sup.') | none", choices=("reward", "reward_mse", "score", "none"))
+    sup: str = arg("reward", "reward: the paper's reward supervision (its form, a cross-entropy to softmax R*, is ours: "
+                             "the paper gives none) | reward_mse | score (Table VI 'KTO + Score Sup.') | none",
+                   choices=("reward", "reward_mse", "score", "none"))
     sup_heads: str = arg("all", "heads that reward supervision (sup reward / reward_mse) trains: all (paper) | im "
                                 "(the rule heads' log S_sim detached in its R; L_sim and KTO still reach them) | rules "
                                 "(log S_im detached)", choices=("all", "im", "rules"))
@@ -296,9 +297,9 @@ def R_supervised(out: Dict[str, Tensor], w: Tuple[float, ...], cfg: LossConfig) 
 
 
 def L_reward_mse(R: Tensor, R_star: Tensor) -> Tensor:
-    """Our first form of reward supervision (--loss.sup reward_mse): mean squared error between R (B, K) and R* (B, K).
-    It starts near 24 against L_KTO ~0.5 and drags every head toward R*'s clipped scale; on our benchmark it made
-    Stage II lower PDMS (README, Table VI), so it is kept only as an ablation."""
+    """An alternative form of reward supervision (--loss.sup reward_mse): mean squared error between R (B, K) and
+    R* (B, K). It starts near 24 against L_KTO ~0.5 and drags every head toward R*'s clipped scale instead of ranking
+    the candidates (docs/model.md)."""
     return F.mse_loss(R, R_star.detach())
 
 

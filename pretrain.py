@@ -30,7 +30,7 @@ from tqdm import tqdm
 import data
 import losses
 import model as model_lib
-from common import (STOP, all_sum, build_source, catch_stop_signals, check_finite, check_resume, check_run_paths,
+from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_run_paths,
                     default_run_dir, epoch_batches, my_share, restore, run_stage, save_checkpoint, score_candidates,
                     score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp, write_run)
 from config import arg, nested, parse_config
@@ -67,7 +67,7 @@ class Config:
     # --- dense baseline (Hydra-MDP-like): anchor targets for 8192 anchors are too costly to score for every scene
     dense_block: int = arg(256, "dense baseline: anchors scored and decoded per training scene (one random block)",
                            lo=1)
-    # --- data source (real.py): the synthetic world by default, real NAVSIM through the OpenScene adapter
+    # --- data source (real/logs.py): the synthetic world by default, real NAVSIM through the OpenScene adapter
     source: str = arg("synthetic", "synthetic (data.py) | navsim (OpenScene logs + nuPlan maps or a metric cache)",
                       choices=("synthetic", "navsim"))
     navsim_root: str = arg("", "--source navsim: OpenScene root with navsim_logs/ and sensor_blobs/ (default "
@@ -121,6 +121,25 @@ def parse(argv=None):
         cfg.data.root = cfg.data.root.replace("synthetic", cfg.source)      # never write into the synthetic cache
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
+
+
+# ----------------------------------------------------------------------------- the data of the run
+
+def build_source(cfg, n_anchors=None, targets=True):
+    """The dataset cache of the run's source, built if missing (data.build_cache for the synthetic world,
+    real.logs.build_cache for NAVSIM logs, imported only then), with anchors_<n_anchors> and, if `targets`, their
+    S*_sim; returns its root."""
+    if cfg.source == "synthetic":
+        return data.build_cache(cfg.data, n_anchors, targets)
+    from real import logs
+    if not data.is_cache(cfg.data.root):                  # a file, a folder not ours: refused before reading the logs
+        data.check_replaceable(cfg.data.root)
+    try:
+        return logs.build_cache("navsim", cfg.navsim_root, cfg.data, logs.navsim_splits(cfg.navsim_devkit or None),
+                                n_anchors=n_anchors or 256, maps_root=cfg.navsim_maps or None,
+                                metric_cache=cfg.navsim_metric_cache or None)
+    except (FileNotFoundError, ImportError, RuntimeError, logs.LogFormatError) as e:  # what to install or point to
+        raise SystemExit(f"--source navsim: {e}") from None
 
 
 # ----------------------------------------------------------------------------- dense baseline targets
@@ -244,7 +263,7 @@ def train(cfg, rank, world, device):
         t0 = time.time()
         if cfg.refine_every and epoch > 1 and (epoch - 1) % cfg.refine_every == 0 and not (
                 epoch == start_epoch and start_step):
-            # a round of refined targets: this policy's V_hat of every training scene, scored offline
+            # ours: a round of refined targets, this policy's V_hat of every training scene scored offline
             refine_model = {k: v.clone() for k, v in net.state_dict().items()}
             refined = score_candidates(net, data.SceneDataset(root, "train"), train_caches, device, cfg.workers,
                                        "refined targets")
@@ -257,6 +276,7 @@ def train(cfg, rank, world, device):
         (sums, n), partial = partial, ({}, 0)
         for step in tqdm(range(start_step, len(batches)), desc=f"epoch {epoch}/{cfg.epochs}", leave=False,
                          disable=rank > 0):
+            # data: this process's share of the global batch
             idx = my_share(batches[step], rank, world)
             batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
             # ours (--refine_every k): from epoch k + 1 the scorer head reads the round's V_hat and learns their
@@ -264,17 +284,22 @@ def train(cfg, rank, world, device):
             # the anchors' S*_sim: the offsets start at zero, so V_hat = V at first and drifts from it slowly.
             if refined is not None:
                 batch["scored"], batch["S_star"] = refined[0][idx].to(device), refined[1][idx].to(device)
+            # forward: V_hat, S_im, S_sim, R of every anchor (Eq. 1-3, 6) and the BEV map
             if cfg.variant == "dense":                                        # only this batch's block of anchors
                 out = model(batch, anchor_idx=torch.as_tensor(train_set.blocks[int(batch["block"][0])], device=device))
             else:
                 out = model(batch)
-            loss, terms = losses.L_total(out, batch, cfg.loss)                 # Eq. (5)
+            # loss: L_total = lambda_map L_map + lambda_traj L_traj + lambda_im L_im + lambda_sim L_sim (Eq. 4-5)
+            loss, terms = losses.L_total(out, batch, cfg.loss)
+            # bookkeeping: the terms over the processes, a stop request, a non-finite loss stops before the update
             *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
             terms = dict(zip(terms, (v / world for v in vals)))              # mean over processes = global batch
             check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
+            # backward, update
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            # logging and checkpoints
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v
             n += 1

@@ -3,8 +3,8 @@
     python scorer.py --benchmark        # v1.1 and v2 trajectories/s on one thread, K=256 and K=8192
 
 One scene (MetricCache), K candidates (K, 8, 3) of rear-axle poses at 0.5..4.0 s -> 41 states at 10 Hz, re-simulated
-by NAVSIM's LQR tracker and kinematic bicycle model (simulation.py) -> ego boxes -> sub-scores, vectorised over K,
-with shapely's predicates done by geometry.py and the comfort filters by comfort.py.
+by NAVSIM's LQR tracker and kinematic bicycle model (pdm/simulation.py) -> ego boxes -> sub-scores, vectorised over K,
+with shapely's predicates done by pdm/geometry.py and the comfort filters by pdm/comfort.py.
   version="v1.1": NAVSIM v1.1 (branch v1.1, 3e8291b) `navsim/evaluate/pdm_score.py::pdm_score`
       PDMS  = NC * DAC * (5 EP + 5 TTC + 2 C) / 12                           (DDC reported with weight 0)
   version="v2":   NAVSIM v2 (main, 0a380a9) `pdm_score` with the human-penalty filter, then the one-stage script's
@@ -29,11 +29,10 @@ from typing import List, Optional
 
 import numpy as np
 
-import comfort
-import simulation
 from config import arg, parse_config
-from geometry import Points, Polygon, Polyline, bbox, box_meets_polygon, boxes_overlap, ring_edges
-from simulation import DT, HEADING, N_STATES, VX, VY, X, Y, principal, wrap
+from pdm import comfort, simulation
+from pdm.geometry import Points, Polygon, Polyline, bbox, box_meets_polygon, boxes_overlap, ring_edges
+from pdm.simulation import DT, HEADING, N_STATES, VX, VY, X, Y, principal, wrap
 
 # NAVSIM's object type names (navsim_scenario_utils.annotations_to_detection_tracks), minus "ego".
 OBJECT_TYPES = ("vehicle", "pedestrian", "bicycle", "traffic_cone", "barrier", "czone_sign", "generic_object")
@@ -48,7 +47,7 @@ N_KEYFRAMES = {"v1.1": 11, "v2": 9}
 
 @dataclass(frozen=True)
 class PDMConfig:
-    """The constants of NAVSIM's PDMScorerConfig (pdm_scorer.py); comfort.py has pdm_comfort_metrics.py's."""
+    """The constants of NAVSIM's PDMScorerConfig (pdm_scorer.py); pdm/comfort.py has pdm_comfort_metrics.py's."""
     weights: tuple = (5.0, 5.0, 2.0, 0.0)        # v1.1 EP, TTC, C, DDC weights (DDC reported only)
     weights_v2: tuple = (5.0, 5.0, 2.0, 2.0, 2.0)  # v2 EP, TTC, LK, HC, EC weights
     progress_distance_threshold: float = 5.0     # m, EP normaliser threshold (strict >)
@@ -84,7 +83,7 @@ class MetricCache:
     red_light_polygons: List[np.ndarray] = field(default_factory=list)  # PDM-Closed only (scoring uses light_*)
     drivable_holes: List[List[np.ndarray]] = field(default_factory=list)  # optional holes per drivable polygon
     lane_holes: List[List[np.ndarray]] = field(default_factory=list)      # optional holes per lane polygon
-    # the ego car (nuPlan VehicleParameters): NAVSIM's Pacifica by default; real.py sets the car that recorded a log
+    # the ego car (nuPlan VehicleParameters): NAVSIM's Pacifica by default; real/logs.py sets the car that recorded a log
     ego_length: float = EGO_LENGTH       # m, box length (NC, DAC, TTC, DDC, EP and PDM-Closed use the ego box)
     ego_width: float = EGO_WIDTH         # m, box width
     ego_rear_axle_to_center: float = REAR_AXLE_TO_CENTER   # m, box centre ahead of the rear axle
@@ -342,7 +341,7 @@ def _ego_geometry(states, hl=EGO_LENGTH / 2, hw=EGO_WIDTH / 2, c=REAR_AXLE_TO_CE
 
 def simulate(cache: MetricCache, trajectories) -> np.ndarray:
     """(K, 8, 3) rear-axle poses at 0.5..4.0 s relative to the ego -> (K, 41, 11) simulated states (NAVSIM layout,
-    cache frame); see simulation.py. Rows are independent: a NaN row gives NaN states."""
+    cache frame); see pdm/simulation.py. Rows are independent: a NaN row gives NaN states."""
     return simulation.simulate(cache.ego, trajectories, cache.ego_wheel_base)
 
 

@@ -334,7 +334,7 @@ def navsim_step(work: Path):
     from navsim.common.dataloader import MetricCacheLoader, SceneLoader
     from navsim.evaluate.pdm_score import pdm_score
     sys.path.insert(0, str(REPO))
-    import navsim_bridge as nb
+    from real import navsim_bridge as nb
     torch.set_num_threads(1)
 
     inputs = json.loads((work / "inputs.json").read_text())
@@ -484,7 +484,7 @@ def navsim_step(work: Path):
     rc_sub = run([sys.executable, str(script / "run_create_submission_pickle.py"), *common,
                   f"output_dir={root / 'theirs'}", "team_name=EMPlan", f"authors='{authors}'", "email=a@b.c",
                   "institution=Inst", "country=Here"], env, root / "run_create_submission_pickle.log")
-    rc_cli = run([sys.executable, str(REPO / "navsim_bridge.py"), "submission", "--checkpoint", str(ckpt),
+    rc_cli = run([sys.executable, "-m", "real.navsim_bridge", "submission", "--checkpoint", str(ckpt),
                   "--navsim-logs", str(logs), "--sensor-blobs", str(blobs), "--split", str(filter_yaml),
                   "--out", str(root / "cli" / "submission.pkl"), "--team-name", "EMPlan", "--authors", authors,
                   "--email", "a@b.c", "--institution", "Inst", "--country", "Here"], env, root / "cli.log")
@@ -624,7 +624,7 @@ def fixture(work: Path):
     sys.path.insert(0, str(REPO))
     import io
     import data
-    import real
+    from real import logs as real
     import scorer
     inputs, ours, nv = (json.loads((work / f).read_text()) for f in ("inputs.json", "ours.json", "navsim.json"))
     scenes, anchors = inputs["scenes"], inputs["anchors"]

@@ -1,6 +1,6 @@
-"""The bad-input matrix (issue 13): every bad input a new user may give, each as a case that asserts the one-line
-message (no traceback, no newline), the exit status, and the sha1 of every file and folder that existed before (a
-failed start creates nothing either). Cases that held before the issue stay here too, so that none breaks again.
+"""The bad-input matrix: every bad input a new user may give, each as a case that asserts the one-line message (no
+traceback, no newline), the exit status, and the sha1 of every file and folder that existed before (a failed start
+creates nothing either).
 Also: the readers (finetune.py, evaluate.py, data.py --stats) never write into a cache, a run that fails after
 start-up leaves its run folder as it was, and a rebuild removes only the folders it marked as its own.
 
@@ -148,7 +148,7 @@ def test_impossible_flags(world, tmp_path, capsys, script, flags, says):
 # ----------------------------------------------------------------------------- bad paths and files: status 1 or 2
 # each case: (script, setup(world, case folder) -> argv, status, what the one line says)
 
-def foreign_meta(w, d):                       # another tool's meta.json beside the user's files (issue: deleted)
+def foreign_meta(w, d):                       # another tool's meta.json beside the user's files: kept
     root = folder(d / "data", **{"meta.json": '{"tool": "other"}', "notes.txt": "mine"})
     return stage1(w, root, "--out", d / "ck.pt", "--run_dir", d / "run")
 
@@ -164,7 +164,7 @@ def user_file_in_cache(w, d):                 # our cache with a user's file in 
     return stage1(w, root, "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
-def root_is_file(w, d):                       # (issue: built, the file moved to <file>.old, then a traceback)
+def root_is_file(w, d):                       # never moved aside to <file>.old
     (d / "data").write_text("mine")
     return stage1(w, d / "data", "--out", d / "ck.pt", "--run_dir", d / "run")
 
@@ -179,13 +179,13 @@ def root_symlink(w, d):                       # a rebuild would rename the link 
     return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
-def building_not_ours(w, d):                  # (issue: deleted by the rebuild)
+def building_not_ours(w, d):                  # never deleted by the rebuild
     copy_cache(w, d / "data")
     folder(d / "data.building", **{"user.txt": "mine"})
     return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
-def old_not_ours(w, d):                       # (issue: deleted by the rebuild)
+def old_not_ours(w, d):                       # never deleted by the rebuild
     copy_cache(w, d / "data")
     folder(d / "data.old", **{"user.txt": "mine"})
     return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
@@ -197,12 +197,12 @@ def old_user_cache(w, d):                     # a cache the user kept by renamin
     return stage1(w, d / "data", "--data.seed", "1", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
-def navsim_over_synthetic(w, d):              # (issue: meta.json deleted before the devkit error)
+def navsim_over_synthetic(w, d):              # its meta.json kept through the devkit error
     root = copy_cache(w, d / "data")
     return stage1(w, root, "--source", "navsim", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
-def real_bad_source(w, d):                    # the previous real cache stays (issue: its meta.json was deleted)
+def real_bad_source(w, d):                    # the previous real cache stays, meta.json too
     syn = copy_cache(w, d / "syn")
     meta = json.loads((syn / "meta.json").read_text())
     meta["config"]["root"] = str(syn)
@@ -217,7 +217,7 @@ def real_source_missing(w, d):
     return evaluation(w, d / "ck", "--source", "real", "--source_root", d / "missing", "--out_dir", d / "res")
 
 
-def anchors_gone(w, d):                       # (issue: refitted silently, the targets of the old anchors kept)
+def anchors_gone(w, d):                       # never refitted under the old anchors' targets
     root = copy_cache(w, d / "data")
     (root / "anchors_32.npy").unlink()
     return stage1(w, root, "--out", d / "ck.pt", "--run_dir", d / "run")
@@ -245,14 +245,14 @@ def dense_block_too_big(w, d):                # was a traceback after the data b
                   d / "ck.pt", "--run_dir", d / "run")
 
 
-def other_camera_size(w, d):                  # (issue: evaluated, exit 0)
+def other_camera_size(w, d):                  # refused, not evaluated
     def small(c):
         c["data"]["image_hw"] = c["model"]["image_hw"] = [32, 128]
     checkpoint(w, d / "ck" / "pretrain.pt", edit=small)
     return evaluation(w, d / "ck", "--out_dir", d / "res")
 
 
-def single_as_finetune(w, d):                 # (issue: reported as "EMPlan", then a crash)
+def single_as_finetune(w, d):                 # never reported as "EMPlan"
     checkpoint(w, d / "ck" / "pretrain.pt")
     checkpoint(w, d / "ck" / "finetune.pt", src="single.pt")
     return evaluation(w, d / "ck", "--out_dir", d / "res")
@@ -272,7 +272,7 @@ def nan_weights(c):
     c["model"]["w"] = [float("nan"), 0.5, 0.5, 1.0]
 
 
-def checkpoint_nan_weights(w, d):             # (issue: every scene picks anchor 0, scored as valid)
+def checkpoint_nan_weights(w, d):             # never scored as a valid planner
     checkpoint(w, d / "ck" / "pretrain.pt", edit=nan_weights)
     return evaluation(w, d / "ck", "--out_dir", d / "res")
 
@@ -314,7 +314,7 @@ def export_without_emplan(w, d):              # the NAVSIM agent's export needs 
     return evaluation(w, d / "ck", "--export", d / "agent.pt", "--out_dir", d / "res")
 
 
-def out_is_folder(w, d):                      # (issue: an epoch trained, then the save raised)
+def out_is_folder(w, d):                      # refused before an epoch is trained
     (d / "out").mkdir()
     return stage1(w, None, "--out", d / "out", "--run_dir", d / "run")
 

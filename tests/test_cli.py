@@ -1,8 +1,10 @@
 """The project's layout and its one command line: no file imports a file above it (no script imports a script),
 every flag a script shows reaches its config, and each Eq. (6) / Stage I / Stage II knob set on the command line
 arrives where it is used (the losses, the model's reward, the optimiser) in tiny real runs."""
+import ast
 import json
 import math
+import subprocess
 import sys
 import typing
 from dataclasses import fields, is_dataclass
@@ -20,22 +22,60 @@ import finetune  # noqa: E402
 import losses  # noqa: E402
 import model  # noqa: E402
 import pretrain  # noqa: E402
-sys.path.insert(0, str(REPO / "tests"))
-from test_navsim_bridge import imports as imported_modules  # noqa: E402  (every module a file imports)
 
-# the pipeline, bottom to top (README "Files"): a file may import only files of a lower layer
-LAYERS = [{"config"}, {"simulation", "geometry", "comfort"}, {"scorer", "model"}, {"world", "losses", "navsim_bridge"},
-          {"data"}, {"real"}, {"common"}, {"diagnosis", "figures"},
-          {"pretrain", "finetune", "evaluate"}]
+# the pipeline, bottom to top (README "Files"), by module name (a folder's file is folder.file): a file may import
+# only files of a lower layer; the top level holds the design card's files and three more
+LAYERS = [{"config"}, {"pdm.simulation", "pdm.geometry", "pdm.comfort"}, {"scorer", "model"},
+          {"world", "losses", "real.navsim_bridge"}, {"data"}, {"real.logs"}, {"common"},
+          {"analysis.diagnosis", "analysis.figures"}, {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
+FOLDERS = ("pdm", "analysis", "real")
+DESIGN_CARD = {"model", "losses", "scorer", "data", "pretrain", "finetune", "evaluate"}
+
+
+def our_modules():
+    """{module name: path} of every .py file of the project outside tests/ (folders' __init__.py left out)."""
+    files = {p.stem: p for p in REPO.glob("*.py")}
+    for folder in FOLDERS:
+        files.update({f"{folder}.{p.stem}": p for p in (REPO / folder).glob("*.py") if p.stem != "__init__"})
+    return files
+
+
+def module_imports(path, ours):
+    """The project modules a file imports, anywhere in it (a function's import counts too): `import scorer` ->
+    scorer, `from pdm import geometry` and `from pdm.geometry import boxes_overlap` -> pdm.geometry."""
+    names = set()
+    for node in ast.walk(ast.parse(Path(path).read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return names & set(ours)
 
 
 def test_no_file_imports_a_file_above_it():
-    files = {p.stem: p for p in REPO.glob("*.py")}
-    assert set(files) <= set(LAYER), f"a top-level file without a layer: {set(files) - set(LAYER)}"
+    files = our_modules()
+    assert set(files) <= set(LAYER), f"a file without a layer: {set(files) - set(LAYER)}"
     for name, path in files.items():
-        for dep in imported_modules(path) & set(files):
-            assert LAYER[dep] < LAYER[name], f"{name}.py imports {dep}.py (layer {LAYER[dep]} >= {LAYER[name]})"
+        for dep in module_imports(path, files):
+            assert LAYER[dep] < LAYER[name], f"{name} imports {dep} (layer {LAYER[dep]} >= {LAYER[name]})"
+
+
+def test_top_level_is_the_design_card_and_three_more():
+    """The top level holds the files of the paper's stages and the benchmark, plus at most three that a reader needs
+    to follow one run; everything else sits in a folder named for its tier."""
+    top = {p.stem for p in REPO.glob("*.py")}
+    assert DESIGN_CARD <= top and len(top - DESIGN_CARD) <= 3, sorted(top - DESIGN_CARD)
+
+
+def test_stages_load_no_real_log_reader():
+    """A stage that does not read real data never loads real/logs.py: Stage II, the run machinery and the synthetic
+    default of Stage I and the evaluation (checked in a fresh interpreter, after importing each)."""
+    code = ("import sys; sys.path.insert(0, {repo!r}); import pretrain, finetune, evaluate, common; "
+            "bad = sorted(m for m in sys.modules if m.startswith('real') or m.startswith('analysis.diagnosis')); "
+            "print(bad); sys.exit(1 if bad else 0)").format(repo=str(REPO))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
 
 
 def other_value(v, meta, item=int):
@@ -210,3 +250,55 @@ def test_stage2_knobs_and_reward_weights_arrive(stage1, monkeypatch):
     assert [r["round_s"] > 0 for r in hist] == [True, False, True]             # candidates at epochs 1 and 3
     assert ["val_PDMS" in r for r in hist] == [False, True, True]              # every 2nd epoch and the last
     assert ck["config"]["model"]["w"] == list(w) and math.isfinite(hist[-1]["loss"])
+
+
+def weights(path):
+    return torch.load(path, weights_only=False)["model"]
+
+
+def test_recipes_set_their_fields_and_flags_win():
+    """The defaults are the paper's recipe; --recipe ours sets its six departures (Stage I's four here, a cache and a
+    checkpoint of its own), an explicit flag beats the recipe, and the Hydra-MDP-like baseline keeps the paper's
+    parallel scorer whatever the recipe."""
+    paper, ours = pretrain.parse([]), pretrain.parse(["--recipe", "ours"])
+    assert (paper.model.score_refined, paper.model.traj_bev, paper.refine_every, paper.data.anchor_pool) == \
+        (False, False, 0, 0)
+    assert (ours.model.score_refined, ours.model.traj_bev, ours.refine_every, ours.data.anchor_pool) == \
+        (True, True, 3, 4096)
+    assert (paper.data.root, paper.out) == ("data/synthetic", "checkpoints/pretrain.pt")
+    assert (ours.data.root, ours.out, ours.run_dir) == ("data/synthetic_ours", "checkpoints/ours_pretrain.pt",
+                                                        "runs/ours_pretrain")
+    assert pretrain.parse(["--recipe", "ours", "--model.traj_bev", "false"]).model.traj_bev is False
+    assert pretrain.parse(["--recipe", "ours", "--source", "navsim"]).data.root == "data/navsim_ours"
+    assert pretrain.parse(["--preset", "paper", "--recipe", "ours"]).model.d_model == 256      # sizes and recipe
+    dense = pretrain.parse(["--recipe", "ours", "--variant", "dense"])
+    assert (dense.model.score_refined, dense.model.traj_bev, dense.refine_every) == (False, False, 0)
+    assert losses.LossConfig().sim_ft == 0 and losses.LossConfig().im_ft == 0                # the paper's Stage II
+
+
+def test_recipe_ours_equals_its_explicit_flags(tmp_path):
+    """--recipe ours trains exactly what its flags train: the same weights after four tiny Stage I epochs (a round
+    of refined targets included) and after a Stage II epoch, whose recipe comes from the Stage I checkpoint unless
+    --recipe is given."""
+    torch.set_num_threads(1)
+    small = ["--data.root", str(tmp_path / "data"), "--data.anchor_pool", "64", "--data.n_train", "8",
+             "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "16", "--model.n_anchors", "16",
+             "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
+             "--model.cnn_channels", "8", "16", "16", "32", "--epochs", "4", "--batch_size", "4", "--workers", "1",
+             "--device", "cpu", "--eval_every", "4"]
+    explicit = ["--model.score_refined", "true", "--model.traj_bev", "true", "--refine_every", "3"]
+    for name, extra in (("recipe", ["--recipe", "ours"]), ("flags", explicit)):
+        pretrain.main(small + extra + ["--out", str(tmp_path / f"{name}.pt"), "--run_dir", str(tmp_path / name)])
+    a, b = weights(tmp_path / "recipe.pt"), weights(tmp_path / "flags.pt")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    stage2 = ["--epochs", "1", "--batch_size", "4", "--workers", "1", "--device", "cpu"]
+    finetune.main(stage2 + ["--init", str(tmp_path / "recipe.pt"), "--out", str(tmp_path / "ft_recipe.pt"),
+                            "--run_dir", str(tmp_path / "ft_recipe")])
+    finetune.main(stage2 + ["--init", str(tmp_path / "flags.pt"), "--loss.sim_ft", "1", "--loss.im_ft", "1",
+                            "--out", str(tmp_path / "ft_flags.pt"), "--run_dir", str(tmp_path / "ft_flags")])
+    a, b = weights(tmp_path / "ft_recipe.pt"), weights(tmp_path / "ft_flags.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ck = torch.load(tmp_path / "ft_recipe.pt", weights_only=False)["config"]
+    assert ck["recipe"] == "ours" and (ck["loss"]["sim_ft"], ck["loss"]["im_ft"]) == (1.0, 1.0)
+    paper = finetune.parse(["--init", str(tmp_path / "recipe.pt"), "--recipe", "paper"])
+    assert (paper.loss.sim_ft, paper.loss.im_ft, paper.out) == (0.0, 0.0, "checkpoints/finetune.pt")

@@ -12,9 +12,9 @@ from shapely.ops import unary_union
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
-import diagnosis  # noqa: E402
+from analysis import diagnosis  # noqa: E402
 import evaluate  # noqa: E402
-import figures  # noqa: E402
+from analysis import figures  # noqa: E402
 import scorer  # noqa: E402
 import world  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
@@ -83,14 +83,17 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
     import finetune
     import pretrain
     from config import parse_config
-    for tab, spec in evaluate.ABLATIONS.items():
+    for tab, spec in {**evaluate.ABLATIONS, "I": dict(rows=[(m[0], m[4], m[5]) for m in evaluate.METHODS if m[5]],
+                                                     pairs=[])}.items():
         labels = {label for label, _, _ in spec["rows"]}
         for label, fname, cmd in spec["rows"]:
             python, script, *argv = shlex.split(cmd)
             assert python == "python" and script in ("pretrain.py", "finetune.py"), cmd
             cfg = pretrain.parse(argv) if script == "pretrain.py" else \
-                parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS)
+                parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS, recipes=finetune.RECIPES)
             assert Path(cfg.out).name == fname, (tab, label, cmd)
+            recipe = "ours" if fname.startswith("ours_") else "paper"                   # named for its recipe
+            assert cfg.recipe == recipe and ("--recipe ours" in cmd) == (recipe == "ours"), (tab, label, cmd)
             assert evaluate.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
         if spec.get("no_offsets"):
             no_off = next(label for label, fname, _ in spec["rows"] if fname == spec["no_offsets"])

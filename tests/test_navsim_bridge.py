@@ -23,7 +23,7 @@ import navsim_v11_check as check  # noqa: E402
 
 HAS_NAVSIM = importlib.util.find_spec("navsim") is not None and importlib.util.find_spec("nuplan") is not None
 needs_navsim = pytest.mark.skipif(not HAS_NAVSIM, reason="NAVSIM v1.1 + nuplan-devkit not importable (they need their "
-                                  "own environment: README, 'Real data')")
+                                  "own environment: docs/navsim.md)")
 needs_project = pytest.mark.skipif(HAS_NAVSIM, reason="the project's environment (numpy 2, torch 2.13) only")
 
 
@@ -103,7 +103,7 @@ def test_export_fixture_reads_back_to_navsim_scores(fx, tmp_path):
     """Three tokens as navsim_bridge.py exported them inside NAVSIM (tests/fixtures/navsim_export/) -> real.py ->
     the recorded scenes, and scorer.py on them gives NAVSIM's pdm_score of every candidate and of the agent's plan."""
     import data
-    import real
+    from real import logs as real
     import scorer
     (tmp_path / f"{check.SPLIT}.yaml").write_text("num_history_frames: 4\n")      # only its name finds the folder
     cfg = data.DataConfig(image_hw=None)
@@ -142,14 +142,20 @@ def test_bridge_runs_under_navsims_pins():
     library; all three parse as Python 3.9; nothing of ours imports the bridge."""
     if not hasattr(sys, "stdlib_module_names"):
         pytest.skip("needs Python >= 3.10 (sys.stdlib_module_names)")
-    ours = {p.stem for p in REPO.glob("*.py")}
+    ours = {p.stem for p in REPO.glob("*.py")} | {"pdm", "analysis", "real"}
     stdlib = set(sys.stdlib_module_names) | {"__future__"}
-    assert imports(REPO / "navsim_bridge.py") & ours == {"config", "model"}
+    bridge = REPO / "real" / "navsim_bridge.py"
+    assert imports(bridge) & ours == {"config", "model"}
     assert imports(REPO / "model.py") - stdlib == {"torch", "config"}
     assert imports(REPO / "config.py") - stdlib == set()
-    for name in ("navsim_bridge.py", "model.py", "config.py"):
-        ast.parse((REPO / name).read_text(), feature_version=(3, 9))
-    assert not [p.name for p in REPO.glob("*.py") if p.stem != "navsim_bridge" and "navsim_bridge" in imports(p)]
+    for path in (bridge, REPO / "real" / "__init__.py", REPO / "model.py", REPO / "config.py"):
+        ast.parse(path.read_text(), feature_version=(3, 9))
+    assert not [n for n in ast.walk(ast.parse((REPO / "real" / "__init__.py").read_text()))     # the package loads
+                if isinstance(n, (ast.Import, ast.ImportFrom))]                                    # nothing
+    files = [p for p in REPO.rglob("*.py") if p != bridge and "tests" not in p.parts]
+    assert not [p.name for p in files if "navsim_bridge" in {a for n in ast.walk(ast.parse(p.read_text()))
+                                                             if isinstance(n, ast.ImportFrom) for a in
+                                                             [n.module or ""] + [x.name for x in n.names]}]
 
 
 @needs_project
@@ -196,7 +202,7 @@ def test_evaluate_export_is_weights_only_and_refuses_bev(tmp_path, capsys):
 def test_live_submission_checks(tmp_path):
     """The checks NAVSIM's run_create_submission_pickle.py does not make: token set, NaN, duplicates, metadata
     (authors with commas kept whole, a list of names joined); nothing is written when one fails."""
-    import navsim_bridge as nb
+    from real import navsim_bridge as nb
     tokens, plans = ["a", "b"], np.zeros((2, 8, 3), np.float32)
     meta = ("t", "A. One, B. Two", "e", "i", "c")
     for kw, says in ((dict(expected=["a", "b", "c"]), "1 missing"), (dict(plans=plans * np.nan), "NaN"),
@@ -215,7 +221,7 @@ def test_live_submission_checks(tmp_path):
 @needs_navsim
 def test_live_agent_refuses_bad_checkpoints(fx, tmp_path):
     import torch
-    import navsim_bridge as nb
+    from real import navsim_bridge as nb
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(nb.BridgeError, match="not a weights-only planner export"):
         nb.EMPlanAgent(str(tmp_path / "junk.pt"))

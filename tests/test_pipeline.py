@@ -52,7 +52,8 @@ def test_pretrain_finetune_evaluate(tmp_path):
     assert {"L_KTO", "z0", "n_pos", "n_neg", "val_PDMS"} <= set(ft[-1])
 
     # one NAVSIM CSV per method that ran; the average row is finite and in [0, 1]
-    for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft", "emplan"):
+    for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft_paper_recipe",
+                   "emplan_paper_recipe"):
         rows = list(csv.reader(open(res / "csv" / f"{method}.csv")))
         assert rows[0][1:] == ["token", "valid", "no_at_fault_collisions", "drivable_area_compliance",
                                "ego_progress", "time_to_collision_within_bound", "comfort",
@@ -62,13 +63,16 @@ def test_pretrain_finetune_evaluate(tmp_path):
     # the table: every present method has six finite numbers; missing ones are named with their command
     table = (res / "table1.md").read_text()
     assert table.splitlines()[2] in out3  # the printed table is the saved one
-    for method in ("Human", "PDM-Closed", "Constant Velocity", "Ego-status MLP", "EMPlan w/o FT", "| EMPlan |"):
-        line = next(l for l in table.splitlines() if l.startswith(method if method.startswith("|") else f"| {method} |"))
+    for method in ("Human", "PDM-Closed", "Constant Velocity", "Ego-status MLP", "EMPlan w/o FT (paper recipe)",
+                   "EMPlan (paper recipe)"):
+        line = next(l for l in table.splitlines() if l.startswith(f"| {method} |"))
         nums = [float(x) for x in line.strip("|").split("|")[-6:]]
         assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
     assert "missing TransFuser-like" in table and "--variant single" in table
+    assert "missing EMPlan (--recipe ours)" in table and "python finetune.py --recipe ours" in table
     # --metric both: Table I in EPDMS beside it, NAVSIM v2's CSV columns per method, EC from the previous frames
-    for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft", "emplan"):
+    for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft_paper_recipe",
+                   "emplan_paper_recipe"):
         rows = list(csv.reader(open(res / "csv_v2" / f"{method}.csv")))
         assert rows[0][1:] == ["token", "valid", "no_at_fault_collisions", "drivable_area_compliance",
                                "driving_direction_compliance", "traffic_light_compliance", "ego_progress",
@@ -78,9 +82,9 @@ def test_pretrain_finetune_evaluate(tmp_path):
         assert all(math.isfinite(float(x)) and 0 <= float(x) <= 1 for r in rows[1:] for x in r[3:]), method
     table_v2 = (res / "table1_epdms.md").read_text()
     assert table_v2.splitlines()[2] in out3 and table.splitlines()[2] in out3   # both printed
-    for method in ("Human", "PDM-Closed", "Constant Velocity", "Ego-status MLP", "EMPlan w/o FT", "| EMPlan |"):
-        start = method if method.startswith("|") else f"| {method} |"
-        line = next(l for l in table_v2.splitlines() if l.startswith(start))
+    for method in ("Human", "PDM-Closed", "Constant Velocity", "Ego-status MLP", "EMPlan w/o FT (paper recipe)",
+                   "EMPlan (paper recipe)"):
+        line = next(l for l in table_v2.splitlines() if l.startswith(f"| {method} |"))
         nums = [float(x) for x in line.strip("|").split("|")[-10:]]
         assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
     for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png"):
@@ -121,9 +125,9 @@ def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path):
     common = ["--ckpt_dir", str(ck), "--workers", "1", "--latency_repeats", "2", "--device", "cpu", "--figures",
               "false"]
     run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_past"))
-    assert (tmp_path / "res_past" / "csv" / "emplan_wo_ft.csv").is_file()
+    assert (tmp_path / "res_past" / "csv" / "emplan_wo_ft_paper_recipe.csv").is_file()
     out = run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_plain"), "--data_root", str(plain))
-    assert not (tmp_path / "res_plain" / "csv" / "emplan_wo_ft.csv").exists()
+    assert not (tmp_path / "res_plain" / "csv" / "emplan_wo_ft_paper_recipe.csv").exists()
     assert f"reads the frame 0.5 s earlier, which {plain} lacks (read it with `python evaluate.py --data_root " \
            f"{past}`)" in out
     proc = subprocess.run([sys.executable, "evaluate.py", *common, "--out_dir", str(tmp_path / "res_d"), "--diagnose",

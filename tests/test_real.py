@@ -23,7 +23,7 @@ sys.path.insert(0, str(REPO))
 import data  # noqa: E402
 import evaluate  # noqa: E402
 import world as world_lib  # noqa: E402
-import real  # noqa: E402
+from real import logs as real  # noqa: E402
 import scorer  # noqa: E402
 
 REAL = REPO.parent / "shared" / "real"
@@ -166,7 +166,7 @@ def test_navsim_source_and_token_lists(synthetic, tmp_path):
     meta = json.loads((root / "meta.json").read_text())
     assert meta["report"]["skipped"] == {} and (root / "skipped.tsv").read_text().startswith("split\tlog")
     if importlib.util.find_spec("nuplan") is None:
-        with pytest.raises(RuntimeError, match="navsim_bridge.py export"):
+        with pytest.raises(RuntimeError, match="python -m real.navsim_bridge export"):
             real.load_source("navsim", tmp_path, "test", CFG)                          # no nuPlan: one-line error
 
 
@@ -462,7 +462,7 @@ def test_missing_navsim_gives_one_line_error(tmp_path):
         with pytest.raises(RuntimeError) as e:
             call()
         msg = str(e.value)
-        assert "\n" not in msg and "navsim_bridge.py export" in msg and "NUPLAN_MAPS_ROOT" in msg
+        assert "\n" not in msg and "python -m real.navsim_bridge export" in msg and "NUPLAN_MAPS_ROOT" in msg
 
 
 def test_missing_pyarrow_gives_install_hint(monkeypatch):
@@ -541,9 +541,9 @@ def test_real_sample_counts_and_frames(real_scenes):
 
 @needs_real
 def test_real_expert_scores(real_scenes):
-    """Real drivers rarely crash or leave the road. The ego is the car that recorded the log (README, "Real data":
+    """Real drivers rarely crash or leave the road. The ego is the car that recorded the log (docs/real-data.md:
     AV2 Ford Fusion 4.869 x 1.852 m; nuScenes Renault Zoe 4.084 x 1.730 m, whose length and width ScenarioNet swaps).
-    The logged expert footprint is clear in every pose (the README's independent check); under the scorer (LQR
+    The logged expert footprint is clear in every pose (docs/real-data.md's independent check); under the scorer (LQR
     re-simulation) the expert scores NC = DAC = 1 on every sample of AV2 + scenes 0103, 0553 but one: 0103-130, where a
     car's annotation ends at t = 0 and NAVSIM freezes such a single-keyframe track in all frames (metric_cache_processor.py,
     _interpolate_gt_observation). The
@@ -666,7 +666,7 @@ def real_copy(tmp_path):
 
 @pytest.mark.parametrize("case, breakage, kind, error", REAL_CASES, ids=[c[0] for c in REAL_CASES])
 def test_broken_real_logs_are_counted_or_named(real_copy, case, breakage, kind, error):
-    """Issue 13's real-log cases: each broken AV2 / ScenarioNet file or folder is reported (skip kind, one line)
+    """The real-log cases of the bad-input matrix: each broken AV2 / ScenarioNet file or folder is reported (skip kind, one line)
     while the others are read; the loader of that file stops with one line naming it; no file changes."""
     d, n = real_copy / "av2" / AV2_LOG, real_copy / "nuscenes_scenarionet"
     breakage(d, n)

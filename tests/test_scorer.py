@@ -16,9 +16,9 @@ import shapely
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import geometry  # noqa: E402
+from pdm import geometry  # noqa: E402
 import scorer  # noqa: E402
-import simulation  # noqa: E402
+from pdm import simulation  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
 from scorer import MetricCache  # noqa: E402
 

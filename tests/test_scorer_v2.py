@@ -16,10 +16,10 @@ from scipy.signal import savgol_filter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import comfort  # noqa: E402
-import geometry  # noqa: E402
+from pdm import comfort  # noqa: E402
+from pdm import geometry  # noqa: E402
 import scorer  # noqa: E402
-import simulation  # noqa: E402
+from pdm import simulation  # noqa: E402
 from golden import load_case_v2, load_cases_v2  # noqa: E402
 from test_scorer import T8, along, braking, const, obj, rect, road  # noqa: E402
 
@@ -74,7 +74,7 @@ def test_golden_pairwise_rows(golden, name):
 
 def test_golden_totals_and_max_differences(golden):
     """All 335 rows of the 33 scenes; the max differences of the continuous values stay far below 1e-6; the human
-    filter changes something in 38 rows and every raw / filtered value class of the README's coverage table occurs."""
+    filter changes something in 38 rows and every raw / filtered value class of the coverage table in ../shared/spec/epdms_golden/README.md occurs."""
     n_rows, n_changed, worst = 0, 0, 0.0
     for case, _, _, _, res in golden.values():
         for i, row in enumerate(case["outputs"]["pairwise"]):

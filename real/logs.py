@@ -2,15 +2,16 @@
 stage runs on them unchanged. A reader only: the caches are written through data.CacheWriter, and the tables and
 figures on these logs come from `python evaluate.py --source real` (or --source navsim).
 
-    real.load_source("real", "../shared/real", cfg=data.DataConfig(image_hw=None))   # 178 Scenes (AV2 + nuScenes)
-    real.build_cache("real", "../shared/real", cfg, n_anchors=256)                   # ... as a dataset cache
-    real.build_cache("navsim", "exports", cfg, real.navsim_splits())     # navsim_bridge.py exports of navtrain/navtest
+    from real import logs
+    logs.load_source("real", "../shared/real", cfg=data.DataConfig(image_hw=None))   # 178 Scenes (AV2 + nuScenes)
+    logs.build_cache("real", "../shared/real", cfg, n_anchors=256)                   # ... as a dataset cache
+    logs.build_cache("navsim", "exports", cfg, logs.navsim_splits())     # real/navsim_bridge.py exports
 
 Samples follow NAVSIM (navsim/common/dataclasses.py, navsim/common/dataloader.py): rear-axle frame at the current
 pose, 4 history poses (-1.5..0 s), 8 expert poses (0.5..4.0 s), object keyframes at 0..5 s (2 Hz) for
 scorer.MetricCache, world.render_bev's BEV raster.
-- "navsim": NAVSIM v1.1 needs its own environment (torch 2.0.1, numpy 1.23; README "Real data"). There,
-  navsim_bridge.py export writes per-token plain arrays with NAVSIM's own SceneLoader and metric cache, which this
+- "navsim": NAVSIM v1.1 needs its own environment (torch 2.0.1, numpy 1.23; docs/navsim.md). There,
+  real/navsim_bridge.py export writes per-token plain arrays with NAVSIM's own SceneLoader and metric cache, which this
   file reads with numpy alone (scene_from_export). OpenScene log pickles can be read here too (protocol 5, the
   scene-filter YAML's windows, token = frame 3), but their map then needs the nuPlan map API or NAVSIM's metric
   cache, i.e. the devkits (never a silent fallback).
@@ -48,7 +49,7 @@ def ego_car(length, width, rear_axle_to_center, wheel_base):
 
 
 # The car that recorded each source, scored as the ego (MetricCache.ego_*). AV2 files have no ego size and
-# ScenarioNet swaps the ego's length and width, so neither is read (README, "Real data": ego car).
+# ScenarioNet swaps the ego's length and width, so neither is read (docs/real-data.md, "Quirks handled").
 VEHICLES = {"av2": ego_car(4.869, 1.852, 1.339, 2.850),       # Ford Fusion Hybrid, py123d estimate
             "nuscenes": ego_car(4.084, 1.730, 1.385, 2.588),  # Renault Zoe, py123d estimate
             "navsim": {}}                                     # nuPlan's Pacifica: the MetricCache defaults
@@ -66,8 +67,8 @@ SPEED_LIMIT = 15.0      # m/s: no speed limits in these maps -> NAVSIM's PDM-Clo
 RADIUS = 100.0          # m: objects and map kept around the ego (NAVSIM's metric cache map_radius)
 HIST, FUT, KEY = 4, 8, 11   # history poses (incl. now), expert poses, object keyframes
 CONVERSION = 3              # version of these readers: a cache converted by another version is converted again
-INSTALL_NAVSIM = ("NAVSIM v1.1 and nuplan-devkit v1.2 live in their own environment (README, 'Real data': git sources, "
-                  "not pip install navsim); run `python navsim_bridge.py export` there and pass the export folder as "
+INSTALL_NAVSIM = ("NAVSIM v1.1 and nuplan-devkit v1.2 live in their own environment (docs/navsim.md: git sources, "
+                  "not pip install navsim); run `python -m real.navsim_bridge export` there and pass the export folder as "
                   "--navsim_root (reading OpenScene logs here needs the nuPlan map API and NUPLAN_MAPS_ROOT)")
 
 
@@ -767,7 +768,7 @@ def metric_cache_maps(cache_root):
     """Map provider from NAVSIM's own metric cache (navsim/planning/metric_caching/metric_cache.py): its drivable
     map, route lanes, centerline and the PDM-Closed trajectory NAVSIM scores EP against. Unpickling it needs navsim
     and nuplan-devkit importable (the pickles hold their classes), which NAVSIM's pins keep out of this environment:
-    navsim_bridge.py export is the way to it (untested here). A token without an entry is skipped."""
+    real/navsim_bridge.py export is the way to it (untested here). A token without an entry is skipped."""
     try:
         from navsim.common.dataloader import MetricCacheLoader
     except ImportError:
@@ -799,7 +800,7 @@ def metric_cache_maps(cache_root):
     return provide
 
 
-# ----------------------------------------------------------------------------- NAVSIM through navsim_bridge.py export
+# ----------------------------------------------------------------------------- NAVSIM through real/navsim_bridge.py export
 
 EXPORT_FORMAT = "emplan-navsim-export/"          # navsim_bridge.FORMAT's prefix (its version follows)
 EXPORT_KEYS = ("meta", "history", "future", "ego_velocity", "ego_acceleration", "driving_command", "mc_ego",
@@ -808,7 +809,7 @@ EXPORT_KEYS = ("meta", "history", "future", "ego_velocity", "ego_acceleration", 
 
 
 def export_summary(folder) -> Optional[dict]:
-    """summary.json of a navsim_bridge.py export folder, or None when `folder` is not one."""
+    """summary.json of a real/navsim_bridge.py export folder, or None when `folder` is not one."""
     try:
         s = json.loads((Path(folder) / "summary.json").read_text())
     except (OSError, ValueError):
@@ -823,13 +824,13 @@ def export_index(folder) -> List[tuple]:
         rows = [ln.split("\t") for ln in path.read_text().splitlines()[1:] if ln.strip()]
         rows = [(r[0], r[1], int(r[2])) for r in rows]
     except (OSError, ValueError, IndexError) as e:
-        raise LogFormatError(f"{path}: not a readable export index ({one_line(e)}); rerun navsim_bridge.py export "
+        raise LogFormatError(f"{path}: not a readable export index ({one_line(e)}); rerun real/navsim_bridge.py export "
                              "(it resumes)") from None
     return sorted(dict.fromkeys(rows), key=lambda r: (r[1], r[2], r[0]))
 
 
 def scene_from_export(path, cfg: DataConfig, sensor_root=None) -> Scene:
-    """One exported token (navsim_bridge.py's format: NAVSIM's own SceneLoader and metric cache, global frame) ->
+    """One exported token (real/navsim_bridge.py's format: NAVSIM's own SceneLoader and metric cache, global frame) ->
     a data.Scene in the current rear-axle frame of the metric cache's ego. Everything pdm_score reads is kept as it
     is (every object of the observation, every drivable polygon, NAVSIM's centerline and PDM-Closed), so scorer.py
     scores it as NAVSIM does. Camera: the export's strip when it has this size, else stitched from sensor_root (a
@@ -842,7 +843,7 @@ def scene_from_export(path, cfg: DataConfig, sensor_root=None) -> Scene:
         raise LogFormatError(f"{path}: not a readable export file ({one_line(e)})") from None
     missing = [k for k in EXPORT_KEYS if k not in a]
     if not isinstance(meta, dict) or not str(meta.get("format", "")).startswith(EXPORT_FORMAT) or missing:
-        raise LogFormatError(f"{path}: not a navsim_bridge.py export file (missing {', '.join(missing) or 'format'})")
+        raise LogFormatError(f"{path}: not a real/navsim_bridge.py export file (missing {', '.join(missing) or 'format'})")
     try:
         return _export_scene(a, meta, cfg, sensor_root)
     except (SkipScene, LogFormatError):
@@ -1025,7 +1026,7 @@ def held_out(logs, holdout) -> set:
 def navsim_units(root, name, cfg, report, split="test", scene_filter=None, tokens=None, frame_interval=None,
                  holdout=None, max_scenes=None, maps_root=None, metric_cache=None, provider=None, sensors=True,
                  sensor_root=None) -> List[Unit]:
-    """NAVSIM v1.1 logs of one split, one Unit per log. root holds navsim_bridge.py exports (root/<filter name>/, e.g.
+    """NAVSIM v1.1 logs of one split, one Unit per log. root holds real/navsim_bridge.py exports (root/<filter name>/, e.g.
     exports/navtrain, or root itself) or OpenScene logs (root/navsim_logs/<split>/*.pkl, root = $OPENSCENE_DATA_ROOT;
     maps from `provider`, else `metric_cache`, else the nuPlan map API). scene_filter: NAVSIM's scene-filter YAML
     (frame interval, history / future frames, route, log names, tokens); tokens / frame_interval override it;
@@ -1041,7 +1042,7 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
     folder = root / "navsim_logs" / split
     logs = sorted(folder.glob("*.pkl")) if folder.is_dir() else []
     if not logs:
-        raise FileNotFoundError(f"no OpenScene logs in {folder} and no navsim_bridge.py export in "
+        raise FileNotFoundError(f"no OpenScene logs in {folder} and no real/navsim_bridge.py export in "
                                 f"{' or '.join(map(str, cand + [root]))} (set --navsim_root / OPENSCENE_DATA_ROOT)")
     filt = dict(SCENE_FILTER, **(read_scene_filter(scene_filter) if scene_filter else {}))
     if frame_interval is not None:
@@ -1051,7 +1052,7 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
     if filt["num_history_frames"] != HIST or (filt["num_future_frames"] or 0) < 10:
         raise LogFormatError(f"{scene_filter}: {filt['num_history_frames']} history / {filt['num_future_frames']} "
                              f"future frames; our scenes need {HIST} / 10 (a split without futures is for "
-                             "submissions only: navsim_bridge.py submission)")
+                             "submissions only: real/navsim_bridge.py submission)")
     if filt["log_names"] is not None:
         logs = [p for p in logs if p.stem in set(filt["log_names"])]
     part = held_out([p.stem for p in logs], holdout)
@@ -1107,7 +1108,7 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
 
 
 def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> List[Unit]:
-    """The tokens of a navsim_bridge.py export folder, one Unit per log; what the bridge skipped (its skipped.tsv)
+    """The tokens of a real/navsim_bridge.py export folder, one Unit per log; what the bridge skipped (its skipped.tsv)
     is reported with what this reader skips."""
     folder = Path(folder)
     index = export_index(folder)
@@ -1122,7 +1123,7 @@ def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> L
             by_log.setdefault(log, []).append(token)
     for log, token, reason in (r for r in rows if r[0] in part):
         kind, _, detail = reason.partition(":")
-        report.skip(name, log, token, f"{kind}:{detail} (skipped by navsim_bridge.py export)")
+        report.skip(name, log, token, f"{kind}:{detail} (skipped by real/navsim_bridge.py export)")
     if not by_log:
         raise FileNotFoundError(f"{folder}: the export holds no token of this split (index.tsv; holdout {holdout})")
 

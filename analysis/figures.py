@@ -57,7 +57,8 @@ def line(ax, traj, **kw):
 def qualitative(path, scenes, picks, plans, scores, candidates):
     """Fig. 3 style: map, objects, expert, candidates (EMPlan's refined anchors) and each method's chosen trajectory."""
     styles = {"TransFuser-like": dict(c="tab:purple", ls="--"), "Hydra-MDP-like": dict(c="tab:orange", ls=":"),
-              "EMPlan w/o FT": dict(c="tab:blue", ls="-."), "EMPlan": dict(c="tab:red", ls="-")}
+              "EMPlan w/o FT (paper recipe)": dict(c="tab:blue", ls="-."),
+              "EMPlan (paper recipe)": dict(c="tab:red", ls="-"), "EMPlan (--recipe ours)": dict(c="k", ls="--")}
     fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 5.6), squeeze=False)
     for ax, i in zip(axes[0], picks):
         draw_scene(ax, scenes[i])

@@ -10,17 +10,17 @@ library; Python 3.9 / torch 2.0.1 syntax and APIs); everything else is numpy, cv
     export PYTHONPATH=$NAVSIM_DEVKIT_ROOT:$NUPLAN_DEVKIT_ROOT:$(pwd)
     F=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter
 
-    # 1. per-token plain arrays for real.py (NAVSIM's SceneLoader and metric cache; resumable, skip-and-count)
-    python navsim_bridge.py export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/trainval \
+    # 1. per-token plain arrays for real/logs.py (NAVSIM's SceneLoader and metric cache; resumable, skip-and-count)
+    python -m real.navsim_bridge export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/trainval \
         --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/trainval --metric-cache $NAVSIM_EXP_ROOT/metric_cache_train \
         --scene-filter $F/navtrain.yaml --out exports/navtrain          # the same for navtest -> exports/navtest
     #    then, in the project's environment: python pretrain.py --source navsim --navsim_root exports
 
     # 2. EMPlan in NAVSIM's own scripts (checkpoint: python evaluate.py --export emplan_navsim.pt, project env)
-    python navsim_bridge.py agent-yaml --out navsim_config               # prints the run_pdm_score.py lines
+    python -m real.navsim_bridge agent-yaml --out navsim_config               # prints the run_pdm_score.py lines
 
     # 3. NAVSIM's submission pickle, checked against the split (our planner, or plans npz: tokens, plans (N, 8, 3))
-    python navsim_bridge.py submission --checkpoint emplan_navsim.pt --split $F/navtest.yaml --out submission.pkl \
+    python -m real.navsim_bridge submission --checkpoint emplan_navsim.pt --split $F/navtest.yaml --out submission.pkl \
         --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/test --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test \
         --team-name EMPlan --authors "A. One, B. Two" --email a@b.c --institution X --country Y
 
@@ -39,7 +39,7 @@ CCW from +x); "local" = the current (frame 3) rear-axle frame, x forward, y left
     ego_acceleration     (4, 2)   body-frame ax, ay
     driving_command      (4, 4)   one-hot (left, straight, right, unknown) of the history frames
     camera               (H, W, 3) uint8, only with --image-hw: TransFuser's L0[28:-28, 416:-416] | F0[28:-28] |
-                                  R0[28:-28, 416:-416] strip of frame 3, resized (cv2 INTER_AREA); without it real.py
+                                  R0[28:-28, 416:-416] strip of frame 3, resized (cv2 INTER_AREA); without it real/logs.py
                                   stitches the same strip from the sensor blobs
     -- from NAVSIM's metric cache (what pdm_score scores against), global frame --
     mc_ego               (7,)     x, y, heading, vx, vy, ax, ay of the initial EgoState (rear axle; vel/acc body frame)
@@ -96,7 +96,7 @@ from navsim.planning.simulation.planner.pdm_planner.utils.pdm_geometry_utils imp
 def _our_modules():
     """config.py and model.py of this repository. NAVSIM's scripts run with their own folder first on sys.path, and
     that folder holds a package named `config` (hydra's configs): this repository goes first while they import."""
-    repo = str(Path(__file__).resolve().parent)
+    repo = str(Path(__file__).resolve().parents[1])
     sys.path.insert(0, repo)
     try:
         import config as our_config
@@ -111,7 +111,7 @@ def _our_modules():
 
 config_lib, model_lib = _our_modules()
 
-FORMAT = "emplan-navsim-export/2"          # real.py reads every emplan-navsim-export/ version it knows
+FORMAT = "emplan-navsim-export/2"          # real/logs.py reads every emplan-navsim-export/ version it knows
 AGENT_FORMAT = "emplan-navsim-agent/1"     # evaluate.py --export
 KEYFRAMES = 11                            # 0..5 s at 2 Hz: the metric cache's observation frames 0, 5, .., 50
 TYPE_NAMES = {v: k for k, v in tracked_object_types.items()}
@@ -458,8 +458,8 @@ class EMPlanAgent(AbstractAgent):
 
 
 AGENT_YAML = """\
-# EMPlan in NAVSIM v1.1 (navsim_bridge.EMPlanAgent); this repository's root must be on PYTHONPATH.
-_target_: navsim_bridge.EMPlanAgent
+# EMPlan in NAVSIM v1.1 (real.navsim_bridge.EMPlanAgent); this repository's root must be on PYTHONPATH.
+_target_: real.navsim_bridge.EMPlanAgent
 _convert_: 'all'
 checkpoint_path: ???   # the planner export: python evaluate.py --export PATH (project environment)
 """
