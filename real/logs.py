@@ -28,7 +28,7 @@ import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -262,18 +262,47 @@ def lane_center(left, right, n=None):
 
 # ----------------------------------------------------------------------------- Argoverse 2
 
-# The per-log annotation file, as AV2 releases name it: the sensor dataset (av2-api,
-# src/av2/datasets/sensor/av2_sensor_dataloader.py) and the scenario-mining release split into logs (RefAV,
-# refAV/dataset_conversion.py: separate_scenario_mining_annotations). The first one present is read.
-AV2_ANNOTATIONS = ("annotations.feather", "sm_annotations.feather")
+# The per-log annotation table is recognised by what it holds, not by its name: AV2 releases and the tools around
+# them call it annotations.feather (the sensor dataset, av2-api av2_sensor_dataloader.py), sm_annotations.feather
+# (scenario mining, RefAV dataset_conversion.py) and more. The ego poses are the AV2 file of that one name.
+AV2_POSES = "city_SE3_egovehicle.feather"
 AV2_COLUMNS = {"annotations": ("timestamp_ns", "track_uuid", "category", "length_m", "width_m", "qw", "qx", "qy",
                                "qz", "tx_m", "ty_m", "tz_m"),
                "poses": ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")}
 
 
-def av2_annotations(log_dir) -> Optional[Path]:
-    """The log's annotation file (the first of AV2_ANNOTATIONS present), or None: not an annotated AV2 log."""
-    return next((Path(log_dir) / n for n in AV2_ANNOTATIONS if (Path(log_dir) / n).is_file()), None)
+def feather_columns(path) -> Optional[List[str]]:
+    """The column names of a feather (Arrow IPC) file, read from its schema alone; None if it is not readable."""
+    import pyarrow.ipc
+    try:
+        with pyarrow.ipc.open_file(path) as f:
+            return list(f.schema.names)
+    except Exception:  # noqa: BLE001 (pyarrow raises ArrowInvalid, OSError, ... for a damaged file)
+        return None
+
+
+def av2_annotations(log_dir) -> Tuple[Optional[Path], str]:
+    """The log's annotation table: the first .feather file of the folder (other than the poses; names holding
+    "annotation" first) whose columns include AV2_COLUMNS["annotations"]. Failing that, a file named like one is
+    returned all the same, so that reading it names what is wrong with it (missing columns, a damaged file).
+    -> (path, "") or (None, why: the columns the nearest table lacks, or that there is no table)."""
+    want = AV2_COLUMNS["annotations"]
+    files = sorted((p for p in Path(log_dir).glob("*.feather") if p.name != AV2_POSES and p.is_file()),
+                   key=lambda p: ("annotation" not in p.name, p.name))
+    nearest = None
+    for p in files:
+        cols = feather_columns(p)
+        if cols is not None and set(want) <= set(cols):
+            return p, ""
+        missing = [c for c in want if cols is None or c not in cols]
+        if cols is not None and (nearest is None or len(missing) < len(nearest[1])):
+            nearest = (p, missing)
+    named = next((p for p in files if "annotation" in p.name), None)
+    if named is not None:
+        return named, ""
+    if nearest is not None:
+        return None, f"{nearest[0].name} lacks column(s) {', '.join(nearest[1])}"
+    return None, f"no .feather file besides {AV2_POSES}"
 
 
 def one_line(e) -> str:
@@ -306,7 +335,7 @@ def read_feather(path, columns) -> Dict[str, np.ndarray]:
 
 
 def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
-    """One AV2 log (an annotation file of AV2_ANNOTATIONS, city_SE3_egovehicle.feather, map/log_map_archive_*.json)
+    """One AV2 log (an annotation table of any name, city_SE3_egovehicle.feather, map/log_map_archive_*.json)
     -> Scenes at sweeps 15, 20, ... (0.5 s) while 5 s of future sweeps exist. City frame; pose origin = rear axle.
     A missing or damaged file raises LogFormatError naming it."""
     try:
@@ -314,14 +343,14 @@ def load_av2(log_dir, cfg: DataConfig) -> List[Scene]:
     except ImportError:
         raise RuntimeError("reading Argoverse 2 feather files needs pyarrow: pip install pyarrow") from None
     log_dir = Path(log_dir)
-    ann_file = av2_annotations(log_dir)
+    ann_file, why = av2_annotations(log_dir)
     if ann_file is None:
-        raise LogFormatError(f"{log_dir}: no annotation file ({' or '.join(AV2_ANNOTATIONS)})")
+        raise LogFormatError(f"{log_dir}: no annotation table ({why}; it needs {', '.join(AV2_COLUMNS['annotations'])})")
     maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
     if not maps:
         raise LogFormatError(f"{log_dir / 'map'}: no log_map_archive_*.json (the log's AV2 vector map)")
     ann = read_feather(ann_file, AV2_COLUMNS["annotations"])
-    pose = read_feather(log_dir / "city_SE3_egovehicle.feather", AV2_COLUMNS["poses"])
+    pose = read_feather(log_dir / AV2_POSES, AV2_COLUMNS["poses"])
     if "log_id" in ann:                                          # a file that holds several logs: this one's rows
         ann = {k: v[ann["log_id"] == log_dir.name] for k, v in ann.items()}
         if not len(ann["timestamp_ns"]):
@@ -989,8 +1018,8 @@ def real_units(kind, root, name, cfg, report) -> List[Unit]:
             log = f"av2/{p.name}"
             if not p.is_dir():
                 report.skip(name, log, "-", "not_a_log_folder: a file")
-            elif av2_annotations(p) is None:
-                report.skip(name, log, "-", f"no_annotations: none of {', '.join(AV2_ANNOTATIONS)}")
+            elif av2_annotations(p)[0] is None:
+                report.skip(name, log, "-", f"no_annotations: {av2_annotations(p)[1]}")
             else:
                 units.append(unit(load_av2, p, log))
     if kind in ("nuscenes", "real"):
@@ -1005,8 +1034,8 @@ def real_units(kind, root, name, cfg, report) -> List[Unit]:
                 units.append(unit(load_scenarionet, p, log))
     if not units:
         why = "".join(f"; {log}: {reason}" for _, log, _, reason in report.rows[:3])
-        raise FileNotFoundError(f"no {kind} logs under {root} (expected av2/<log>/ with "
-                                f"{' or '.join(AV2_ANNOTATIONS)}, and nuscenes_scenarionet/*.pkl){why}")
+        raise FileNotFoundError(f"no {kind} logs under {root} (expected av2/<log>/ with an annotation table, "
+                                f"{AV2_POSES} and map/, and nuscenes_scenarionet/*.pkl){why}")
     return units
 
 

@@ -276,16 +276,12 @@ def test_recipes_set_their_fields_and_flags_win():
     assert losses.LossConfig().sim_ft == 0 and losses.LossConfig().im_ft == 0                # the paper's Stage II
 
 
-def test_recipe_ours_equals_its_explicit_flags(tmp_path):
+def test_recipe_ours_equals_its_explicit_flags(stage1, tmp_path):
     """--recipe ours trains exactly what its flags train: the same weights after four tiny Stage I epochs (a round
     of refined targets included) and after a Stage II epoch, whose recipe comes from the Stage I checkpoint unless
     --recipe is given."""
-    torch.set_num_threads(1)
-    small = ["--data.root", str(tmp_path / "data"), "--data.anchor_pool", "64", "--data.n_train", "8",
-             "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "16", "--model.n_anchors", "16",
-             "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
-             "--model.cnn_channels", "8", "16", "16", "32", "--epochs", "4", "--batch_size", "4", "--workers", "1",
-             "--device", "cpu", "--eval_every", "4"]
+    _, args = stage1                                   # its tiny cache (the pool's 64 experts, as a flag here)
+    small = args + ["--epochs", "4", "--eval_every", "4"]
     explicit = ["--model.score_refined", "true", "--model.traj_bev", "true", "--refine_every", "3"]
     for name, extra in (("recipe", ["--recipe", "ours"]), ("flags", explicit)):
         pretrain.main(small + extra + ["--out", str(tmp_path / f"{name}.pt"), "--run_dir", str(tmp_path / name)])

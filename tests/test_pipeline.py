@@ -12,9 +12,9 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_DATA = ["--data.anchor_pool", "64",
-             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "256"]
-TINY_MODEL = ["--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
-              "--model.cnn_channels", "8", "16", "16", "32"]
+             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "64"]
+TINY_MODEL = ["--model.n_anchors", "64", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
+              "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
 
 
 def run(*args):
@@ -42,7 +42,7 @@ def test_pretrain_finetune_evaluate(tmp_path):
     for name, stage in (("pretrain.pt", "pretrain"), ("finetune.pt", "finetune")):
         net, ckpt = load_checkpoint(ck / name)
         assert ckpt["stage"] == stage and ckpt["epoch"] == 1
-        assert ckpt["anchors"].shape == (256, 8, 3) and {"python", "numpy", "torch"} <= set(ckpt["rng"])
+        assert ckpt["anchors"].shape == (64, 8, 3) and {"python", "numpy", "torch"} <= set(ckpt["rng"])
         assert ckpt["config"]["data"]["root"] == str(root)
         assert all(math.isfinite(v) for row in ckpt["history"] for v in row.values() if isinstance(v, float))
         assert torch.isfinite(net.V).all()
@@ -121,7 +121,7 @@ def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path):
     run("pretrain.py", "--data.root", str(past), "--data.past_frame", "true", "--epochs", "1", "--batch_size", "8",
         "--workers", "1", "--device", "cpu", *TINY_DATA, *TINY_MODEL, "--out", str(ck / "pretrain.pt"),
         "--run_dir", str(tmp_path / "runs"))
-    run("data.py", "--data.root", str(plain), "--data.workers", "1", *TINY_DATA)
+    run("data.py", "--data.root", str(plain), "--data.workers", "1", "--n_anchors", "64", *TINY_DATA)
     common = ["--ckpt_dir", str(ck), "--workers", "1", "--latency_repeats", "2", "--device", "cpu", "--figures",
               "false"]
     run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_past"))

@@ -701,3 +701,29 @@ def test_scenario_mining_annotations_and_every_folder_accounted(real_copy, real_
     np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
     line = report.line("real")
     assert "read test 1 logs (av2 1) / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
+
+
+@pytest.mark.parametrize("name", ["val_annotations.feather", "annotations_v2.feather", "boxes.feather"])
+def test_av2_annotation_table_recognised_by_its_columns(real_copy, real_scenes, name):
+    """An AV2 log is read by what its annotation table holds, whatever the file is called and whatever extra columns
+    it has: the same samples as the shared log. A table that lacks a needed column is skipped and counted, with the
+    column named; so is a folder without any table."""
+    import pyarrow as pa
+    d = real_copy / "av2" / AV2_LOG
+    (d / "annotations.feather").rename(d / name)
+    feather_edit(d / name, lambda t: t.append_column("num_interior_pts", pa.array(np.arange(t.num_rows))))
+    (real_copy / "nuscenes_scenarionet" / SN_FILE).unlink()
+    got = real.load_source("real", real_copy, cfg=CFG, report=real.Report())
+    assert [s.token for s in got] == [s.token for s in real_scenes[0]]
+    np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
+    for a, b in zip(got, real_scenes[0]):
+        np.testing.assert_array_equal(a.metric_cache.obj_boxes, b.metric_cache.obj_boxes)
+    if "annotation" not in name:                    # a table without the word in its name and without tz_m: named
+        feather_edit(d / name, lambda t: t.drop(["tz_m"]))
+        report = real.Report()
+        with pytest.raises(FileNotFoundError):
+            real.real_units("real", real_copy, "test", CFG, report)
+        assert report.counts() == {"no_annotations": 1}
+        assert f"{name} lacks column(s) tz_m" in report.rows[0][3], report.rows
+        with pytest.raises(real.LogFormatError, match=f"{name} lacks column.s. tz_m; it needs timestamp_ns"):
+            real.load_av2(d, CFG)

@@ -28,9 +28,9 @@ import pretrain  # noqa: E402
 # the sizes of tests/test_pipeline.py; one thread in this process and in the subprocesses, so that runs in either
 # place give the same bits (float summation order depends on the thread count)
 TINY_DATA = ["--data.anchor_pool", "64",
-             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "256"]
-TINY_MODEL = ["--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
-              "--model.cnn_channels", "8", "16", "16", "32"]
+             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "64"]
+TINY_MODEL = ["--model.n_anchors", "64", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
+              "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
@@ -41,8 +41,8 @@ def tiny(tmp_path_factory):
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("rel")
     root = tmp / "data"
-    data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=6, n_test=6, anchor_sizes=(256,), workers=2,
-                                     anchor_pool=64))
+    data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=6, n_test=6, anchor_sizes=(64,), workers=2,
+                                     anchor_pool=64), n_anchors=64)
     flags = ["--data.root", str(root), *TINY_DATA, *TINY_MODEL, "--epochs", "2", "--batch_size", "8",
               "--workers", "1", "--device", "cpu"]
     yield tmp, root, flags
@@ -190,7 +190,7 @@ def test_bad_inputs_give_one_line_errors_and_change_nothing(tiny, reference, cap
     (tmp / "cut.pt").write_bytes(ck.read_bytes()[:5000])                     # a truncated checkpoint
     other = tmp / "other_anchors"                                             # the same data with other anchors
     shutil.copytree(root, other)
-    np.save(other / "anchors_256.npy", np.load(other / "anchors_256.npy") * 1.01)
+    np.save(other / "anchors_64.npy", np.load(other / "anchors_64.npy") * 1.01)
     files = snapshot(tmp)
     # a missing or empty data folder (evaluate reads what pretrain built; finetune reads the data of its checkpoint)
     for folder in (tmp / "missing", tmp / "empty"):
@@ -203,7 +203,7 @@ def test_bad_inputs_give_one_line_errors_and_change_nothing(tiny, reference, cap
     assert "corrupt or truncated" in one_line_error(finetune.main, "--init", tmp / "cut.pt", *run_dir(tmp, "ft"))
     # --resume from a checkpoint of another configuration: model sizes, number of anchors, input mode, anchors
     for flag, value, name in (("--model.d_model", 64, "model.d_model 32 -> 64"),
-                              ("--model.n_anchors", 128, "model.n_anchors 256 -> 128"),
+                              ("--model.n_anchors", 128, "model.n_anchors 64 -> 128"),
                               ("--model.input_mode", "bev", "model.input_mode camera -> bev")):
         msg = one_line_error(pretrain.main, *flags, *run_dir(tmp, "ref"), "--resume", "true", flag, value)
         assert name in msg and "another configuration" in msg, msg
