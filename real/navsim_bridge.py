@@ -6,22 +6,25 @@ npz files written with allow_pickle=False, JSON, and torch state dicts that load
 runs INSIDE the NAVSIM environment. Of this project it imports model.py and config.py only (torch, the standard
 library; Python 3.9 / torch 2.0.1 syntax and APIs); everything else is numpy, cv2 and NAVSIM.
 
-    # NAVSIM v1.1 + nuplan-devkit v1.2 sources on PYTHONPATH, with this repository's root on it too
-    export PYTHONPATH=$NAVSIM_DEVKIT_ROOT:$NUPLAN_DEVKIT_ROOT:$(pwd)
+    # NAVSIM v1.1 + nuplan-devkit v1.2 on PYTHONPATH (docs/navsim.md builds that environment), run from this
+    # repository's root; everything is written under W, outside the repository
+    W=$NAVSIM_EXP_ROOT/emplan
     F=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter
 
     # 1. per-token plain arrays for real/logs.py (NAVSIM's SceneLoader and metric cache; resumable, skip-and-count)
     python -m real.navsim_bridge export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/trainval \
-        --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/trainval --metric-cache $NAVSIM_EXP_ROOT/metric_cache_train \
-        --scene-filter $F/navtrain.yaml --out exports/navtrain          # the same for navtest -> exports/navtest
-    #    then, in the project's environment: python pretrain.py --source navsim --navsim_root exports
+        --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/trainval --metric-cache $NAVSIM_EXP_ROOT/metric_cache_navtrain \
+        --scene-filter $F/navtrain.yaml --out $W/exports/navtrain    # the same for navtest -> $W/exports/navtest
+    #    then, in the project's environment: python pretrain.py --source navsim --navsim_root $W/exports
 
-    # 2. EMPlan in NAVSIM's own scripts (checkpoint: python evaluate.py --export emplan_navsim.pt, project env)
-    python -m real.navsim_bridge agent-yaml --out navsim_config               # prints the run_pdm_score.py lines
+    # 2. EMPlan in NAVSIM's own scripts (the planner: python evaluate.py --export $W/emplan_navsim.pt, project env)
+    python -m real.navsim_bridge agent-yaml --out $W/navsim_config --checkpoint $W/emplan_navsim.pt   # prints the
+                                                                                         # run_pdm_score.py lines
 
     # 3. NAVSIM's submission pickle, checked against the split (our planner, or plans npz: tokens, plans (N, 8, 3))
-    python -m real.navsim_bridge submission --checkpoint emplan_navsim.pt --split $F/navtest.yaml --out submission.pkl \
-        --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/test --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test \
+    python -m real.navsim_bridge submission --checkpoint $W/emplan_navsim.pt --split $F/navtest.yaml \
+        --out $W/submission.pkl --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/test \
+        --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test \
         --team-name EMPlan --authors "A. One, B. Two" --email a@b.c --institution X --country Y
 
 Export format: `<out>/<log_name>/<token>.npz` per token (np.load(f, allow_pickle=False) reads it), written
@@ -79,18 +82,25 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nuplan.common.actor_state.state_representation import StateSE2
-from nuplan.common.actor_state.tracked_objects_types import AGENT_TYPES
-from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+ENVIRONMENT = ("real.navsim_bridge runs inside NAVSIM v1.1's own environment: navsim and nuplan-devkit on "
+               "PYTHONPATH, numpy 1.23.4 (docs/navsim.md, 'The environment'); this Python lacks")
+try:
+    from nuplan.common.actor_state.state_representation import StateSE2
+    from nuplan.common.actor_state.tracked_objects_types import AGENT_TYPES
+    from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
-from navsim.agents.abstract_agent import AbstractAgent
-from navsim.common.dataclasses import AgentInput, Scene, SceneFilter, SensorConfig, Trajectory
-from navsim.common.dataloader import MetricCacheLoader, SceneLoader
-from navsim.evaluate.pdm_score import get_trajectory_as_array
-from navsim.planning.scenario_builder.navsim_scenario_utils import tracked_object_types
-from navsim.planning.simulation.planner.pdm_planner.utils.pdm_geometry_utils import (
-    convert_absolute_to_relative_se2_array,
-)
+    from navsim.agents.abstract_agent import AbstractAgent
+    from navsim.common.dataclasses import AgentInput, Scene, SceneFilter, SensorConfig, Trajectory
+    from navsim.common.dataloader import MetricCacheLoader, SceneLoader
+    from navsim.evaluate.pdm_score import get_trajectory_as_array
+    from navsim.planning.scenario_builder.navsim_scenario_utils import tracked_object_types
+    from navsim.planning.simulation.planner.pdm_planner.utils.pdm_geometry_utils import (
+        convert_absolute_to_relative_se2_array,
+    )
+except ImportError as _e:                     # the project's environment: one line naming the one this file needs
+    if __name__ == "__main__":
+        sys.exit(f"{ENVIRONMENT} {_e.name or _e}")
+    raise ImportError(f"{ENVIRONMENT} {_e.name or _e}") from None
 
 
 def _our_modules():
@@ -295,20 +305,23 @@ def save_npz(path: Path, arrays):
 
 
 def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, out, cameras=TRANSFUSER_CAMS,
-           image_hw=None, max_tokens=None) -> dict:
+           image_hw=None, max_tokens=None, filter_name="the scene filter") -> dict:
     """Write <out>/<log>/<token>.npz for every token of the filtered logs (module docstring). One log is in memory at
-    a time; tokens already in <out> are kept (a killed run continues). Returns the counts (also in summary.json)."""
+    a time; tokens already in <out> are kept (a killed run continues). Returns the counts (also in summary.json). A
+    filter that matches no token of the logs is a BridgeError naming it (filter_name) and the folder; nothing stays
+    written."""
     navsim_logs, out = Path(navsim_logs), Path(out)
     if not navsim_logs.is_dir():
         raise BridgeError(f"{navsim_logs}: no such folder of OpenScene logs (navsim_logs/<split>)")
     if not (Path(metric_cache) / "metadata").is_dir():
-        raise BridgeError(f"{metric_cache}: not a NAVSIM metric cache (no metadata/ folder); run run_metric_caching.py")
+        raise BridgeError(f"{metric_cache}: not a NAVSIM metric cache (no metadata/ folder); build it with run_metric_caching.py (docs/navsim.md)")
     if image_hw and tuple(cameras) != TRANSFUSER_CAMS:
         raise BridgeError("--image-hw stitches CAM_L0, CAM_F0, CAM_R0: keep --cameras at its default")
     if scene_filter.num_history_frames != 4 or scene_filter.num_future_frames < 10:
         raise BridgeError(f"scene filter with {scene_filter.num_history_frames} history / "
                           f"{scene_filter.num_future_frames} future frames: the export needs 4 / 10 (a split without "
                           "futures is for submissions only: use `submission`)")
+    new_out = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
         cache = MetricCacheLoader(Path(metric_cache))
@@ -319,10 +332,11 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
     if scene_filter.log_names is not None:
         logs = [p for p in logs if p.stem in set(scene_filter.log_names)]
     index_path = out / "index.tsv"
-    if not index_path.exists():
+    new_index = not index_path.exists()
+    if new_index:
         index_path.write_text("token\tlog_name\ttimestamp_us\n")
     indexed = {line.split("\t")[0] for line in index_path.read_text().splitlines()[1:]}
-    counts, skipped, done = Counter(), [], 0
+    counts, skipped, done, matched = Counter(), [], 0, 0
     with open(index_path, "a") as index:
         for log in tqdm(logs, desc="logs", unit="log"):
             try:                              # NAVSIM's own loader, one log at a time (bounded memory)
@@ -332,6 +346,7 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
                 counts["unreadable_log"] += 1
                 skipped.append((log.stem, "-", f"unreadable_log: {type(e).__name__}"))
                 continue
+            matched += len(loader.tokens)
             for token in tqdm(loader.tokens, desc=log.stem[:40], leave=False, unit="token"):
                 frames = loader.scene_frames_dicts[token]
                 now = frames[scene_filter.num_history_frames - 1]
@@ -364,6 +379,14 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
             del loader
             if max_tokens and done >= max_tokens:
                 break
+    if not matched:                           # nothing to export: leave nothing behind, say what matched nothing
+        if new_index:
+            index_path.unlink()
+        if new_out and not any(out.iterdir()):
+            out.rmdir()
+        unreadable = f" ({counts['unreadable_log']} of them unreadable)" if counts["unreadable_log"] else ""
+        raise BridgeError(f"{filter_name} matches no token of the {len(logs)} log(s) in {navsim_logs.resolve()}"
+                          f"{unreadable}; nothing was written")
     with open(out / "skipped.tsv", "w") as fh:
         fh.write("log_name\ttoken\treason\n" + "".join("\t".join(row) + "\n" for row in skipped))
     summary = dict(format=FORMAT, written=counts.pop("written", 0), resumed=counts.pop("resumed", 0),
@@ -556,18 +579,18 @@ def write_submission(path, tokens, plans, team_name, authors, email, institution
 # ------------------------------------------------------------------------------------------------ CLI
 SCORE_HINT = """score it before uploading (NAVSIM v1.1, needs the split's metric cache):
   python $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_pdm_score_from_submission.py train_test_split=navtest \\
-      submission_file_path={sub} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache output_dir=$NAVSIM_EXP_ROOT/emplan_sub
+      submission_file_path={sub} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_navtest output_dir=$NAVSIM_EXP_ROOT/emplan_sub
 (every metric-cache token must have a plan, or that script stops at its average row)"""
 
 HYDRA_HINT = """NAVSIM's scripts with this agent (this repository's root on PYTHONPATH):
   S=$NAVSIM_DEVKIT_ROOT/navsim/planning/script
   SP='hydra.searchpath=[pkg://navsim.planning.script.config.common,file://{folder}]'
-  python $S/run_pdm_score.py "$SP" agent=emplan_agent agent.checkpoint_path=emplan_navsim.pt worker=sequential \\
-      train_test_split=navtest experiment_name=emplan metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache
-  python $S/run_create_submission_pickle.py "$SP" agent=emplan_agent agent.checkpoint_path=emplan_navsim.pt \\
+  python $S/run_pdm_score.py "$SP" agent=emplan_agent agent.checkpoint_path={ckpt} worker=sequential \\
+      train_test_split=navtest experiment_name=emplan metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_navtest
+  python $S/run_create_submission_pickle.py "$SP" agent=emplan_agent agent.checkpoint_path={ckpt} \\
       train_test_split=navtest experiment_name=emplan_sub team_name=EMPlan "authors='A. One, B. Two'" \\
       email=a@b.c institution=X country=Y
-  (emplan_navsim.pt: python evaluate.py --export emplan_navsim.pt, in the project's environment)"""
+  ({ckpt}: python evaluate.py --export PATH, in the project's environment)"""
 
 
 def main(argv=None):
@@ -576,7 +599,7 @@ def main(argv=None):
     ex = sub.add_parser("export", help="logs + sensor blobs + metric cache -> per-token npz")
     ex.add_argument("--navsim-logs", required=True, help="navsim_logs/<split> folder of OpenScene log pickles")
     ex.add_argument("--sensor-blobs", required=True, help="sensor_blobs/<split> folder")
-    ex.add_argument("--metric-cache", required=True, help="NAVSIM metric cache folder (with metadata/)")
+    ex.add_argument("--metric-cache", required=True, help="NAVSIM metric cache folder of the split (with metadata/), e.g. $NAVSIM_EXP_ROOT/metric_cache_navtrain")
     ex.add_argument("--scene-filter", required=True, help="scene-filter YAML (navtrain.yaml: frame_interval 1)")
     ex.add_argument("--out", required=True, help="output folder")
     ex.add_argument("--cameras", default=",".join(TRANSFUSER_CAMS), help="blobs of the current frame that must exist "
@@ -596,14 +619,17 @@ def main(argv=None):
         sm.add_argument(f"--{name}", required=True)
     ay = sub.add_parser("agent-yaml", help="write agent/emplan_agent.yaml for NAVSIM's hydra scripts")
     ay.add_argument("--out", required=True, help="hydra search-path folder")
+    ay.add_argument("--checkpoint", default="emplan_navsim.pt", help="the planner export the printed lines name "
+                    "(python evaluate.py --export PATH)")
     a = ap.parse_args(argv)
     try:
         if a.cmd == "export":
             s = export(a.navsim_logs, a.sensor_blobs, a.metric_cache, load_scene_filter(a.scene_filter), a.out,
-                       [c for c in a.cameras.split(",") if c], a.image_hw, a.max_tokens)
+                       [c for c in a.cameras.split(",") if c], a.image_hw, a.max_tokens,
+                       filter_name=f"scene filter {Path(a.scene_filter).resolve()}")
             skipped = ", ".join(f"{k} {v}" for k, v in s["skipped"].items()) or "none"
             print(f"export: {s['written']} written, {s['resumed']} already there, skipped {sum(s['skipped'].values())}"
-                  f" ({skipped}) -> {a.out}/skipped.tsv")
+                  f" ({skipped}) -> {Path(a.out).resolve()} (skipped.tsv)")
         elif a.cmd == "submission":
             if a.checkpoint:
                 if not (a.navsim_logs and a.sensor_blobs):
@@ -613,9 +639,10 @@ def main(argv=None):
                 tokens, plans = read_plans(a.plans)
             path = write_submission(a.out, tokens, plans, a.team_name, a.authors, a.email, a.institution, a.country,
                                     split_tokens(a.split, a.navsim_logs))
-            print(f"submission: {len(tokens)} plans -> {path}\n" + SCORE_HINT.format(sub=path))
+            print(f"submission: {len(tokens)} plans -> {path.resolve()}\n" + SCORE_HINT.format(sub=path.resolve()))
         else:
-            print(f"wrote {write_agent_yaml(a.out)}\n" + HYDRA_HINT.format(folder=Path(a.out).resolve()))
+            print(f"wrote {write_agent_yaml(a.out).resolve()}\n" +
+                  HYDRA_HINT.format(folder=Path(a.out).resolve(), ckpt=Path(a.checkpoint).resolve()))
     except (BridgeError, FileNotFoundError) as e:
         sys.exit(f"navsim_bridge {a.cmd}: {e}")
 

@@ -4,8 +4,18 @@ small export fixture tests/fixtures/navsim_export/.
 Three steps, two environments (plain JSON / npz and a weights-only torch file between them, never pickles):
 
     python tests/navsim_v11_check.py make --work /tmp/nv          # project env: synthetic scenes, planner, our scores
-    PYTHONPATH=$NAVSIM:$NUPLAN:. $NAVSIM_PY tests/navsim_v11_check.py navsim --work /tmp/nv   # NAVSIM v1.1 env
-    python tests/navsim_v11_check.py fixture --work /tmp/nv       # project env: compare, write the fixtures
+    source $NV/env.sh && $NV/venv/bin/python tests/navsim_v11_check.py navsim --work /tmp/nv   # NAVSIM v1.1 env
+    python tests/navsim_v11_check.py fixture --work /tmp/nv       # project env: compare; --write-fixtures replaces
+                                                                  # the committed ones
+
+The `navsim` step runs in a NAVSIM v1.1 environment (docs/navsim.md builds one in $NV) and needs, and refuses to run
+without:
+    PYTHONPATH           NAVSIM's and nuplan-devkit's source folders (this repository is added by the step itself)
+    NAVSIM_DEVKIT_ROOT   NAVSIM's source folder (its hydra configs and scripts)
+    NAVSIM_COMMIT        the NAVSIM commit of those sources (3e8291b...: tag v1.1's code), recorded in the fixture
+    NUPLAN_COMMIT        the nuplan-devkit commit (ce3c323...: tag nuplan-devkit-v1.2), recorded in the fixture
+`fixture` compares everything and writes the fixtures into --work; with --write-fixtures it replaces the committed
+tests/fixtures/navsim_v11_check.json and tests/fixtures/navsim_export/ too.
 
 `make` builds a tiny synthetic cache (data.build_cache), trains a tiny camera EMPlan for 20 Stage I epochs and writes
 its planner export (evaluate.export_agent, what `python evaluate.py --export` writes), takes the 20 test scenes and
@@ -44,6 +54,8 @@ LOG_SCENES = 5                    # scenes per synthetic log (14 frames each, ba
 CAMS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 STRIP_CAMS = ("CAM_L0", "CAM_F0", "CAM_R0")      # TransFuser's strip: 1088 | 1920 | 1088 columns of rows 28:-28
 SPLIT = "synthetic"                               # the scene filter's name: exports/<SPLIT>/ for real.py
+MAP_LOCATION = "us-nv-las-vegas-strip"            # a map name NAVSIM's map code accepts (nuPlan's Las Vegas)
+NAVSIM_VARIABLES = ("PYTHONPATH", "NAVSIM_DEVKIT_ROOT", "NAVSIM_COMMIT", "NUPLAN_COMMIT")
 TINY = ["--data.anchor_pool", "64",
         "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "20", "--data.anchor_sizes", "256",
         "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
@@ -262,7 +274,7 @@ def openscene_frames(sc, log_name, n, t0_us):
             "log_token": f"{log_name}_token",
             "scene_name": f"log-0001-scene-{n:04d}",
             "scene_token": f"scene_{sc['token']}",
-            "map_location": "las_vegas",
+            "map_location": MAP_LOCATION,
             "roadblock_ids": ["rb_0", "rb_1"],
             "vehicle_name": "synthetic",
             "can_bus": can_bus,
@@ -318,6 +330,10 @@ def csv_scores(folder):
 
 
 def navsim_step(work: Path):
+    missing = [v for v in NAVSIM_VARIABLES if not os.environ.get(v)]
+    if missing:
+        sys.exit(f"navsim_v11_check navsim: set {', '.join(missing)} (the module docstring says what each is); "
+                 "nothing was run")
     import dataclasses
     import cv2
     import hydra
@@ -620,7 +636,7 @@ def worst(rows):
     return {k: max(r[k] for r in rows) for k in rows[0]} if rows else {}
 
 
-def fixture(work: Path):
+def fixture(work: Path, write=False):
     sys.path.insert(0, str(REPO))
     import io
     import data
@@ -703,9 +719,11 @@ def fixture(work: Path):
         yaml_check[name] = all(mine[k] == f[k] for k in ("num_history_frames", "num_future_frames", "frame_interval",
                                                           "has_route", "max_scenes")) and lists == f["sha1"]
     nv["scene_filters_read_by_real_py"] = yaml_check
-    # the committed export fixture: the first EXPORT_TOKENS tokens, compressed, their sensor blobs left out
-    shutil.rmtree(EXPORT_FIXTURE, ignore_errors=True)
-    src, dst = Path(nv["export"]["root"]) / SPLIT, EXPORT_FIXTURE / SPLIT
+    # the export fixture: the first EXPORT_TOKENS tokens, compressed, their sensor blobs left out; into --work, and
+    # over the committed one only when asked
+    fixture_file, export_fixture = (FIXTURE, EXPORT_FIXTURE) if write else (work / FIXTURE.name, work / "navsim_export")
+    shutil.rmtree(export_fixture, ignore_errors=True)
+    src, dst = Path(nv["export"]["root"]) / SPLIT, export_fixture / SPLIT
     keep = [ln.split("\t") for ln in (src / "index.tsv").read_text().splitlines()[1:]][:EXPORT_TOKENS]
     for token, log_name, _ in keep:
         (dst / log_name).mkdir(parents=True, exist_ok=True)
@@ -733,10 +751,10 @@ def fixture(work: Path):
                                    for k, v in nv["scene_filters"].items()},
               pdm_score=dict(seconds=nv["pdm_score"]["seconds"],
                              observation_frames=nv["pdm_score"]["observation_frames"]))
-    FIXTURE.write_text(json.dumps(fx, separators=(",", ":")))
+    fixture_file.write_text(json.dumps(fx, separators=(",", ":")))
     g = fx["agreement"]["global_frame"]
-    print(f"fixture: {FIXTURE} ({FIXTURE.stat().st_size / 1e3:.0f} kB), {EXPORT_FIXTURE} "
-          f"({sum(p.stat().st_size for p in EXPORT_FIXTURE.rglob('*') if p.is_file()) / 1e3:.0f} kB); {g['n']} "
+    print(f"fixture: {fixture_file} ({fixture_file.stat().st_size / 1e3:.0f} kB), {export_fixture} "
+          f"({sum(p.stat().st_size for p in export_fixture.rglob('*') if p.is_file()) / 1e3:.0f} kB); {g['n']} "
           f"candidates, discrete exact {g['discrete_exact']}, max |d| {g['max_abs_diff']}; export read back "
           f"{nv['export']['read']}, agent {fx['agent']}")
 
@@ -745,6 +763,10 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("step", choices=("make", "navsim", "fixture"))
     ap.add_argument("--work", default="/tmp/navsim_v11_check", help="scratch folder shared by the three steps")
+    ap.add_argument("--write-fixtures", action="store_true", help="fixture step: also replace the committed fixtures")
     a = ap.parse_args()
     Path(a.work).mkdir(parents=True, exist_ok=True)
-    {"make": make, "navsim": navsim_step, "fixture": fixture}[a.step](Path(a.work))
+    if a.step == "fixture":
+        fixture(Path(a.work), write=a.write_fixtures)
+    else:
+        {"make": make, "navsim": navsim_step}[a.step](Path(a.work))

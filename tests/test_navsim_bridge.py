@@ -1,15 +1,17 @@
 """NAVSIM v1.1 bridge: the recorded in-environment run (tests/fixtures/navsim_v11_check.json and the export fixture
 tests/fixtures/navsim_export/, written by tests/navsim_v11_check.py) checked without NAVSIM, the planner export of
-`evaluate.py --export`, the rules that keep navsim_bridge.py runnable under NAVSIM's pins, and, where NAVSIM v1.1 is
-importable, the bridge's own checks live.
+`evaluate.py --export`, the rules that keep real/navsim_bridge.py runnable under NAVSIM's pins, and, inside a NAVSIM
+v1.1 environment, the live path: synthetic OpenScene logs, NAVSIM's SceneLoader and pdm_score, the export, and
+EMPlanAgent in NAVSIM's agent interface, each against our side.
 
-    python -m pytest -q tests/test_navsim_bridge.py                     # project env: the fixture checks
-    PYTHONPATH=$NAVSIM:$NUPLAN $NAVSIM_PY -m pytest -q tests/test_navsim_bridge.py -k live   # NAVSIM env
+    python -m pytest -q tests/test_navsim_bridge.py                                  # project env (live: skipped)
+    source $NV/env.sh && $NV/venv/bin/python -m pytest -q tests/test_navsim_bridge.py   # NAVSIM env (docs/navsim.md)
 """
 import ast
 import importlib.util
 import json
 import pickle
+import subprocess
 import sys
 from pathlib import Path
 
@@ -22,8 +24,9 @@ sys.path.insert(0, str(REPO / "tests"))
 import navsim_v11_check as check  # noqa: E402
 
 HAS_NAVSIM = importlib.util.find_spec("navsim") is not None and importlib.util.find_spec("nuplan") is not None
-needs_navsim = pytest.mark.skipif(not HAS_NAVSIM, reason="NAVSIM v1.1 + nuplan-devkit not importable (they need their "
-                                  "own environment: docs/navsim.md)")
+LIVE = "source $NV/env.sh && $NV/venv/bin/python -m pytest -q tests/test_navsim_bridge.py"
+needs_navsim = pytest.mark.skipif(not HAS_NAVSIM, reason="NAVSIM v1.1 + nuplan-devkit not importable here: build their "
+                                  f"environment as docs/navsim.md says, then run `{LIVE}`")
 needs_project = pytest.mark.skipif(HAS_NAVSIM, reason="the project's environment (numpy 2, torch 2.13) only")
 
 
@@ -123,7 +126,7 @@ def test_export_fixture_reads_back_to_navsim_scores(fx, tmp_path):
                     np.testing.assert_array_equal(have[k], navsim[k], err_msg=f"{s.token} {k}")
                 else:
                     np.testing.assert_allclose(have[k], navsim[k], atol=1e-6, rtol=0, err_msg=f"{s.token} {k}")
-        assert s.bev.shape == tuple(cfg.bev_hw) and s.family == "navsim-las_vegas"
+        assert s.bev.shape == tuple(cfg.bev_hw) and s.family.startswith("navsim-")
 
 
 def imports(path):
@@ -156,6 +159,58 @@ def test_bridge_runs_under_navsims_pins():
     assert not [p.name for p in files if "navsim_bridge" in {a for n in ast.walk(ast.parse(p.read_text()))
                                                              if isinstance(n, ast.ImportFrom) for a in
                                                              [n.module or ""] + [x.name for x in n.names]}]
+
+
+def python39():
+    """A Python 3.9 interpreter (NAVSIM v1.1's), on PATH or in pyenv's folder; None if there is none."""
+    import glob
+    import shutil
+    found = [shutil.which("python3.9")] + sorted(glob.glob(str(Path.home() / ".pyenv/versions/3.9*/bin/python3.9")))
+    for exe in filter(None, found):
+        if subprocess.run([exe, "-c", "import sys; assert sys.version_info[:2] == (3, 9)"],
+                          capture_output=True).returncode == 0:
+            return exe
+    return None
+
+
+def runtime_annotations_39(path):
+    """Annotations Python 3.9 evaluates at import and cannot: `X | Y` and builtin generics such as list[int], in a file
+    without `from __future__ import annotations`."""
+    tree = ast.parse(Path(path).read_text())
+    if any(isinstance(n, ast.ImportFrom) and n.module == "__future__" and any(a.name == "annotations" for a in n.names)
+           for n in tree.body):
+        return []
+    notes = [n.annotation for n in ast.walk(tree) if isinstance(n, (ast.arg, ast.AnnAssign)) and n.annotation]
+    notes += [n.returns for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.returns]
+    bad = []
+    for note in notes:
+        for n in ast.walk(note):
+            if isinstance(n, ast.BinOp) and isinstance(n.op, ast.BitOr):
+                bad.append(f"{path.name}:{n.lineno} X | Y")
+            if isinstance(n, ast.Subscript) and isinstance(n.value, ast.Name) and \
+                    n.value.id in ("list", "dict", "tuple", "set", "frozenset", "type"):
+                bad.append(f"{path.name}:{n.lineno} {n.value.id}[...]")
+    return bad
+
+
+def test_bridge_compiles_and_imports_under_python_39(tmp_path):
+    """Everything of ours the bridge loads compiles under a real Python 3.9, config.py imports there and builds a
+    config, and no annotation needs a newer Python at import. (torch and NAVSIM are not installed for 3.9 here, so
+    model.py and the bridge are compiled, not imported; inside a NAVSIM environment test_live_* import them.)"""
+    exe = python39()
+    if exe is None:
+        pytest.skip("no Python 3.9 interpreter (pyenv install 3.9 or a NAVSIM environment provides one)")
+    files = [REPO / "config.py", REPO / "model.py", REPO / "real" / "__init__.py", REPO / "real" / "navsim_bridge.py"]
+    code = ("import sys; [compile(open(f).read(), f, 'exec') for f in sys.argv[1:]]; "
+            "sys.path.insert(0, {repo!r}); import config, dataclasses; "
+            "C = dataclasses.make_dataclass('C', [('x', int, config.arg(1, 'x', lo=0))]); "
+            "assert config.parse_config(C, ['--x', '3']).x == 3").format(repo=str(REPO))
+    done = subprocess.run([exe, "-c", code, *map(str, files)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert [b for f in files for b in runtime_annotations_39(f)] == []
+    (tmp_path / "new.py").write_text("def f(x: int | None) -> list[int]:\n    return [x]\n")   # 3.9 fails at import
+    assert runtime_annotations_39(tmp_path / "new.py") == ["new.py:1 X | Y", "new.py:1 list[...]"]
+    assert subprocess.run([exe, str(tmp_path / "new.py")], capture_output=True).returncode != 0
 
 
 @needs_project
@@ -229,3 +284,123 @@ def test_live_agent_refuses_bad_checkpoints(fx, tmp_path):
                tmp_path / "bev.pt")
     with pytest.raises(nb.BridgeError, match="privileged"):
         nb.EMPlanAgent(str(tmp_path / "bev.pt"))
+
+
+def assert_scores_equal(have, want, where):
+    """Discrete sub-scores exactly, EP and the score within 1e-6 (the spec's tolerance)."""
+    for k in check.KEYS:
+        if k in check.DISCRETE:
+            np.testing.assert_array_equal(have[k], want[k], err_msg=f"{where} {k}")
+        else:
+            np.testing.assert_allclose(have[k], want[k], atol=1e-6, rtol=0, err_msg=f"{where} {k}")
+
+
+@needs_navsim
+def test_live_logs_export_agent_and_pdm_score(fx, tmp_path):
+    """Inside NAVSIM v1.1, on one synthetic OpenScene log of five recorded scenes (map "us-nv-las-vegas-strip", a
+    random camera strip each): NAVSIM's SceneLoader reads every token; NAVSIM's pdm_score on real NAVSIM metric caches
+    agrees with our scorer on every candidate (the human, constant velocity, 32 anchors); `export` -> real/logs.py
+    gives scenes that our scorer scores the same, with the strip exact; EMPlanAgent, built from what `python
+    evaluate.py --export` writes and run through NAVSIM's agent interface on the log's camera blobs, plans what our
+    network plans on the same strip, and pdm_score of its plan agrees with our scorer."""
+    import cv2
+    import torch
+    import navsim
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+    from navsim.common.dataclasses import SceneFilter, Trajectory
+    from navsim.common.dataloader import MetricCacheLoader, SceneLoader
+    from navsim.evaluate.pdm_score import pdm_score
+    import common
+    import data
+    import evaluate
+    import pretrain
+    import scorer
+    from real import logs as real
+    from real import navsim_bridge as nb
+    torch.set_num_threads(1)
+    scenes, anchors = [dict(sc) for sc in fx["scenes"][:check.LOG_SCENES]], np.asarray(fx["anchors"])
+    tokens, rng = [sc["token"] for sc in scenes], np.random.default_rng(0)
+    strips = {}
+    for sc in scenes:                                            # the current frame's L0, F0, R0 blobs of each scene
+        strips[sc["token"]] = rng.integers(0, 256, (64, 256, 3), dtype=np.uint8)
+        sc["blobs"] = {cam: f"blobs/{sc['token']}/{cam}.png" for cam in check.STRIP_CAMS}
+        for cam, img in zip(check.STRIP_CAMS, check.blow_up(strips[sc["token"]])):
+            (tmp_path / sc["blobs"][cam]).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(tmp_path / sc["blobs"][cam]), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    logs, blobs = tmp_path / "navsim_logs" / check.SPLIT, tmp_path / "sensor_blobs" / check.SPLIT
+    jpeg = cv2.imencode(".jpg", np.full((1080, 1920, 3), 90, np.uint8))[1].tobytes()
+    names = check.write_logs(scenes, logs, blobs, jpeg, tmp_path)
+    assert pickle.loads((logs / f"{names[0]}.pkl").read_bytes())[0]["map_location"] == "us-nv-las-vegas-strip"
+    filt = SceneFilter(num_history_frames=4, num_future_frames=10, frame_interval=None, has_route=True)
+    loader = SceneLoader(logs, blobs, filt)
+    assert sorted(loader.tokens) == sorted(tokens)
+
+    # NAVSIM's pdm_score on NAVSIM metric caches against our scorer, every candidate
+    cache_dir, paths = tmp_path / "metric_cache", []
+    for sc in scenes:
+        scene = nb.scene_without_map(loader, sc["token"])
+        path = cache_dir / scene.scene_metadata.log_name / "unknown" / sc["token"] / "metric_cache.pkl"
+        check.navsim_metric_cache(scene, sc, path).dump()
+        paths.append(str(path))
+    (cache_dir / "metadata").mkdir()
+    (cache_dir / "metadata" / "metric_cache_metadata_node_0.csv").write_text("file_name\n" + "\n".join(paths) + "\n")
+    devkit = Path(navsim.__file__).resolve().parents[1]
+    cfg = OmegaConf.load(devkit / "navsim/planning/script/config/pdm_scoring/default_scoring_parameters.yaml")
+    simulator, pdm_scorer, mc_loader = instantiate(cfg.simulator), instantiate(cfg.scorer), MetricCacheLoader(cache_dir)
+
+    def navsim_scores(token, trajectories):
+        rows = [list(map(float, __import__("dataclasses").astuple(pdm_score(
+            mc_loader.get_from_token(token), Trajectory(np.asarray(t)), simulator.proposal_sampling, simulator,
+            pdm_scorer)))) for t in trajectories]
+        return {k: [r[i] for r in rows] for i, k in enumerate(check.KEYS)}
+    theirs = {}
+    for sc in scenes:
+        cands = check.candidates(sc, anchors)
+        theirs[sc["token"]] = navsim_scores(sc["token"], cands)
+        assert_scores_equal(check.results_dict(scorer.score(check.scene_cache(sc), cands)), theirs[sc["token"]],
+                            sc["token"])
+        assert_scores_equal(theirs[sc["token"]], sc["navsim"], f"{sc['token']} (recorded)")
+
+    # the export, read back with real/logs.py: the same scenes, the same scores, the strip exact
+    filter_yaml = tmp_path / f"{check.SPLIT}.yaml"
+    filter_yaml.write_text("num_history_frames: 4\nnum_future_frames: 10\nframe_interval: null\nhas_route: true\n"
+                           "tokens:\n" + "".join(f"  - '{t}'\n" for t in tokens))
+    summary = nb.export(logs, blobs, cache_dir, nb.load_scene_filter(filter_yaml), tmp_path / "exports" / check.SPLIT)
+    assert (summary["written"], summary["skipped"]) == (len(scenes), {})
+    none = tmp_path / "none.yaml"                                  # a filter that matches no token: an error, no folder
+    none.write_text("num_history_frames: 4\nnum_future_frames: 10\nframe_interval: null\ntokens:\n  - 'nope'\n")
+    with pytest.raises(nb.BridgeError, match=f"the scene filter {none} matches no token of the 1 log.s. in {logs}"):
+        nb.export(logs, blobs, cache_dir, nb.load_scene_filter(none), tmp_path / "nothing",
+                  filter_name=f"the scene filter {none}")
+    assert not (tmp_path / "nothing").exists()
+    got = real.load_source("navsim", tmp_path / "exports", check.SPLIT, data.DataConfig(image_hw=(64, 256)),
+                           scene_filter=filter_yaml, sensor_root=blobs)
+    assert sorted(s.token for s in got) == sorted(tokens)
+    by_token = {sc["token"]: sc for sc in scenes}
+    for s in got:
+        np.testing.assert_array_equal(s.camera, strips[s.token])
+        assert_scores_equal(check.results_dict(scorer.score(s.metric_cache, check.candidates(by_token[s.token],
+                                                                                             anchors))),
+                            theirs[s.token], f"{s.token} (export)")
+
+    # EMPlanAgent from `python evaluate.py --export` in NAVSIM's agent interface, against our network on the strip
+    flags = ["--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1", "--model.d_ffn", "64",
+             "--model.cnn_channels", "8", "16", "16", "32", "--model.n_anchors", str(len(anchors))]
+    run = pretrain.parse(flags)
+    torch.manual_seed(0)
+    net = pretrain.model_lib.build_model(run.model, torch.as_tensor(anchors).float()).eval()
+    common.save_checkpoint(tmp_path / "ck" / "pretrain.pt", "pretrain", net, torch.optim.AdamW(net.parameters()), 1,
+                           torch.as_tensor(anchors).float(), run, [])
+    evaluate.main(["--ckpt_dir", str(tmp_path / "ck"), "--export", str(tmp_path / "emplan_navsim.pt")])
+    agent = nb.EMPlanAgent(str(tmp_path / "emplan_navsim.pt"))
+    agent.initialize()
+    with_cams = SceneLoader(logs, blobs, filt, agent.get_sensor_config())
+    for sc in scenes:
+        plan = agent.compute_trajectory(with_cams.get_agent_input_from_token(sc["token"])).poses
+        status = torch.tensor(np.r_[sc["command"], sc["ego"][3:7]], dtype=torch.float32)[None]
+        camera = torch.from_numpy(strips[sc["token"]]).permute(2, 0, 1).float()[None] / 255.0
+        ours = net.plan({"camera": camera, "status": status})[0].numpy()
+        assert np.abs(plan - ours).max() < 1e-4, sc["token"]
+        assert_scores_equal(check.results_dict(scorer.score(check.scene_cache(sc), plan[None].astype(np.float64))),
+                            navsim_scores(sc["token"], [plan]), f"{sc['token']} (agent)")
