@@ -8,6 +8,7 @@ running a model over a split (`predict`); opening a run's dataset cache to read 
 both stages share (`run_stage`). The training loops themselves, with their
 `loss.backward()` and `optimizer.step()`, stay in the stage files.
 """
+import atexit
 import csv
 import io
 import json
@@ -81,7 +82,7 @@ def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, d
             "rng": rng, "anchors": None if anchors is None else torch.as_tensor(anchors),
             "config": to_dict(cfg), "history": history, **extra}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = f"{path}.tmp"
+    tmp = f"{path}.{os.getpid()}.tmp"                                          # per process: two runs never share it
     try:
         with open(tmp, "wb") as fh:
             torch.save(ckpt, fh)
@@ -213,9 +214,74 @@ def is_run_file(path) -> bool:
     return isinstance(obj, list)
 
 
-def check_run_paths(cfg):
+def check_outputs(outputs, inputs):
+    """The one rule for what a run writes, checked before any work: no output (flag -> path) is one of the run's
+    inputs (flag -> path), nor a file inside an input folder, nor anything inside a dataset cache folder (only its
+    builder writes there)."""
+    for oflag, out in outputs.items():
+        if not out:
+            continue
+        o = Path(os.path.abspath(out))
+        for iflag, inp in inputs.items():
+            i = Path(os.path.abspath(inp)) if inp else None
+            if i is not None and (o == i or i in o.parents):
+                where = "is" if o == i else "is inside"
+                raise SystemExit(f"{oflag} {out} {where} {iflag} {inp}, an input of this run; nothing was changed: "
+                                 f"choose another {oflag}")
+        cache = next((p for p in (o, *o.parents) if p.is_dir() and data.is_cache(p)), None)
+        if cache is not None:
+            raise SystemExit(f"{oflag} {out} is inside the dataset cache {cache}, which only its builder writes; "
+                             f"nothing was changed: choose another {oflag}")
+
+
+CLAIMED = []  # the locks this process holds (released when its run ends: run_stage, or at exit)
+
+
+def release_claims():
+    """Remove the locks this process took."""
+    while CLAIMED:
+        lock = CLAIMED.pop()
+        try:
+            if lock.read_text() == str(os.getpid()):
+                lock.unlink()
+        except OSError:
+            pass
+
+
+atexit.register(release_claims)
+
+
+def claim(path):
+    """Hold <path>.lock (this process's pid) until the run ends, so that a second run writing the same file stops at
+    once with one line naming the first; a lock whose process is gone is taken over."""
+    lock = Path(f"{path}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and data.alive(pid):
+                raise SystemExit(f"{path} is being written by another run (pid {pid}); nothing was changed: wait for "
+                                 "it to end, or choose another path") from None
+            lock.unlink(missing_ok=True)                                     # stale: its run is gone
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(str(os.getpid()))
+        CLAIMED.append(lock)
+        return lock
+    raise SystemExit(f"{lock}: cannot take the lock of {path}; remove it if no run writes {path}")
+
+
+def check_run_paths(cfg, inputs):
     """Before any work (rank 0): --out names a file that is absent or one of our checkpoints, --run_dir a folder
-    whose config.json / log.json / log.csv are absent or ours; both writable. A user's file is never overwritten."""
+    whose config.json / log.json / log.csv are absent or ours; both writable, neither one of the run's inputs (flag ->
+    path) nor inside a cache (check_outputs). A user's file is never overwritten. Then --out is claimed for the run
+    (claim): a second run on it stops at once."""
+    check_outputs({"--out": cfg.out, "--run_dir": cfg.run_dir}, inputs)
     check_target_file(cfg.out, "--out")
     if Path(cfg.out).exists() and not is_checkpoint(cfg.out):
         raise SystemExit(f"--out {cfg.out} exists and is not a checkpoint of ours; nothing was changed: choose "
@@ -228,6 +294,7 @@ def check_run_paths(cfg):
             raise SystemExit(f"--run_dir {run} holds a {name} that is not one of our run logs; nothing was changed: "
                              "choose another --run_dir")
     check_writable(run, flag="--run_dir")
+    claim(cfg.out)
 
 
 def check_finite(terms, where, ckpt_path):
@@ -331,6 +398,7 @@ def run_stage(train, cfg):
     try:
         train(cfg, rank, world, device)
     finally:
+        release_claims()
         for s, h in handlers.items():
             signal.signal(s, h)
         STOP["signal"] = 0
@@ -352,8 +420,9 @@ def default_run_dir(out):
 def write_text(path, text):
     """Atomic text file (temporary file, then rename): a kill never leaves half a log."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(f"{path}.tmp").write_text(text)
-    os.replace(f"{path}.tmp", path)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    Path(tmp).write_text(text)
+    os.replace(tmp, path)
 
 
 def markdown(header, rows):

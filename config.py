@@ -84,14 +84,19 @@ def flatten(d, prefix=""):
 
 
 def set_field(cfg, key, value):
-    """cfg.<dotted key> = value (a list becomes a tuple where the field holds a tuple)."""
+    """cfg.<dotted key> = value (a list becomes a tuple where the field holds a tuple). Only dataclass fields are
+    set: a key naming no field (or a method), a group that is not one, or a group given as a value is a ConfigError."""
     *path, name = key.split(".")
-    obj = cfg
+    obj, where = cfg, ""
     for p in path:
-        obj = getattr(obj, p)
-    if not hasattr(obj, name):
+        if p not in {f.name for f in fields(obj)} or not is_dataclass(getattr(obj, p)):
+            raise ConfigError(f"unknown group {where}{p} (in {key})")
+        obj, where = getattr(obj, p), f"{where}{p}."
+    if name not in {f.name for f in fields(obj)}:
         raise ConfigError(f"unknown field {key}")
     old = getattr(obj, name)
+    if is_dataclass(old):
+        raise ConfigError(f"{key} is a group of fields: give it as an object of them, not {value!r}")
     setattr(obj, name, tuple(value) if isinstance(old, tuple) and isinstance(value, (list, tuple)) else value)
 
 
@@ -210,11 +215,14 @@ def flag_names(cls):
     return [a.dest for a in p._actions if a.dest != "help"]
 
 
-def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None):
+def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None, outputs=()):
     """The script's config from the command line (see the module docstring for the order of precedence).
     presets: {name: {dotted field: value}}, the first one is the default; recipes: {name: {dotted field: value}}
     for a `recipe` field of `cls` (its choices); base: a nested dict of values the script supplies (e.g. the data
-    and model config of a Stage I checkpoint). Returns an instance of `cls`."""
+    and model config of a Stage I checkpoint); outputs: the fields naming what the run writes (e.g. out, run_dir),
+    which a --config replay never takes from its file: a replay writes where its flags say or at the defaults, and
+    an output file that exists there is refused unless given as a flag (or --resume). Returns an instance of
+    `cls`."""
     presets, recipes = presets or {}, recipes or {}
     p = _Parser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
                 usage="%(prog)s [--preset NAME] [--config FILE] [--field value ...] (fields below)" if presets else
@@ -239,7 +247,7 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None
             if not isinstance(saved, dict):
                 raise ConfigError(f"--config {path}: not a config.json (it holds a {type(saved).__name__}, not an "
                                   "object of fields)")
-            overlays.append(flatten(saved))
+            overlays.append({k: v for k, v in flatten(saved).items() if k not in outputs})   # never its paths
         if recipes:                                   # the recipe's values: after the preset, before the base
             name = args.get("recipe") or saved.get("recipe") or (base or {}).get("recipe") or cfg.recipe
             if name not in recipes:
@@ -247,8 +255,16 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None
             overlays.insert(1, recipes[name])
         for overlay in overlays + [args]:
             for k, v in overlay.items():
-                set_field(cfg, k, v)
+                try:
+                    set_field(cfg, k, v)
+                except ConfigError as e:
+                    raise ConfigError(f"--config {path}: {e}" if path and overlay is overlays[-1] else str(e)) from None
         check_config(cfg)
+        for k in outputs if path and not args.get("resume") else ():          # a replay over a finished run
+            value = getattr(cfg, k)
+            if k not in args and isinstance(value, str) and value and Path(value).is_file():
+                raise ConfigError(f"--config {path} replays a run, and --{k} {value} exists; nothing was changed: "
+                                  f"pass --{k} (a new path, or this one to write over it) or --resume")
     except ConfigError as e:
         p.error(str(e))
     return cfg

@@ -53,7 +53,7 @@ class DataConfig:
     n_train: int = arg(1200, "training scenes (sized for the 3-min build on 2 cores; navtrain: 103k)", lo=1)
     n_val: int = arg(100, "validation scenes", lo=1)
     n_test: int = arg(400, "test scenes (NAVSIM navtest has 12k)", lo=1)
-    seed: int = arg(0, "master seed; splits use disjoint seed streams")
+    seed: int = arg(0, "master seed; splits use disjoint seed streams", lo=0)
     image_hw: Tuple[int, int] = arg((64, 256), "stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)", lo=8)
     bev_hw: Tuple[int, int] = arg((64, 128), "BEV rows (forward) x cols (left); TransFuser: 128 x 256", lo=8)
     bev_res: float = arg(0.5, "m per BEV pixel (TransFuser: 0.25)", positive=True)
@@ -63,7 +63,8 @@ class DataConfig:
                               "seed stream (drawn without cameras or scoring; the same pool for every N); 0 = the "
                               "paper's k-means over the training split's experts (real logs always use their own "
                               "training experts)", lo=0)
-    heading_scale: float = arg(1.0, "k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE", lo=0.0)
+    heading_scale: float = arg(1.0, "k-means feature = (x, y, heading * scale); 1.0 = raw radians, as WoTE",
+                               positive=True)
     ep_mode: str = arg("pairwise", "EP of each anchor normalised by PDM-Closed, as NAVSIM scores a token",
                        choices=("pairwise", "batch"))
     metric: str = arg("v1.1", "the score of the anchor targets S*_sim: v1.1 PDMS (the paper's) | v2 EPDMS sub-scores "
@@ -281,7 +282,7 @@ def _read(path, root_meta=None):
 
 def _write(path, meta, **arrays):
     """One npz file with its meta, written atomically (temporary file, then rename)."""
-    tmp = Path(str(path) + ".tmp.npz")
+    tmp = Path(f"{path}.{os.getpid()}.tmp.npz")                             # per process: two writers never share it
     np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
     os.replace(tmp, path)
 
@@ -403,6 +404,29 @@ def remove_ours(folder, marker):
     folder.rmdir()
 
 
+def alive(pid) -> bool:
+    """Whether a process of this pid runs (and is not a zombie)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def builder_pid(folder) -> int:
+    """The pid of the build of ours that holds <root>.building (its marker), if that process still runs; else 0."""
+    try:
+        pid = int(json.loads((Path(folder) / BUILDING).read_text()).get("pid", 0))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return 0
+    return pid if pid != os.getpid() and alive(pid) else 0
+
+
 class CacheWriter:
     """The one writer of every cache (synthetic or converted from logs). It builds in <root>.building and swaps the
     result in at `close()`, so a failing or killed build leaves `root` as it was. Only folders that are provably
@@ -427,12 +451,19 @@ class CacheWriter:
         self.final, self.config, self.shard_size = Path(root), config, shard_size
         self.dir, self.old = side_folders(root)
         check_replaceable(root)
+        if builder_pid(self.dir):                                         # two builds of one root: the second stops
+            raise CacheError(f"{self.dir} is being written by another build (pid {builder_pid(self.dir)}); nothing "
+                             f"was changed: wait for it to end, or choose another --data.root")
         self.buf, self.n_shards, self.targets, self.closed = {}, {}, {}, False
         self.resume, self.done = resume, {}
         if resume is not None and self._reopen():
             return
         remove_ours(self.dir, BUILDING)                                    # an interrupted build of ours
-        self.dir.mkdir(parents=True)
+        try:
+            self.dir.mkdir(parents=True)
+        except FileExistsError:                                            # another build started this instant
+            raise CacheError(f"{self.dir} was just created by another build; nothing was changed: wait for it to "
+                             "end, or choose another --data.root") from None
         mark = {"pid": os.getpid(), "started": time.time()}
         (self.dir / BUILDING).write_text(json.dumps(mark if resume is None else
                                                        dict(mark, config=config, resume=resume)))
@@ -587,6 +618,12 @@ def build_cache(cfg: DataConfig, n_anchors: Optional[int] = 256, targets: bool =
     root = Path(cfg.root)
     if is_cache(root):
         meta = json.loads((root / "meta.json").read_text())
+        if meta.get("source") is not None:                                 # converted from logs: never replaced here
+            kind = (meta["source"] or {}).get("kind", "real") if isinstance(meta["source"], dict) else "real"
+            use = "pass --source navsim to train on it" if kind == "navsim" else \
+                "`python evaluate.py --source real` reads it"
+            raise CacheError(f"{root} holds a {kind} cache converted from logs, not a synthetic one; nothing was "
+                             f"changed: {use}, or choose another --data.root")
         diff = config_changes(meta.get("config") or {}, cache_config(cfg))
         if meta.get("format") == FORMAT_VERSION and not diff and meta.get("source") is None:
             add_missing(root, n_anchors, targets, cfg.workers)
@@ -644,8 +681,9 @@ def add_missing(root, n_anchors, targets, workers):
             raise CacheError(f"{root}/anchor_experts.npy is missing, so anchors of N = {n_anchors} cannot be fitted "
                              "like the others; delete the folder and rebuild it with `python data.py`")
         experts = np.load(root / "anchor_experts.npy")
-        np.save(str(a) + ".tmp.npy", fit_anchors(experts, n_anchors, cfg["heading_scale"], cfg["seed"]))
-        os.replace(str(a) + ".tmp.npy", a)
+        tmp = f"{a}.{os.getpid()}.tmp.npy"
+        np.save(tmp, fit_anchors(experts, n_anchors, cfg["heading_scale"], cfg["seed"]))
+        os.replace(tmp, a)
     if not targets:
         return
     A = load_anchors(root, n_anchors)
@@ -684,7 +722,12 @@ def _shards(root, split, files=False):
     paths = sorted((Path(root) / split).glob("shard_*.npz"))
     if not paths:
         raise CacheError(f"{Path(root) / split}: no shards; rebuild it with `python data.py`")
-    return (meta, paths, [_read(f, meta) for f in paths]) if files else (meta, [_read(f, meta) for f in paths])
+    shards = [_read(f, meta) for f in paths]
+    want, have = (meta.get("counts") or {}).get(split), sum(len(z["bev"]) for z in shards)
+    if want is not None and have != want:                              # e.g. a shard file deleted
+        raise CacheError(f"{Path(root) / split}: {have} scenes in {len(paths)} shards, but meta.json counts {want} (a "
+                         f"shard missing?); delete the folder {root} and rebuild it with `python data.py`")
+    return (meta, paths, shards) if files else (meta, shards)
 
 
 def load_scenes(root, split) -> List[Scene]:

@@ -36,7 +36,7 @@ import data
 import scorer
 import world
 from analysis import figures
-from common import (check_writable, load_checkpoint, markdown, model_config, pick_device,
+from common import (check_outputs, check_writable, load_checkpoint, markdown, model_config, pick_device,
                     predict, read_checkpoint, score_many, summarise, to_device, write_text)
 from config import arg, from_dict, parse_config
 from pdm import geometry
@@ -361,6 +361,13 @@ def export_agent(ckdir, path):
     classes). A planner that reads the ground-truth BEV is refused: no NAVSIM agent is given it."""
     import json
     import os
+    check_outputs({"--export": path}, {"--ckpt_dir": ckdir})
+    if Path(path).is_dir():
+        raise SystemExit(f"--export {path} is a folder; name the file to write (nothing was changed)")
+    if Path(path).exists() and not is_agent_export(path):
+        raise SystemExit(f"--export {path} exists and is not a planner export of ours; nothing was changed: choose "
+                         "another --export")
+    check_writable(Path(path).parent, flag="--export")
     src = next((Path(ckdir) / n for n in ("finetune.pt", "pretrain.pt") if (Path(ckdir) / n).is_file()), None)
     if src is None:
         raise SystemExit(f"--export: no finetune.pt or pretrain.pt in {ckdir} (train one first, see the README; or "
@@ -377,11 +384,24 @@ def export_agent(ckdir, path):
     export = {"state_dict": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()},
               "anchors": torch.as_tensor(anchors).float().contiguous(), "config": json.dumps(config)}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = f"{path}.tmp"
-    torch.save(export, tmp)
-    torch.load(tmp, map_location="cpu", weights_only=True)                  # what the bridge will do
-    os.replace(tmp, path)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        torch.save(export, tmp)
+        torch.load(tmp, map_location="cpu", weights_only=True)              # what the bridge will do
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
     return src, Path(path)
+
+
+def is_agent_export(path) -> bool:
+    """Whether a file is a planner export of ours (export_agent: weights only, its config naming our format)."""
+    import json
+    try:
+        ex = torch.load(path, map_location="cpu", weights_only=True)
+        return json.loads(ex["config"])["format"].startswith("emplan-navsim-agent/")
+    except Exception:  # noqa: BLE001 (whatever a foreign file makes torch.load raise)
+        return False
 
 
 # ----------------------------------------------------------------------------- Table I in EPDMS (--metric epdms | both)
@@ -586,9 +606,9 @@ def check_inputs(cfg, ckdir, root):
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
-    cfg = parse_config(Config, argv, __doc__)
+    cfg = parse_config(Config, argv, __doc__, outputs=("out_dir", "export"))
     if cfg.export:  # the NAVSIM agent's checkpoint, and nothing else
-        print("exported {} -> {} (navsim_bridge.EMPlanAgent)".format(*export_agent(cfg.ckpt_dir, cfg.export)))
+        print("exported {} -> {} (real.navsim_bridge.EMPlanAgent)".format(*export_agent(cfg.ckpt_dir, cfg.export)))
         return
     t_start = time.time()
     device = pick_device(cfg.device)
@@ -608,6 +628,12 @@ def main(argv=None):
                 break
         root = root or data.DataConfig().root
     check_inputs(cfg, ckdir, root)
+    metric = (data.read_meta(root).get("config") or {}).get("metric", "v1.1") if cfg.source != "real" else "v1.1"
+    if cfg.diagnose and metric != "v1.1":    # the diagnosis reads the cache's S*_sim as the v1.1 truth of the anchors
+        raise SystemExit(f"--diagnose: {root} was built with --data.metric {metric}, and the diagnosis compares the "
+                         "heads with NAVSIM v1.1 scores; nothing was diagnosed: pass a v1.1 cache as --data_root")
+    check_outputs({"--out_dir": out}, {"--ckpt_dir": ckdir, "--data_root": root,
+                                       **{f"--diagnose_ckpts {p}": p for p in cfg.diagnose_ckpts}})
     try:
         if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
             from real import logs

@@ -33,7 +33,7 @@ from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resum
                     epoch_batches, load_checkpoint, my_share, open_source, read_checkpoint, restore, run_stage,
                     save_checkpoint, score_candidates, seed_everything, stopped, to_device, val_pdms, wrap_ddp,
                     write_run)
-from config import arg, nested, parse_config
+from config import arg, flatten, nested, parse_config, to_dict
 from data import DataConfig
 from losses import LossConfig
 from model import ModelConfig
@@ -42,7 +42,7 @@ from model import ModelConfig
 @dataclass
 class Config:
     # --- run
-    seed: int = arg(0, "seed of the one seeding block (data order)")
+    seed: int = arg(0, "seed of the one seeding block (data order)", lo=0)
     recipe: str = arg("paper", "paper: Stage II as the paper states it, reward supervision + L_KTO | ours: also L_sim "
                                "and L_im (README, 'Where we differ from the paper'); default: the Stage I "
                                "checkpoint's recipe; flags given still win", choices=("paper", "ours"))
@@ -69,6 +69,7 @@ class Config:
 
 
 PRESETS = {"cpu": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
+OUTPUTS = ("out", "run_dir")              # what a run writes: a --config replay never takes them from its file
 # --recipe: "paper" is the dataclass defaults; "ours" keeps Stage I's per-metric and imitation losses beside them
 RECIPES = {
     "paper": {},
@@ -80,14 +81,20 @@ RECIPES = {
 def parse(argv=None):
     """The run's config: flags, preset and recipe (the Stage I checkpoint's unless --recipe is given), over the data
     and model config of the Stage I checkpoint in --init."""
-    cfg = parse_config(Config, argv, __doc__, PRESETS, recipes=RECIPES)
+    cfg = parse_config(Config, argv, __doc__, PRESETS, recipes=RECIPES, outputs=OUTPUTS)
     if not Path(cfg.init).exists():
         pre = "python pretrain.py" + (f" --recipe {cfg.recipe}" if cfg.recipe != "paper" else "")
         raise SystemExit(f"Stage I checkpoint {cfg.init} not found: run `{pre}` first (or pass --init)")
     ckpt = read_checkpoint(cfg.init)
     stage1 = {k: ckpt["config"][k] for k in ("data", "model")}
     stage1.update(recipe=ckpt["config"].get("recipe", "paper"), init=cfg.init)   # the checkpoint just read
-    cfg = parse_config(Config, argv, __doc__, PRESETS, base=stage1, recipes=RECIPES)
+    cfg = parse_config(Config, argv, __doc__, PRESETS, base=stage1, recipes=RECIPES, outputs=OUTPUTS)
+    # only a --config file can reach the data and model fields: they must stay the checkpoint's (but w, Eq. 6)
+    have, want = flatten({k: to_dict(cfg)[k] for k in ("data", "model")}), flatten(stage1)
+    diff = [f"{k} {want[k]} -> {v}" for k, v in have.items() if k != "model.w" and k in want and v != want[k]]
+    if diff:
+        raise SystemExit(f"{cfg.init}: --config sets {'; '.join(diff[:3])}, but Stage II trains the Stage I model "
+                         "on its data as the checkpoint holds them (only --model.w may change); nothing was run")
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
 
@@ -97,7 +104,7 @@ def train(cfg, rank, world, device):
     if cfg.batch_size % world:
         raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
     if rank == 0:
-        check_run_paths(cfg)
+        check_run_paths(cfg, {"--init": cfg.init, "--data.root": cfg.data.root})
     seed_everything(cfg.seed)
 
     # pi_theta and pi_ref from the Stage I checkpoint (with the model config of this run: its reward weights)

@@ -56,7 +56,7 @@ class ModelConfig:
     bev_res: float = arg(0.5, "m per BEV pixel (TransFuser 0.25; must match the data)", positive=True)
     past_frame: bool = arg(False, "also read the camera strip / BEV 0.5 s earlier, stacked on the input channels "
                                   "(early fusion; ours, the paper's input is one frame; follows --data.past_frame)")
-    n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser 7)", lo=1)
+    n_bev_classes: int = arg(7, "BEV semantic classes (TransFuser's 7, what the data's raster holds)", choices=(7,))
     cnn_channels: Tuple[int, ...] = arg((24, 48, 96, 128), "ResNet-style stem + 3 stride-2 stages (paper: V2-99)",
                                         lo=1, length=4)
     img_tokens_hw: Tuple[int, int] = arg((4, 16), "image token grid the backbone is pooled to (TransFuser 8 x 32)",

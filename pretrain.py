@@ -18,6 +18,7 @@
 Nested configs are flags with a dot: --data.* (data.DataConfig), --model.* (model.ModelConfig), --loss.*
 (losses.LossConfig). The run machinery (checkpoints, resume, signals, torchrun, scoring) is in common.py.
 """
+import os
 import time
 import zipfile
 from dataclasses import dataclass
@@ -42,7 +43,7 @@ from model import ModelConfig
 @dataclass
 class Config:
     # --- run
-    seed: int = arg(0, "seed of the one seeding block (model init, data order)")
+    seed: int = arg(0, "seed of the one seeding block (model init, data order)", lo=0)
     out: str = arg("checkpoints/pretrain.pt", "checkpoint path")
     run_dir: str = arg("", "folder for config.json and the log (default runs/<out file stem>)")
     device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda", choices=("auto", "cpu", "cuda"))
@@ -91,6 +92,7 @@ PRESETS = {
               "data.image_hw": (256, 1024), "data.bev_hw": (128, 256), "data.bev_res": 0.25,
               **{"model." + k: v for k, v in model_lib.PRESETS["paper"].items()}},
 }
+OUTPUTS = ("out", "run_dir")              # what a run writes: a --config replay never takes them from its file
 # --recipe: "paper" is the dataclass defaults; "ours" the four Stage I departures of README "Where we differ from the
 # paper" (Stage II's two are finetune.RECIPES). Its anchors differ, so its cache has a folder of its own.
 RECIPES = {
@@ -108,9 +110,10 @@ VARIANT_BASE = {"dense": DENSE, "single": {"refine_every": 0}, "ego_mlp": {"refi
 
 def parse(argv=None):
     """The run's config: flags, preset, recipe, the variant's defaults, then the fields derived from others."""
-    cfg = parse_config(Config, argv, __doc__, PRESETS, recipes=RECIPES)
+    cfg = parse_config(Config, argv, __doc__, PRESETS, recipes=RECIPES, outputs=OUTPUTS)
     if cfg.variant in VARIANT_BASE:
-        cfg = parse_config(Config, argv, __doc__, PRESETS, base=VARIANT_BASE[cfg.variant], recipes=RECIPES)
+        cfg = parse_config(Config, argv, __doc__, PRESETS, base=VARIANT_BASE[cfg.variant], recipes=RECIPES,
+                           outputs=OUTPUTS)
     m = cfg.model
     m.image_hw, m.bev_hw = tuple(cfg.data.image_hw), tuple(cfg.data.bev_hw)   # the model sees the data's sizes
     m.bev_res, m.past_frame = cfg.data.bev_res, cfg.data.past_frame
@@ -177,8 +180,9 @@ class DenseTargets(torch.utils.data.Dataset):
             t0 = time.time()
             res = score_many(caches, [anchors[self.blocks[b]] for b in self.block_of], workers, "dense targets")
             self.S = np.nan_to_num(np.stack([r.subscores() for r in res])).astype(np.float32)   # (n, block, 5)
-            np.savez(f"{cache_path}.tmp.npz", S_star=self.S)                  # atomic: a kill leaves no torn file
-            Path(f"{cache_path}.tmp.npz").replace(cache_path)
+            tmp = f"{cache_path}.{os.getpid()}.tmp.npz"                       # atomic: a kill leaves no torn file
+            np.savez(tmp, S_star=self.S)
+            Path(tmp).replace(cache_path)
             print(f"dense targets: {len(base)} scenes x {block} anchors scored in {time.time() - t0:.0f} s "
                   f"-> {cache_path}")
 
@@ -210,7 +214,7 @@ def train(cfg, rank, world, device):
     if cfg.variant == "dense" and cfg.dense_block > cfg.model.n_anchors:
         raise SystemExit(f"--dense_block {cfg.dense_block} must be at most --model.n_anchors {cfg.model.n_anchors}")
     if rank == 0:
-        check_run_paths(cfg)
+        check_run_paths(cfg, {"--data.root": cfg.data.root})
     ckpt = check_resume(cfg, "pretrain") if cfg.resume else None
     seed_everything(cfg.seed)
 

@@ -327,7 +327,10 @@ def read_feather(path, columns) -> Dict[str, np.ndarray]:
         raise LogFormatError(f"{path}: missing column(s) {', '.join(missing)}")
     if table.num_rows == 0:
         raise LogFormatError(f"{path}: no rows")
-    out = {k: np.asarray(v) for k, v in table.to_pydict().items()}
+    try:                                          # a damaged column (e.g. a string column's offsets) fails only here
+        out = {k: np.asarray(v) for k, v in table.to_pydict().items()}
+    except Exception as e:  # noqa: BLE001 (pyarrow raises ArrowInvalid, IndexError, UnicodeDecodeError, ...)
+        raise LogFormatError(f"{path}: a column that cannot be read ({one_line(e)})") from None
     bad = [c for c in columns if c not in ("track_uuid", "category") and out[c].dtype.kind not in "iuf"]
     if bad:
         raise LogFormatError(f"{path}: column(s) {', '.join(bad)} are not numeric")
@@ -881,7 +884,34 @@ def scene_from_export(path, cfg: DataConfig, sensor_root=None) -> Scene:
         raise LogFormatError(f"{path}: an export file with malformed arrays ({one_line(e)})") from None
 
 
+# what a real value of an export field may be: |x| within these bounds (positions on any nuPlan map, speeds and
+# accelerations of a road user); every field finite; present boxes sized (0, 100] m
+EXPORT_BOUNDS = {"mc_ego": 1e7, "ego_poses": 1e7, "history": 1e7, "future": 1e7, "centerline": 1e7,
+                 "pdm_closed": 1e7, "ring_xy": 1e7, "obj_boxes": 1e7, "ego_velocity": 100.0, "ego_acceleration": 100.0}
+
+
+def check_export_values(a, token):
+    """Raise SkipScene ('bad_value: token, field, what') for a non-finite or absurd number in an export file."""
+    for key, bound in EXPORT_BOUNDS.items():
+        if key not in a:
+            continue
+        v = np.asarray(a[key], np.float64)
+        if not np.isfinite(v).all():
+            raise SkipScene(f"bad_value: token {token}: {key} holds NaN or inf")
+        if v.size and np.abs(v).max() > bound:
+            raise SkipScene(f"bad_value: token {token}: {key} holds {np.abs(v).max():.3g}, beyond {bound:g}")
+    speed = np.abs(np.asarray(a["mc_ego"], np.float64)[3:7])
+    boxes, present = np.asarray(a["obj_boxes"], np.float64), np.asarray(a["obj_present"], bool)
+    sizes, vel = boxes[..., 3:5][present], boxes[..., 5:7][present]
+    if speed.size and speed.max() > 100 or vel.size and np.abs(vel).max() > 100:
+        raise SkipScene(f"bad_value: token {token}: a velocity or acceleration beyond 100 (m/s, m/s2)")
+    if sizes.size and (sizes.min() <= 0 or sizes.max() > 100):
+        raise SkipScene(f"bad_value: token {token}: obj_boxes holds an object sized {sizes.min():.3g} .. "
+                        f"{sizes.max():.3g} m")
+
+
 def _export_scene(a, meta, cfg, sensor_root) -> Scene:
+    check_export_values(a, meta.get("token"))
     p0 = np.asarray(a["mc_ego"], np.float64)[:3]                     # the metric cache's ego: NAVSIM scores from it
 
     def loc(x):
@@ -1147,8 +1177,13 @@ def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> L
     except OSError:
         rows = []
     part, by_log = held_out([log for _, log, _ in index] + [r[0] for r in rows], holdout), {}
+    first = {}                                   # a token in two logs is read once, from the first (never a leak)
     for token, log, _ in index:
-        if log in part:
+        first.setdefault(token, log)
+    for token, log, _ in index:
+        if log in part and first[token] != log:
+            report.skip(name, log, token, f"duplicate_token: also in log {first[token]}, read there once")
+        elif log in part:
             by_log.setdefault(log, []).append(token)
     for log, token, reason in (r for r in rows if r[0] in part):
         kind, _, detail = reason.partition(":")

@@ -113,6 +113,10 @@ def safe_flags(script, w, d):
 
 
 FLAG_CASES = [  # script, flags, what the one line says
+    ("pretrain", ["--data.heading_scale", "0"], "--data.heading_scale must be > 0, got 0.0"),
+    ("pretrain", ["--data.seed", "-1"], "--data.seed must be >= 0, got -1"),
+    ("pretrain", ["--seed", "-1"], "--seed must be >= 0, got -1"),
+    ("pretrain", ["--model.n_bev_classes", "3"], "invalid choice: 3"),
     ("pretrain", ["--epochs", "0"], "--epochs must be >= 1, got 0"),
     ("pretrain", ["--epochs", "-1"], "--epochs must be >= 1, got -1"),
     ("pretrain", ["--eval_every", "0"], "--eval_every must be >= 1"),
@@ -376,6 +380,104 @@ def stats_other_config(w, d):
     return ["--data.root", w / "data", *TINY_DATA, "--data.seed", "1", "--stats"]
 
 
+# --- an output never writes over what the run did not make: its inputs, a cache, a user's file, another run's
+
+def out_is_init(w, d):                        # Stage II over its own Stage I checkpoint
+    ck = checkpoint(w, d / "ck" / "pretrain.pt")
+    return ["--init", ck, "--out", ck, "--run_dir", d / "run", *RUN]
+
+
+def export_over_user_file(w, d):
+    (d / "notes.txt").write_text("mine")
+    return evaluation(w, w / "ck", "--export", d / "notes.txt")
+
+
+def export_over_checkpoint(w, d):             # the Stage I checkpoint beside the exported one
+    ck = checkpoint(w, d / "ck" / "pretrain.pt")
+    return evaluation(w, ck.parent, "--export", ck)
+
+
+def export_is_folder(w, d):                   # no traceback, no .tmp left behind
+    (d / "agent").mkdir()
+    return evaluation(w, w / "ck", "--export", d / "agent")
+
+
+def replay_over_finished_run(w, d):           # --config of a finished run: its --out is not replayed, nor overwritten
+    ck = checkpoint(w, d / "checkpoints" / "pretrain.pt")
+    run = folder(d / "runs" / "pretrain")
+    shutil.copy(w / "runs" / "pretrain" / "config.json", run / "config.json")
+    os.chdir(d)                                                               # the defaults: checkpoints/pretrain.pt
+    return ["--config", run / "config.json", "--seed", "1", "--data.root", w / "data"]
+
+
+def out_locked_by_another_run(w, d):          # two runs on one --out: the second stops at once
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    LIVE.append(sleeper)
+    (d / "ck.pt.lock").write_text(str(sleeper.pid))
+    return stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def build_locked_by_another_build(w, d):      # two builds of one root
+    folder(d / "data.building", **{data.BUILDING: json.dumps({"pid": os.getppid()})})
+    return stage1(w, d / "data", "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def run_dir_in_cache(w, d):
+    root = copy_cache(w, d / "data")
+    return stage1(w, None, "--out", d / "ck.pt", "--run_dir", root / "run")
+
+
+def out_dir_in_cache(w, d):
+    root = copy_cache(w, d / "data")
+    return evaluation(w, w / "ck", "--out_dir", root / "results")
+
+
+# --- consistency checks: one line, before any work
+
+def shard_deleted(w, d):                      # Stage II on a cache with one of its two training shards gone
+    root = d / "data"
+    data.main([str(a) for a in ["--data.root", root, *TINY_DATA, "--data.shard_size", "4", "--data.workers", "1",
+                                "--n_anchors", "32"]])
+    (root / "train" / "shard_000.npz").unlink()
+    ck = checkpoint(w, d / "ck.pt", edit=lambda c: c["data"].update(root=str(root), shard_size=4))
+    return ["--init", ck, "--out", d / "ft.pt", "--run_dir", d / "run", *RUN]
+
+
+def synthetic_over_navsim_cache(w, d):        # a converted NAVSIM cache is never replaced by a synthetic one
+    root = copy_cache(w, d / "data")
+    meta = json.loads((root / "meta.json").read_text())
+    (root / "meta.json").write_text(json.dumps({**meta, "source": {"kind": "navsim"}}))
+    return stage1(w, root, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def finetune_config_other_model(w, d):        # a --config that changes the model Stage II would train
+    c = json.loads((w / "runs" / "pretrain" / "config.json").read_text())
+    (d / "c.json").write_text(json.dumps({"model": {**c["model"], "d_model": 64}}))
+    return ["--init", w / "ck" / "pretrain.pt", "--config", d / "c.json", "--out", d / "ft.pt", "--run_dir",
+            d / "run", *RUN]
+
+
+def diagnose_v2_cache(w, d):                  # the diagnosis compares with v1.1 scores: a v2 cache is refused
+    data.main([str(a) for a in ["--data.root", d / "v2", *TINY_DATA, "--data.metric", "v2", "--data.workers", "1",
+                                "--n_anchors", "32"]])
+    return evaluation(w, w / "ck", "--diagnose", "--data_root", d / "v2", "--out_dir", d / "res")
+
+
+def config_unknown_group(w, d):
+    (d / "c.json").write_text('{"optim": {"lr": 1}}')
+    return ["--config", d / "c.json", *stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")]
+
+
+def config_group_as_number(w, d):
+    (d / "c.json").write_text('{"model": 3}')
+    return ["--config", d / "c.json", *stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")]
+
+
+def config_method_as_key(w, d):
+    (d / "c.json").write_text('{"loss": {"check": 1}}')
+    return ["--config", d / "c.json", *stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")]
+
+
 PATH_CASES = [  # script, setup, status, what the one line says
     # writers replace or remove only what is provably theirs
     ("pretrain", foreign_meta, 1, "holds no dataset cache of ours"),
@@ -422,16 +524,42 @@ PATH_CASES = [  # script, setup, status, what the one line says
     ("data", stats_corrupt_shard, 1, "test/shard_000.npz: corrupt or truncated"),
     ("data", stats_meta_not_object, 1, "is not the meta.json of one of our dataset caches"),
     ("data", stats_other_config, 1, "was built with another data config"),
+    # an output never writes over what the run did not make
+    ("finetune", out_is_init, 1, "is --init"),
+    ("evaluate", export_over_user_file, 1, "exists and is not a planner export of ours"),
+    ("evaluate", export_over_checkpoint, 1, "is inside --ckpt_dir"),
+    ("evaluate", export_is_folder, 1, "is a folder; name the file"),
+    ("pretrain", replay_over_finished_run, 2, "replays a run, and --out checkpoints/pretrain.pt exists"),
+    ("pretrain", out_locked_by_another_run, 1, "is being written by another run (pid"),
+    ("pretrain", build_locked_by_another_build, 1, "is being written by another build (pid"),
+    ("pretrain", run_dir_in_cache, 1, "is inside the dataset cache"),
+    ("evaluate", out_dir_in_cache, 1, "is inside the dataset cache"),
+    # consistency: the cache against its meta.json, the source, the checkpoint, the metric
+    ("finetune", shard_deleted, 1, "4 scenes in 1 shards, but meta.json counts 8 (a shard missing?)"),
+    ("pretrain", synthetic_over_navsim_cache, 1, "holds a navsim cache converted from logs, not a synthetic one"),
+    ("finetune", finetune_config_other_model, 1, "--config sets model.d_model 32 -> 64"),
+    ("evaluate", diagnose_v2_cache, 1, "was built with --data.metric v2"),
+    ("pretrain", config_unknown_group, 2, "unknown group optim"),
+    ("pretrain", config_group_as_number, 2, "model is a group of fields"),
+    ("pretrain", config_method_as_key, 2, "unknown field loss.check"),
 ]
 
 
+LIVE = []          # processes a case starts (a run that holds a lock), ended after it
+
+
 @pytest.mark.parametrize("script, setup, status, says", PATH_CASES, ids=[c[1].__name__ for c in PATH_CASES])
-def test_bad_paths(world, tmp_path, capsys, script, setup, status, says):
-    argv = setup(world, tmp_path)
-    before = snapshot(world, tmp_path)
-    got, msg = outcome(MAINS[script], argv, capsys)
-    assert (got, says in msg) == (status, True), msg
-    assert snapshot(world, tmp_path) == before
+def test_bad_paths(world, tmp_path, capsys, monkeypatch, script, setup, status, says):
+    monkeypatch.chdir(os.getcwd())                                           # a case may chdir; restored after it
+    try:
+        argv = setup(world, tmp_path)
+        before = snapshot(world, tmp_path)
+        got, msg = outcome(MAINS[script], argv, capsys)
+        assert (got, says in msg) == (status, True), msg
+        assert snapshot(world, tmp_path) == before
+    finally:
+        while LIVE:
+            LIVE.pop().kill()
 
 
 def data_py_root_is_file(w, d):

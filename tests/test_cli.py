@@ -85,7 +85,7 @@ def other_value(v, meta, item=int):
     if isinstance(v, bool):
         return not v
     if choices:
-        return next(c for c in choices if c != v)
+        return next((c for c in choices if c != v), None)
     if isinstance(v, str):
         return v + "_x"
     if isinstance(v, tuple):
@@ -182,9 +182,12 @@ def test_presets_and_config_replay(stage1):
     assert (dense.n_anchors, dense.use_offset, dense.anchor_self_attn, dense.variant) == (8192, False, False, "emplan")
     assert pretrain.parse(["--variant", "dense", "--model.n_anchors", "512"]).model.n_anchors == 512
     saved = json.loads((tmp / "run_pre" / "config.json").read_text())
-    replay = pretrain.parse(["--config", str(tmp / "run_pre" / "config.json")])
-    assert config.to_dict(replay) == saved
-    assert pretrain.parse(["--config", str(tmp / "run_pre" / "config.json"), "--lr", "0.001"]).lr == 0.001
+    new = ["--out", str(tmp / "replay.pt")]
+    replay = config.to_dict(pretrain.parse(["--config", str(tmp / "run_pre" / "config.json"), *new]))
+    assert {k: v for k, v in replay.items() if k not in ("out", "run_dir")} == \
+        {k: v for k, v in saved.items() if k not in ("out", "run_dir")}
+    assert (replay["out"], replay["run_dir"]) == (str(tmp / "replay.pt"), "runs/replay")   # its paths not replayed
+    assert pretrain.parse(["--config", str(tmp / "run_pre" / "config.json"), "--lr", "0.001", *new]).lr == 0.001
 
 
 def non_default(cls, skip=()):

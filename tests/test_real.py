@@ -443,6 +443,58 @@ def test_export_reads_back_to_the_same_scenes(synthetic, tmp_path):
         real.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[0].token}.npz", data.DataConfig())
 
 
+def exportable(scenes):
+    """Scenes with their PDM-Closed reference, as an export holds them."""
+    return [dataclasses.replace(s, metric_cache=dataclasses.replace(s.metric_cache, reference=scorer.pdm_closed(
+        s.metric_cache))) for s in scenes]
+
+
+def edit_export(path, **changes):
+    """Rewrite one exported token's npz with some arrays changed (changes: name -> fn(array) -> array)."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(path, **{k: changes[k](v) if k in changes else v for k, v in arrays.items()})
+
+
+def set_at(index, value):
+    def fn(a):
+        a = np.array(a, np.float64)
+        a[index] = value
+        return a
+    return fn
+
+
+@pytest.mark.parametrize("field, change, says", [
+    ("mc_ego", set_at(0, np.nan), "mc_ego holds NaN or inf"),
+    ("ego_velocity", set_at((-1, 0), np.nan), "ego_velocity holds NaN or inf"),
+    ("history", set_at((0, 0), 1e300), "history holds 1e+300, beyond 1e+07"),
+    ("future", set_at((3, 1), np.inf), "future holds NaN or inf"),
+    ("obj_boxes", set_at((0, 0, 3), -2.0), "obj_boxes holds an object sized -2"),
+    ("mc_ego", set_at(3, 400.0), "a velocity or acceleration beyond 100")])
+def test_export_values_are_checked(synthetic, tmp_path, field, change, says):
+    """A non-finite or absurd number in an exported token (a pose, a velocity, a box size) skips that token, named
+    with the field, and the others are read; nothing reaches the anchors or the scorer."""
+    scenes = exportable(synthetic[0][:3])
+    write_export(tmp_path / "navtest", scenes)
+    edit_export(tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz", **{field: change})
+    report = real.Report()
+    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
+    assert [s.token for s in got] == [scenes[0].token, scenes[2].token] and report.counts() == {"bad_value": 1}
+    assert scenes[1].token in report.rows[0][3] and says in report.rows[0][3], report.rows
+
+
+def test_a_token_in_two_logs_is_read_once(synthetic, tmp_path):
+    """The same token exported from two logs: read once, from the first log, and the second counted, so that it
+    never lands in two splits (train and val hold out by log)."""
+    scenes = exportable(synthetic[0][:3])
+    write_export(tmp_path / "navtest", scenes, log="log_a")
+    write_export(tmp_path / "navtest", scenes[1:2], log="log_b")
+    report = real.Report()
+    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
+    assert [s.token for s in got] == [s.token for s in scenes] and report.counts() == {"duplicate_token": 1}
+    assert report.rows[0][1:3] == ("log_b", scenes[1].token) and "also in log log_a" in report.rows[0][3]
+
+
 def test_restricted_unpickler(tmp_path):
     ok = {"a": np.arange(3.0), "b": [np.float32(1)], "c": "x"}
     (tmp_path / "ok.pkl").write_bytes(pickle.dumps(ok))
@@ -618,6 +670,18 @@ def feather_edit(path, fn):
     feather.write_feather(fn(feather.read_table(path)), str(path))
 
 
+def bad_string_column(path):
+    """The category column rewritten with bytes that are not UTF-8 (a damaged string column: the file's schema and
+    every other column read, this one does not)."""
+    import pyarrow as pa
+    import pyarrow.feather as feather
+    t = feather.read_table(path)
+    i = t.column_names.index("category")
+    raw = pa.array([b"\xff\xfe" + s.encode() for s in t.column("category").to_pylist()], pa.binary())
+    bad = pa.Array.from_buffers(pa.string(), len(raw), raw.buffers())                  # no UTF-8 check on this path
+    feather.write_feather(t.set_column(i, "category", bad), str(path))
+
+
 # (case, breakage of the copied AV2 log folder `d` / ScenarioNet folder `n`, the unit it hits, expected skip kind,
 #  text of the one-line error naming the file: (file, message))
 REAL_CASES = [
@@ -630,6 +694,8 @@ REAL_CASES = [
     ("av2_annotations_text_tx", lambda d, n: feather_edit(d / "annotations.feather", lambda t: t.set_column(
         t.column_names.index("tx_m"), "tx_m", __import__("pyarrow").array(["x"] * t.num_rows))), "unreadable_log",
      ("annotations.feather", "column(s) tx_m are not numeric")),
+    ("av2_annotations_bad_string_column", lambda d, n: bad_string_column(d / "annotations.feather"),
+     "unreadable_log", ("annotations.feather", "a column that cannot be read")),
     ("av2_poses_truncated", lambda d, n: cut(d / "city_SE3_egovehicle.feather"), "unreadable_log",
      ("city_SE3_egovehicle.feather", "not a readable feather file")),
     ("av2_poses_missing", lambda d, n: (d / "city_SE3_egovehicle.feather").unlink(), "unreadable_log",
