@@ -10,8 +10,9 @@ transform without deformable sampling or camera geometry). The coarse BEV grid p
 gives the scene tokens E_env; a transposed-conv upsampling of it (TransFuser's top-down path) gives the fine BEV grid
 that feeds the 7-class segmentation head. input_mode="bev" encodes the one-hot ground-truth BEV raster instead.
 Variants: "emplan" (the paper), "single" (TransFuser-like: same perception, one trajectory), "ego_mlp" (NAVSIM's
-EgoStatusMLP). The Hydra-MDP-like dense scorer is "emplan" with n_anchors=8192, use_offset=False and
-anchor_self_attn=False (cross-attention only, linear in N: self-attention over 8,192 tokens is quadratic).
+EgoStatusMLP). The Hydra-MDP-like dense scorer is "emplan" with n_anchors=8192, use_offset=False,
+anchor_self_attn=False (cross-attention only, linear in N: self-attention over 8,192 tokens is quadratic) and the
+scorer head on the planning token alone (score_refined=False, traj_bev=False), as Hydra-MDP's.
 """
 import dataclasses
 import math
@@ -471,7 +472,8 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
     rows = [("EMPlan N=128", dict(n_anchors=128), 17.5),
             ("EMPlan N=256", dict(n_anchors=256), 21.4),
             ("EMPlan N=512", dict(n_anchors=512), 24.8),
-            ("Dense N=8192 (Hydra-MDP-like)", dict(n_anchors=8192, use_offset=False, anchor_self_attn=False), 104.7)]
+            ("Dense N=8192 (Hydra-MDP-like)", dict(n_anchors=8192, use_offset=False, anchor_self_attn=False,
+                                                   score_refined=False, traj_bev=False), 104.7)]
     torch.manual_seed(0)
     H, W = base.image_hw
     batch = {"camera": torch.rand(1, 3, H, W, device=device),
@@ -515,10 +517,8 @@ def latency_table(base: ModelConfig, device: str, repeats: int = 30, warmup: int
                      f"{paper_ms} | {paper_ms / 21.4:.2f} |")
     r_dense = med["Dense N=8192 (Hydra-MDP-like)"][0] / ref_full
     r_grow = med["EMPlan N=512"][0] / med["EMPlan N=128"][0]
-    lines.append(f"dense-8192 / EMPlan-256 full latency: {r_dense:.2f}x (target >= 3x: {'met' if r_dense >= 3 else 'NOT met'}; "
-                 f"paper 104.7/21.4 = 4.89x)")
-    lines.append(f"EMPlan 512 / 128 full latency: {r_grow:.2f}x (target < 1.5x: {'met' if r_grow < 1.5 else 'NOT met'}; "
-                 f"paper 24.8/17.5 = 1.42x)")
+    lines.append(f"dense-8192 / EMPlan-256 full latency: {r_dense:.2f}x (paper 104.7 / 21.4 = 4.89x)")
+    lines.append(f"EMPlan 512 / 128 full latency: {r_grow:.2f}x (paper 24.8 / 17.5 = 1.42x)")
     lines.append("paper: NVIDIA RTX A6000, V2-99 backbone, 113 M parameters at N=256 (Tables II and V)")
     return "\n".join(lines)
 
