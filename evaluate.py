@@ -276,6 +276,13 @@ def paired_ci(a, b, n_boot=10000, seed=0):
     return float(d.mean()), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
 
 
+def per_seed(per_row, score="PDMS"):
+    """One line of the rows measured over several seeds: each seed's score (the mean over its valid scenes)."""
+    rows = [f"{name} {' / '.join(f'{100 * np.nanmean(s):.1f}' for s in v)}" for name, v in per_row.items()
+            if len(v) > 1]
+    return [f"{score} per seed: " + "; ".join(rows)] if rows else []
+
+
 def comparisons(per_row, pairs, score="PDMS"):
     """One line per pair (A, B) with both rows present: the paired difference, its CI, and whether A > B holds."""
     lines = []
@@ -746,6 +753,7 @@ def main(argv=None):
     for name, paths, cmd in missing:
         verb = "read it with" if cmd.startswith("python evaluate.py") else "train with"   # a checkpoint on other data
         notes.append(f"missing {name}: {', '.join(paths)} ({verb} `{cmd}`)")
+    notes += per_seed(seed_scores)
     notes += comparisons(seed_scores, TABLE1_PAIRS)
     if cfg.source == "real":
         notes += real_log_notes(scenes, results_all["Human"], scores_all)
@@ -806,7 +814,7 @@ def main(argv=None):
                     rows_a.append([label] + [fmt([summarise(rs)[c] for rs in res]) for c in COLS] + extra)
             head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
             parts.append(f"{spec.get('name', 'Table ' + tab)}: {spec['title']}\n\n" + markdown(head, rows_a)
-                         + "\n\n" + "\n".join(comparisons(per_row, spec["pairs"]) + miss))
+                         + "\n\n" + "\n".join(per_seed(per_row) + comparisons(per_row, spec["pairs"]) + miss))
         text3 = "\n\n".join(parts) + "\n"
         write_text(out / "ablations.md", text3)
         print(text3)

@@ -157,3 +157,10 @@ def test_footprint_check_matches_shapely():
         np.testing.assert_array_equal(got[-1], want)
         n_fail += (~want).sum()
     assert n_fail >= 4 * 8 + 4 and not any(ok[3] for ok in got[3::4])      # every parked car is seen
+
+
+def test_per_seed_lists_each_seeds_mean_over_valid_scenes():
+    """A row over seeds gets each seed's PDMS (the mean over its valid scenes, NaN = invalid); one-seed rows none."""
+    rows = {"a": np.array([[1.0, 0.0, np.nan], [0.5, 0.75, 1.0]]), "b": np.array([[1.0, 1.0, 1.0]])}
+    assert evaluate.per_seed(rows) == ["PDMS per seed: a 50.0 / 75.0"]
+    assert evaluate.per_seed({"b": rows["b"]}) == []
