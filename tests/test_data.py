@@ -15,7 +15,7 @@ import data  # noqa: E402
 import scorer  # noqa: E402
 import world  # noqa: E402
 
-TINY = dict(n_train=16, n_val=4, n_test=6, anchor_sizes=(8, 16), shard_size=10, anchor_pool=64)
+TINY = dict(n_train=16, n_val=4, n_test=6, anchor_sizes=(8, 16), shard_size=10)
 
 
 @pytest.fixture(scope="module")

@@ -1,18 +1,18 @@
-"""Smoke test of the main job at a tiny budget: pretrain -> finetune -> evaluate, as a user runs them (subprocesses),
-on a tiny synthetic split in a temporary folder. Checks that the checkpoints, a NAVSIM CSV per method and the table
-are produced (PDMS and, with --metric both, EPDMS), that the checkpoint alone rebuilds the model, and that every
-score is finite."""
+"""Smoke test of the main job at a tiny budget: pretrain -> finetune -> evaluate, as a user runs them (subprocesses;
+a baseline's training and the diagnosis run in this process), on a tiny synthetic split in a temporary folder.
+Checks that the checkpoints, a NAVSIM CSV per method and the table are produced (PDMS and, with --metric both,
+EPDMS), that the checkpoint alone rebuilds the model, and that every score is finite."""
 import csv
 import math
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_DATA = ["--data.anchor_pool", "64",
-             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "64"]
+TINY_DATA = ["--data.n_train", "16", "--data.n_val", "4", "--data.n_test", "4", "--data.anchor_sizes", "64"]
 TINY_MODEL = ["--model.n_anchors", "64", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
               "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
 
@@ -23,7 +23,7 @@ def run(*args):
     return proc.stdout
 
 
-def test_pretrain_finetune_evaluate(tmp_path):
+def test_pretrain_finetune_evaluate(tmp_path, capsys):
     ck, res, root = tmp_path / "checkpoints", tmp_path / "results", tmp_path / "data"
     common = ["--data.root", str(root), "--epochs", "1", "--batch_size", "8", "--workers", "1", "--device", "cpu"]
     out1 = run("pretrain.py", *common, *TINY_DATA, *TINY_MODEL, "--out", str(ck / "pretrain.pt"),
@@ -31,13 +31,15 @@ def test_pretrain_finetune_evaluate(tmp_path):
     assert "val PDMS" in out1
     run("finetune.py", "--init", str(ck / "pretrain.pt"), "--out", str(ck / "finetune.pt"), "--epochs", "1",
         "--batch_size", "8", "--workers", "1", "--device", "cpu", "--run_dir", str(tmp_path / "runs" / "finetune"))
-    run("pretrain.py", *common, *TINY_DATA, "--variant", "ego_mlp", "--out", str(ck / "ego_mlp.pt"),
-        "--run_dir", str(tmp_path / "runs" / "ego_mlp"))
+    sys.path.insert(0, str(REPO))
+    import evaluate
+    import pretrain
+    pretrain.main([*common, *TINY_DATA, "--variant", "ego_mlp", "--out", str(ck / "ego_mlp.pt"),
+                   "--run_dir", str(tmp_path / "runs" / "ego_mlp")])                # a baseline row, in this process
     out3 = run("evaluate.py", "--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--latency_repeats",
                "2", "--device", "cpu", "--metric", "both")
 
     # checkpoints: resolved config, anchors, RNG states, history; the file alone rebuilds the model
-    sys.path.insert(0, str(REPO))
     from common import load_checkpoint
     for name, stage in (("pretrain.pt", "pretrain"), ("finetune.pt", "finetune")):
         net, ckpt = load_checkpoint(ck / name)
@@ -58,7 +60,7 @@ def test_pretrain_finetune_evaluate(tmp_path):
         assert rows[0][1:] == ["token", "valid", "no_at_fault_collisions", "drivable_area_compliance",
                                "ego_progress", "time_to_collision_within_bound", "comfort",
                                "driving_direction_compliance", "score"]
-        assert len(rows) == 1 + 6 + 1 and rows[-1][1] == "average"
+        assert len(rows) == 1 + 4 + 1 and rows[-1][1] == "average"
         assert 0.0 <= float(rows[-1][-1]) <= 1.0
     # the table: every present method has six finite numbers; missing ones are named with their command
     table = (res / "table1.md").read_text()
@@ -78,7 +80,7 @@ def test_pretrain_finetune_evaluate(tmp_path):
                                "driving_direction_compliance", "traffic_light_compliance", "ego_progress",
                                "time_to_collision_within_bound", "lane_keeping", "history_comfort",
                                "two_frame_extended_comfort", "score"]
-        assert len(rows) == 1 + 6 + 1 and rows[-1][1] == "average_all_frames"
+        assert len(rows) == 1 + 4 + 1 and rows[-1][1] == "average_all_frames"
         assert all(math.isfinite(float(x)) and 0 <= float(x) <= 1 for r in rows[1:] for x in r[3:]), method
     table_v2 = (res / "table1_epdms.md").read_text()
     assert table_v2.splitlines()[2] in out3 and table.splitlines()[2] in out3   # both printed
@@ -90,8 +92,9 @@ def test_pretrain_finetune_evaluate(tmp_path):
     for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png"):
         assert (res / "figures" / fig).stat().st_size > 10_000
     # the diagnosis of both EMPlan checkpoints: every section, the selection rows within [0, 100], the oracle on top
-    out4 = run("evaluate.py", "--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--device", "cpu",
-               "--diagnose")
+    capsys.readouterr()
+    evaluate.main(["--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--device", "cpu", "--diagnose"])
+    out4 = capsys.readouterr().out
     text = (res / "diagnosis.md").read_text()
     assert text.strip() in out4 and text.count("### ") == 2
     for section in ("Selection", "Which head limits", "NC and TTC against what t = 0 shows", "Sub-score heads",
@@ -111,25 +114,33 @@ def test_pretrain_finetune_evaluate(tmp_path):
     assert len(extent) == 4
     for within, past in (extent[:2], extent[2:]):
         assert abs(float(within[2]) + float(past[2]) - 100) <= 0.11
-        assert 0 <= int(within[5]) + int(past[5]) <= 6
+        assert 0 <= int(within[5]) + int(past[5]) <= 4
 
 
-def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path):
+def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path, capsys):
     """--data.past_frame true trains on its own cache; evaluate.py scores that checkpoint there, names it as not
-    readable (with the command that reads it) on a cache without past frames, and --diagnose refuses it there."""
+    readable (with the command that reads it) on a cache without past frames, and --diagnose refuses it there.
+    In this process, at the smallest sizes (the subprocess path is the test above)."""
+    sys.path.insert(0, str(REPO))
+    import data
+    import evaluate
+    import pretrain
     ck, past, plain = tmp_path / "checkpoints", tmp_path / "past", tmp_path / "plain"
-    run("pretrain.py", "--data.root", str(past), "--data.past_frame", "true", "--epochs", "1", "--batch_size", "8",
-        "--workers", "1", "--device", "cpu", *TINY_DATA, *TINY_MODEL, "--out", str(ck / "pretrain.pt"),
-        "--run_dir", str(tmp_path / "runs"))
-    run("data.py", "--data.root", str(plain), "--data.workers", "1", "--n_anchors", "64", *TINY_DATA)
-    common = ["--ckpt_dir", str(ck), "--workers", "1", "--latency_repeats", "2", "--device", "cpu", "--figures",
+    small = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32"]
+    model = [*TINY_MODEL, "--model.n_anchors", "32"]                          # the last value given wins
+    pretrain.main(["--data.root", str(past), "--data.past_frame", "true", "--epochs", "1", "--batch_size", "8",
+                   "--workers", "1", "--device", "cpu", *small, *model, "--out", str(ck / "pretrain.pt"),
+                   "--run_dir", str(tmp_path / "runs")])
+    data.main(["--data.root", str(plain), "--data.workers", "1", "--n_anchors", "32", *small])
+    common = ["--ckpt_dir", str(ck), "--workers", "1", "--latency_repeats", "1", "--device", "cpu", "--figures",
               "false"]
-    run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_past"))
+    evaluate.main([*common, "--out_dir", str(tmp_path / "res_past")])
     assert (tmp_path / "res_past" / "csv" / "emplan_wo_ft_paper_recipe.csv").is_file()
-    out = run("evaluate.py", *common, "--out_dir", str(tmp_path / "res_plain"), "--data_root", str(plain))
+    capsys.readouterr()
+    evaluate.main([*common, "--out_dir", str(tmp_path / "res_plain"), "--data_root", str(plain)])
+    out = capsys.readouterr().out
     assert not (tmp_path / "res_plain" / "csv" / "emplan_wo_ft_paper_recipe.csv").exists()
     assert f"reads the frame 0.5 s earlier, which {plain} lacks (read it with `python evaluate.py --data_root " \
            f"{past}`)" in out
-    proc = subprocess.run([sys.executable, "evaluate.py", *common, "--out_dir", str(tmp_path / "res_d"), "--diagnose",
-                           "--data_root", str(plain)], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert proc.returncode != 0 and f"pass --data_root {past}" in proc.stderr
+    with pytest.raises(SystemExit, match=f"pass --data_root {past}"):
+        evaluate.main([*common, "--out_dir", str(tmp_path / "res_d"), "--diagnose", "--data_root", str(plain)])

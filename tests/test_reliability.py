@@ -25,10 +25,9 @@ import evaluate  # noqa: E402
 import finetune  # noqa: E402
 import pretrain  # noqa: E402
 
-# the sizes of tests/test_pipeline.py; one thread in this process and in the subprocesses, so that runs in either
+# tiny sizes (3 steps of 8 scenes per epoch); one thread in this process and in the subprocesses, so that runs in either
 # place give the same bits (float summation order depends on the thread count)
-TINY_DATA = ["--data.anchor_pool", "64",
-             "--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "64"]
+TINY_DATA = ["--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "64"]
 TINY_MODEL = ["--model.n_anchors", "64", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
               "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
@@ -41,8 +40,8 @@ def tiny(tmp_path_factory):
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("rel")
     root = tmp / "data"
-    data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=6, n_test=6, anchor_sizes=(64,), workers=2,
-                                     anchor_pool=64), n_anchors=64)
+    data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=6, n_test=6, anchor_sizes=(64,), workers=2),
+                     n_anchors=64)
     flags = ["--data.root", str(root), *TINY_DATA, *TINY_MODEL, "--epochs", "2", "--batch_size", "8",
               "--workers", "1", "--device", "cpu"]
     yield tmp, root, flags
@@ -301,8 +300,7 @@ def test_finetune_sigterm_inside_a_round_then_resume_equals_uninterrupted(tiny, 
     inside the loss), then --resume: the candidates are regenerated from the round's policy kept in the checkpoint,
     and the final weights equal those of an uninterrupted run."""
     tmp, root, flags = tiny
-    small = ["--data.root", tmp / "data_ft", "--data.anchor_pool", "64",
-             "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
+    small = ["--data.root", tmp / "data_ft", "--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2",
              "--data.anchor_sizes", "64", "--model.n_anchors", "64"]                # 4x fewer candidates
     train(flags + small + ["--epochs", "1"] + run_dir(tmp, "ft_init"))
     args = ["--init", tmp / "ft_init" / "ck.pt", "--epochs", "2", "--round_every", "2", "--batch_size", "4",

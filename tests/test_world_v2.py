@@ -158,7 +158,7 @@ def test_previous_frame_is_the_same_world_half_a_second_earlier():
 def test_cache_metric_v2_and_previous_frames_only_in_test(tmp_path):
     """--data.metric v2: S*_sim are the v2 sub-scores (human filter with the expert) mapped onto the five heads;
     the test split has its scenes 0.5 s earlier (arrays, Scenes with PDM-Closed), train and val have none."""
-    cfg = data.DataConfig(root=str(tmp_path / "v2"), anchor_pool=64, n_train=6, n_val=2, n_test=3, anchor_sizes=(8,),
+    cfg = data.DataConfig(root=str(tmp_path / "v2"), n_train=6, n_val=2, n_test=3, anchor_sizes=(8,),
                           image_hw=(32, 128), bev_hw=(32, 64), bev_res=1.0, workers=1, metric="v2")
     root = data.build_cache(cfg, n_anchors=8)
     A = data.load_anchors(root, 8)
