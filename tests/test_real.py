@@ -754,42 +754,41 @@ def test_broken_real_logs_are_counted_or_named(real_copy, case, breakage, kind, 
     assert sha1_tree(real_copy) == before
 
 
-def test_scenario_mining_annotations_and_every_folder_accounted(real_copy, real_scenes):
-    """AV2's scenario-mining logs name the file sm_annotations.feather: read like annotations.feather; a folder with
-    neither is listed as skipped in the one line build_cache prints, next to what was read."""
+def test_av2_annotation_table_recognised_by_its_columns(real_copy, real_scenes):
+    """An AV2 log is read by what its annotation table holds, whatever the file is called (AV2's scenario-mining
+    sm_annotations.feather, val_annotations.feather, annotations_v2.feather, boxes.feather) and whatever extra
+    columns it has: each name is the table load_av2 reads, and under the least telling name (no "annotation" in it,
+    an extra column) the log gives the same samples as the shared one. A folder with no table is listed as skipped in
+    the one line build_cache prints; a table that lacks a needed column is skipped and counted, with the column named."""
+    import pyarrow as pa
     d = real_copy / "av2" / AV2_LOG
-    (d / "annotations.feather").rename(d / "sm_annotations.feather")
+    want = real.AV2_COLUMNS["annotations"]
+    table = real.read_feather(d / "annotations.feather", want)
+    old = d / "annotations.feather"
+    for name in ("sm_annotations.feather", "val_annotations.feather", "annotations_v2.feather", "boxes.feather"):
+        old = old.rename(d / name)
+        found, why = real.av2_annotations(d)
+        assert (found, why) == (old, "")
+        got = real.read_feather(found, want)
+        assert all(np.array_equal(got[c], table[c]) for c in want)
+    name = "boxes.feather"
+    feather_edit(d / name, lambda t: t.append_column("num_interior_pts", pa.array(np.arange(t.num_rows))))
     (real_copy / "av2" / "not-a-log").mkdir()
     (real_copy / "nuscenes_scenarionet" / SN_FILE).unlink()
     report = real.Report()
     got = real.load_source("real", real_copy, cfg=CFG, report=report)
     assert [s.token for s in got] == [s.token for s in real_scenes[0]]
     np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
-    line = report.line("real")
-    assert "read test 1 logs (av2 1) / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
-
-
-@pytest.mark.parametrize("name", ["val_annotations.feather", "annotations_v2.feather", "boxes.feather"])
-def test_av2_annotation_table_recognised_by_its_columns(real_copy, real_scenes, name):
-    """An AV2 log is read by what its annotation table holds, whatever the file is called and whatever extra columns
-    it has: the same samples as the shared log. A table that lacks a needed column is skipped and counted, with the
-    column named; so is a folder without any table."""
-    import pyarrow as pa
-    d = real_copy / "av2" / AV2_LOG
-    (d / "annotations.feather").rename(d / name)
-    feather_edit(d / name, lambda t: t.append_column("num_interior_pts", pa.array(np.arange(t.num_rows))))
-    (real_copy / "nuscenes_scenarionet" / SN_FILE).unlink()
-    got = real.load_source("real", real_copy, cfg=CFG, report=real.Report())
-    assert [s.token for s in got] == [s.token for s in real_scenes[0]]
-    np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
     for a, b in zip(got, real_scenes[0]):
         np.testing.assert_array_equal(a.metric_cache.obj_boxes, b.metric_cache.obj_boxes)
-    if "annotation" not in name:                    # a table without the word in its name and without tz_m: named
-        feather_edit(d / name, lambda t: t.drop(["tz_m"]))
-        report = real.Report()
-        with pytest.raises(FileNotFoundError):
-            real.real_units("real", real_copy, "test", CFG, report)
-        assert report.counts() == {"no_annotations": 1}
-        assert f"{name} lacks column(s) tz_m" in report.rows[0][3], report.rows
-        with pytest.raises(real.LogFormatError, match=f"{name} lacks column.s. tz_m; it needs timestamp_ns"):
-            real.load_av2(d, CFG)
+    line = report.line("real")
+    assert "read test 1 logs (av2 1) / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
+    feather_edit(d / name, lambda t: t.drop(["tz_m"]))
+    (real_copy / "av2" / "not-a-log").rmdir()
+    report = real.Report()
+    with pytest.raises(FileNotFoundError):
+        real.real_units("real", real_copy, "test", CFG, report)
+    assert report.counts() == {"no_annotations": 1}
+    assert f"{name} lacks column(s) tz_m" in report.rows[0][3], report.rows
+    with pytest.raises(real.LogFormatError, match=f"{name} lacks column.s. tz_m; it needs timestamp_ns"):
+        real.load_av2(d, CFG)

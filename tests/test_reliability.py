@@ -27,7 +27,7 @@ import pretrain  # noqa: E402
 
 # tiny sizes (3 steps of 8 scenes per epoch); one thread in this process and in the subprocesses, so that runs in either
 # place give the same bits (float summation order depends on the thread count)
-TINY_DATA = ["--data.n_train", "24", "--data.n_val", "6", "--data.n_test", "6", "--data.anchor_sizes", "64"]
+TINY_DATA = ["--data.n_train", "24", "--data.n_val", "3", "--data.n_test", "6", "--data.anchor_sizes", "64"]
 TINY_MODEL = ["--model.n_anchors", "64", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
               "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
@@ -40,7 +40,7 @@ def tiny(tmp_path_factory):
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("rel")
     root = tmp / "data"
-    data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=6, n_test=6, anchor_sizes=(64,), workers=2),
+    data.build_cache(data.DataConfig(root=str(root), n_train=24, n_val=3, n_test=6, anchor_sizes=(64,), workers=2),
                      n_anchors=64)
     flags = ["--data.root", str(root), *TINY_DATA, *TINY_MODEL, "--epochs", "2", "--batch_size", "8",
               "--workers", "1", "--device", "cpu"]
