@@ -191,7 +191,7 @@ def test_config_change_regenerates(tiny, tmp_path):
     cfg, (_, root) = tiny                                 # cfg is the config of the second build
     m0 = (root / "meta.json").stat().st_mtime_ns
     assert data.build_cache(cfg, 16) == root and (root / "meta.json").stat().st_mtime_ns == m0     # cached: untouched
-    small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 12, "n_val": 2, "n_test": 2})
+    small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 4, "n_val": 2, "n_test": 2})
     data.build_cache(small, 16)
     changed = data.DataConfig(**{**small.__dict__, "n_test": 3})
     data.build_cache(changed, 16)
@@ -223,7 +223,7 @@ def test_missing_anchors_and_targets_are_added_by_the_writer_only(tiny, tmp_path
 
 def test_failing_rebuild_leaves_the_old_cache_intact(tiny, tmp_path, monkeypatch):
     cfg, _ = tiny
-    small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 12, "n_val": 2, "n_test": 2,
+    small = data.DataConfig(**{**cfg.__dict__, "root": str(tmp_path / "c"), "n_train": 4, "n_val": 2, "n_test": 2,
                                "workers": 1})
     root = data.build_cache(small, 16)
     before = {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
@@ -260,7 +260,8 @@ def test_past_frame_is_the_previous_observation_and_round_trips(tmp_path):
     equal the sensors of the same scene's previous observation (NAVSIM v2's previous token, built by world.observe
     at that step). Moving agents make them differ from the current frame. The cache keeps them per split (and for
     the previous observations), SceneDataset serves them, and the current frame is the same as without the flag."""
-    cfg = data.DataConfig(root=str(tmp_path / "past"), workers=1, past_frame=True, **TINY)
+    cfg = data.DataConfig(root=str(tmp_path / "past"), workers=1, past_frame=True,
+                          **{**TINY, "n_train": 4, "n_val": 2, "n_test": 3})
     plain = data.DataConfig(image_hw=cfg.image_hw)
     s = data.build_scene(cfg, np.random.default_rng([0, 3, 5, 0]), "x", previous=True)
     s0 = data.build_scene(plain, np.random.default_rng([0, 3, 5, 0]), "x", previous=True)
