@@ -595,6 +595,19 @@ def check_checkpoint(path, want, source, conf, root):
                          "evaluated: pass the --data_root it was trained on")
 
 
+def unfinished(paths):
+    """The checkpoints among paths whose run has not finished its epochs (interrupted, or still running: each epoch
+    saves one), each with how far it got; [] when every one is finished. Such a file is never scored as its row."""
+    short = []
+    for p in paths:
+        ck = read_checkpoint(p)
+        done, total = ck.get("epoch", 0), ck["config"].get("epochs", 0)
+        if done < total:
+            short.append(f"{p} has {done} of its {total} epochs (an interrupted or running run: finish it with its "
+                         "command and --resume)")
+    return short
+
+
 def check_inputs(cfg, ckdir, root):
     """Before any work: the paths, then every checkpoint this evaluation reads against its row and the data."""
     if ckdir.exists() and not ckdir.is_dir():
@@ -716,6 +729,9 @@ def main(argv=None):
             if not all(p.is_file() for p in paths):
                 missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
                 continue
+            if short := unfinished(paths):
+                missing.append((name, short, cmd))
+                continue
             mc = read_checkpoint(paths[0])["config"]["model"]
             if cfg.source == "real" and mc["input_mode"] == "camera" and mc["variant"] != "ego_mlp":
                 bev = (f"python finetune.py --init checkpoints/real/pretrain.pt --out checkpoints/real/{how}"
@@ -792,6 +808,9 @@ def main(argv=None):
                 if not all(p.is_file() for p in paths):
                     miss.append(f"missing {label}: {', '.join(str(p) for p in paths if not p.is_file())} (train "
                                 f"with `{cmd}`{' per seed' if cfg.seeds else ''})")
+                    continue
+                if short := unfinished(paths):
+                    miss.append(f"missing {label}: {'; '.join(short)}")
                     continue
                 if past_root := past_frame_root(paths[0], dataset):
                     miss.append(f"not read {label}: it takes the frame 0.5 s earlier, which {root} lacks (the same "

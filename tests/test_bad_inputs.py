@@ -648,3 +648,17 @@ def test_rebuild_removes_only_the_folders_it_marked(world, tmp_path):
         w.close(counts={"test": len(scenes)})
     assert data.read_meta(root)["config"]["seed"] == 7 and len(data.load_scenes(root, "test")) == len(scenes)
     assert not building.exists() and not old.exists() and not (root / data.BUILDING).exists()
+
+
+def test_an_unfinished_run_is_not_scored_as_its_row(world, tmp_path, capsys):
+    """A checkpoint saved at the end of an epoch of a run that has more to go (interrupted, or still running) is
+    listed as missing with how far it got, never scored as the finished row; the finished one beside it is."""
+    ck = checkpoint(world, tmp_path / "ck" / "finetune.pt", edit=lambda c: c.update(epochs=3))
+    raw = torch.load(ck, weights_only=False)
+    torch.save({**raw, "stage": "finetune"}, ck)                           # Stage II, 1 of its 3 epochs done
+    shutil.copy(world / "ck" / "pretrain.pt", tmp_path / "ck" / "pretrain.pt")
+    evaluate.main([str(a) for a in evaluation(world, tmp_path / "ck", "--out_dir", tmp_path / "res")])
+    table = (tmp_path / "res" / "table1.md").read_text()
+    assert f"missing EMPlan (paper recipe): {ck} has 1 of its 3 epochs (an interrupted or running run" in table
+    assert (tmp_path / "res" / "csv" / "emplan_wo_ft_paper_recipe.csv").is_file()
+    assert not (tmp_path / "res" / "csv" / "emplan_paper_recipe.csv").exists()
