@@ -840,9 +840,10 @@ def main(argv=None):
 
     # ---- figures
     if cfg.figures:
-        emplan = ckdir / "finetune.pt" if (ckdir / "finetune.pt").is_file() else ckdir / "pretrain.pt"
-        hist = {n: read_checkpoint(ckdir / n)["history"]
-                for n in ("pretrain.pt", "finetune.pt") if (ckdir / n).is_file()}
+        own = ckdir / f"seed{cfg.seeds[0]}" if cfg.seeds else ckdir         # with --seeds: the first seed's run
+        emplan = own / "finetune.pt" if (own / "finetune.pt").is_file() else own / "pretrain.pt"
+        hist = {n: read_checkpoint(own / n)["history"]
+                for n in ("pretrain.pt", "finetune.pt") if (own / n).is_file()}
         figures.curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
         if emplan.is_file():
             # challenging scenes: lowest TransFuser-like (else EMPlan w/o FT) score, one per scenario family
