@@ -12,6 +12,12 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+import data  # noqa: E402
+import evaluate  # noqa: E402
+import pretrain  # noqa: E402
+from common import load_checkpoint  # noqa: E402
+
 TINY_DATA = ["--data.n_train", "16", "--data.n_val", "4", "--data.n_test", "4", "--data.anchor_sizes", "64"]
 TINY_MODEL = ["--model.n_anchors", "64", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
               "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
@@ -31,16 +37,12 @@ def test_pretrain_finetune_evaluate(tmp_path, capsys):
     assert "val PDMS" in out1
     run("finetune.py", "--init", str(ck / "pretrain.pt"), "--out", str(ck / "finetune.pt"), "--epochs", "1",
         "--batch_size", "8", "--workers", "1", "--device", "cpu", "--run_dir", str(tmp_path / "runs" / "finetune"))
-    sys.path.insert(0, str(REPO))
-    import evaluate
-    import pretrain
     pretrain.main([*common, *TINY_DATA, "--variant", "ego_mlp", "--out", str(ck / "ego_mlp.pt"),
                    "--run_dir", str(tmp_path / "runs" / "ego_mlp")])                # a baseline row, in this process
     out3 = run("evaluate.py", "--ckpt_dir", str(ck), "--out_dir", str(res), "--workers", "1", "--latency_repeats",
                "2", "--device", "cpu", "--metric", "both")
 
     # checkpoints: resolved config, anchors, RNG states, history; the file alone rebuilds the model
-    from common import load_checkpoint
     for name, stage in (("pretrain.pt", "pretrain"), ("finetune.pt", "finetune")):
         net, ckpt = load_checkpoint(ck / name)
         assert ckpt["stage"] == stage and ckpt["epoch"] == 1
@@ -121,10 +123,6 @@ def test_past_frame_model_is_read_only_on_data_with_past_frames(tmp_path, capsys
     """--data.past_frame true trains on its own cache; evaluate.py scores that checkpoint there, names it as not
     readable (with the command that reads it) on a cache without past frames, and --diagnose refuses it there.
     In this process, at the smallest sizes (the subprocess path is the test above)."""
-    sys.path.insert(0, str(REPO))
-    import data
-    import evaluate
-    import pretrain
     ck, past, plain = tmp_path / "checkpoints", tmp_path / "past", tmp_path / "plain"
     small = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32"]
     model = [*TINY_MODEL, "--model.n_anchors", "32"]                          # the last value given wins
