@@ -66,12 +66,16 @@ class Config:
                                               "--ckpt_dir)")
     export: str = arg("", "only write the planner export that real/navsim_bridge.py's EMPlanAgent runs in NAVSIM's own "
                           "environment (EMPlan of --ckpt_dir: finetune.pt, else pretrain.pt) to this file")
+    train_missing: bool = arg(False, "first train, one run after another, every checkpoint the tables lack (Table I, "
+                                     "then IV, V, VI, D; with --seeds, per seed), skipping finished runs and resuming "
+                                     "unfinished ones; logs in <ckpt_dir>/logs (analysis/experiments.py)")
     metric: str = arg("pdms", "Table I's score: pdms (NAVSIM v1.1, the paper's) | epdms (NAVSIM v2: Table I in "
                               "EPDMS -> table1_epdms.md, csv_v2/) | both (both printed); table1.md is always written",
                       choices=("pdms", "epdms", "both"))
 
 
-# Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans, command that trains it. EMPlan in
+# Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans (a rule, or the checkpoint file of a
+# trained row), and for a trained row the flags that make it (train_command adds --seed, --init and --out). EMPlan in
 # both recipes: the paper's (the defaults) and ours (--recipe ours), each without and with Stage II.
 PAPER, OURS = "EMPlan (paper recipe)", "EMPlan (--recipe ours)"
 METHODS = [
@@ -79,76 +83,63 @@ METHODS = [
     ("PDM-Closed", "Perception GT", "-", "-", "pdm_closed", None),
     ("Anchor nearest the expert", "Human future", "-", "256", "nearest_anchor", None),
     ("Constant Velocity", "Ego status", "-", "-", "constant_velocity", None),
-    ("Ego-status MLP", "Ego status", "Human", "-", "ego_mlp.pt",
-     "python pretrain.py --variant ego_mlp --out checkpoints/ego_mlp.pt"),
-    ("TransFuser-like", "C", "Human", "-", "transfuser.pt",
-     "python pretrain.py --variant single --out checkpoints/transfuser.pt"),
-    ("Hydra-MDP-like", "C", "Human & Rule", "8192", "hydra_dense.pt",
-     "python pretrain.py --variant dense --out checkpoints/hydra_dense.pt"),
-    ("EMPlan w/o FT (paper recipe)", "C", "Human & Rule", "256", "pretrain.pt", "python pretrain.py"),
-    (PAPER, "C", "Human & Rule", "256", "finetune.pt", "python finetune.py"),
-    ("EMPlan w/o FT (--recipe ours)", "C", "Human & Rule", "256", "ours_pretrain.pt",
-     "python pretrain.py --recipe ours"),
-    (OURS, "C", "Human & Rule", "256", "ours_finetune.pt", "python finetune.py --recipe ours"),
+    ("Ego-status MLP", "Ego status", "Human", "-", "ego_mlp.pt", "--variant ego_mlp"),
+    ("TransFuser-like", "C", "Human", "-", "transfuser.pt", "--variant single"),
+    ("Hydra-MDP-like", "C", "Human & Rule", "8192", "hydra_dense.pt", "--variant dense"),
+    ("EMPlan w/o FT (paper recipe)", "C", "Human & Rule", "256", "pretrain.pt", ""),
+    (PAPER, "C", "Human & Rule", "256", "finetune.pt", ""),
+    ("EMPlan w/o FT (--recipe ours)", "C", "Human & Rule", "256", "ours_pretrain.pt", "--recipe ours"),
+    (OURS, "C", "Human & Rule", "256", "ours_finetune.pt", "--recipe ours"),
 ]
-EMPLAN_FILES = ("pretrain.pt", "finetune.pt", "ours_pretrain.pt", "ours_finetune.pt")   # the rows --seeds reads
-# Ablation tables: title, rows (label, checkpoint file, command that trains it), the pairs whose per-scene difference
+# Ablation tables: title, rows (label, checkpoint file, the flags that make it), the pairs whose per-scene difference
 # is reported with its bootstrap CI, and (Table IV) the checkpoint whose offsets are also taken away at test time.
 # Tables IV-VI test the paper's claims on the paper's recipe; table D tests each of our departures on our recipe;
-# table E holds further design rows of our recipe (read when present; docs/experiments.md lists them).
+# table E holds further design rows of our recipe (read when present, never trained by --train_missing).
 W_O_FT, KTO_RS = "w/o Fine-tuning", "KTO + Reward Sup. (paper recipe)"
 OURS_1, OURS_2 = "ours, w/o FT (--recipe ours)", "ours, EMPlan (--recipe ours)"
+REF_ONLY = "KTO + Reward Sup., candidates from pi_ref only"
 ABLATIONS = {
     "IV": dict(title="offset refinement and SFLoss (paper recipe, Stage I models)", rows=[
-        ("offset off, SFLoss off", "abl_nooffset_nosf.pt",
-         "python pretrain.py --model.use_offset false --loss.sim_focal false --out checkpoints/abl_nooffset_nosf.pt"),
-        ("offset on, SFLoss off", "abl_nosf.pt",
-         "python pretrain.py --loss.sim_focal false --out checkpoints/abl_nosf.pt"),
+        ("offset off, SFLoss off", "abl_nooffset_nosf.pt", "--model.use_offset false --loss.sim_focal false"),
+        ("offset on, SFLoss off", "abl_nosf.pt", "--loss.sim_focal false"),
         ("offset on, SFLoss off, BCE at the focal loss's gradient scale", "abl_nosf_matched.pt",
-         "python pretrain.py --loss.sim_focal false --loss.lambda_sim 1.14 1.36 0.68 0.68 0.23 "
-         "--out checkpoints/abl_nosf_matched.pt"),
-        ("offset on, SFLoss on (paper recipe)", "pretrain.pt", "python pretrain.py")],
+         "--loss.sim_focal false --loss.lambda_sim 1.14 1.36 0.68 0.68 0.23"),
+        ("offset on, SFLoss on (paper recipe)", "pretrain.pt", "")],
         pairs=[("offset on, SFLoss off", "offset off, SFLoss off"),
                ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss off"),
                ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss off, BCE at the focal loss's gradient scale"),
                ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss on (paper recipe); offsets removed at test")],
         no_offsets="pretrain.pt"),
-    "V": dict(title="number of anchors N (paper recipe, Stage I models; each vocabulary k-means on the training "
-                    "experts)", rows=[
-        ("N = 128", "abl_n128.pt", "python pretrain.py --model.n_anchors 128 --out checkpoints/abl_n128.pt"),
-        ("N = 256", "pretrain.pt", "python pretrain.py"),
-        ("N = 512", "abl_n512.pt", "python pretrain.py --model.n_anchors 512 --out checkpoints/abl_n512.pt")],
+    "V": dict(title="number of anchors N (paper recipe, Stage I models; N = 128 and 256 by k-means on the training "
+                    "experts, N = 512 on an augmented pool of them: data.DataConfig.anchor_sizes)", rows=[
+        ("N = 128", "abl_n128.pt", "--model.n_anchors 128"),
+        ("N = 256", "pretrain.pt", ""),
+        ("N = 512", "abl_n512.pt", "--model.n_anchors 512")],
         pairs=[("N = 256", "N = 128"), ("N = 512", "N = 256")]),
     "VI": dict(title="the fine-tuning objective (paper recipe; every Stage II row from the same Stage I models)", rows=[
-        (W_O_FT, "pretrain.pt", "python pretrain.py"),
-        ("KTO + Score Sup.", "finetune_scoresup.pt",
-         "python finetune.py --loss.sup score --out checkpoints/finetune_scoresup.pt"),
-        (KTO_RS, "finetune.pt", "python finetune.py"),
-        ("Reward Sup. alone (no KTO)", "finetune_nokto.pt",
-         "python finetune.py --loss.lambda_kto 0 --out checkpoints/finetune_nokto.pt"),
-        ("KTO alone (no reward sup.)", "finetune_nosup.pt",
-         "python finetune.py --loss.sup none --out checkpoints/finetune_nosup.pt")],
+        (W_O_FT, "pretrain.pt", ""),
+        ("KTO + Score Sup.", "finetune_scoresup.pt", "--loss.sup score"),
+        (KTO_RS, "finetune.pt", ""),
+        ("Reward Sup. alone (no KTO)", "finetune_nokto.pt", "--loss.lambda_kto 0"),
+        ("KTO alone (no reward sup.)", "finetune_nosup.pt", "--loss.sup none"),
+        (REF_ONLY, "finetune_refonly.pt", "--round_every 10")],
         pairs=[("KTO + Score Sup.", W_O_FT), (KTO_RS, W_O_FT), (KTO_RS, "KTO + Score Sup."),
                (KTO_RS, "Reward Sup. alone (no KTO)"), (KTO_RS, "KTO alone (no reward sup.)"),
-               ("KTO alone (no reward sup.)", W_O_FT)]),
+               ("KTO alone (no reward sup.)", W_O_FT), (KTO_RS, REF_ONLY)]),
     "D": dict(name="Our recipe", title="each departure from the paper taken away alone (--recipe ours)", rows=[
-        ("w/o FT, the paper's recipe", "pretrain.pt", "python pretrain.py"),
+        ("w/o FT, the paper's recipe", "pretrain.pt", ""),
         ("w/o FT, without the scored trajectory's Fourier input", "ours_scoreraw.pt",
-         "python pretrain.py --recipe ours --model.score_refined false --out checkpoints/ours_scoreraw.pt"),
-        ("w/o FT, without the BEV along the trajectory", "ours_notrajbev.pt",
-         "python pretrain.py --recipe ours --model.traj_bev false --out checkpoints/ours_notrajbev.pt"),
+         "--recipe ours --model.score_refined false"),
+        ("w/o FT, without the BEV along the trajectory", "ours_notrajbev.pt", "--recipe ours --model.traj_bev false"),
         ("w/o FT, without refined targets (the anchors' S*_sim)", "ours_norefine.pt",
-         "python pretrain.py --recipe ours --refine_every 0 --out checkpoints/ours_norefine.pt"),
+         "--recipe ours --refine_every 0"),
         ("w/o FT, anchors by k-means on the training experts", "ours_trainanchors.pt",
-         "python pretrain.py --recipe ours --data.anchor_pool 0 --data.root data/synthetic "
-         "--out checkpoints/ours_trainanchors.pt"),
-        (OURS_1, "ours_pretrain.pt", "python pretrain.py --recipe ours"),
-        ("EMPlan, the paper's recipe", "finetune.pt", "python finetune.py"),
-        ("EMPlan, Stage II without L_sim", "ours_finetune_nosim.pt",
-         "python finetune.py --recipe ours --loss.sim_ft 0 --out checkpoints/ours_finetune_nosim.pt"),
-        ("EMPlan, Stage II without L_im", "ours_finetune_noim.pt",
-         "python finetune.py --recipe ours --loss.im_ft 0 --out checkpoints/ours_finetune_noim.pt"),
-        (OURS_2, "ours_finetune.pt", "python finetune.py --recipe ours")],
+         "--recipe ours --data.anchor_pool 0 --data.root data/synthetic"),
+        (OURS_1, "ours_pretrain.pt", "--recipe ours"),
+        ("EMPlan, the paper's recipe", "finetune.pt", ""),
+        ("EMPlan, Stage II without L_sim", "ours_finetune_nosim.pt", "--recipe ours --loss.sim_ft 0"),
+        ("EMPlan, Stage II without L_im", "ours_finetune_noim.pt", "--recipe ours --loss.im_ft 0"),
+        (OURS_2, "ours_finetune.pt", "--recipe ours")],
         pairs=[(OURS_1, "w/o FT, the paper's recipe"),
                (OURS_1, "w/o FT, without the scored trajectory's Fourier input"),
                (OURS_1, "w/o FT, without the BEV along the trajectory"),
@@ -159,31 +150,22 @@ ABLATIONS = {
                (OURS_2, "EMPlan, Stage II without L_im")]),
     "E": dict(name="Further design rows", title="of our recipe (--recipe ours; Stage I unless noted)", optional=True,
               rows=[
-        ("tau_im = 0.35 m (WoTE's temperature in our d)", "ours_tau035.pt",
-         "python pretrain.py --recipe ours --loss.tau_im 0.35 --out checkpoints/ours_tau035.pt"),
-        ("tau_im = 0.5 m", "ours_tau05.pt",
-         "python pretrain.py --recipe ours --loss.tau_im 0.5 --out checkpoints/ours_tau05.pt"),
+        ("tau_im = 0.35 m (WoTE's temperature in our d)", "ours_tau035.pt", "--recipe ours --loss.tau_im 0.35"),
+        ("tau_im = 0.5 m", "ours_tau05.pt", "--recipe ours --loss.tau_im 0.5"),
         ("2,400 training scenes, 6 epochs (the same steps)", "ours_n2400.pt",
-         "python pretrain.py --recipe ours --data.n_train 2400 --data.root data/synthetic_ours_n2400 --epochs 6 "
-         "--refine_every 2 --out checkpoints/ours_n2400.pt"),
+         "--recipe ours --data.n_train 2400 --data.root data/synthetic_ours_n2400 --epochs 6 --refine_every 2"),
         ("the frame 0.5 s earlier as input", "ours_pastframe.pt",
-         "python pretrain.py --recipe ours --data.past_frame true --data.root data/synthetic_ours_past "
-         "--out checkpoints/ours_pastframe.pt"),
+         "--recipe ours --data.past_frame true --data.root data/synthetic_ours_past"),
         ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "ours_fine2.pt",
-         "python pretrain.py --recipe ours --model.bev_fine_up 2 --out checkpoints/ours_fine2.pt"),
+         "--recipe ours --model.bev_fine_up 2"),
         ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "ours_bev64.pt",
-         "python pretrain.py --recipe ours --data.bev_hw 128 128 --data.root data/synthetic_ours_bev64 "
-         "--model.env_hw 16 16 --out checkpoints/ours_bev64.pt"),
-        (OURS_1, "ours_pretrain.pt", "python pretrain.py --recipe ours"),
-        ("EMPlan, balanced lambda_D = 3.2", "ours_finetune_balanced.pt",
-         "python finetune.py --recipe ours --loss.lambda_D 3.2 --out checkpoints/ours_finetune_balanced.pt"),
-        ("EMPlan, no KTO", "ours_finetune_nokto.pt",
-         "python finetune.py --recipe ours --loss.lambda_kto 0 --out checkpoints/ours_finetune_nokto.pt"),
-        ("EMPlan, new candidates every epoch", "ours_finetune_r1.pt",
-         "python finetune.py --recipe ours --round_every 1 --out checkpoints/ours_finetune_r1.pt"),
-        ("EMPlan, reward sup. through S_im only", "ours_finetune_supim.pt",
-         "python finetune.py --recipe ours --loss.sup_heads im --out checkpoints/ours_finetune_supim.pt"),
-        (OURS_2, "ours_finetune.pt", "python finetune.py --recipe ours")],
+         "--recipe ours --data.bev_hw 128 128 --data.root data/synthetic_ours_bev64 --model.env_hw 16 16"),
+        (OURS_1, "ours_pretrain.pt", "--recipe ours"),
+        ("EMPlan, balanced lambda_D = 3.2", "ours_finetune_balanced.pt", "--recipe ours --loss.lambda_D 3.2"),
+        ("EMPlan, no KTO", "ours_finetune_nokto.pt", "--recipe ours --loss.lambda_kto 0"),
+        ("EMPlan, new candidates every epoch", "ours_finetune_r1.pt", "--recipe ours --round_every 1"),
+        ("EMPlan, reward sup. through S_im only", "ours_finetune_supim.pt", "--recipe ours --loss.sup_heads im"),
+        (OURS_2, "ours_finetune.pt", "--recipe ours")],
         pairs=[(OURS_1, "tau_im = 0.35 m (WoTE's temperature in our d)"), (OURS_1, "tau_im = 0.5 m"),
                ("2,400 training scenes, 6 epochs (the same steps)", OURS_1),
                ("the frame 0.5 s earlier as input", OURS_1),
@@ -192,6 +174,24 @@ ABLATIONS = {
                (OURS_2, "EMPlan, balanced lambda_D = 3.2"), (OURS_2, "EMPlan, no KTO"),
                ("EMPlan, new candidates every epoch", OURS_2), (OURS_2, "EMPlan, reward sup. through S_im only")]),
 }
+
+
+def train_command(fname, flags, folder, seed=None):
+    """The command that trains a row's checkpoint folder/fname: its script (finetune*.pt: Stage II from the Stage I
+    checkpoint of its recipe in the same folder), --seed when given, the row's flags, --out. A folder outside
+    checkpoints/ also gets its own --run_dir (the default run folder follows checkpoints/ only)."""
+    folder, stage2 = Path(folder), "finetune" in fname
+    argv = ["python", "finetune.py" if stage2 else "pretrain.py"] + (["--seed", str(seed)] if seed is not None else [])
+    argv += flags.split()
+    if stage2:
+        argv += ["--init", str(folder / ("ours_pretrain.pt" if "--recipe ours" in flags else "pretrain.pt"))]
+    argv += ["--out", str(folder / fname)]
+    if folder.parts[:1] != ("checkpoints",):
+        argv += ["--run_dir", str(folder / "runs" / Path(fname).stem)]
+    return argv
+
+
+TABLE1_FILES = tuple(how for *_, how, flags in METHODS if flags is not None)   # the trained rows of Table I
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [(PAPER, "EMPlan w/o FT (paper recipe)"), (OURS, "EMPlan w/o FT (--recipe ours)"), (OURS, PAPER),
                 ("EMPlan w/o FT (--recipe ours)", "EMPlan w/o FT (paper recipe)"), (PAPER, "Hydra-MDP-like"),
@@ -462,7 +462,7 @@ def epdms_table(cfg, out, root, scenes, present, memo, anchors, device, log):
             prev = rule_plans(how, prev_scenes, anchors)[0] if has_prev else None
             runs.append((name, slug(name), plans, prev))
             continue
-        seeded = bool(cfg.seeds) and how in EMPLAN_FILES                      # Table I's CSV names
+        seeded = bool(cfg.seeds)                                              # Table I's CSV names
         for p, s in zip(paths, cfg.seeds or [0]):
             _, _, plans, net = memo[p]
             prev = predict(net, prev_set, device)["plan"] if has_prev else None
@@ -623,6 +623,30 @@ def check_inputs(cfg, ckdir, root):
         check_checkpoint(path, want, cfg.source, conf, root)
 
 
+# ----------------------------------------------------------------------------- --train_missing
+
+def planned_runs(cfg, ckdir):
+    """Every trained row's run in the order of the tables (Table I, its EMPlan rows first: the other tables start
+    from them; with --ablations then IV, V, VI, D; the optional table E is never trained), per seed with --seeds,
+    each checkpoint once."""
+    from analysis.experiments import Run
+    rows = [(how, flags) for *_, how, flags in METHODS if flags is not None]
+    rows = [r for r in rows if "--variant" not in r[1]] + [r for r in rows if "--variant" in r[1]]   # EMPlan first
+    if cfg.ablations:
+        rows += [(fname, flags) for spec in ABLATIONS.values() if not spec.get("optional")
+                 for _, fname, flags in spec["rows"]]
+    runs, seen = [], set()
+    for fname, flags in rows:
+        for seed, path in zip(cfg.seeds or [None], seed_paths(ckdir, fname, cfg.seeds)):
+            if path in seen:
+                continue
+            seen.add(path)
+            argv = train_command(fname, flags, path.parent, seed)
+            needs = Path(argv[argv.index("--init") + 1]) if "--init" in argv else None
+            runs.append(Run(str(path.relative_to(ckdir)), argv, path, needs))
+    return runs
+
+
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
@@ -633,6 +657,14 @@ def main(argv=None):
     t_start = time.time()
     device = pick_device(cfg.device)
     ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
+    if cfg.train_missing:
+        if cfg.source != "synthetic" or cfg.diagnose:
+            raise SystemExit("--train_missing trains the synthetic benchmark's tables; run it without --source / "
+                             "--diagnose")
+        from analysis import experiments
+        failed = experiments.train_missing(planned_runs(cfg, ckdir), ckdir)
+        print(f"--train_missing: {len(failed)} run(s) failed: {', '.join(failed)} (their logs: {ckdir / 'logs'})"
+              if failed else "--train_missing: every run is done; the tables follow")
     if cfg.source == "real":  # never overwrite the synthetic tables; the bev checkpoints of checkpoints/real by default
         out = out / "real" if cfg.out_dir == Config().out_dir else out
         if cfg.ckpt_dir == Config().ckpt_dir and Path("checkpoints/real").is_dir():
@@ -711,7 +743,7 @@ def main(argv=None):
         anchors = read_checkpoint(emplan)["anchors"].numpy() if emplan else data.load_anchors(root, 256)
     except data.CacheError:
         anchors = None
-    for name, inp, sup, anc, how, cmd in METHODS:
+    for name, inp, sup, anc, how, flags in METHODS:
         t0 = time.time()
         if how == "nearest_anchor" and anchors is None:
             missing.append((name, ["no anchors (no EMPlan checkpoint, no anchors_256.npy)"], "python pretrain.py"))
@@ -724,8 +756,9 @@ def main(argv=None):
             summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
             results_all[name], seed_scores[name] = res, per_scene[None]
         else:
-            seeded = cfg.seeds and how in EMPLAN_FILES
-            paths = [ckdir / f"seed{s}" / how for s in cfg.seeds] if seeded else [ckdir / how]
+            seeded = bool(cfg.seeds)
+            paths = seed_paths(ckdir, how, cfg.seeds)
+            cmd = " ".join(train_command(how, flags, paths[0].parent, cfg.seeds[0] if seeded else None))
             if not all(p.is_file() for p in paths):
                 missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
                 continue
@@ -798,16 +831,17 @@ def main(argv=None):
     if cfg.ablations:
         parts = []
         for tab, spec in ABLATIONS.items():
-            own = [f for _, f, _ in spec["rows"] if f not in EMPLAN_FILES]          # the table's own checkpoints
+            own = [f for _, f, _ in spec["rows"] if f not in TABLE1_FILES]          # the table's own checkpoints
             if spec.get("optional") and not any(p.is_file() for f in own for p in seed_paths(ckdir, f, cfg.seeds)):
                 parts.append(f"{spec['name']} {spec['title']}: none trained (their commands: docs/experiments.md)")
                 continue
             rows_a, miss, per_row = [], [], {}
-            for label, fname, cmd in spec["rows"]:
+            for label, fname, flags in spec["rows"]:
                 paths = seed_paths(ckdir, fname, cfg.seeds)
+                cmd = " ".join(train_command(fname, flags, paths[0].parent, cfg.seeds[0] if cfg.seeds else None))
                 if not all(p.is_file() for p in paths):
                     miss.append(f"missing {label}: {', '.join(str(p) for p in paths if not p.is_file())} (train "
-                                f"with `{cmd}`{' per seed' if cfg.seeds else ''})")
+                                f"with `{cmd}`{', and so for each seed' if cfg.seeds else ''})")
                     continue
                 if short := unfinished(paths):
                     miss.append(f"missing {label}: {'; '.join(short)}")

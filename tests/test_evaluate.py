@@ -76,25 +76,31 @@ def test_calibration_table_and_ece():
 
 
 def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
-    """Each row's command parses with its script's own CLI and writes the file the row reads; every compared pair
-    names rows of its table."""
-    import shlex
-
+    """Each row's command (train_command, with a seed and without) parses with its script's own CLI and writes the
+    file the row reads, with the recipe its name says; a Stage II row starts from its recipe's Stage I file in the
+    same folder; every compared pair names rows of its table."""
     import finetune
     import pretrain
     from config import parse_config
-    for tab, spec in {**evaluate.ABLATIONS, "I": dict(rows=[(m[0], m[4], m[5]) for m in evaluate.METHODS if m[5]],
-                                                     pairs=[])}.items():
+    for tab, spec in {**evaluate.ABLATIONS, "I": dict(rows=[(m[0], m[4], m[5]) for m in evaluate.METHODS
+                                                           if m[5] is not None], pairs=[])}.items():
         labels = {label for label, _, _ in spec["rows"]}
-        for label, fname, cmd in spec["rows"]:
-            python, script, *argv = shlex.split(cmd)
-            assert python == "python" and script in ("pretrain.py", "finetune.py"), cmd
-            cfg = pretrain.parse(argv) if script == "pretrain.py" else \
-                parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS, recipes=finetune.RECIPES)
-            assert Path(cfg.out).name == fname, (tab, label, cmd)
-            recipe = "ours" if fname.startswith("ours_") else "paper"                   # named for its recipe
-            assert cfg.recipe == recipe and ("--recipe ours" in cmd) == (recipe == "ours"), (tab, label, cmd)
-            assert evaluate.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
+        for label, fname, flags in spec["rows"]:
+            for folder, seed in (("checkpoints", None), ("checkpoints/seed2", 2), ("elsewhere/seed1", 1)):
+                python, script, *argv = evaluate.train_command(fname, flags, folder, seed)
+                assert python == "python" and script in ("pretrain.py", "finetune.py"), (tab, label)
+                if script == "finetune.py":
+                    init = Path(argv[argv.index("--init") + 1])
+                    assert init.parent == Path(folder) and init.name == ("ours_pretrain.pt" if "--recipe ours" in
+                                                                         flags else "pretrain.pt"), (tab, label)
+                    argv = [a for a in argv if a not in ("--init", str(init))]    # parse without reading a file
+                cfg = pretrain.parse(argv) if script == "pretrain.py" else \
+                    parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS, recipes=finetune.RECIPES)
+                assert Path(cfg.out) == Path(folder) / fname and cfg.seed == (seed or 0), (tab, label)
+                assert folder.startswith("checkpoints") or cfg.run_dir == f"{folder}/runs/{Path(fname).stem}"
+                recipe = "ours" if fname.startswith("ours_") else "paper"               # named for its recipe
+                assert cfg.recipe == recipe and ("--recipe ours" in flags) == (recipe == "ours"), (tab, label)
+                assert evaluate.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
         if spec.get("no_offsets"):
             no_off = next(label for label, fname, _ in spec["rows"] if fname == spec["no_offsets"])
             labels.add(f"{no_off}; offsets removed at test")
