@@ -56,6 +56,11 @@ def to_device(batch, device):
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
+def collate(dataset, idx, device):
+    """The batch of scenes idx of a dataset, on the device."""
+    return to_device(torch.utils.data.default_collate([dataset[i] for i in idx]), device)
+
+
 def rng_state():
     return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
@@ -328,10 +333,13 @@ def catch_stop_signals():
         signal.signal(s, handler)
 
 
-def stopped(where, path):
-    """-> SystemExit(128 + signal), the shell's status of a process the signal ended, after a one-line message."""
-    print(f"stopped by {signal.Signals(STOP['signal']).name} {where}; checkpoint {path}; continue with the same "
-          "flags and --resume true", file=sys.stderr, flush=True)
+def stopped(where, path=None):
+    """-> SystemExit(128 + signal), the shell's status of a process the signal ended, after a one-line message
+    (path None: the run had written no checkpoint yet, and writes none)."""
+    name = signal.Signals(STOP["signal"]).name
+    print(f"stopped by {name} {where}; checkpoint {path}; continue with the same flags and --resume true" if path else
+          f"stopped by {name} {where}, before the run's first checkpoint: nothing was written; run it again to start "
+          "over", file=sys.stderr, flush=True)
     return SystemExit(128 + STOP["signal"])
 
 
@@ -341,22 +349,22 @@ def init_distributed(device_name):
     """-> (rank, world size, device). torchrun sets WORLD_SIZE / RANK / LOCAL_RANK: one process per GPU (NCCL) or
     per CPU share (gloo). Every process holds the whole model and the same data-order generator; each takes its share
     of every global batch, DistributedDataParallel averages the gradients, and only rank 0 writes files."""
-    world = int(os.environ.get("WORLD_SIZE", 1))
+    world_size = int(os.environ.get("WORLD_SIZE", 1))
     device = pick_device(device_name)
-    if world == 1:
+    if world_size == 1:
         return 0, 1, device
     if device.type == "cuda":
         device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
         torch.cuda.set_device(device)
     torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return torch.distributed.get_rank(), world, device
+    return torch.distributed.get_rank(), world_size, device
 
 
-def wrap_ddp(net, device, world):
+def wrap_ddp(net, device, world_size):
     """DistributedDataParallel around net (net itself in one process). On GPUs BatchNorm is synchronised over the
     processes (SyncBatchNorm); on CPU (gloo) each process normalises over its own share of the batch. Some parameters
     get no gradient from a stage's loss (Stage II never trains the offset or BEV heads), hence find_unused_parameters."""
-    if world == 1:
+    if world_size == 1:
         return net
     if device.type == "cuda":
         net = torch.nn.SyncBatchNorm.convert_sync_batchnorm(net)
@@ -364,45 +372,174 @@ def wrap_ddp(net, device, world):
                                                      find_unused_parameters=True)
 
 
-def epoch_batches(n, batch_size, gen):
-    """This epoch's global batches (lists of scene indices), drawn from `gen` exactly as DataLoader(shuffle=True,
-    generator=gen) draws them, so one process, K processes and a resumed run all see the same batches."""
-    order = torch.utils.data.DataLoader(range(n), batch_size=batch_size, shuffle=True, generator=gen,
+def epoch_batches(n, batch_size, data_rng):
+    """This epoch's global batches (lists of scene indices), drawn from `data_rng` exactly as DataLoader(shuffle=True,
+    generator=data_rng) draws them, so one process, K processes and a resumed run all see the same batches."""
+    order = torch.utils.data.DataLoader(range(n), batch_size=batch_size, shuffle=True, generator=data_rng,
                                         drop_last=n > batch_size)
     return [b.tolist() for b in order]
 
 
-def my_share(idx, rank, world):
+def my_share(idx, rank, world_size):
     """This process's share of a global batch: torch's DistributedSampler over the batch (rank r takes positions
     r, r + K, ...; a batch that K does not divide is padded by repetition, as the sampler does)."""
-    if world == 1:
+    if world_size == 1:
         return idx
-    return [idx[j] for j in torch.utils.data.DistributedSampler(idx, world, rank, shuffle=False)]
+    return [idx[j] for j in torch.utils.data.DistributedSampler(idx, world_size, rank, shuffle=False)]
 
 
-def all_sum(values, device, world):
+def all_sum(values, device, world_size):
     """Sum of a list of floats over the processes (the values themselves in one process)."""
-    if world == 1:
+    if world_size == 1:
         return list(values)
     t = torch.tensor(values, dtype=torch.float64, device=device)
     torch.distributed.all_reduce(t)
     return t.tolist()
 
 
+# ----------------------------------------------------------------------------- a stage's run
+
+class NothingToDo(Exception):
+    """--resume of a run that has all its epochs: said in one line, status 0."""
+
+
+class Run:
+    """The run machinery of a stage, behind the few calls its loop makes:
+
+        run = Run(cfg, "pretrain", rank, world_size, device, inputs, summary)  # paths checked, --out claimed
+        resumed = run.start(net, optimizer, data_rng, anchors, validate)       # restored from --out if --resume
+        for epoch in run.epochs():        # then: validation, the epoch's log line, checkpoint + run folder, a stop
+            for idx in run.batches(b):    # this process's share of each global batch; a stop inside the epoch
+                ...                       # checkpoints here, after the step's update
+                run.log(terms)            # the step's terms over the processes; a non-finite loss stops here
+
+    run.keep(name=state) adds to every checkpoint what a resumed run needs beyond weights, optimiser, RNG states and
+    the data order (pi_ref, the policy that made the current candidates); run.note(key=value) adds to the epoch's
+    log row. A resumed run ends bit-identical to an uninterrupted one on CPU. Only rank 0 prints and writes."""
+
+    def __init__(self, cfg, stage, rank, world_size, device, inputs, summary):
+        self.cfg, self.stage, self.rank, self.world_size, self.device = cfg, stage, rank, world_size, device
+        self.summary, self.print = summary, print if rank == 0 else (lambda *a, **k: None)
+        if cfg.batch_size % world_size:
+            raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the "
+                             f"{world_size} processes")
+        if rank == 0:
+            check_run_paths(cfg, inputs)
+        self.resumed = check_resume(cfg, stage) if cfg.resume else None
+        self.kept, self.history, self.start_epoch, self.start_step, self.values = {}, [], 1, 0, {}
+        self.saved = False                                     # a checkpoint of this run exists (resumed, or saved)
+
+    def start(self, net, optimizer, data_rng, anchors=None, validate=None):
+        """The trained network, its optimiser, the data-order generator, the anchors saved with the weights and
+        `validate()` -> {PDMS, ...} of the validation split. On --resume, all of it as the checkpoint left it;
+        returns that checkpoint (None for a new run)."""
+        self.net, self.optimizer, self.data_rng, self.anchors, self.validate = net, optimizer, data_rng, anchors, \
+            validate
+        ck = self.resumed
+        if ck is None:
+            return None
+        restore(ck, net, optimizer, data_rng, anchors)
+        if ck["epoch"] >= self.cfg.epochs:
+            raise NothingToDo(f"{self.cfg.out} has finished its {self.cfg.epochs} epochs; nothing to resume (raise "
+                              "--epochs to go on)")
+        self.history, self.start_epoch, self.start_step = ck["history"], ck["epoch"] + 1, ck.get("step", 0)
+        self.values, self.saved = ck.get("partial") or {}, True
+        self.print(f"resumed {self.cfg.out}: epoch {ck['epoch']} done"
+                   + f", {self.start_step} steps of the next" * bool(self.start_step))
+        return ck
+
+    def keep(self, **state):
+        self.kept.update(state)
+
+    def note(self, **values):
+        self.notes.update(values)
+
+    def validate_start(self, label):
+        """The row of epoch 0: the validation PDMS of the weights the run starts from."""
+        val = self.validate() if self.rank == 0 else {"PDMS": float("nan")}
+        self.history.append({"epoch": 0, **{f"val_{k}": v for k, v in val.items() if k != "n_invalid"}})
+        self.print(f"epoch   0/{self.cfg.epochs} | val PDMS {val['PDMS']:.1f} ({label})")
+
+    def epochs(self):
+        """The epochs left; after each one: validation when due, the log line, the checkpoint and the run folder."""
+        catch_stop_signals()
+        for epoch in range(self.start_epoch, self.cfg.epochs + 1):
+            self.epoch, self.t0, self.notes = epoch, time.time(), {}
+            self.epoch_rng = self.data_rng.get_state()                      # replays this epoch's order on resume
+            yield epoch
+            self.end_epoch()
+
+    def batches(self, batches):
+        """This process's share of each of the epoch's global batches (from the resumed step on). A stop request
+        after a step's update writes a checkpoint of the epoch so far and exits (a new run's first epoch: exits
+        only, so that a stopped new run never writes over an older file)."""
+        first, self.start_step = self.start_step, 0
+        for step in tqdm(range(first, len(batches)), desc=f"epoch {self.epoch}/{self.cfg.epochs}", leave=False,
+                         disable=self.rank > 0):
+            self.step = step + 1
+            yield my_share(batches[step], self.rank, self.world_size)
+            if step + 1 < len(batches) and self.stop_requested():
+                if self.rank == 0 and self.saved:
+                    self.save(self.epoch - 1, torch.Generator().set_state(self.epoch_rng), step=step + 1,
+                              partial=self.values)
+                raise stopped(f"at epoch {self.epoch} step {step + 1}", self.cfg.out if self.saved else None)
+
+    def log(self, terms):
+        """The step's terms summed over the processes (set sizes n_* as totals, the rest as means), checked finite
+        before the update, kept for the epoch's row (NaN values, e.g. a mean over an empty set, left out)."""
+        vals = all_sum(list(terms.values()), self.device, self.world_size)
+        terms = {k: v if k.startswith("n_") else v / self.world_size for k, v in zip(terms, vals)}
+        check_finite(terms, f"epoch {self.epoch} step {self.step}", self.cfg.out)
+        for k, v in terms.items():
+            if not math.isnan(v):
+                self.values.setdefault(k, []).append(v)
+
+    def end_epoch(self):
+        cfg, epoch = self.cfg, self.epoch
+        row = {"epoch": epoch, **{k: int(sum(v)) if k.startswith("n_") else float(np.mean(v))
+                                  for k, v in self.values.items()}, **self.notes, "train_s": time.time() - self.t0}
+        if self.rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
+            row.update({f"val_{k}": v for k, v in self.validate().items() if k != "n_invalid"})
+        row["time_s"] = time.time() - self.t0
+        self.history.append(row)
+        self.values = {}
+        val = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
+        self.print(f"epoch {epoch:3d}/{cfg.epochs} | {self.summary(row)}{val} | {row['time_s']:.0f} s")
+        if self.rank == 0:
+            self.save(epoch, self.data_rng)
+        if self.stop_requested() and epoch < cfg.epochs:
+            raise stopped(f"after epoch {epoch}", cfg.out)
+
+    def save(self, epoch, data_rng, **extra):
+        """The checkpoint (with what keep() holds), then the run folder that describes it."""
+        save_checkpoint(self.cfg.out, self.stage, self.net, self.optimizer, epoch, self.anchors, self.cfg,
+                        self.history, data_rng, **self.kept, **extra)
+        write_run(self.cfg.run_dir, self.cfg, self.history)
+        self.saved = True
+
+    def stop_requested(self):
+        """Whether a process was asked to stop (every process answers alike, so all stop at the same step)."""
+        return all_sum([float(STOP["signal"] > 0)], self.device, self.world_size)[0] > 0
+
+
 def run_stage(train, cfg):
-    """The main() of both stages: torchrun set-up, `train(cfg, rank, world, device)`, and whatever happens the signal
-    handlers restored and the process group closed."""
+    """The main() of both stages: torchrun set-up, `train(cfg, rank, world_size, device)`, and whatever happens the
+    signal handlers restored and the process group closed."""
     t_start = time.time()
-    rank, world, device = init_distributed(cfg.device)
+    rank, world_size, device = init_distributed(cfg.device)
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        train(cfg, rank, world, device)
+        train(cfg, rank, world_size, device)
+    except NothingToDo as e:
+        if rank == 0:
+            print(e)
+        return
     finally:
         release_claims()
         for s, h in handlers.items():
             signal.signal(s, h)
         STOP["signal"] = 0
-        if world > 1:
+        if world_size > 1:
             torch.distributed.destroy_process_group()
     if rank == 0:
         print(f"saved {cfg.out}; total {time.time() - t_start:.0f} s")

@@ -23,16 +23,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
-from tqdm import tqdm
 
 import data
 import losses
-from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_run_paths, default_run_dir,
-                    epoch_batches, load_checkpoint, my_share, open_source, read_checkpoint, restore, run_stage,
-                    save_checkpoint, score_candidates, seed_everything, stopped, to_device, val_pdms, wrap_ddp,
-                    write_run)
+from common import (Run, collate, default_run_dir, epoch_batches, load_checkpoint, open_source, read_checkpoint,
+                    run_stage, score_candidates, seed_everything, val_pdms, wrap_ddp)
 from config import arg, flatten, nested, parse_config, to_dict
 from data import DataConfig
 from losses import LossConfig
@@ -99,133 +95,127 @@ def parse(argv=None):
     return cfg
 
 
-def train(cfg, rank, world, device):
-    log = print if rank == 0 else (lambda *a, **k: None)                      # only rank 0 prints and writes files
-    if cfg.batch_size % world:
-        raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
-    if rank == 0:
-        check_run_paths(cfg, {"--init": cfg.init, "--data.root": cfg.data.root})
+def train(cfg, rank, world_size, device):
+    run = Run(cfg, "finetune", rank, world_size, device, {"--init": cfg.init, "--data.root": cfg.data.root}, summary)
     seed_everything(cfg.seed)
 
-    # pi_theta and pi_ref from the Stage I checkpoint (with the model config of this run: its reward weights)
-    pi_theta, ckpt = load_checkpoint(cfg.init, device)
-    if ckpt["config"]["model"]["variant"] != "emplan" or ckpt["config"].get("variant") == "dense":
-        raise SystemExit(f"{cfg.init} is a {ckpt['config'].get('variant')!r} model; Stage II needs an EMPlan one")
-    if ckpt.get("stage") != "pretrain":
-        raise SystemExit(f"{cfg.init} is a {ckpt.get('stage')} checkpoint; --init takes a Stage I (pretrain.py) one")
-    pi_theta.cfg = cfg.model                                                   # model.w may differ from Stage I's
+    # pi_theta from the Stage I checkpoint (with the reward weights w of this run) and a frozen copy pi_ref
+    pi_theta = stage1_policy(cfg.init, cfg.model, device)
     pi_ref = copy.deepcopy(pi_theta).eval().requires_grad_(False)
-    resumed = check_resume(cfg, "finetune") if cfg.resume else None
+    run.keep(ref_model=pi_ref.state_dict())
 
-    try:  # the data Stage I was trained on: read as it is, never rebuilt (a missing or changed cache is an error)
-        root = open_source(cfg.data)
-        train_set = data.SceneDataset(root, "train")
-        val_set = data.SceneDataset(root, "val")
-        train_caches = [s.metric_cache for s in data.load_scenes(root, "train")]
-        val_scenes = data.load_scenes(root, "val") if rank == 0 else None
-    except data.CacheError as e:
-        raise SystemExit(f"{e} (the data of Stage I checkpoint {cfg.init})") from None
-    anchors = pi_theta.V.detach().cpu()
-    gen = torch.Generator().manual_seed(cfg.seed)
+    # data: the cache Stage I was trained on, read as it is (a missing or changed cache is an error)
+    train_set, val_set, val_scenes = stage2_data(cfg, rank)
+    data_rng = torch.Generator().manual_seed(cfg.seed)                      # the order of the training scenes
     optimizer = torch.optim.AdamW(pi_theta.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    log(f"Stage II from {cfg.init}: {len(train_set)} train scenes x {cfg.model.n_anchors} candidates; device "
-        f"{device}{f' x {world} processes' if world > 1 else ''}; {cfg.epochs} epochs, lr {cfg.lr}, new candidates "
-        f"every {cfg.round_every} epoch(s), sup {cfg.loss.sup}")
-
-    start_epoch, start_step, partial = 1, 0, ({}, {}, 0)
+    run.print(f"Stage II from {cfg.init}: {len(train_set)} train scenes x {cfg.model.n_anchors} candidates; device "
+              f"{device}{f' x {world_size} processes' if world_size > 1 else ''}; {cfg.epochs} epochs, lr {cfg.lr}, "
+              f"new candidates every {cfg.round_every} epoch(s), sup {cfg.loss.sup}")
+    resumed = run.start(pi_theta, optimizer, data_rng, pi_theta.V.detach().cpu(),
+                        lambda: val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers))
     if resumed:
-        # pi_ref and the policy that generated the current round's candidates come from the checkpoint itself
-        pi_ref.load_state_dict(resumed["ref_model"])
-        restore(resumed, pi_theta, optimizer, gen)
-        history, start_epoch, start_step = resumed["history"], resumed["epoch"] + 1, resumed.get("step", 0)
-        partial = resumed.get("partial") or partial
-        log(f"resumed {cfg.out}: epoch {resumed['epoch']} done" + f", {start_step} steps of the next" * bool(start_step))
-        if start_epoch > cfg.epochs:
-            return log(f"{cfg.out} has finished its {cfg.epochs} epochs; nothing to resume (raise --epochs to go on)")
+        pi_ref.load_state_dict(resumed["ref_model"])                        # pi_ref as the checkpoint holds it
     else:
-        val0 = val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers) if rank == 0 else {"PDMS": 0.0}
-        history = [{"epoch": 0, **{f"val_{k}": v for k, v in val0.items() if k != "n_invalid"}}]
-        log(f"epoch   0/{cfg.epochs} | val PDMS {val0['PDMS']:.1f} (Stage I policy)")
-    model = wrap_ddp(pi_theta, device, world)
-    catch_stop_signals()
-    for epoch in range(start_epoch, cfg.epochs + 1):
-        t0, t_round = time.time(), 0.0
-        if (epoch - 1) % cfg.round_every == 0 and not (epoch == start_epoch and start_step):
-            # a round: the current policy's refined candidates of every training scene, scored by the offline evaluator
-            round_model = copy.deepcopy(pi_theta.state_dict())
-            V_hat, S_eval = score_candidates(pi_theta, train_set, train_caches, device, cfg.workers)
-            t_round = time.time() - t0
-        elif epoch == start_epoch:
-            # resumed inside a round: its candidates again, from the round's policy kept in the checkpoint (the same
-            # candidates, bit for bit on CPU)
-            round_model, gen_net = resumed["round_model"], copy.deepcopy(pi_theta)
-            gen_net.load_state_dict(round_model)
-            V_hat, S_eval = score_candidates(gen_net, train_set, train_caches, device, cfg.workers)
+        run.validate_start("Stage I policy")
+    model = wrap_ddp(pi_theta, device, world_size)
+
+    for epoch in run.epochs():
+        # a round ("iterative manner"): the policy's refined candidates V_hat of every training scene, scored by
+        # the offline evaluator (scorer.py) -> S_eval
+        train_set.round(epoch, pi_theta, run)
         # BatchNorm keeps its Stage I statistics (eval mode) so that pi_theta = pi_ref exactly at the start (r = 0);
         # the model has no dropout, so eval mode changes nothing else and gradients flow as usual.
         pi_theta.eval()
-        gen_epoch = gen.get_state()                                            # replays this epoch's order on resume
-        batches = epoch_batches(len(train_set), cfg.batch_size, gen)
-        (sums, means, n), partial = partial, ({}, {}, 0)
-        for step in tqdm(range(start_step, len(batches)), desc=f"epoch {epoch}/{cfg.epochs}", leave=False,
-                         disable=rank > 0):
-            # data: this process's share of the global batch and the round's candidates of its scenes
-            idx = my_share(batches[step], rank, world)
-            batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
-            batch["scored"] = V_hat[idx].to(device)                          # ours: the scorer reads them
-            # forward: R of pi_theta and of the frozen pi_ref (Eq. 6)
+        for idx in run.batches(train_set.batches(cfg.batch_size, data_rng)):
+            batch = collate(train_set, idx, device)                          # with the round's V_hat and S_eval
+            # forward: R of pi_theta and of the frozen pi_ref over the candidates (Eq. 6)
             out = model(batch)
             with torch.no_grad():
                 R_ref = pi_ref(batch)["R"]                                     # (B, N)
             # loss: R* and D+ / D- / D_ref from the evaluator, r_theta, z0, L_KTO and reward supervision (Eq. 6-10)
-            loss, terms = losses.L_finetune(out, R_ref, V_hat[idx].to(device), S_eval[idx].to(device),
-                                            batch["expert"], cfg.model.w, cfg.loss)
-            # bookkeeping: the terms over the processes, a stop request, a non-finite loss stops before the update
-            *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
-            terms = {k: v if k.startswith("n_") else v / world for k, v in zip(terms, vals)}  # set sizes: totals
-            check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
+            loss, terms = losses.L_finetune(out, R_ref, batch["scored"], batch["S_eval"], batch["expert"],
+                                            cfg.model.w, cfg.loss)
+            run.log(terms)
             # backward, update
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            # logging and checkpoints
-            for k, v in terms.items():
-                if k.startswith("n_"):
-                    sums[k] = sums.get(k, 0) + int(v)                         # set sizes: totals over the epoch
-                elif not np.isnan(v):
-                    means.setdefault(k, []).append(v)                         # the rest: mean over batches
-            n += 1
-            if stop and step + 1 < len(batches):                              # a signal: checkpoint inside the epoch
-                if rank == 0:                                                  # data state: this epoch's start
-                    save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch - 1, anchors, cfg, history,
-                                    torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, means, n),
-                                    ref_model=pi_ref.state_dict(), round_model=round_model)
-                    write_run(cfg.run_dir, cfg, history)
-                raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
-        start_step = 0
-        row = {"epoch": epoch, **{k: float(np.mean(v)) for k, v in means.items()}, **sums, "round_s": t_round}
-        if rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
-            val = val_pdms(pi_theta, val_set, val_scenes, device, cfg.workers)
-            row.update({f"val_{k}": v for k, v in val.items() if k != "n_invalid"})
-        row["time_s"] = time.time() - t0
-        history.append(row)
 
-        def g(k):                                                             # a logged value, NaN if absent
-            return row.get(k, float("nan"))
-        val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
-        log(f"epoch {epoch:3d}/{cfg.epochs} | loss {g('loss'):.4f} (L_KTO {g('L_KTO'):.4f} L_sup {g('L_sup'):.4f}) "
-            f"| z0 {g('z0'):+.4f} | D+ {row.get('n_pos', 0)} R* {g('R_star_pos'):+.2f} | D- {row.get('n_neg', 0)} "
-            f"R* {g('R_star_neg'):+.2f} | D_ref {row.get('n_ref', 0)}{val_txt} | {row['time_s']:.0f} s")
-        if rank == 0:
-            save_checkpoint(cfg.out, "finetune", pi_theta, optimizer, epoch, anchors, cfg, history, gen,
-                            ref_model=pi_ref.state_dict(), round_model=round_model)
-            write_run(cfg.run_dir, cfg, history)                       # with the checkpoint, never before
-        if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
-            raise stopped(f"after epoch {epoch}", cfg.out)
+
+def summary(row):
+    """The middle of an epoch's log line: the loss, its terms, z0 and the sets D+ / D- / D_ref of the epoch."""
+    def value(k):                                                             # a logged value, NaN if absent
+        return row.get(k, float("nan"))
+    return (f"loss {value('loss'):.4f} (L_KTO {value('L_KTO'):.4f} L_sup {value('L_sup'):.4f}) | z0 "
+            f"{value('z0'):+.4f} | D+ {row.get('n_pos', 0)} R* {value('R_star_pos'):+.2f} | D- {row.get('n_neg', 0)} "
+            f"R* {value('R_star_neg'):+.2f} | D_ref {row.get('n_ref', 0)}")
 
 
 def main(argv=None):
     run_stage(train, parse(argv))
+
+
+# ----------------------------------------------------------------------------- the policy and the data of the run
+
+def stage1_policy(path, model_cfg, device):
+    """The EMPlan model of a Stage I checkpoint, with this run's model config (its reward weights w, Eq. 6)."""
+    pi_theta, ckpt = load_checkpoint(path, device)
+    if ckpt["config"]["model"]["variant"] != "emplan" or ckpt["config"].get("variant") == "dense":
+        raise SystemExit(f"{path} is a {ckpt['config'].get('variant')!r} model; Stage II needs an EMPlan one")
+    if ckpt.get("stage") != "pretrain":
+        raise SystemExit(f"{path} is a {ckpt.get('stage')} checkpoint; --init takes a Stage I (pretrain.py) one")
+    pi_theta.cfg = model_cfg                                                   # model.w may differ from Stage I's
+    return pi_theta
+
+
+def stage2_data(cfg, rank):
+    """-> (the training scenes with their rounds of candidates, the validation set, its scenes (rank 0))."""
+    try:
+        root = open_source(cfg.data)
+        train_set = CandidateRounds(data.SceneDataset(root, "train"),
+                                    [s.metric_cache for s in data.load_scenes(root, "train")], cfg.round_every,
+                                    cfg.workers)
+        val_set = data.SceneDataset(root, "val")
+        val_scenes = data.load_scenes(root, "val") if rank == 0 else None
+    except data.CacheError as e:
+        raise SystemExit(f"{e} (the data of Stage I checkpoint {cfg.init})") from None
+    return train_set, val_set, val_scenes
+
+
+class CandidateRounds(torch.utils.data.Dataset):
+    """The training scenes with the current round's candidates: every `every` epochs (from epoch 1) the policy being
+    fine-tuned generates its N refined candidates V_hat of every scene ("scored": the scorer head reads them) and
+    scorer.py, the offline evaluator, scores all N of a scene in one call ("S_eval", (N, 5)). The paper generates
+    them with "the pretrained model pi_ref" (Sec. III-C) "in an iterative manner" (Sec. IV-A); here the first round
+    comes from pi_theta = pi_ref and later ones from the policy as it is then (--round_every >= --epochs: every
+    epoch from pi_ref's candidates, the literal reading). The weights that made the round are kept in each
+    checkpoint, so that a resumed run gets the same candidates, bit for bit on CPU."""
+
+    def __init__(self, scenes, caches, every, workers):
+        self.scenes, self.caches, self.every, self.workers, self.candidates = scenes, caches, every, workers, None
+
+    def __len__(self):
+        return len(self.scenes)
+
+    def __getitem__(self, i):
+        return {**self.scenes[i], "scored": self.candidates[0][i], "S_eval": self.candidates[1][i]}
+
+    def batches(self, batch_size, data_rng):
+        return epoch_batches(len(self), batch_size, data_rng)
+
+    def round(self, epoch, policy, run):
+        ck, t0 = run.resumed, time.time()
+        first = ck is not None and epoch == ck["epoch"] + 1                   # the first epoch of a resumed run
+        run.note(round_s=0.0)                                                 # the seconds of a new round
+        if (epoch - 1) % self.every == 0 and not (first and ck.get("step")):
+            run.keep(round_model=copy.deepcopy(policy.state_dict()))
+            self.candidates = score_candidates(policy, self.scenes, self.caches, run.device, self.workers)
+            run.note(round_s=time.time() - t0)
+        elif first:                                           # resumed inside a round: its policy from the checkpoint
+            run.keep(round_model=ck["round_model"])
+            round_policy = copy.deepcopy(policy)
+            round_policy.load_state_dict(ck["round_model"])
+            self.candidates = score_candidates(round_policy, self.scenes, self.caches, run.device, self.workers)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@
 Nested configs are flags with a dot: --data.* (data.DataConfig), --model.* (model.ModelConfig), --loss.*
 (losses.LossConfig). The run machinery (checkpoints, resume, signals, torchrun, scoring) is in common.py.
 """
+import copy
 import os
 import time
 import zipfile
@@ -26,14 +27,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 import data
 import losses
 import model as model_lib
-from common import (STOP, all_sum, catch_stop_signals, check_finite, check_resume, check_run_paths,
-                    default_run_dir, epoch_batches, my_share, restore, run_stage, save_checkpoint, score_candidates,
-                    score_many, seed_everything, stopped, to_device, val_pdms, wrap_ddp, write_run)
+from common import (Run, collate, default_run_dir, epoch_batches, run_stage, score_candidates, score_many,
+                    seed_everything, val_pdms, wrap_ddp)
 from config import arg, nested, parse_config
 from data import DataConfig
 from losses import LossConfig
@@ -120,13 +119,90 @@ def parse(argv=None):
     m.variant = "emplan" if cfg.variant == "dense" else cfg.variant
     if cfg.refine_every and cfg.variant != "emplan":
         raise SystemExit(f"--refine_every: only for --variant emplan (got {cfg.variant})")
+    if cfg.variant == "dense" and cfg.dense_block > cfg.model.n_anchors:
+        raise SystemExit(f"--dense_block {cfg.dense_block} must be at most --model.n_anchors {cfg.model.n_anchors}")
     if cfg.source != "synthetic" and cfg.data.root == RECIPES[cfg.recipe].get("data.root", DataConfig().root):
         cfg.data.root = cfg.data.root.replace("synthetic", cfg.source)      # never write into the synthetic cache
     cfg.run_dir = cfg.run_dir or default_run_dir(cfg.out)
     return cfg
 
 
+# ----------------------------------------------------------------------------- Stage I
+
+def train(cfg, rank, world_size, device):
+    run = Run(cfg, "pretrain", rank, world_size, device, {"--data.root": cfg.data.root}, summary)
+    seed_everything(cfg.seed)
+
+    # data: the cache is built once (rank 0), then read: scenes, the anchors V and their targets S*_sim
+    root, train_set, val_set, val_scenes, anchors = stage1_data(cfg, rank, world_size)
+    data_rng = torch.Generator().manual_seed(cfg.seed)                      # the order of the training scenes
+    run.print(f"data {root}: {len(train_set)} train / {len(val_set)} val scenes; device {device}"
+              f"{f' x {world_size} processes' if world_size > 1 else ''}; variant {cfg.variant}; run folder "
+              f"{cfg.run_dir}")
+
+    # the policy pi_theta and its optimiser (paper Sec. IV-A: AdamW)
+    net = model_lib.build_model(cfg.model, anchors).to(device)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    run.start(net, optimizer, data_rng, anchors, lambda: val_pdms(net, val_set, val_scenes, device, cfg.workers))
+    model = wrap_ddp(net, device, world_size)
+    run.print(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
+              f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
+
+    for epoch in run.epochs():
+        train_set.round(epoch, net, run)            # ours (--recipe ours: --refine_every 3): targets of this V_hat
+        net.train()
+        for idx in run.batches(train_set.batches(cfg.batch_size, data_rng)):
+            batch = collate(train_set, idx, device)
+            # forward: V_hat, S_im, S_sim, R of every anchor (Eq. 1-3, 6) and the BEV map
+            out = model(batch, **train_set.decode_only(batch))              # dense baseline: a block of anchors
+            # loss: L_total = lambda_map L_map + lambda_traj L_traj + lambda_im L_im + lambda_sim L_sim (Eq. 4-5)
+            loss, terms = losses.L_total(out, batch, cfg.loss)
+            run.log(terms)
+            # backward, update
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+
+def summary(row):
+    """The middle of an epoch's log line: the loss and its terms."""
+    terms = " ".join(f"{k} {row[k]:.3f}" for k in ("L_map", "L_traj", "L_im", "L_sim") if k in row)
+    return f"loss {row['loss']:.4f} ({terms})"
+
+
+def main(argv=None):
+    run_stage(train, parse(argv))
+
+
 # ----------------------------------------------------------------------------- the data of the run
+
+def stage1_data(cfg, rank, world_size):
+    """-> (root, training scenes, validation set, validation scenes (rank 0), anchors V or None). The dataset cache
+    is built if missing by rank 0 while the other processes wait, then read by all. The training scenes carry
+    S*_sim of the model's own anchors (EMPlan); the dense baseline scores blocks of its 8192 anchors instead."""
+    uses_anchors = cfg.model.variant == "emplan"                              # EMPlan and the dense baseline
+    n_targets = cfg.model.n_anchors if cfg.variant == "emplan" else None      # S*_sim of the model's own anchors
+    torch.distributed.barrier() if rank > 0 else None
+    try:
+        root = build_source(cfg, cfg.model.n_anchors if uses_anchors else None, targets=n_targets is not None)
+        scenes = data.SceneDataset(root, "train", n_anchors=n_targets)
+        val_set = data.SceneDataset(root, "val")
+        val_scenes = data.load_scenes(root, "val") if rank == 0 else None
+        anchors = torch.as_tensor(data.load_anchors(root, cfg.model.n_anchors)).float() if uses_anchors else None
+        if cfg.variant == "dense":
+            train_caches = [s.metric_cache for s in data.load_scenes(root, "train")]
+            train_set = DenseTargets(scenes, train_caches, anchors.numpy(), cfg.dense_block, cfg.seed,
+                                     Path(root) / f"dense_targets_{cfg.model.n_anchors}_b{cfg.dense_block}_s{cfg.seed}"
+                                                  ".npz", cfg.workers)
+        elif cfg.refine_every:
+            train_set = RefinedTargets(scenes, root, cfg.refine_every, cfg.workers)
+        else:
+            train_set = TrainingScenes(scenes)
+    except data.CacheError as e:
+        raise SystemExit(str(e)) from None
+    torch.distributed.barrier() if rank == 0 and world_size > 1 else None
+    return root, train_set, val_set, val_scenes, anchors
+
 
 def build_source(cfg, n_anchors=None, targets=True):
     """The dataset cache of the run's source, built if missing (data.build_cache for the synthetic world,
@@ -145,6 +221,65 @@ def build_source(cfg, n_anchors=None, targets=True):
         raise SystemExit(f"--source navsim: {e}") from None
 
 
+class TrainingScenes(torch.utils.data.Dataset):
+    """Stage I's training split as the loop reads it: the epoch's batches, the anchors a batch decodes (all of
+    them), and a round of new targets (none: the paper's S*_sim of the anchors, precomputed for every scene, Sec.
+    III-B)."""
+
+    def __init__(self, scenes):
+        self.scenes = scenes
+
+    def __len__(self):
+        return len(self.scenes)
+
+    def __getitem__(self, i):
+        return self.scenes[i]
+
+    def batches(self, batch_size, data_rng):
+        return epoch_batches(len(self), batch_size, data_rng)
+
+    def decode_only(self, batch):  # noqa: ARG002
+        """The model's keyword arguments that restrict a batch to some anchors (none: all of them)."""
+        return {}
+
+    def round(self, epoch, net, run):  # noqa: ARG002
+        pass
+
+
+class RefinedTargets(TrainingScenes):
+    """ours (--refine_every k): every k epochs (from epoch k + 1) this policy's refined candidates V_hat of every
+    training scene are scored offline with scorer.py, and the scorer head then reads those V_hat ("scored") against
+    their evaluator scores ("S_star"). Before the first round it reads this pass's V_hat (score_refined / traj_bev)
+    against the anchors' S*_sim: the offsets start at zero, so V_hat = V at first and drifts from it slowly. The
+    weights that made the round are kept in each checkpoint, so that a resumed run scores the same candidates."""
+
+    def __init__(self, scenes, root, every, workers):
+        super().__init__(scenes)
+        self.root, self.every, self.workers, self.targets = root, every, workers, None
+        self.caches = [s.metric_cache for s in data.load_scenes(root, "train")]
+
+    def __getitem__(self, i):
+        item = self.scenes[i]
+        if self.targets is not None:
+            item = {**item, "scored": self.targets[0][i], "S_star": self.targets[1][i]}
+        return item
+
+    def round(self, epoch, net, run):
+        ck = run.resumed
+        first = ck is not None and epoch == ck["epoch"] + 1                   # the first epoch of a resumed run
+        due = epoch > 1 and (epoch - 1) % self.every == 0 and not (first and ck.get("step"))
+        if due:
+            run.keep(refine_model={k: v.clone() for k, v in net.state_dict().items()})
+            self.targets = score_candidates(net, self.scenes, self.caches, run.device, self.workers,
+                                            "refined targets")
+        elif first and ck.get("refine_model") is not None:                   # the resumed round, from its weights
+            run.keep(refine_model=ck["refine_model"])
+            made_by = copy.deepcopy(net)
+            made_by.load_state_dict(ck["refine_model"])
+            self.targets = score_candidates(made_by, self.scenes, self.caches, run.device, self.workers,
+                                            "refined targets (again)")
+
+
 # ----------------------------------------------------------------------------- dense baseline targets
 
 def read_dense_targets(path, shape):
@@ -161,21 +296,22 @@ def read_dense_targets(path, shape):
     return S
 
 
-class DenseTargets(torch.utils.data.Dataset):
+class DenseTargets(TrainingScenes):
     """Hydra-MDP-like baseline (8192 anchors): scoring all anchors of every training scene costs 32x EMPlan's targets
     and decoding all of them in every step 16x its compute. So the 8192 anchors are split into random blocks of
     `block` anchors; scene i gets block (i mod n_blocks), scored once with scorer.py (same cost as EMPlan's 256
     targets per scene) and cached; a batch holds scenes of one block and decodes only that block (sampled softmax
     for L_im). Evaluation decodes and ranks all 8192 anchors."""
 
-    def __init__(self, base, caches, anchors, block, seed, cache_path, workers):
+    def __init__(self, scenes, caches, anchors, block, seed, cache_path, workers):
+        super().__init__(scenes)
         n = len(anchors)
-        self.base, self.n_blocks = base, n // block
+        self.n_blocks = n // block
         perm = np.random.default_rng(seed).permutation(n)[: self.n_blocks * block]
         self.blocks = perm.reshape(self.n_blocks, block)                      # (n_blocks, block) anchor ids
-        self.block_of = np.arange(len(base)) % self.n_blocks                   # (n_scenes,)
+        self.block_of = np.arange(len(scenes)) % self.n_blocks                 # (n_scenes,)
         if Path(cache_path).is_file():
-            self.S = read_dense_targets(cache_path, (len(base), block, 5))
+            self.S = read_dense_targets(cache_path, (len(scenes), block, 5))
         else:
             t0 = time.time()
             res = score_many(caches, [anchors[self.blocks[b]] for b in self.block_of], workers, "dense targets")
@@ -183,157 +319,27 @@ class DenseTargets(torch.utils.data.Dataset):
             tmp = f"{cache_path}.{os.getpid()}.tmp.npz"                       # atomic: a kill leaves no torn file
             np.savez(tmp, S_star=self.S)
             Path(tmp).replace(cache_path)
-            print(f"dense targets: {len(base)} scenes x {block} anchors scored in {time.time() - t0:.0f} s "
+            print(f"dense targets: {len(scenes)} scenes x {block} anchors scored in {time.time() - t0:.0f} s "
                   f"-> {cache_path}")
 
-    def __len__(self):
-        return len(self.base)
-
     def __getitem__(self, i):
-        item = dict(self.base[i])
+        item = dict(self.scenes[i])
         item["S_star"] = torch.from_numpy(self.S[i])                           # (block, 5) for anchors blocks[block_of[i]]
         item["block"] = torch.tensor(self.block_of[i])
         return item
 
-    def batches(self, batch_size, gen):
+    def batches(self, batch_size, data_rng):
         """Batches of scenes that share a block, in random order."""
         out = []
         for b in range(self.n_blocks):
             idx = np.flatnonzero(self.block_of == b)
-            idx = idx[torch.randperm(len(idx), generator=gen).numpy()]
+            idx = idx[torch.randperm(len(idx), generator=data_rng).numpy()]
             out += [idx[j:j + batch_size].tolist() for j in range(0, len(idx), batch_size)]
-        return [out[j] for j in torch.randperm(len(out), generator=gen).tolist()]
+        return [out[j] for j in torch.randperm(len(out), generator=data_rng).tolist()]
 
-
-# ----------------------------------------------------------------------------- Stage I
-
-def train(cfg, rank, world, device):
-    log = print if rank == 0 else (lambda *a, **k: None)                      # only rank 0 prints and writes files
-    if cfg.batch_size % world:
-        raise SystemExit(f"--batch_size {cfg.batch_size} (the global batch) must be divisible by the {world} processes")
-    if cfg.variant == "dense" and cfg.dense_block > cfg.model.n_anchors:
-        raise SystemExit(f"--dense_block {cfg.dense_block} must be at most --model.n_anchors {cfg.model.n_anchors}")
-    if rank == 0:
-        check_run_paths(cfg, {"--data.root": cfg.data.root})
-    ckpt = check_resume(cfg, "pretrain") if cfg.resume else None
-    seed_everything(cfg.seed)
-
-    # data: generated once (data.build_cache), then read from disk; rank 0 first, the others read what it wrote
-    emplan = cfg.model.variant == "emplan"                                     # EMPlan and the dense baseline
-    n_targets = cfg.model.n_anchors if cfg.variant == "emplan" else None      # S*_sim of the model's own anchors
-    torch.distributed.barrier() if rank > 0 else None
-    try:
-        root = build_source(cfg, cfg.model.n_anchors if emplan else None, targets=n_targets is not None)
-        train_set = data.SceneDataset(root, "train", n_anchors=n_targets)
-        val_set = data.SceneDataset(root, "val")
-        val_scenes = data.load_scenes(root, "val") if rank == 0 else None
-        train_caches = [s.metric_cache for s in data.load_scenes(root, "train")] if cfg.refine_every else None
-        anchors = torch.as_tensor(data.load_anchors(root, cfg.model.n_anchors)).float() if emplan else None
-        if cfg.variant == "dense":
-            train_set = DenseTargets(train_set, [s.metric_cache for s in data.load_scenes(root, "train")],
-                                     anchors.numpy(), cfg.dense_block, cfg.seed,
-                                     Path(root) / f"dense_targets_{cfg.model.n_anchors}_b{cfg.dense_block}_s{cfg.seed}"
-                                                  ".npz", cfg.workers)
-    except data.CacheError as e:
-        raise SystemExit(str(e)) from None
-    torch.distributed.barrier() if rank == 0 and world > 1 else None
-    gen = torch.Generator().manual_seed(cfg.seed)                              # data order
-    log(f"data {root}: {len(train_set)} train / {len(val_set)} val scenes; device {device}"
-        f"{f' x {world} processes' if world > 1 else ''}; variant {cfg.variant}; run folder {cfg.run_dir}")
-
-    net = model_lib.build_model(cfg.model, anchors).to(device)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    history, start_epoch, start_step, partial = [], 1, 0, ({}, 0)
-    refined, refine_model = None, None         # (V_hat, S) of the last --refine_every round, the weights that made it
-    if ckpt:
-        restore(ckpt, net, optimizer, gen, anchors)
-        history, start_epoch, start_step = ckpt["history"], ckpt["epoch"] + 1, ckpt.get("step", 0)
-        partial = ckpt.get("partial") or partial
-        log(f"resumed {cfg.out}: epoch {ckpt['epoch']} done" + (f", {start_step} steps of the next" * bool(start_step)))
-        if start_epoch > cfg.epochs:
-            return log(f"{cfg.out} has finished its {cfg.epochs} epochs; nothing to resume (raise --epochs to go on)")
-        if ckpt.get("refine_model") is not None:          # the round's candidates again, from the weights that made them
-            refine_model = ckpt["refine_model"]
-            made_by = model_lib.build_model(cfg.model, anchors).to(device)
-            made_by.load_state_dict(refine_model)
-            refined = score_candidates(made_by, data.SceneDataset(root, "train"), train_caches, device, cfg.workers,
-                                       "refined targets (again)")
-    model = wrap_ddp(net, device, world)
-    log(f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters; {cfg.epochs} epochs, "
-        f"batch {cfg.batch_size}, AdamW lr {cfg.lr}")
-    catch_stop_signals()
-
-    for epoch in range(start_epoch, cfg.epochs + 1):
-        t0 = time.time()
-        if cfg.refine_every and epoch > 1 and (epoch - 1) % cfg.refine_every == 0 and not (
-                epoch == start_epoch and start_step):
-            # ours: a round of refined targets, this policy's V_hat of every training scene scored offline
-            refine_model = {k: v.clone() for k, v in net.state_dict().items()}
-            refined = score_candidates(net, data.SceneDataset(root, "train"), train_caches, device, cfg.workers,
-                                       "refined targets")
-        net.train()
-        gen_epoch = gen.get_state()                                            # replays this epoch's order on resume
-        if cfg.variant == "dense":
-            batches = train_set.batches(cfg.batch_size, gen)
-        else:
-            batches = epoch_batches(len(train_set), cfg.batch_size, gen)
-        (sums, n), partial = partial, ({}, 0)
-        for step in tqdm(range(start_step, len(batches)), desc=f"epoch {epoch}/{cfg.epochs}", leave=False,
-                         disable=rank > 0):
-            # data: this process's share of the global batch
-            idx = my_share(batches[step], rank, world)
-            batch = to_device(torch.utils.data.default_collate([train_set[i] for i in idx]), device)
-            # ours (--refine_every k): from epoch k + 1 the scorer head reads the round's V_hat and learns their
-            # evaluator scores. Before the first round it reads this pass's V_hat (score_refined / traj_bev) against
-            # the anchors' S*_sim: the offsets start at zero, so V_hat = V at first and drifts from it slowly.
-            if refined is not None:
-                batch["scored"], batch["S_star"] = refined[0][idx].to(device), refined[1][idx].to(device)
-            # forward: V_hat, S_im, S_sim, R of every anchor (Eq. 1-3, 6) and the BEV map
-            if cfg.variant == "dense":                                        # only this batch's block of anchors
-                out = model(batch, anchor_idx=torch.as_tensor(train_set.blocks[int(batch["block"][0])], device=device))
-            else:
-                out = model(batch)
-            # loss: L_total = lambda_map L_map + lambda_traj L_traj + lambda_im L_im + lambda_sim L_sim (Eq. 4-5)
-            loss, terms = losses.L_total(out, batch, cfg.loss)
-            # bookkeeping: the terms over the processes, a stop request, a non-finite loss stops before the update
-            *vals, stop = all_sum([*terms.values(), float(STOP["signal"] > 0)], device, world)
-            terms = dict(zip(terms, (v / world for v in vals)))              # mean over processes = global batch
-            check_finite(terms, f"epoch {epoch} step {step + 1}", cfg.out)
-            # backward, update
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            # logging and checkpoints
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + v
-            n += 1
-            if stop and step + 1 < len(batches):                              # a signal: checkpoint inside the epoch
-                if rank == 0:                                                  # data state: this epoch's start
-                    save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch - 1, anchors, cfg, history,
-                                    torch.Generator().set_state(gen_epoch), step=step + 1, partial=(sums, n),
-                                    refine_model=refine_model)
-                    write_run(cfg.run_dir, cfg, history)
-                raise stopped(f"at epoch {epoch} step {step + 1}", cfg.out)
-        row = {"epoch": epoch, **{k: v / max(n, 1) for k, v in sums.items()}, "train_s": time.time() - t0}
-        if rank == 0 and (epoch % cfg.eval_every == 0 or epoch == cfg.epochs):
-            val = val_pdms(net, val_set, val_scenes, device, cfg.workers)
-            row.update({f"val_{k}": v for k, v in val.items() if k != "n_invalid"})
-        row["time_s"] = time.time() - t0
-        history.append(row)
-        terms_txt = " ".join(f"{k} {row[k]:.3f}" for k in ("L_map", "L_traj", "L_im", "L_sim") if k in row)
-        val_txt = f" | val PDMS {row['val_PDMS']:.1f}" if "val_PDMS" in row else ""
-        log(f"epoch {epoch:3d}/{cfg.epochs} | loss {row['loss']:.4f} ({terms_txt}){val_txt} | {row['time_s']:.0f} s")
-        if rank == 0:
-            save_checkpoint(cfg.out, "pretrain", net, optimizer, epoch, anchors, cfg, history, gen,
-                            refine_model=refine_model)
-            write_run(cfg.run_dir, cfg, history)                       # with the checkpoint, never before
-        start_step = 0
-        if all_sum([float(STOP["signal"] > 0)], device, world)[0] and epoch < cfg.epochs:
-            raise stopped(f"after epoch {epoch}", cfg.out)
-
-
-def main(argv=None):
-    run_stage(train, parse(argv))
+    def decode_only(self, batch):
+        """The anchors of this batch's block (their ids)."""
+        return {"anchor_idx": torch.as_tensor(self.blocks[int(batch["block"][0])], device=batch["block"].device)}
 
 
 if __name__ == "__main__":

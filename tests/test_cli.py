@@ -27,7 +27,7 @@ import pretrain  # noqa: E402
 # only files of a lower layer; the top level holds the design card's files and three more
 LAYERS = [{"config"}, {"pdm.simulation", "pdm.geometry", "pdm.comfort"}, {"scorer", "model"},
           {"world", "losses", "real.navsim_bridge"}, {"data"}, {"real.logs"}, {"common"},
-          {"analysis.diagnosis", "analysis.figures"}, {"pretrain", "finetune", "evaluate"}]
+          {"analysis.diagnosis", "analysis.figures", "analysis.experiments"}, {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}
 FOLDERS = ("pdm", "analysis", "real")
 DESIGN_CARD = {"model", "losses", "scorer", "data", "pretrain", "finetune", "evaluate"}
