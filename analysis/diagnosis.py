@@ -20,6 +20,7 @@ import torch.nn.functional as F
 import data
 import model as model_lib
 import scorer
+from pdm import closed
 from common import load_checkpoint, markdown, predict, score_many, write_text
 
 
@@ -124,7 +125,7 @@ def diagnose(net, dataset, scenes, expert, S_raw, device, workers, eps):
     for name, moving in (("the objects frozen at t = 0 (one frame, perfect perception)", False),
                          ("the objects at their true constant velocity", True)):
         S_f = np.nan_to_num(np.stack([r.subscores() for r in score_many(
-            [scorer.forecast_cache(s.metric_cache, moving) for s in scenes], V_hat, workers, f"refined, {name}")]))
+            [closed.forecast_cache(s.metric_cache, moving) for s in scenes], V_hat, workers, f"refined, {name}")]))
         t0.append((name, model_lib.clip_log(torch.from_numpy(S_f), eps)))
     t0.append(("the true NC and TTC", log_true))
     forecast = []
@@ -176,8 +177,8 @@ def forecast_ceiling(scenes, anchors, S_raw, workers):
     (all a single frame shows, seen perfectly) and moved at their true constant velocity (a perfect two-frame view)."""
     trajs = np.broadcast_to(anchors, (len(scenes),) + anchors.shape)
     S = {k: np.stack([r.subscores() for r in score_many(caches, trajs, workers, f"anchors, {k} objects")])
-         for k, caches in (("frozen", [scorer.forecast_cache(s.metric_cache, moving=False) for s in scenes]),
-                           ("constant-velocity", [scorer.forecast_cache(s.metric_cache) for s in scenes]))}
+         for k, caches in (("frozen", [closed.forecast_cache(s.metric_cache, moving=False) for s in scenes]),
+                           ("constant-velocity", [closed.forecast_cache(s.metric_cache) for s in scenes]))}
     rows = [[k] + [f"{concordance(S[k][..., m], S_raw[..., m])[0]:.3f}" for m in (0, 3)]
             for k in ("frozen", "constant-velocity")]
     return ("What the state at t = 0 can tell the NC and TTC heads: within-scene AUC against the true sub-scores of "

@@ -16,7 +16,7 @@ import shapely
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pdm import geometry  # noqa: E402
+from pdm import geometry, metrics  # noqa: E402
 import scorer  # noqa: E402
 from pdm import simulation  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
@@ -234,7 +234,7 @@ def test_one_corner_off_drivable_for_one_step():
                       [20.0, 2.25], [-60, 2.25]])
     cache = road(lanes=((-1.75, 1.75),), roadblock=notch, reference=const(10.0))
     sim = scorer.simulate(cache, const(10.0)[None])
-    corners, _, _, _ = scorer._ego_geometry(sim)
+    corners, _, _, _ = metrics.ego_geometry(sim)
     out = ~shapely.contains_xy(shapely.Polygon(notch), corners[..., 0], corners[..., 1])
     assert out.sum() == 1                                   # independent check: one corner, one step (shapely)
     r = one(cache, const(10.0))
@@ -248,7 +248,7 @@ def test_object_inside_ttc_projection_but_never_touched():
     plan = braking(10.0, 2.5)                               # the LQR lags: still 1.2 m/s at t = 4 s
     free = road(reference=plan)
     sim = scorer.simulate(free, plan[None])
-    corners, _, cos, sin = scorer._ego_geometry(sim)
+    corners, _, cos, sin = metrics.ego_geometry(sim)
     stop_front = corners[0, -1, 0, 0]
     car = obj("stopped_car", "vehicle", stop_front + 0.5 + 2.4, 0.0)
     car_poly = shapely.Polygon(rect(stop_front + 0.5, stop_front + 5.3, -1.0, 1.0))

@@ -17,7 +17,7 @@ from scipy.signal import savgol_filter
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pdm import comfort  # noqa: E402
-from pdm import geometry  # noqa: E402
+from pdm import geometry, metrics  # noqa: E402
 import scorer  # noqa: E402
 from pdm import simulation  # noqa: E402
 from golden import load_case_v2, load_cases_v2  # noqa: E402
@@ -112,7 +112,7 @@ def test_golden_batch_with_reference(golden):
         np.testing.assert_allclose(res.pdm_score, want["pdm_score"], atol=1e-6, rtol=0)
         np.testing.assert_allclose(res.score, want["pdm_score"], atol=1e-6, rtol=0)      # no EC: score = pdm_score
         np.testing.assert_allclose(res.progress_raw, want["progress_raw"], atol=1e-6, rtol=0)
-        ref = scorer._reference_metrics(cache, scorer._prepare(cache, "v2"))
+        ref = scorer._reference_metrics(cache, metrics.prepare(cache, "v2"))
         for key in ("nc", "dac", "ddc", "tlc", "ttc", "lk"):
             assert ref[key][0] == want["reference"][key], (name, key)
         assert abs(ref["progress"][0] - want["reference"]["progress_raw"]) < 1e-6
@@ -122,7 +122,7 @@ def test_golden_debug_history_checks_and_ec_rms(golden):
     """The six history-comfort checks one by one, and the four EC RMS values (within 1e-6)."""
     worst = 0.0
     for name, (case, cache, cand, kw, res) in golden.items():
-        sc = scorer._prepare(cache, "v2")
+        sc = metrics.prepare(cache, "v2")
         states = scorer.simulate(cache, cand)
         checks = comfort.history_comfort(sc.history, states, cache.ego_rear_axle_to_center, checks=True)
         prev = None if kw["previous"] is None else simulation.simulate(kw["previous"][0], kw["previous"][1],
@@ -184,7 +184,7 @@ def connector_road(red=(True,) * 11, lc=(30.0, 40.0), on_route=True, v0=10.0, pa
 
 
 def _box_polygons(states, cache):
-    corners, _, _, _ = scorer._ego_geometry(states, cache.ego_length / 2, cache.ego_width / 2,
+    corners, _, _, _ = metrics.ego_geometry(states, cache.ego_length / 2, cache.ego_width / 2,
                                             cache.ego_rear_axle_to_center)
     return shapely.polygons(corners)
 
@@ -248,7 +248,7 @@ def test_lane_keeping_under_and_over_two_seconds():
     plans = np.stack([along(s, np.asarray(y, np.float64)) for y in ([1.0] * 8, [1, 1.5, 1.5, 1.0, 0.2, 0, 0, 0],
                                                                      [0.6, 1.2, 1.0, 0.3, 0, 0, 0, 0], [0.4] * 8)])
     res = v2(cache, plans)
-    dev = np.abs(scorer._ego_geometry(scorer.simulate(cache, plans))[1][..., 1])
+    dev = np.abs(metrics.ego_geometry(scorer.simulate(cache, plans))[1][..., 1])
     runs = [max(len(r) for r in "".join("1" if d > 0.5 else "0" for d in row).split("0")) for row in dev]
     assert runs == [24, 20, 15, 0], runs
     assert list(res.lane_keeping) == [0.0, 0.0, 1.0, 1.0]
@@ -266,8 +266,8 @@ def test_lane_keeping_pauses_in_intersections_without_reset():
     with the junction over steps 9..30 only 19 -> LK 1. A reset (a common mistake) would pass both."""
     assert v2(_off_centre_scene(junction=(10.9, 32.0)), const(10.0)).lane_keeping[0] == 0.0
     assert v2(_off_centre_scene(junction=(9.9, 32.0)), const(10.0)).lane_keeping[0] == 1.0
-    sc = scorer._prepare(_off_centre_scene(junction=(10.9, 32.0)), "v2")
-    center = scorer._ego_geometry(scorer.simulate(_off_centre_scene(), const(10.0)[None]))[1]
+    sc = metrics.prepare(_off_centre_scene(junction=(10.9, 32.0)), "v2")
+    center = metrics.ego_geometry(scorer.simulate(_off_centre_scene(), const(10.0)[None]))[1]
     assert np.allclose(center[0, :, 0], 1.461 + np.arange(41), atol=1e-9)
     assert sc.centerline.within(center[0]).sum() == 0      # never within 0.5 m
 
@@ -296,7 +296,7 @@ def test_oncoming_lane_in_and_outside_an_intersection():
         if not junction:
             assert res.score[0] == 0.0 and res.multiplicative_metrics_prod[0] == 0.0
     # the centre is in the oncoming lane from ~1 s, the junction covers x 10..60 (centre x <= 41.5): all inside
-    center = scorer._ego_geometry(scorer.simulate(_oncoming_scene(), swerve[None]))[1][0]
+    center = metrics.ego_geometry(scorer.simulate(_oncoming_scene(), swerve[None]))[1][0]
     onc = center[:, 1] > 1.75
     assert onc.sum() > 25 and np.all(center[onc, 0] > 10.0)
     slow = _oncoming_scene(v0=4.0)
@@ -321,15 +321,15 @@ def test_history_comfort_smooth_and_jerky_past():
     none = dataclasses.replace(smooth, past_ego_states=None)
     assert scorer.score(smooth, plan[None]).comfort[0] == 1.0
     assert [v2(c, plan).history_comfort[0] for c in (smooth, jerky, none)] == [1.0, 0.0, 1.0]
-    sc = scorer._prepare(jerky, "v2")
+    sc = metrics.prepare(jerky, "v2")
     checks = comfort.history_comfort(sc.history, scorer.simulate(jerky, plan[None]), jerky.ego_rear_axle_to_center, checks=True)
     assert not checks[0, comfort.COMFORT_CHECKS.index("lon_acc")]
     # a 10 Hz past (15 states) of the same steady drive gives the same 14 interpolated samples as the 2 Hz one
     ten = dataclasses.replace(smooth, past_ego_states=np.array([[-10.0 * (1.5 - 0.1 * i), 0, 0, 10.0, 0, 0, 0]
                                                                 for i in range(15)]))
-    np.testing.assert_allclose(scorer._prepare(ten, "v2").history, scorer._prepare(smooth, "v2").history, atol=1e-12)
+    np.testing.assert_allclose(metrics.prepare(ten, "v2").history, metrics.prepare(smooth, "v2").history, atol=1e-12)
     # the past samples: -1.5..-0.2 s, linear between the logged states, yaw rate / acceleration 0
-    h = scorer._prepare(jerky, "v2").history
+    h = metrics.prepare(jerky, "v2").history
     assert h.shape == (14, 11) and np.all(h[:, [simulation.YAW_RATE, simulation.YAW_ACC]] == 0.0)
     assert h[5, simulation.VX] == pytest.approx(13.0) and h[2, simulation.VX] == pytest.approx(16.0 - 3.0 * 0.2 / 0.5)
 
@@ -342,7 +342,7 @@ def test_history_uses_the_centre_acceleration():
     states[0, :, simulation.HEADING] = simulation.wrap(1.4 * 0.1 * np.arange(41))
     cache = road(v0=5.0, reference=const(5.0))
     cache.past_ego_states = _past([5.0] * 3, [0.0] * 3)
-    sc = scorer._prepare(cache, "v2")
+    sc = metrics.prepare(cache, "v2")
     checks = dict(zip(comfort.COMFORT_CHECKS, comfort.history_comfort(sc.history, states, 1.461, checks=True)[0]))
     assert not checks["lon_acc"] and checks["lat_acc"]
     assert dict(zip(comfort.COMFORT_CHECKS, comfort.history_comfort(sc.history, states, 0.0, checks=True)[0]))["lon_acc"]
@@ -462,7 +462,7 @@ def test_ep_normalisation_v2():
     cache = road(objects=[car], v0=6.0, reference=braking(6.0, 2.0))            # the reference stops before it
     hit = const(6.0)
     r, v1 = v2(cache, hit), scorer.score(cache, hit[None])
-    ref = scorer._reference_metrics(cache, scorer._prepare(cache, "v2"))
+    ref = scorer._reference_metrics(cache, metrics.prepare(cache, "v2"))
     assert r.no_at_fault_collisions[0] == 0.0 and v1.ego_progress[0] == 0.0
     assert r.ego_progress[0] == pytest.approx(min(1.0, r.progress_raw[0] / ref["progress"][0]), abs=1e-12)
     assert r.ego_progress[0] == 1.0                                              # it went further than the reference
@@ -604,7 +604,7 @@ def test_comfort_outcomes_equal_scipy_on_golden_states(golden):
         ax, ay = states[..., simulation.AX], states[..., simulation.AY]
         assert np.array_equal(comfort.comfort(states), _scipy_comfort(ax, ay, np.hypot(ax, ay), states[..., 2], 41,
                                                                      41).all(-1).astype(float))
-        sc = scorer._prepare(cache, "v2")
+        sc = metrics.prepare(cache, "v2")
         s = np.concatenate([np.broadcast_to(sc.history, (len(states), 14, 11)), states], axis=1)
         spin = s[..., simulation.YAW_RATE] ** 2 + s[..., simulation.YAW_ACC]
         lon = s[..., simulation.AX] + cache.ego_rear_axle_to_center * spin
@@ -670,13 +670,13 @@ def test_point_strictly_inside_intersection_matches_shapely():
     cache.drivable_polygons = cache.drivable_polygons + [ext]
     cache.drivable_types = cache.drivable_types + ["INTERSECTION"]
     cache.drivable_holes = [[], [hole]]
-    sc = scorer._prepare(cache.validate(), "v2")
+    sc = metrics.prepare(cache.validate(), "v2")
     states = np.zeros((200, 41, 11))
     states[..., :2] = rng.uniform(-14, 14, (200, 41, 2))
     states[..., 2] = rng.uniform(-np.pi, np.pi, (200, 41))
-    corners, center, _, _ = scorer._ego_geometry(states)
+    corners, center, _, _ = metrics.ego_geometry(states)
     center[:20, :5] = ext[rng.integers(0, len(ext), (20, 5))]                    # centres exactly on vertices
-    got = scorer._ego_areas(sc, corners, center, states[..., :2])["centre_junction"]
+    got = metrics.ego_areas(sc, corners, center, states[..., :2])["centre_junction"]
     poly = shapely.Polygon(ext, [hole])
     want = shapely.contains_xy(poly, center[..., 0], center[..., 1])
     near = shapely.distance(poly.boundary, shapely.points(center)) < 1e-9

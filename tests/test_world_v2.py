@@ -14,6 +14,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
 import scorer  # noqa: E402
+from pdm.simulation import wrap  # noqa: E402
 import world  # noqa: E402
 
 NO_CAMERA = SimpleNamespace(image_hw=None, bev_hw=(64, 128), bev_res=0.5)
@@ -39,7 +40,7 @@ def to_current(poses, frame):
     """Poses (..., 3) given in `frame` (x, y, heading in the current frame) -> the current frame."""
     c, s = np.cos(frame[2]), np.sin(frame[2])
     x, y = poses[..., 0], poses[..., 1]
-    return np.stack([frame[0] + c * x - s * y, frame[1] + s * x + c * y, scorer.wrap(poses[..., 2] + frame[2])], -1)
+    return np.stack([frame[0] + c * x - s * y, frame[1] + s * x + c * y, wrap(poses[..., 2] + frame[2])], -1)
 
 
 @pytest.fixture(scope="module")
