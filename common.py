@@ -30,6 +30,7 @@ from tqdm import tqdm
 import data
 import model as model_lib
 import scorer
+from store import cache as store
 from config import ConfigError, check_config, flatten, from_dict, to_dict
 from model import ModelConfig
 
@@ -269,7 +270,7 @@ def claim(path):
                 pid = int(lock.read_text() or 0)
             except (OSError, ValueError):
                 pid = 0
-            if pid and pid != os.getpid() and data.alive(pid):
+            if pid and pid != os.getpid() and store.alive(pid):
                 raise SystemExit(f"{path} is being written by another run (pid {pid}); nothing was changed: wait for "
                                  "it to end, or choose another path") from None
             lock.unlink(missing_ok=True)                                     # stale: its run is gone

@@ -11,7 +11,8 @@ calls `parse_config`. Values are taken in this order, later ones winning:
     < flags.
 A preset sets sizes (cpu / paper); a recipe sets the method (paper: EMPlan as the paper states it, the dataclass
 defaults; ours: the departures listed in the README). The recipe's name is the --recipe flag, else the --config
-file's, else the base's (Stage II: the Stage I checkpoint's), else the field's default.
+file's, else the base's (Stage II: the Stage I checkpoint's), else the field's default. A --config file of one recipe
+with a --recipe flag naming the other is refused (the file's fields would silently win over the recipe's).
 Impossible values (out of range, not among the choices, tuples of the wrong length, thresholds out of order) stop
 the script before any work with one line (argparse's status 2). This file sits at the bottom of the project: it
 imports only the standard library, so every other file may use it.
@@ -248,6 +249,10 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None
                 raise ConfigError(f"--config {path}: not a config.json (it holds a {type(saved).__name__}, not an "
                                   "object of fields)")
             overlays.append({k: v for k, v in flatten(saved).items() if k not in outputs})   # never its paths
+        if path and "recipe" in args and saved.get("recipe", args["recipe"]) != args["recipe"]:
+            raise ConfigError(f"--config {path} replays a run of recipe {saved['recipe']}, whose fields would override "
+                              f"--recipe {args['recipe']}'s; nothing was run: drop --recipe to replay it, or drop "
+                              "--config to train the recipe")
         if recipes:                                   # the recipe's values: after the preset, before the base
             name = args.get("recipe") or saved.get("recipe") or (base or {}).get("recipe") or cfg.recipe
             if name not in recipes:

@@ -36,10 +36,13 @@ import data
 import scorer
 import world
 from analysis import figures
+from analysis.tables import (ABLATIONS, METHODS, OURS, PAPER, TABLE1_FILES, TABLE1_PAIRS, mismatch, planned_runs,
+                             role, seed_paths, train_command)
 from common import (check_outputs, check_writable, load_checkpoint, markdown, model_config, pick_device,
                     predict, read_checkpoint, score_many, summarise, to_device, write_text)
 from config import arg, from_dict, parse_config
 from pdm import geometry
+from store import cache as store
 
 
 @dataclass
@@ -74,129 +77,6 @@ class Config:
                       choices=("pdms", "epdms", "both"))
 
 
-# Table I rows: name, Input, Supervision, Anchor (paper's columns), how it plans (a rule, or the checkpoint file of a
-# trained row), and for a trained row the flags that make it (train_command adds --seed, --init and --out). EMPlan in
-# both recipes: the paper's (the defaults) and ours (--recipe ours), each without and with Stage II.
-PAPER, OURS = "EMPlan (paper recipe)", "EMPlan (--recipe ours)"
-METHODS = [
-    ("Human", "-", "-", "-", "expert", None),
-    ("PDM-Closed", "Perception GT", "-", "-", "pdm_closed", None),
-    ("Anchor nearest the expert", "Human future", "-", "256", "nearest_anchor", None),
-    ("Constant Velocity", "Ego status", "-", "-", "constant_velocity", None),
-    ("Ego-status MLP", "Ego status", "Human", "-", "ego_mlp.pt", "--variant ego_mlp"),
-    ("TransFuser-like", "C", "Human", "-", "transfuser.pt", "--variant single"),
-    ("Hydra-MDP-like", "C", "Human & Rule", "8192", "hydra_dense.pt", "--variant dense"),
-    ("EMPlan w/o FT (paper recipe)", "C", "Human & Rule", "256", "pretrain.pt", ""),
-    (PAPER, "C", "Human & Rule", "256", "finetune.pt", ""),
-    ("EMPlan w/o FT (--recipe ours)", "C", "Human & Rule", "256", "ours_pretrain.pt", "--recipe ours"),
-    (OURS, "C", "Human & Rule", "256", "ours_finetune.pt", "--recipe ours"),
-]
-# Ablation tables: title, rows (label, checkpoint file, the flags that make it), the pairs whose per-scene difference
-# is reported with its bootstrap CI, and (Table IV) the checkpoint whose offsets are also taken away at test time.
-# Tables IV-VI test the paper's claims on the paper's recipe; table D tests each of our departures on our recipe;
-# table E holds further design rows of our recipe (read when present, never trained by --train_missing).
-W_O_FT, KTO_RS = "w/o Fine-tuning", "KTO + Reward Sup. (paper recipe)"
-OURS_1, OURS_2 = "ours, w/o FT (--recipe ours)", "ours, EMPlan (--recipe ours)"
-REF_ONLY = "KTO + Reward Sup., candidates from pi_ref only"
-ABLATIONS = {
-    "IV": dict(title="offset refinement and SFLoss (paper recipe, Stage I models)", rows=[
-        ("offset off, SFLoss off", "abl_nooffset_nosf.pt", "--model.use_offset false --loss.sim_focal false"),
-        ("offset on, SFLoss off", "abl_nosf.pt", "--loss.sim_focal false"),
-        ("offset on, SFLoss off, BCE at the focal loss's gradient scale", "abl_nosf_matched.pt",
-         "--loss.sim_focal false --loss.lambda_sim 1.14 1.36 0.68 0.68 0.23"),
-        ("offset on, SFLoss on (paper recipe)", "pretrain.pt", "")],
-        pairs=[("offset on, SFLoss off", "offset off, SFLoss off"),
-               ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss off"),
-               ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss off, BCE at the focal loss's gradient scale"),
-               ("offset on, SFLoss on (paper recipe)", "offset on, SFLoss on (paper recipe); offsets removed at test")],
-        no_offsets="pretrain.pt"),
-    "V": dict(title="number of anchors N (paper recipe, Stage I models; N = 128 and 256 by k-means on the training "
-                    "experts, N = 512 on an augmented pool of them: data.DataConfig.anchor_sizes)", rows=[
-        ("N = 128", "abl_n128.pt", "--model.n_anchors 128"),
-        ("N = 256", "pretrain.pt", ""),
-        ("N = 512", "abl_n512.pt", "--model.n_anchors 512")],
-        pairs=[("N = 256", "N = 128"), ("N = 512", "N = 256")]),
-    "VI": dict(title="the fine-tuning objective (paper recipe; every Stage II row from the same Stage I models)", rows=[
-        (W_O_FT, "pretrain.pt", ""),
-        ("KTO + Score Sup.", "finetune_scoresup.pt", "--loss.sup score"),
-        (KTO_RS, "finetune.pt", ""),
-        ("Reward Sup. alone (no KTO)", "finetune_nokto.pt", "--loss.lambda_kto 0"),
-        ("KTO alone (no reward sup.)", "finetune_nosup.pt", "--loss.sup none"),
-        (REF_ONLY, "finetune_refonly.pt", "--round_every 10")],
-        pairs=[("KTO + Score Sup.", W_O_FT), (KTO_RS, W_O_FT), (KTO_RS, "KTO + Score Sup."),
-               (KTO_RS, "Reward Sup. alone (no KTO)"), (KTO_RS, "KTO alone (no reward sup.)"),
-               ("KTO alone (no reward sup.)", W_O_FT), (KTO_RS, REF_ONLY)]),
-    "D": dict(name="Our recipe", title="each departure from the paper taken away alone (--recipe ours)", rows=[
-        ("w/o FT, the paper's recipe", "pretrain.pt", ""),
-        ("w/o FT, without the scored trajectory's Fourier input", "ours_scoreraw.pt",
-         "--recipe ours --model.score_refined false"),
-        ("w/o FT, without the BEV along the trajectory", "ours_notrajbev.pt", "--recipe ours --model.traj_bev false"),
-        ("w/o FT, without refined targets (the anchors' S*_sim)", "ours_norefine.pt",
-         "--recipe ours --refine_every 0"),
-        ("w/o FT, anchors by k-means on the training experts", "ours_trainanchors.pt",
-         "--recipe ours --data.anchor_pool 0 --data.root data/synthetic"),
-        (OURS_1, "ours_pretrain.pt", "--recipe ours"),
-        ("EMPlan, the paper's recipe", "finetune.pt", ""),
-        ("EMPlan, Stage II without L_sim", "ours_finetune_nosim.pt", "--recipe ours --loss.sim_ft 0"),
-        ("EMPlan, Stage II without L_im", "ours_finetune_noim.pt", "--recipe ours --loss.im_ft 0"),
-        (OURS_2, "ours_finetune.pt", "--recipe ours")],
-        pairs=[(OURS_1, "w/o FT, the paper's recipe"),
-               (OURS_1, "w/o FT, without the scored trajectory's Fourier input"),
-               (OURS_1, "w/o FT, without the BEV along the trajectory"),
-               (OURS_1, "w/o FT, without refined targets (the anchors' S*_sim)"),
-               (OURS_1, "w/o FT, anchors by k-means on the training experts"),
-               (OURS_2, "EMPlan, the paper's recipe"),
-               (OURS_2, "EMPlan, Stage II without L_sim"),
-               (OURS_2, "EMPlan, Stage II without L_im")]),
-    "E": dict(name="Further design rows", title="of our recipe (--recipe ours; Stage I unless noted)", optional=True,
-              rows=[
-        ("tau_im = 0.35 m (WoTE's temperature in our d)", "ours_tau035.pt", "--recipe ours --loss.tau_im 0.35"),
-        ("tau_im = 0.5 m", "ours_tau05.pt", "--recipe ours --loss.tau_im 0.5"),
-        ("2,400 training scenes, 6 epochs (the same steps)", "ours_n2400.pt",
-         "--recipe ours --data.n_train 2400 --data.root data/synthetic_ours_n2400 --epochs 6 --refine_every 2"),
-        ("the frame 0.5 s earlier as input", "ours_pastframe.pt",
-         "--recipe ours --data.past_frame true --data.root data/synthetic_ours_past"),
-        ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", "ours_fine2.pt",
-         "--recipe ours --model.bev_fine_up 2"),
-        ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", "ours_bev64.pt",
-         "--recipe ours --data.bev_hw 128 128 --data.root data/synthetic_ours_bev64 --model.env_hw 16 16"),
-        (OURS_1, "ours_pretrain.pt", "--recipe ours"),
-        ("EMPlan, balanced lambda_D = 3.2", "ours_finetune_balanced.pt", "--recipe ours --loss.lambda_D 3.2"),
-        ("EMPlan, no KTO", "ours_finetune_nokto.pt", "--recipe ours --loss.lambda_kto 0"),
-        ("EMPlan, new candidates every epoch", "ours_finetune_r1.pt", "--recipe ours --round_every 1"),
-        ("EMPlan, reward sup. through S_im only", "ours_finetune_supim.pt", "--recipe ours --loss.sup_heads im"),
-        (OURS_2, "ours_finetune.pt", "--recipe ours")],
-        pairs=[(OURS_1, "tau_im = 0.35 m (WoTE's temperature in our d)"), (OURS_1, "tau_im = 0.5 m"),
-               ("2,400 training scenes, 6 epochs (the same steps)", OURS_1),
-               ("the frame 0.5 s earlier as input", OURS_1),
-               ("fine BEV grid 32 x 64 (bev_fine_up 2, as --preset paper)", OURS_1),
-               ("BEV 64 m ahead (128 x 128 pixels, 16 x 16 scene tokens)", OURS_1),
-               (OURS_2, "EMPlan, balanced lambda_D = 3.2"), (OURS_2, "EMPlan, no KTO"),
-               ("EMPlan, new candidates every epoch", OURS_2), (OURS_2, "EMPlan, reward sup. through S_im only")]),
-}
-
-
-def train_command(fname, flags, folder, seed=None):
-    """The command that trains a row's checkpoint folder/fname: its script (finetune*.pt: Stage II from the Stage I
-    checkpoint of its recipe in the same folder), --seed when given, the row's flags, --out. A folder outside
-    checkpoints/ also gets its own --run_dir (the default run folder follows checkpoints/ only)."""
-    folder, stage2 = Path(folder), "finetune" in fname
-    argv = ["python", "finetune.py" if stage2 else "pretrain.py"] + (["--seed", str(seed)] if seed is not None else [])
-    argv += flags.split()
-    if stage2:
-        argv += ["--init", str(folder / ("ours_pretrain.pt" if "--recipe ours" in flags else "pretrain.pt"))]
-    argv += ["--out", str(folder / fname)]
-    if folder.parts[:1] != ("checkpoints",):
-        argv += ["--run_dir", str(folder / "runs" / Path(fname).stem)]
-    return argv
-
-
-TABLE1_FILES = tuple(how for *_, how, flags in METHODS if flags is not None)   # the trained rows of Table I
-# Table I directions reported with their paired CI
-TABLE1_PAIRS = [(PAPER, "EMPlan w/o FT (paper recipe)"), (OURS, "EMPlan w/o FT (--recipe ours)"), (OURS, PAPER),
-                ("EMPlan w/o FT (--recipe ours)", "EMPlan w/o FT (paper recipe)"), (PAPER, "Hydra-MDP-like"),
-                ("EMPlan w/o FT (paper recipe)", "TransFuser-like"), (PAPER, "Anchor nearest the expert"),
-                (OURS, "Anchor nearest the expert")]
 COLS = scorer.METRICS + ("PDMS",)
 
 
@@ -260,11 +140,6 @@ def latency_ms(net, dataset, device, repeats):
 
 
 # ----------------------------------------------------------------------------- the statistical protocol
-
-def seed_paths(ckdir, fname, seeds):
-    """The checkpoint of a row: <ckdir>/<fname>, or <ckdir>/seed<s>/<fname> for each seed."""
-    return [ckdir / f"seed{s}" / fname for s in seeds] if seeds else [ckdir / fname]
-
 
 def paired_ci(a, b, n_boot=10000, seed=0):
     """Paired per-scene difference of two rows: a, b (seeds, scenes) per-scene PDMS (0..1) -> mean difference in
@@ -357,58 +232,6 @@ def real_log_notes(scenes, human, scores):
                      f"footprint (no re-simulation) in the drivable area and clear of objects in {fp}/{8 * len(idx)} "
                      f"poses; PDMS {pdms}")
     return lines
-
-
-# ----------------------------------------------------------------------------- the NAVSIM agent's checkpoint (--export)
-
-def export_agent(ckdir, path):
-    """real/navsim_bridge.py's planner export of EMPlan's checkpoint (finetune.pt, else pretrain.pt, of ckdir): a dict of
-    plain tensors and a string, {state_dict, anchors (N, 8, 3), config (JSON: model config, data sizes, source)},
-    that torch.load(weights_only=True) reads under NAVSIM's torch 2.0.1 / numpy 1.23 (no numpy arrays, no pickled
-    classes). A planner that reads the ground-truth BEV is refused: no NAVSIM agent is given it."""
-    import json
-    import os
-    check_outputs({"--export": path}, {"--ckpt_dir": ckdir})
-    if Path(path).is_dir():
-        raise SystemExit(f"--export {path} is a folder; name the file to write (nothing was changed)")
-    if Path(path).exists() and not is_agent_export(path):
-        raise SystemExit(f"--export {path} exists and is not a planner export of ours; nothing was changed: choose "
-                         "another --export")
-    check_writable(Path(path).parent, flag="--export")
-    src = next((Path(ckdir) / n for n in ("finetune.pt", "pretrain.pt") if (Path(ckdir) / n).is_file()), None)
-    if src is None:
-        raise SystemExit(f"--export: no finetune.pt or pretrain.pt in {ckdir} (train one first, see the README; or "
-                         "pass --ckpt_dir)")
-    net, ckpt = load_checkpoint(src)
-    if net.cfg.input_mode == "bev" and net.cfg.variant != "ego_mlp":
-        raise SystemExit(f"--export: {src} reads the ground-truth BEV raster (--model.input_mode bev), a privileged "
-                         "input no NAVSIM agent gets; export a camera-input planner")
-    data_cfg = ckpt["config"].get("data", {})
-    config = dict(format="emplan-navsim-agent/1", model=json.loads(json.dumps(dataclasses.asdict(net.cfg))),
-                  data={k: data_cfg.get(k) for k in ("image_hw", "bev_hw", "bev_res")}, checkpoint=str(src),
-                  stage=ckpt.get("stage"), epoch=ckpt.get("epoch"))
-    anchors = ckpt["anchors"] if ckpt.get("anchors") is not None else torch.zeros(0, 8, 3)
-    export = {"state_dict": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()},
-              "anchors": torch.as_tensor(anchors).float().contiguous(), "config": json.dumps(config)}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = f"{path}.{os.getpid()}.tmp"
-    try:
-        torch.save(export, tmp)
-        torch.load(tmp, map_location="cpu", weights_only=True)              # what the bridge will do
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return src, Path(path)
-
-
-def is_agent_export(path) -> bool:
-    """Whether a file is a planner export of ours (export_agent: weights only, its config naming our format)."""
-    import json
-    try:
-        ex = torch.load(path, map_location="cpu", weights_only=True)
-        return json.loads(ex["config"])["format"].startswith("emplan-navsim-agent/")
-    except Exception:  # noqa: BLE001 (whatever a foreign file makes torch.load raise)
-        return False
 
 
 # ----------------------------------------------------------------------------- Table I in EPDMS (--metric epdms | both)
@@ -516,29 +339,20 @@ def slug(name):
     return "_".join(re.findall(r"[a-z0-9]+", name.lower().replace("/", "")))
 
 
-# ----------------------------------------------------------------------------- start-up checks
-
-ROLES = {"ego_mlp.pt": "ego_mlp", "transfuser.pt": "single", "hydra_dense.pt": "dense"}   # other files: EMPlan
-
-
-def role(fname):
-    """(stage, variant) the checkpoint file of a METHODS / ABLATIONS row must hold: Stage II only in finetune*.pt."""
-    return ("finetune" if "finetune" in fname else "pretrain"), ROLES.get(fname, "emplan")
-
-
 def planned_checkpoints(cfg, ckdir):
-    """{path: (stage, variant)} of every existing checkpoint this evaluation will read (stage None: any stage)."""
-    if cfg.diagnose:                                                          # EMPlan checkpoints, of any stage
-        asked = {Path(p): (None, "emplan") for p in cfg.diagnose_ckpts}
-        default = {ckdir / n: role(n) for n in ("pretrain.pt", "finetune.pt")}
-        return {p: r for p, r in (asked or default).items() if p.is_file()}
+    """{path: its row's file name (None: any EMPlan checkpoint, for --diagnose)} of every existing checkpoint this
+    evaluation will read."""
+    if cfg.diagnose:
+        asked = {Path(p): None for p in cfg.diagnose_ckpts}
+        default = {ckdir / n: n for n in ("pretrain.pt", "finetune.pt")}
+        return {p: n for p, n in (asked or default).items() if p.is_file()}
     names = [how for *_, how, _ in METHODS if how.endswith(".pt")]
     if cfg.ablations and cfg.source != "real":                               # --source real has no ablation tables
         names += [fname for spec in ABLATIONS.values() for _, fname, _ in spec["rows"]]
-    paths = {ckdir / n: role(n) for n in names}                              # figures and curves read these too
+    paths = {ckdir / n: n for n in names}                                    # figures and curves read these too
     for n in names:
-        paths.update({p: role(n) for p in seed_paths(ckdir, n, cfg.seeds)})
-    return {p: r for p, r in paths.items() if p.is_file()}
+        paths.update({p: n for p in seed_paths(ckdir, n, cfg.seeds)})
+    return {p: n for p, n in paths.items() if p.is_file()}
 
 
 def input_fields(model_cfg, variant):
@@ -564,7 +378,7 @@ def data_config_here(cfg, root):
         conf = data.read_meta(root)["config"] if data.is_cache(root) else data.cache_config(data.DataConfig())
         target = Path(conf["root"]).parent / "real"
         if not data.is_cache(target):
-            data.check_replaceable(target)
+            store.check_replaceable(target)
         return conf
     meta = data.read_meta(root)
     kind = (meta.get("source") or {}).get("kind", "synthetic")
@@ -574,15 +388,18 @@ def data_config_here(cfg, root):
     return meta["config"]
 
 
-def check_checkpoint(path, want, source, conf, root):
-    """One checkpoint against its row (stage and variant), its model config, and the inputs the cache holds."""
+def check_checkpoint(path, fname, source, conf, root):
+    """One checkpoint against its row: the stage and variant its file name says, the recipe and fields of the row
+    (tables.mismatch: labels follow content, not file names), its model config, and the inputs the cache holds."""
     ck = read_checkpoint(path)
-    c, (stage, variant) = ck["config"], want
+    c, (stage, variant) = ck["config"], role(fname) if fname else (None, "emplan")
     got = c.get("variant") or c["model"]["variant"]                          # Stage II configs have no --variant
     if got != variant or (stage and ck.get("stage") != stage):
         takes = f"a {stage} checkpoint" if stage else "a checkpoint"
         raise SystemExit(f"{path} is a {ck.get('stage')} checkpoint of variant {got}, but its row takes {takes} of "
                          f"variant {variant}; nothing was evaluated: move it away or pass --ckpt_dir")
+    if fname and (why := mismatch(c, fname)):
+        raise SystemExit(f"{path} holds {why}; nothing was evaluated: move it away (or pass --ckpt_dir)")
     model_config(path, ck)
     if source == "real" and c["model"]["input_mode"] == "camera" and got != "ego_mlp":
         return                                                                # listed as missing: no cameras there
@@ -619,50 +436,253 @@ def check_inputs(cfg, ckdir, root):
         conf = data_config_here(cfg, root)
     except data.CacheError as e:
         raise SystemExit(f"{e} (or pass --data_root)") from None
-    for path, want in planned_checkpoints(cfg, ckdir).items():
-        check_checkpoint(path, want, cfg.source, conf, root)
+    for path, fname in planned_checkpoints(cfg, ckdir).items():
+        check_checkpoint(path, fname, cfg.source, conf, root)
 
 
-# ----------------------------------------------------------------------------- --train_missing
+# ----------------------------------------------------------------------------- the split every table reads
 
-def planned_runs(cfg, ckdir):
-    """Every trained row's run in the order of the tables (Table I, its EMPlan rows first: the other tables start
-    from them; with --ablations then IV, V, VI, D; the optional table E is never trained), per seed with --seeds,
-    each checkpoint once."""
-    from analysis.experiments import Run
-    rows = [(how, flags) for *_, how, flags in METHODS if flags is not None]
-    rows = [r for r in rows if "--variant" not in r[1]] + [r for r in rows if "--variant" in r[1]]   # EMPlan first
-    if cfg.ablations:
-        rows += [(fname, flags) for spec in ABLATIONS.values() if not spec.get("optional")
-                 for _, fname, flags in spec["rows"]]
-    runs, seen = [], set()
-    for fname, flags in rows:
-        for seed, path in zip(cfg.seeds or [None], seed_paths(ckdir, fname, cfg.seeds)):
-            if path in seen:
+class Bench:
+    """The split every table is scored on (scenes, their dataset and metric caches), where the tables go, and the
+    checkpoints scored so far: a checkpoint plans and is scored once, whichever tables read it."""
+
+    def __init__(self, cfg, root, out, device):
+        self.cfg, self.root, self.out, self.device = cfg, root, out, device
+        self.scenes = data.load_scenes(root, cfg.split)
+        self.dataset = data.SceneDataset(root, cfg.split)
+        self.caches, self.tokens = [s.metric_cache for s in self.scenes], [s.token for s in self.scenes]
+        self.invalid_log = io.StringIO()  # method, token, reason of every scene with valid=False (written at the end)
+        self.memo = {}                    # checkpoint path -> (summary, per-scene scores, plans, net)
+
+    def checkpoint(self, path, csv_name):
+        """Plan with a checkpoint over the split, score with scorer.py, write its CSV -> (summary, per-scene
+        scores (n,), plans (n, 8, 3), net)."""
+        if path not in self.memo:
+            net, _ = load_checkpoint(path, self.device)
+            plans = predict(net, self.dataset, self.device, desc=f"planning {csv_name}")["plan"]   # (n, 8, 3)
+            res = self.score(csv_name, plans)
+            self.memo[path] = (summarise(res), np.array([float(r.score[0]) for r in res]), plans, net)
+        return self.memo[path]
+
+    def score(self, csv_name, plans, failed=None):
+        """One plan per scene scored, its CSV written, its invalid scenes logged -> per-scene PDMResults."""
+        res = score_many(self.caches, plans[:, None], self.cfg.workers, desc=f"scoring {csv_name}", robust=True)
+        report_invalid(csv_name, self.tokens, plans, res, failed or {}, self.invalid_log)
+        scorer.write_csv(self.out / "csv" / f"{csv_name}.csv", self.tokens, res)
+        return res
+
+    def unavailable(self, name, fname, flags, paths):
+        """Why a trained row cannot be read here, as the note under its table (its command), or None."""
+        cfg, seeded = self.cfg, bool(self.cfg.seeds)
+        lacking = [p for p in paths if not p.is_file()]
+        seed, path = next(((s, p) for s, p in zip(cfg.seeds or [None], paths) if not p.is_file()),
+                          ((cfg.seeds or [None])[0], paths[0]))
+        cmd = " ".join(train_command(fname, flags, path.parent, seed))
+        if lacking:
+            return f"missing {name}: {', '.join(map(str, lacking))} (train with `{cmd}`" + \
+                   (", and so for each seed; or every missing row: `python evaluate.py --seeds " +
+                    " ".join(map(str, cfg.seeds)) + " --ablations --train_missing`)" if seeded else ")")
+        if short := unfinished(paths):
+            return f"missing {name}: {'; '.join(short)}"
+        mc = read_checkpoint(paths[0])["config"]["model"]
+        if cfg.source == "real" and mc["input_mode"] == "camera" and mc["variant"] != "ego_mlp":
+            bev = (f"python finetune.py --init checkpoints/real/pretrain.pt --out checkpoints/real/{fname}"
+                   if "finetune" in fname else
+                   f"{cmd.split(' --out ')[0]} --model.input_mode bev --out checkpoints/real/{fname}")
+            return f"missing {name}: {paths[0]} has camera input (none in the real logs; train with `{bev}`; then " \
+                   "--ckpt_dir checkpoints/real)"
+        if cfg.source == "real" and mc.get("past_frame"):
+            return f"missing {name}: {paths[0]} reads the frame 0.5 s earlier (the real-log readers keep the " \
+                   "current frame only)"
+        if past_root := past_frame_root(paths[0], self.dataset):
+            return f"not read {name}: {paths[0]} reads the frame 0.5 s earlier, which {self.root} lacks (read it " \
+                   f"with `python evaluate.py --data_root {past_root}`)"
+        return None
+
+
+# ----------------------------------------------------------------------------- the tables
+
+def table1(b, ckdir, anchors):
+    """Table I: every method on the same split; with --seeds, each trained row over its seeds. Writes
+    <out>/table1.md; returns its text and {name: (Input, Supervision, Anchor, how, paths, per-scene scores (seeds,
+    n), plans, PDMResults or None, latency or None, the row's cells)} of the rows it holds."""
+    cfg, rows, notes, n_invalid = b.cfg, {}, [], {}
+    for name, inp, sup, anc, how, flags in METHODS:
+        t0 = time.time()
+        if how == "nearest_anchor" and anchors is None:
+            notes.append(f"missing {name}: no anchors (no EMPlan checkpoint, no anchors_256.npy; train with "
+                         "`python pretrain.py`)")
+            continue
+        if flags is None:                                                      # a rule: one deterministic plan
+            plans, failed = rule_plans(how, b.scenes, anchors)
+            res = b.score(slug(name), plans, failed)
+            summ, scores, paths, lat = [summarise(res)], np.array([[float(r.score[0]) for r in res]]), [], None
+        else:
+            paths = seed_paths(ckdir, how, cfg.seeds)
+            if why := b.unavailable(name, how, flags, paths):
+                notes.append(why)
                 continue
-            seen.add(path)
-            argv = train_command(fname, flags, path.parent, seed)
-            needs = Path(argv[argv.index("--init") + 1]) if "--init" in argv else None
-            runs.append(Run(str(path.relative_to(ckdir)), argv, path, needs))
-    return runs
+            got = [b.checkpoint(p, slug(name) + (f"_seed{s}" if cfg.seeds else "")) for p, s in
+                   zip(paths, cfg.seeds or [0])]
+            summ, scores, plans, res = [g[0] for g in got], np.stack([g[1] for g in got]), got[0][2], None
+            lat = latency_ms(got[0][3], b.dataset, b.device, cfg.latency_repeats)
+            if not cfg.seeds and inp == "C":
+                inp = {"camera": "C", "bev": "BEV GT"}.get(got[0][3].cfg.input_mode, inp)
+        n_invalid[name] = sum(s["n_invalid"] for s in summ)
+        cells = [name, inp, sup, anc] + [fmt([s[c] for s in summ]) for c in COLS]
+        rows[name] = (inp, sup, anc, how, paths, scores, plans, res, lat, cells)
+        print(f"  {name:20s} PDMS {cells[-1]:>12s}  ({time.time() - t0:.1f} s)")
+    header = ["Method", "Input", "Supervision", "Anchor"] + [c + " ↑" for c in COLS]
+    head = [f"Split {cfg.split} of {b.root}: {len(b.scenes)} scenes; NAVSIM v1.1 PDM score (scorer.py), in percent."]
+    if cfg.seeds:
+        head.append(f"Trained rows: mean ± std over seeds {list(cfg.seeds)}.")
+    head += [f"{name}: {k} invalid scene(s) (valid=False, left out of the averages; reasons in "
+             f"{b.out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
+    scores = {name: r[5] for name, r in rows.items()}
+    notes = head + notes + per_seed(scores) + comparisons(scores, TABLE1_PAIRS)
+    if cfg.source == "real":
+        notes += real_log_notes(b.scenes, rows["Human"][7], {name: s[0] for name, s in scores.items()})
+    title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
+    text = f"{title}\n\n{markdown(header, [r[9] for r in rows.values()])}\n\n" + "\n".join(notes) + "\n"
+    write_text(b.out / "table1.md", text)
+    return text, rows
+
+
+def table2(b, rows):
+    """Table II: PDMS and latency of the anchor-based planners (EMPlan of both recipes, the Hydra-MDP-like dense
+    scorer), batch 1 on this machine. Writes <out>/table2.md; returns its text ("" without those rows)."""
+    cells = [[n, rows[n][9][-1], f"{rows[n][8]:.1f} ms"] for n in ("Hydra-MDP-like", PAPER, OURS) if n in rows]
+    if not cells:
+        return ""
+    text = (f"Table II (efficiency; batch 1, median of {b.cfg.latency_repeats}, {b.device.type}, "
+            f"{torch.get_num_threads()} threads)\n\n" + markdown(["Method", "PDMS ↑", "Latency ↓"], cells) + "\n")
+    write_text(b.out / "table2.md", text)
+    return text
+
+
+def ablation_table(b, ckdir, tab, spec):
+    """One ablation table (IV, V, VI, D, E) over --seeds: its rows, the paired differences of its pairs, what is
+    missing. An optional table none of whose own rows is trained is one line."""
+    cfg, rows, notes, scores = b.cfg, [], [], {}
+    own = [f for _, f, _ in spec["rows"] if f not in TABLE1_FILES]            # the table's own checkpoints
+    if spec.get("optional") and not any(p.is_file() for f in own for p in seed_paths(ckdir, f, cfg.seeds)):
+        return f"{spec['name']} {spec['title']}: none trained (their commands: docs/experiments.md)"
+    for label, fname, flags in spec["rows"]:
+        paths = seed_paths(ckdir, fname, cfg.seeds)
+        if why := b.unavailable(label, fname, flags, paths):
+            notes.append(why)
+            continue
+        got = [b.checkpoint(p, Path(fname).stem + (f"_seed{s}" if cfg.seeds else "")) for p, s in
+               zip(paths, cfg.seeds or [0])]
+        scores[label] = np.stack([g[1] for g in got])                         # (seeds, scenes)
+        extra = []
+        if tab == "V":
+            net = got[0][3]
+            extra = [f"{latency_ms(net, b.dataset, b.device, cfg.latency_repeats):.1f} ms",
+                     f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M"]
+        rows.append([label] + [fmt([g[0][c] for g in got]) for c in COLS] + extra)
+        if spec.get("no_offsets") == fname:                                  # the offset's own effect, in one model
+            res = [score_many(b.caches, plan_without_offsets(g[3], b.dataset, b.device)[:, None], cfg.workers,
+                              robust=True) for g in got]
+            label = f"{label}; offsets removed at test"
+            scores[label] = np.stack([[float(r.score[0]) for r in rs] for rs in res])
+            rows.append([label] + [fmt([summarise(rs)[c] for rs in res]) for c in COLS] + extra)
+    head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
+    return (f"{spec.get('name', 'Table ' + tab)}: {spec['title']}\n\n" + markdown(head, rows) + "\n\n"
+            + "\n".join(per_seed(scores) + comparisons(scores, spec["pairs"]) + notes))
+
+
+def draw_figures(b, ckdir, rows):
+    """Fig. 3 (chosen trajectories) and Fig. 5 (candidates by reward) on the most challenging scenes (lowest
+    TransFuser-like, else EMPlan w/o FT, score; one per scenario family), and both stages' training curves, of the
+    first seed's EMPlan (paper recipe)."""
+    cfg, scenes, fig = b.cfg, b.scenes, b.out / "figures"
+    own = ckdir / f"seed{cfg.seeds[0]}" if cfg.seeds else ckdir
+    emplan = own / "finetune.pt" if (own / "finetune.pt").is_file() else own / "pretrain.pt"
+    hist = {n: read_checkpoint(own / n)["history"] for n in ("pretrain.pt", "finetune.pt") if (own / n).is_file()}
+    figures.curves(fig / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
+    ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT (paper recipe)", PAPER) if n in rows), None)
+    if not emplan.is_file() or ref is None:
+        return
+    order = np.lexsort((np.arange(len(scenes)), rows[ref][5][0]))
+    picks, fams = [], set()
+    for i in order:
+        if scenes[i].family not in fams:
+            picks.append(int(i))
+            fams.add(scenes[i].family)
+        if len(picks) == cfg.n_scenes:
+            break
+    picks += [int(i) for i in order if int(i) not in picks][: cfg.n_scenes - len(picks)]
+    net, _ = load_checkpoint(emplan, b.device)
+    pred = predict(net, torch.utils.data.Subset(b.dataset, picks), b.device, keys=("plan", "V_hat", "R"))
+    V_hat = np.zeros((len(scenes),) + pred["V_hat"].shape[1:], np.float32)
+    R = np.full((len(scenes), pred["R"].shape[1]), np.nan, np.float32)
+    V_hat[picks], R[picks] = pred["V_hat"], pred["R"]
+    res = score_many([b.caches[i] for i in picks], pred["V_hat"], cfg.workers)
+    unsafe = np.zeros(R.shape, bool)
+    unsafe[picks] = np.stack([(r.no_at_fault_collisions == 0) | (r.drivable_area_compliance == 0) | ~r.valid
+                              for r in res])
+    plans = {name: r[6] for name, r in rows.items()}
+    figures.qualitative(fig / "fig3_qualitative.png", scenes, picks, plans, {n: r[5][0] for n, r in rows.items()},
+                        V_hat)
+    figures.rewards(fig / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
+
+
+def diagnose(b, ckdir, t_start):
+    """--diagnose: analysis/diagnosis.py on the EMPlan checkpoints (default: pretrain.pt and finetune.pt)."""
+    cfg = b.cfg
+    paths = [Path(p) for p in cfg.diagnose_ckpts] or [ckdir / n for n in ("pretrain.pt", "finetune.pt")
+                                                       if (ckdir / n).is_file()]
+    if not paths:
+        raise SystemExit(f"--diagnose: no EMPlan checkpoint in {ckdir} (pass --diagnose_ckpts)")
+    for p in paths:
+        if past_root := past_frame_root(p, b.dataset):
+            raise SystemExit(f"--diagnose: {p} reads the frame 0.5 s earlier, which {b.root} lacks; nothing was "
+                             f"diagnosed: pass --data_root {past_root}")
+    from analysis import diagnosis
+    diagnosis.diagnose_checkpoints(paths, b.root, cfg.split, b.scenes, b.dataset, b.device, cfg.workers, b.out)
+    print(f"evaluate.py --diagnose: {time.time() - t_start:.0f} s")
 
 
 # ----------------------------------------------------------------------------- main
 
+def data_root(cfg, ckdir):
+    """The dataset to evaluate on: --data_root, else the one the EMPlan checkpoints were trained on, else the
+    default cache; with --source real, the real logs as a cache beside it (their BEV size, its anchors)."""
+    root = cfg.data_root
+    seeded = [p for n in ("finetune.pt", "pretrain.pt") for p in seed_paths(ckdir, n, cfg.seeds)[:1]]
+    for path in [Path(p) for p in cfg.diagnose_ckpts] + [ckdir / "finetune.pt", ckdir / "pretrain.pt"] + seeded:
+        if not root and path.is_file():
+            root = read_checkpoint(path)["config"]["data"]["root"]
+    return root or data.DataConfig().root
+
+
+def real_cache(cfg, root):
+    """--source real: the real logs of --source_root converted into a cache beside the planners' data."""
+    from real import logs
+    dcfg = from_dict(data.DataConfig, data.read_meta(root)["config"]) if data.is_cache(root) else data.DataConfig()
+    try:
+        return logs.build_cache("real", cfg.source_root, dataclasses.replace(
+            dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
+    except (FileNotFoundError, RuntimeError, logs.LogFormatError) as e:
+        raise SystemExit(f"--source real: {e}") from None
+
+
 def main(argv=None):
     cfg = parse_config(Config, argv, __doc__, outputs=("out_dir", "export"))
     if cfg.export:  # the NAVSIM agent's checkpoint, and nothing else
-        print("exported {} -> {} (real.navsim_bridge.EMPlanAgent)".format(*export_agent(cfg.ckpt_dir, cfg.export)))
+        from real import export
+        print("exported {} -> {} (real.navsim_bridge.EMPlanAgent)".format(*export.export_agent(cfg.ckpt_dir,
+                                                                                                cfg.export)))
         return
-    t_start = time.time()
-    device = pick_device(cfg.device)
+    t_start, device = time.time(), pick_device(cfg.device)
     ckdir, out = Path(cfg.ckpt_dir), Path(cfg.out_dir)
     if cfg.train_missing:
         if cfg.source != "synthetic" or cfg.diagnose:
             raise SystemExit("--train_missing trains the synthetic benchmark's tables; run it without --source / "
                              "--diagnose")
         from analysis import experiments
-        failed = experiments.train_missing(planned_runs(cfg, ckdir), ckdir)
+        failed = experiments.train_missing(planned_runs(ckdir, cfg.seeds, cfg.ablations), ckdir)
         print(f"--train_missing: {len(failed)} run(s) failed: {', '.join(failed)} (their logs: {ckdir / 'logs'})"
               if failed else "--train_missing: every run is done; the tables follow")
     if cfg.source == "real":  # never overwrite the synthetic tables; the bev checkpoints of checkpoints/real by default
@@ -672,13 +692,8 @@ def main(argv=None):
     check_writable(out / "csv", out / "figures", *([out / "csv_v2"] if cfg.metric != "pdms" else []))
     torch.manual_seed(0)
 
-    root = cfg.data_root
-    if not root:                                                               # the data of the EMPlan checkpoints
-        for path in [Path(p) for p in cfg.diagnose_ckpts] + [ckdir / "finetune.pt", ckdir / "pretrain.pt"]:
-            if path.is_file():
-                root = read_checkpoint(path)["config"]["data"]["root"]
-                break
-        root = root or data.DataConfig().root
+    # before any work: every input checked, and every output where only files of ours are replaced
+    root = data_root(cfg, ckdir)
     check_inputs(cfg, ckdir, root)
     metric = (data.read_meta(root).get("config") or {}).get("metric", "v1.1") if cfg.source != "real" else "v1.1"
     if cfg.diagnose and metric != "v1.1":    # the diagnosis reads the cache's S*_sim as the v1.1 truth of the anchors
@@ -687,225 +702,42 @@ def main(argv=None):
     check_outputs({"--out_dir": out}, {"--ckpt_dir": ckdir, "--data_root": root,
                                        **{f"--diagnose_ckpts {p}": p for p in cfg.diagnose_ckpts}})
     try:
-        if cfg.source == "real":  # the real logs as a cache beside the planners' data: their BEV size, their anchors
-            from real import logs
-            dcfg = from_dict(data.DataConfig, data.read_meta(root)["config"]) if data.is_cache(root) \
-                else data.DataConfig()
-            try:
-                root = logs.build_cache("real", cfg.source_root, dataclasses.replace(
-                    dcfg, root=str(Path(dcfg.root).parent / "real"), image_hw=None), anchors_root=dcfg.root)
-            except (FileNotFoundError, RuntimeError, logs.LogFormatError) as e:
-                raise SystemExit(f"--source real: {e}") from None
+        if cfg.source == "real":
+            root = real_cache(cfg, root)
             cfg.figures, cfg.ablations = False, False
-        scenes = data.load_scenes(root, cfg.split)
-        dataset = data.SceneDataset(root, cfg.split)
+        b = Bench(cfg, root, out, device)
     except data.CacheError as e:
         raise SystemExit(f"{e} (or pass --data_root)") from None
     for d in (out / "csv", out / "figures"):                                 # only now: a failed start makes none
         d.mkdir(parents=True, exist_ok=True)
-    caches, tokens = [s.metric_cache for s in scenes], [s.token for s in scenes]
-    print(f"evaluating on {root} / {cfg.split}: {len(scenes)} scenes; device {device}")
-    if cfg.diagnose:                                                           # diagnosis.py, and nothing else
-        paths = [Path(p) for p in cfg.diagnose_ckpts] or [ckdir / n for n in ("pretrain.pt", "finetune.pt")
-                                                           if (ckdir / n).is_file()]
-        if not paths:
-            raise SystemExit(f"--diagnose: no EMPlan checkpoint in {ckdir} (pass --diagnose_ckpts)")
-        for p in paths:
-            if past_root := past_frame_root(p, dataset):
-                raise SystemExit(f"--diagnose: {p} reads the frame 0.5 s earlier, which {root} lacks; nothing was "
-                                 f"diagnosed: pass --data_root {past_root}")
-        from analysis import diagnosis
-        diagnosis.diagnose_checkpoints(paths, root, cfg.split, scenes, dataset, device, cfg.workers, out)
-        print(f"evaluate.py --diagnose: {time.time() - t_start:.0f} s")
-        return
-    invalid_log = io.StringIO()  # method, token, reason of every scene with valid=False (written at the end)
+    print(f"evaluating on {root} / {cfg.split}: {len(b.scenes)} scenes; device {device}")
+    if cfg.diagnose:
+        return diagnose(b, ckdir, t_start)
 
-    cache = {}  # checkpoint path -> (summary, per-scene scores, plans, net)
-
-    def run(ckpt_path, csv_name):
-        """Plan with a checkpoint over the split, score with scorer.py, write its CSV."""
-        if ckpt_path in cache:
-            return cache[ckpt_path]
-        net, ckpt = load_checkpoint(ckpt_path, device)
-        plans = predict(net, dataset, device, desc=f"planning {csv_name}")["plan"]   # (n, 8, 3)
-        res = score_many(caches, plans[:, None], cfg.workers, desc=f"scoring {csv_name}", robust=True)
-        report_invalid(csv_name, tokens, plans, res, {}, invalid_log)
-        scorer.write_csv(out / "csv" / f"{csv_name}.csv", tokens, res)
-        cache[ckpt_path] = (summarise(res), np.array([float(r.score[0]) for r in res]), plans, net)
-        return cache[ckpt_path]
-
-    # ---- Table I: every method on the same split
-    rows, plans_all, scores_all, results_all, seed_scores, missing = [], {}, {}, {}, {}, []
-    present = {}                                                               # name -> its row, for the EPDMS table
-    lat, n_invalid = {}, {}
     emplan = next((p for p in seed_paths(ckdir, "pretrain.pt", cfg.seeds)[:1] if p.is_file()), None)
     try:                                                                       # EMPlan's anchors, else the cache's
         anchors = read_checkpoint(emplan)["anchors"].numpy() if emplan else data.load_anchors(root, 256)
     except data.CacheError:
         anchors = None
-    for name, inp, sup, anc, how, flags in METHODS:
-        t0 = time.time()
-        if how == "nearest_anchor" and anchors is None:
-            missing.append((name, ["no anchors (no EMPlan checkpoint, no anchors_256.npy)"], "python pretrain.py"))
-            continue
-        if not how.endswith(".pt"):
-            plans, failed = rule_plans(how, scenes, anchors)
-            res = score_many(caches, plans[:, None], cfg.workers, desc=f"scoring {name}", robust=True)
-            report_invalid(slug(name), tokens, plans, res, failed, invalid_log)
-            scorer.write_csv(out / "csv" / f"{slug(name)}.csv", tokens, res)
-            summ, per_scene = [summarise(res)], np.array([float(r.score[0]) for r in res])
-            results_all[name], seed_scores[name] = res, per_scene[None]
-        else:
-            seeded = bool(cfg.seeds)
-            paths = seed_paths(ckdir, how, cfg.seeds)
-            cmd = " ".join(train_command(how, flags, paths[0].parent, cfg.seeds[0] if seeded else None))
-            if not all(p.is_file() for p in paths):
-                missing.append((name, [str(p) for p in paths if not p.is_file()], cmd))
-                continue
-            if short := unfinished(paths):
-                missing.append((name, short, cmd))
-                continue
-            mc = read_checkpoint(paths[0])["config"]["model"]
-            if cfg.source == "real" and mc["input_mode"] == "camera" and mc["variant"] != "ego_mlp":
-                bev = (f"python finetune.py --init checkpoints/real/pretrain.pt --out checkpoints/real/{how}"
-                       if how.startswith("finetune") else
-                       f"{cmd.split(' --out ')[0]} --model.input_mode bev --out checkpoints/real/{how}")
-                missing.append((name, [f"{paths[0]} has camera input (none in the real logs)"],
-                                f"{bev}; then --ckpt_dir checkpoints/real"))
-                continue
-            if cfg.source == "real" and mc.get("past_frame"):
-                missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier (the real-log readers keep the "
-                                       "current frame only)"], cmd))
-                continue
-            if past_root := past_frame_root(paths[0], dataset):
-                missing.append((name, [f"{paths[0]} reads the frame 0.5 s earlier, which {root} lacks"],
-                                f"python evaluate.py --data_root {past_root}"))
-                continue
-            got = [run(p, slug(name) + (f"_seed{s}" if seeded else "")) for p, s in zip(paths, cfg.seeds or [0])]
-            summ, per_scene, plans, net = [g[0] for g in got], got[0][1], got[0][2], got[0][3]
-            seed_scores[name] = np.stack([g[1] for g in got])                 # (seeds, scenes)
-            lat[name] = latency_ms(net, dataset, device, cfg.latency_repeats)
-            if not seeded:
-                inp = {"camera": "C", "bev": "BEV GT"}.get(net.cfg.input_mode, inp) if inp == "C" else inp
-        plans_all[name], scores_all[name] = plans, per_scene
-        n_invalid[name] = sum(s["n_invalid"] for s in summ)
-        rows.append([name, inp, sup, anc] + [fmt([s[c] for s in summ]) for c in COLS])
-        present[name] = (inp, sup, anc, how, paths if how.endswith(".pt") else [])
-        print(f"  {name:20s} PDMS {rows[-1][-1]:>12s}  ({time.time() - t0:.1f} s)")
-    header = ["Method", "Input", "Supervision", "Anchor"] + [c + " ↑" for c in COLS]
-    table1 = markdown(header, rows)
-    notes = [f"Split {cfg.split} of {root}: {len(scenes)} scenes; NAVSIM v1.1 PDM score (scorer.py), in percent."]
-    if cfg.seeds:
-        notes.append(f"EMPlan rows: mean ± std over seeds {list(cfg.seeds)}.")
-    notes += [f"{name}: {k} invalid scene(s) (valid=False, left out of the averages; reasons in "
-              f"{out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
-    for name, paths, cmd in missing:
-        verb = "read it with" if cmd.startswith("python evaluate.py") else "train with"   # a checkpoint on other data
-        notes.append(f"missing {name}: {', '.join(paths)} ({verb} `{cmd}`)")
-    notes += per_seed(seed_scores)
-    notes += comparisons(seed_scores, TABLE1_PAIRS)
-    if cfg.source == "real":
-        notes += real_log_notes(scenes, results_all["Human"], scores_all)
-    title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
-    text = f"{title}\n\n{table1}\n\n" + "\n".join(notes) + "\n"
-    write_text(out / "table1.md", text)
+    text, rows = table1(b, ckdir, anchors)
     if cfg.metric != "epdms":
         print("\n" + text)
     if cfg.metric != "pdms":                                                  # Table I in NAVSIM v2's EPDMS
-        print("\n" + epdms_table(cfg, out, root, scenes, present, cache, anchors, device, invalid_log))
+        present = {name: r[:5] for name, r in rows.items()}
+        print("\n" + epdms_table(cfg, out, root, b.scenes, present, b.memo, anchors, device, b.invalid_log))
     if cfg.source == "real" and cfg.show:
-        bad = figures.human_failures(out / "show", scenes, results_all["Human"], cfg.show)
-        print(f"human NC or DAC failures ({len(bad)}): {', '.join(scenes[i].token for i in bad)}; PNGs of the first "
+        bad = figures.human_failures(out / "show", b.scenes, rows["Human"][7], cfg.show)
+        print(f"human NC or DAC failures ({len(bad)}): {', '.join(b.scenes[i].token for i in bad)}; PNGs of the first "
               f"{min(cfg.show, len(bad))} in {out / 'show'}")
-
-    # ---- Table II: efficiency of the anchor-based methods
-    rows2 = [[n, rows[[r[0] for r in rows].index(n)][-1], f"{lat[n]:.1f} ms"] for n in
-             ("Hydra-MDP-like", "EMPlan") if n in lat]
-    if rows2:
-        text2 = (f"Table II (efficiency; batch 1, median of {cfg.latency_repeats}, {device.type}, "
-                 f"{torch.get_num_threads()} threads)\n\n" + markdown(["Method", "PDMS ↑", "Latency ↓"], rows2) + "\n")
-        write_text(out / "table2.md", text2)
-        print(text2)
-
-    # ---- Tables IV, V, VI and the design choices: ablations, every row over the seeds when --seeds is given
-    if cfg.ablations:
-        parts = []
-        for tab, spec in ABLATIONS.items():
-            own = [f for _, f, _ in spec["rows"] if f not in TABLE1_FILES]          # the table's own checkpoints
-            if spec.get("optional") and not any(p.is_file() for f in own for p in seed_paths(ckdir, f, cfg.seeds)):
-                parts.append(f"{spec['name']} {spec['title']}: none trained (their commands: docs/experiments.md)")
-                continue
-            rows_a, miss, per_row = [], [], {}
-            for label, fname, flags in spec["rows"]:
-                paths = seed_paths(ckdir, fname, cfg.seeds)
-                cmd = " ".join(train_command(fname, flags, paths[0].parent, cfg.seeds[0] if cfg.seeds else None))
-                if not all(p.is_file() for p in paths):
-                    miss.append(f"missing {label}: {', '.join(str(p) for p in paths if not p.is_file())} (train "
-                                f"with `{cmd}`{', and so for each seed' if cfg.seeds else ''})")
-                    continue
-                if short := unfinished(paths):
-                    miss.append(f"missing {label}: {'; '.join(short)}")
-                    continue
-                if past_root := past_frame_root(paths[0], dataset):
-                    miss.append(f"not read {label}: it takes the frame 0.5 s earlier, which {root} lacks (the same "
-                                f"test scenes with past frames: `python evaluate.py --data_root {past_root}`)")
-                    continue
-                got = [run(p, Path(fname).stem + (f"_seed{s}" if cfg.seeds else "")) for p, s in
-                       zip(paths, cfg.seeds or [0])]
-                per_row[label] = np.stack([g[1] for g in got])                 # (seeds, scenes)
-                extra = []
-                if tab == "V":
-                    net = got[0][3]
-                    extra = [f"{latency_ms(net, dataset, device, cfg.latency_repeats):.1f} ms",
-                             f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M"]
-                rows_a.append([label] + [fmt([g[0][c] for g in got]) for c in COLS] + extra)
-                if spec.get("no_offsets") == fname:                           # the offset's own effect, in one model
-                    res = [score_many(caches, plan_without_offsets(g[3], dataset, device)[:, None], cfg.workers,
-                                      robust=True) for g in got]
-                    label = f"{label}; offsets removed at test"
-                    per_row[label] = np.stack([[float(r.score[0]) for r in rs] for rs in res])
-                    rows_a.append([label] + [fmt([summarise(rs)[c] for rs in res]) for c in COLS] + extra)
-            head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
-            parts.append(f"{spec.get('name', 'Table ' + tab)}: {spec['title']}\n\n" + markdown(head, rows_a)
-                         + "\n\n" + "\n".join(per_seed(per_row) + comparisons(per_row, spec["pairs"]) + miss))
-        text3 = "\n\n".join(parts) + "\n"
-        write_text(out / "ablations.md", text3)
-        print(text3)
-
-    # ---- figures
+    print(table2(b, rows))
+    if cfg.ablations:                                                         # Tables IV, V, VI, D (and E)
+        text = "\n\n".join(ablation_table(b, ckdir, tab, spec) for tab, spec in ABLATIONS.items()) + "\n"
+        write_text(out / "ablations.md", text)
+        print(text)
     if cfg.figures:
-        own = ckdir / f"seed{cfg.seeds[0]}" if cfg.seeds else ckdir         # with --seeds: the first seed's run
-        emplan = own / "finetune.pt" if (own / "finetune.pt").is_file() else own / "pretrain.pt"
-        hist = {n: read_checkpoint(own / n)["history"]
-                for n in ("pretrain.pt", "finetune.pt") if (own / n).is_file()}
-        figures.curves(out / "figures" / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
-        if emplan.is_file():
-            # challenging scenes: lowest TransFuser-like (else EMPlan w/o FT) score, one per scenario family
-            ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT (paper recipe)", PAPER) if n in scores_all),
-                       None)
-            order = np.lexsort((np.arange(len(scenes)), scores_all[ref]))
-            picks, fams = [], set()
-            for i in order:
-                if scenes[i].family not in fams:
-                    picks.append(int(i))
-                    fams.add(scenes[i].family)
-                if len(picks) == cfg.n_scenes:
-                    break
-            picks += [int(i) for i in order if int(i) not in picks][: cfg.n_scenes - len(picks)]
-            net, _ = load_checkpoint(emplan, device)
-            sub = torch.utils.data.Subset(dataset, picks)
-            pred = predict(net, sub, device, keys=("plan", "V_hat", "R"))
-            V_hat = np.zeros((len(scenes),) + pred["V_hat"].shape[1:], np.float32)
-            R = np.full((len(scenes), pred["R"].shape[1]), np.nan, np.float32)
-            V_hat[picks], R[picks] = pred["V_hat"], pred["R"]
-            res = score_many([caches[i] for i in picks], pred["V_hat"], cfg.workers)
-            unsafe = np.zeros(R.shape, bool)
-            unsafe[picks] = np.stack([(r.no_at_fault_collisions == 0) | (r.drivable_area_compliance == 0)
-                                      | ~r.valid for r in res])
-            figures.qualitative(out / "figures" / "fig3_qualitative.png", scenes, picks, plans_all, scores_all, V_hat)
-            figures.rewards(out / "figures" / "fig5_rewards.png", scenes, picks, V_hat, R, unsafe)
+        draw_figures(b, ckdir, rows)
         print(f"figures in {out / 'figures'}")
-    write_text(out / "invalid_scenes.tsv", invalid_log.getvalue())
+    write_text(out / "invalid_scenes.tsv", b.invalid_log.getvalue())
     print(f"evaluate.py: {time.time() - t_start:.0f} s")
 
 

@@ -31,6 +31,7 @@ import torch
 import data
 import losses
 import model as model_lib
+from store import cache as store
 from common import (Run, collate, default_run_dir, epoch_batches, run_stage, score_candidates, score_many,
                     seed_everything, val_pdms, wrap_ddp)
 from config import arg, nested, parse_config
@@ -212,7 +213,7 @@ def build_source(cfg, n_anchors=None, targets=True):
         return data.build_cache(cfg.data, n_anchors, targets)
     from real import logs
     if not data.is_cache(cfg.data.root):                  # a file, a folder not ours: refused before reading the logs
-        data.check_replaceable(cfg.data.root)
+        store.check_replaceable(cfg.data.root)
     try:
         return logs.build_cache("navsim", cfg.navsim_root, cfg.data, logs.navsim_splits(cfg.navsim_devkit or None),
                                 n_anchors=n_anchors or 256, maps_root=cfg.navsim_maps or None,

@@ -24,6 +24,7 @@ import data  # noqa: E402
 import evaluate  # noqa: E402
 import finetune  # noqa: E402
 import pretrain  # noqa: E402
+from store import cache as store  # noqa: E402
 
 TINY_DATA = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32"]
 TINY_MODEL = ["--model.n_anchors", "32", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
@@ -271,6 +272,25 @@ def emplan_as_ego_mlp(w, d):
     return evaluation(w, d / "ck", "--out_dir", d / "res")
 
 
+def paper_as_ours(w, d):                      # a checkpoint of the paper's recipe under our recipe's row
+    checkpoint(w, d / "ck" / "ours_pretrain.pt")
+    return evaluation(w, d / "ck", "--out_dir", d / "res")
+
+
+def ablation_as_reference(w, d):              # Table IV's SFLoss-off model saved as the paper's Stage I
+    checkpoint(w, d / "ck" / "pretrain.pt", edit=lambda c: c["loss"].update(sim_focal=False))
+    return evaluation(w, d / "ck", "--out_dir", d / "res", "--ablations")
+
+
+def reference_as_ablation(w, d):              # the paper's Stage I saved as Table V's N = 128 row
+    checkpoint(w, d / "ck" / "abl_n128.pt")
+    return evaluation(w, d / "ck", "--out_dir", d / "res", "--ablations")
+
+
+def config_of_other_recipe(w, d):             # a paper-recipe run's config.json replayed with --recipe ours
+    return ["--config", w / "runs" / "pretrain" / "config.json", "--recipe", "ours", "--out", d / "ck.pt"]
+
+
 def nan_weights(c):
     c["model"]["w"] = [float("nan"), 0.5, 0.5, 1.0]
 
@@ -417,7 +437,7 @@ def out_locked_by_another_run(w, d):          # two runs on one --out: the secon
 
 
 def build_locked_by_another_build(w, d):      # two builds of one root
-    folder(d / "data.building", **{data.BUILDING: json.dumps({"pid": os.getppid()})})
+    folder(d / "data.building", **{store.BUILDING: json.dumps({"pid": os.getppid()})})
     return stage1(w, d / "data", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
@@ -501,6 +521,10 @@ PATH_CASES = [  # script, setup, status, what the one line says
     ("evaluate", pretrain_as_finetune, 1, "is a pretrain checkpoint of variant emplan, but its row takes a finetune"),
     ("evaluate", emplan_as_ego_mlp, 1, "its row takes a pretrain checkpoint of variant ego_mlp"),
     ("evaluate", diagnose_single, 1, "is a pretrain checkpoint of variant single, but its row takes a checkpoint of"),
+    ("evaluate", paper_as_ours, 1, "holds recipe paper, but its row 'EMPlan w/o FT (--recipe ours)' (Table I) is of"),
+    ("evaluate", ablation_as_reference, 1, "holds loss.sim_focal = False, the setting of the row 'offset off, SFLoss"),
+    ("evaluate", reference_as_ablation, 1, "holds model.n_anchors = 32, but its row 'N = 128' (Table V) sets 128"),
+    ("pretrain", config_of_other_recipe, 2, "replays a run of recipe paper, whose fields would override --recipe ours"),
     ("evaluate", checkpoint_nan_weights, 1, "--model.w must be a finite number"),
     ("finetune", init_nan_weights, 2, "--model.w must be a finite number"),
     ("evaluate", navsim_on_synthetic, 1, "holds a synthetic cache, not a navsim one"),
@@ -637,17 +661,17 @@ def test_rebuild_removes_only_the_folders_it_marked(world, tmp_path):
     """Rebuilding over our cache: the leftovers of an earlier killed swap (a marked .building and .old) are removed,
     the new cache is swapped in, and no .building / .old is left."""
     root = copy_cache(world, tmp_path / "data")
-    building, old = data.side_folders(root)
-    folder(building, **{data.BUILDING: "{}", "meta.json": "{}"})
+    building, old = store.side_folders(root)
+    folder(building, **{store.BUILDING: "{}", "meta.json": "{}"})
     copy_cache(world, old)
-    (old / data.RETIRED).write_text("{}")
+    (old / store.RETIRED).write_text("{}")
     scenes = data.load_scenes(world / "data", "test")
     conf = {**data.cache_config(data.DataConfig(root=str(root))), "seed": 7}
-    with data.CacheWriter(root, conf, shard_size=1) as w:
+    with store.CacheWriter(root, conf, shard_size=1) as w:
         w.add("test", scenes)
         w.close(counts={"test": len(scenes)})
     assert data.read_meta(root)["config"]["seed"] == 7 and len(data.load_scenes(root, "test")) == len(scenes)
-    assert not building.exists() and not old.exists() and not (root / data.BUILDING).exists()
+    assert not building.exists() and not old.exists() and not (root / store.BUILDING).exists()
 
 
 def test_an_unfinished_run_is_not_scored_as_its_row(world, tmp_path, capsys):

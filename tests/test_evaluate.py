@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import data  # noqa: E402
 from analysis import diagnosis  # noqa: E402
 import evaluate  # noqa: E402
-from analysis import figures  # noqa: E402
+from analysis import figures, tables  # noqa: E402
 import scorer  # noqa: E402
 import world  # noqa: E402
 from golden import load_case, load_cases  # noqa: E402
@@ -82,12 +82,12 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
     import finetune
     import pretrain
     from config import parse_config
-    for tab, spec in {**evaluate.ABLATIONS, "I": dict(rows=[(m[0], m[4], m[5]) for m in evaluate.METHODS
+    for tab, spec in {**tables.ABLATIONS, "I": dict(rows=[(m[0], m[4], m[5]) for m in tables.METHODS
                                                            if m[5] is not None], pairs=[])}.items():
         labels = {label for label, _, _ in spec["rows"]}
         for label, fname, flags in spec["rows"]:
             for folder, seed in (("checkpoints", None), ("checkpoints/seed2", 2), ("elsewhere/seed1", 1)):
-                python, script, *argv = evaluate.train_command(fname, flags, folder, seed)
+                python, script, *argv = tables.train_command(fname, flags, folder, seed)
                 assert python == "python" and script in ("pretrain.py", "finetune.py"), (tab, label)
                 if script == "finetune.py":
                     init = Path(argv[argv.index("--init") + 1])
@@ -100,7 +100,7 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
                 assert folder.startswith("checkpoints") or cfg.run_dir == f"{folder}/runs/{Path(fname).stem}"
                 recipe = "ours" if fname.startswith("ours_") else "paper"               # named for its recipe
                 assert cfg.recipe == recipe and ("--recipe ours" in flags) == (recipe == "ours"), (tab, label)
-                assert evaluate.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
+                assert tables.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
         if spec.get("no_offsets"):
             no_off = next(label for label, fname, _ in spec["rows"] if fname == spec["no_offsets"])
             labels.add(f"{no_off}; offsets removed at test")

@@ -8,7 +8,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-import evaluate  # noqa: E402
+from analysis import tables  # noqa: E402
 from analysis import experiments  # noqa: E402
 
 TINY = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32",
@@ -19,7 +19,7 @@ TINY = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--dat
 
 def tiny_run(ck, root, name, epochs, *flags):
     """A Run as planned_runs makes them, at tiny sizes (the command of train_command plus the sizes)."""
-    argv = evaluate.train_command(name, "", ck, 0)
+    argv = tables.train_command(name, "", ck, 0)
     stage2 = "finetune" in name
     sizes = ["--epochs", str(epochs), "--batch_size", "4", "--workers", "1", "--device", "cpu"] if stage2 else \
         ["--epochs", str(epochs), "--data.root", str(root), *TINY]

@@ -1,0 +1,2 @@
+"""The dataset cache on disk (cache.py): shards, meta.json, ownership, build locks and the one writer, below
+data.py, which gives the files their meaning."""
