@@ -224,7 +224,7 @@ def init_worker():
 @contextlib.contextmanager
 def worker_pool(workers, start="fork"):
     """One process pool for a whole build (None for one worker: everything runs in this process). start="forkserver"
-    where this process may already run cv2 threads (real/logs.py reads camera images): a fork then can hang (seen)."""
+    where this process may already run cv2 threads (real/openscene.py reads camera images): a fork may hang (seen)."""
     n = workers or os.cpu_count() or 1
     if n == 1:
         yield None

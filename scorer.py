@@ -59,7 +59,7 @@ class MetricCache:
     red_light_polygons: List[np.ndarray] = field(default_factory=list)  # PDM-Closed only (scoring uses light_*)
     drivable_holes: List[List[np.ndarray]] = field(default_factory=list)  # optional holes per drivable polygon
     lane_holes: List[List[np.ndarray]] = field(default_factory=list)      # optional holes per lane polygon
-    # the ego car (nuPlan VehicleParameters): NAVSIM's Pacifica by default; real/logs.py sets the car that recorded a log
+    # the ego car (nuPlan VehicleParameters): the Pacifica by default; real/scene.py sets the car that recorded a log
     ego_length: float = EGO_LENGTH       # m, box length (NC, DAC, TTC, DDC, EP and PDM-Closed use the ego box)
     ego_width: float = EGO_WIDTH         # m, box width
     ego_rear_axle_to_center: float = REAR_AXLE_TO_CENTER   # m, box centre ahead of the rear axle

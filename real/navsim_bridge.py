@@ -11,7 +11,7 @@ library; Python 3.9 / torch 2.0.1 syntax and APIs); everything else is numpy, cv
     W=$NAVSIM_EXP_ROOT/emplan
     F=$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/scene_filter
 
-    # 1. per-token plain arrays for real/logs.py (NAVSIM's SceneLoader and metric cache; resumable, skip-and-count)
+    # 1. per-token plain arrays for real/openscene.py (NAVSIM's SceneLoader and metric cache; resumable, skip-and-count)
     python -m real.navsim_bridge export --navsim-logs $OPENSCENE_DATA_ROOT/navsim_logs/trainval \
         --sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/trainval --metric-cache $NAVSIM_EXP_ROOT/metric_cache_navtrain \
         --scene-filter $F/navtrain.yaml --out $W/exports/navtrain    # the same for navtest -> $W/exports/navtest
@@ -42,8 +42,8 @@ CCW from +x); "local" = the current (frame 3) rear-axle frame, x forward, y left
     ego_acceleration     (4, 2)   body-frame ax, ay
     driving_command      (4, 4)   one-hot (left, straight, right, unknown) of the history frames
     camera               (H, W, 3) uint8, only with --image-hw: TransFuser's L0[28:-28, 416:-416] | F0[28:-28] |
-                                  R0[28:-28, 416:-416] strip of frame 3, resized (cv2 INTER_AREA); without it real/logs.py
-                                  stitches the same strip from the sensor blobs
+                                  R0[28:-28, 416:-416] strip of frame 3, resized (cv2 INTER_AREA); without it
+                                  real/openscene.py stitches the same strip from the sensor blobs
     -- from NAVSIM's metric cache (what pdm_score scores against), global frame --
     mc_ego               (7,)     x, y, heading, vx, vy, ax, ay of the initial EgoState (rear axle; vel/acc body frame)
     obj_tokens           (M,)     track tokens, in order of first appearance
@@ -121,7 +121,7 @@ def _our_modules():
 
 config_lib, model_lib = _our_modules()
 
-FORMAT = "emplan-navsim-export/2"          # real/logs.py reads every emplan-navsim-export/ version it knows
+FORMAT = "emplan-navsim-export/2"          # real/openscene.py reads every emplan-navsim-export/ version it knows
 AGENT_FORMAT = "emplan-navsim-agent/1"     # evaluate.py --export
 KEYFRAMES = 11                            # 0..5 s at 2 Hz: the metric cache's observation frames 0, 5, .., 50
 TYPE_NAMES = {v: k for k, v in tracked_object_types.items()}

@@ -18,7 +18,7 @@ without:
 tests/fixtures/navsim_v11_check.json and tests/fixtures/navsim_export/ too.
 
 `make` builds a tiny synthetic cache (data.build_cache), trains a tiny camera EMPlan for 20 Stage I epochs and writes
-its planner export (evaluate.export_agent, what `python evaluate.py --export` writes), takes the 20 test scenes and
+its planner export (real.export.export_agent, what `python evaluate.py --export` writes), takes the 20 test scenes and
 32 of the 256 anchors, places each scene at its own global pose and writes inputs.json (global frame, coordinates
 rounded to 1e-4 m and headings to 1e-6 rad, so that the fixture holds exactly what both scorers read), ours.json
 (scorer.score on those inputs; the planner's plans from our data pipeline) and camera blobs: each scene's 64 x 256
@@ -165,16 +165,16 @@ def make(work: Path, n_scenes=20):
     import torch
     import common
     import data
-    import evaluate
     import pretrain
     import scorer
+    from real import export
     torch.set_num_threads(1)
     cfg = data.DataConfig(root=str(work / "tiny"), n_train=24, n_val=6, n_test=n_scenes, anchor_sizes=(256,), workers=1,
                           anchor_pool=64)
     root = data.build_cache(cfg)
     pretrain.main(["--data.root", str(root), *TINY, "--out", str(work / "ck" / "pretrain.pt"),
                    "--run_dir", str(work / "runs" / "pretrain")])
-    src, _ = evaluate.export_agent(work / "ck", work / "emplan_navsim.pt")
+    src, _ = export.export_agent(work / "ck", work / "emplan_navsim.pt")
     net, _ = common.load_checkpoint(src)
     plans = common.predict(net, data.SceneDataset(root, "test"), torch.device("cpu"))["plan"][:n_scenes]
     scenes = data.load_scenes(root, "test")[:n_scenes]
@@ -525,7 +525,7 @@ def navsim_step(work: Path):
                           run_pdm_score_from_submission=dict(rc=rc_from, scores=csv_scores(root / "from_sub")),
                           direct_pdm_score={tk: v["score"][0] for tk, v in direct.items()})
 
-    # (e) NAVSIM's scene-filter YAMLs as PyYAML reads them (fixture: real.read_scene_filter gives the same)
+    # (e) NAVSIM's scene-filter YAMLs as PyYAML reads them (fixture: real.openscene.read_scene_filter gives the same)
     filters = {}
     for f in sorted((devkit / "navsim/planning/script/config/common/train_test_split/scene_filter").glob("*.yaml")):
         d = yaml.safe_load(f.read_text())
@@ -640,7 +640,9 @@ def fixture(work: Path, write=False):
     sys.path.insert(0, str(REPO))
     import io
     import data
-    from real import logs as real
+    import real.logs
+    import real.openscene
+    import real.scene
     import scorer
     inputs, ours, nv = (json.loads((work / f).read_text()) for f in ("inputs.json", "ours.json", "navsim.json"))
     scenes, anchors = inputs["scenes"], inputs["anchors"]
@@ -651,9 +653,9 @@ def fixture(work: Path, write=False):
     r = RecordingUnpickler(open(log, "rb"))
     r.load()
     try:
-        real.read_log(log)
+        real.openscene.read_log(log)
         verdict = "read"
-    except real.LogFormatError as e:
+    except real.scene.LogFormatError as e:
         verdict = str(e)[:200]
     probe = pickle.dumps([{"a": np.zeros(3), "s": np.float64(1.0), "o": np.array(["x"], dtype=object)}], protocol=5)
     r2 = RecordingUnpickler(io.BytesIO(probe))
@@ -663,27 +665,28 @@ def fixture(work: Path, write=False):
     # real.py's own OpenScene path on those logs: NAVSIM's windows (frame interval 1 too), the scenes back
     by_token = {sc["token"]: sc for sc in scenes}
     logs = sorted(Path(nv["logs"]["folder"]).glob("*.pkl"))
-    ours_fi1 = sorted(t for p in logs for t, _ in real.scene_windows(real.read_log(p), frame_interval=1))
+    ours_fi1 = sorted(t for p in logs
+                      for t, _ in real.openscene.scene_windows(real.openscene.read_log(p), frame_interval=1))
     cfg = data.DataConfig(image_hw=(64, 256))
     maps = {}
     for sc in scenes:
         polys = sc["map"]["polygons"]
         lanes = [p for p in polys if p["type"] == "LANE"]
         drv = [p for p in polys if p["type"] != "LANE"]
-        maps[sc["token"]] = real._map_dict(
+        maps[sc["token"]] = real.scene._map_dict(
             drivable=[np.asarray(p["exterior"]) for p in drv], drivable_types=[p["type"] for p in drv],
             lanes=[np.asarray(p["exterior"]) for p in lanes], lane_ids=[p["id"] for p in lanes], lane_centers=[],
             centerline=np.asarray(sc["map"]["centerline"]), route_lane_ids=sc["map"]["route_lane_ids"],
             reference=np.asarray(sc["reference"]))
-    from_logs = real.load_source("navsim", Path(nv["logs"]["folder"]).parent.parent, SPLIT, cfg,
-                                 provider=real.static_maps(maps),
-                                 sensor_root=Path(nv["logs"]["folder"]).parent.parent / "sensor_blobs" / SPLIT)
+    from_logs = real.logs.load_source("navsim", Path(nv["logs"]["folder"]).parent.parent, SPLIT, cfg,
+                                      provider=real.openscene.static_maps(maps),
+                                      sensor_root=Path(nv["logs"]["folder"]).parent.parent / "sensor_blobs" / SPLIT)
     # the export, read with numpy alone: the same scenes, the same scores as NAVSIM's pdm_score
-    report = real.Report()
-    from_export = real.load_source("navsim", nv["export"]["root"], SPLIT, cfg, scene_filter=nv["export"]["filter_yaml"],
-                                   report=report)
-    strip_export = real.load_source("navsim", nv["export"]["strip_root"], SPLIT, cfg,
-                                    scene_filter=nv["export"]["filter_yaml"], sensor_root="/nonexistent")
+    report = real.logs.Report()
+    from_export = real.logs.load_source("navsim", nv["export"]["root"], SPLIT, cfg,
+                                        scene_filter=nv["export"]["filter_yaml"], report=report)
+    strip_export = real.logs.load_source("navsim", nv["export"]["strip_root"], SPLIT, cfg,
+                                         scene_filter=nv["export"]["filter_yaml"], sensor_root="/nonexistent")
     agent_plans = dict(zip([str(t) for t in agent["tokens"]], agent["plans"]))
     res_export = {}
     got_c, got_a = {}, {}
@@ -713,7 +716,7 @@ def fixture(work: Path, write=False):
     # NAVSIM's scene-filter YAMLs: our reader (no PyYAML) against PyYAML's values
     yaml_check = {}
     for name, f in nv["scene_filters"].items():
-        mine = real.read_scene_filter(f["path"])
+        mine = real.openscene.read_scene_filter(f["path"])
         lists = {k: hashlib.sha1("\n".join(map(str, mine.get(k) or [])).encode()).hexdigest()
                  for k in ("log_names", "tokens")}
         yaml_check[name] = all(mine[k] == f[k] for k in ("num_history_frames", "num_future_frames", "frame_interval",

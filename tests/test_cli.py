@@ -26,7 +26,8 @@ import pretrain  # noqa: E402
 # the pipeline, bottom to top (README "Files"), by module name (a folder's file is folder.file): a file may import
 # only files of a lower layer; the top level holds the design card's files and three more
 LAYERS = [{"config"}, {"pdm.simulation", "pdm.geometry", "pdm.comfort"}, {"pdm.metrics"}, {"pdm.closed"}, {"scorer", "model"},
-          {"world", "losses", "real.navsim_bridge"}, {"store.cache"}, {"data"}, {"real.logs"}, {"common"},
+          {"world", "losses", "real.navsim_bridge"}, {"store.cache"}, {"data"}, {"real.scene"},
+          {"real.av2", "real.nuscenes", "real.openscene"}, {"real.logs"}, {"common"}, {"real.export"},
           {"analysis.diagnosis", "analysis.figures", "analysis.experiments"}, {"analysis.tables"},
           {"pretrain", "finetune", "evaluate"}]
 LAYER = {name: i for i, group in enumerate(LAYERS) for name in group}

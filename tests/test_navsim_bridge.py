@@ -94,7 +94,7 @@ def test_recorded_in_env_checks(fx):
         got = fx["scripts"][name]
         assert got["rc"] == 0 and set(got["scores"]) == set(direct)
         assert max(abs(got["scores"][t] - direct[t]) for t in direct) < 1e-12, name
-    assert all(fx["scene_filters"].values()) and len(fx["scene_filters"]) >= 7           # real.read_scene_filter
+    assert all(fx["scene_filters"].values()) and len(fx["scene_filters"]) >= 7  # real.openscene.read_scene_filter
     nav = fx["scene_filter_values"]
     assert nav["navtrain"]["frame_interval"] == 1 and nav["navtrain"]["lengths"] == {"log_names": 1192,
                                                                                     "tokens": 103288}
@@ -106,13 +106,13 @@ def test_export_fixture_reads_back_to_navsim_scores(fx, tmp_path):
     """Three tokens as navsim_bridge.py exported them inside NAVSIM (tests/fixtures/navsim_export/) -> real.py ->
     the recorded scenes, and scorer.py on them gives NAVSIM's pdm_score of every candidate and of the agent's plan."""
     import data
-    from real import logs as real
+    import real.logs
     import scorer
     (tmp_path / f"{check.SPLIT}.yaml").write_text("num_history_frames: 4\n")      # only its name finds the folder
     cfg = data.DataConfig(image_hw=None)
-    report = real.Report()
-    got = real.load_source("navsim", check.EXPORT_FIXTURE, check.SPLIT, cfg,
-                           scene_filter=tmp_path / f"{check.SPLIT}.yaml", report=report)
+    report = real.logs.Report()
+    got = real.logs.load_source("navsim", check.EXPORT_FIXTURE, check.SPLIT, cfg,
+                                scene_filter=tmp_path / f"{check.SPLIT}.yaml", report=report)
     by_token = {sc["token"]: sc for sc in fx["scenes"]}
     assert sorted(s.token for s in got) == sorted(fx["export_fixture"]["tokens"]) and report.counts() == {}
     for s in got:
@@ -316,7 +316,7 @@ def test_live_logs_export_agent_and_pdm_score(fx, tmp_path):
     import evaluate
     import pretrain
     import scorer
-    from real import logs as real
+    import real.logs
     from real import navsim_bridge as nb
     torch.set_num_threads(1)
     scenes, anchors = [dict(sc) for sc in fx["scenes"][:check.LOG_SCENES]], np.asarray(fx["anchors"])
@@ -374,8 +374,8 @@ def test_live_logs_export_agent_and_pdm_score(fx, tmp_path):
         nb.export(logs, blobs, cache_dir, nb.load_scene_filter(none), tmp_path / "nothing",
                   filter_name=f"the scene filter {none}")
     assert not (tmp_path / "nothing").exists()
-    got = real.load_source("navsim", tmp_path / "exports", check.SPLIT, data.DataConfig(image_hw=(64, 256)),
-                           scene_filter=filter_yaml, sensor_root=blobs)
+    got = real.logs.load_source("navsim", tmp_path / "exports", check.SPLIT, data.DataConfig(image_hw=(64, 256)),
+                                scene_filter=filter_yaml, sensor_root=blobs)
     assert sorted(s.token for s in got) == sorted(tokens)
     by_token = {sc["token"]: sc for sc in scenes}
     for s in got:

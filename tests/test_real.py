@@ -23,7 +23,11 @@ sys.path.insert(0, str(REPO))
 import data  # noqa: E402
 import evaluate  # noqa: E402
 import world as world_lib  # noqa: E402
-from real import logs as real  # noqa: E402
+import real.av2  # noqa: E402
+import real.logs  # noqa: E402
+import real.nuscenes  # noqa: E402
+import real.openscene  # noqa: E402
+import real.scene  # noqa: E402
 import scorer  # noqa: E402
 
 REAL = REPO.parent / "shared" / "real"
@@ -39,13 +43,13 @@ def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0,
     for n, s in enumerate(scenes):
         p0 = np.array([origin[0] + 500.0 * n, origin[1] - 70.0 * n, origin[2] + 0.9 * n])
         loc = np.concatenate([s.ego_history, s.expert, s.expert[-1] + np.outer([1, 2], s.expert[-1] - s.expert[-2])])
-        world = real.to_global(loc, p0)                                              # (14, 3)
+        world = real.scene.to_global(loc, p0)                                        # (14, 3)
         c = s.metric_cache
         for k in range(14):
             pose, j = world[k], k - 3
             m = np.flatnonzero(c.obj_present[:, j]) if 0 <= j < 11 else np.zeros(0, int)
             b = c.obj_boxes[m, j] if len(m) else np.zeros((0, 7))
-            lb = world_lib.to_local(real.to_global(b[:, :3], p0), pose)                  # -> this frame's ego frame
+            lb = world_lib.to_local(real.scene.to_global(b[:, :3], p0), pose)            # -> this frame's ego frame
             frames.append(dict(
                 token=s.token if j == 0 else f"{s.token}_f{k}", frame_idx=len(frames), log_name=log_name,
                 timestamp=t0_us + 500_000 * len(frames), log_token=log_name, scene_name=f"scene_{n}",
@@ -55,10 +59,11 @@ def export_log(scenes, log_name="synthetic_log", origin=(664_000.0, 3_997_000.0,
                 ego_dynamic_state=np.r_[s.velocity, s.acceleration] if j == 0 else np.zeros(4),
                 anns=dict(gt_boxes=np.c_[lb[:, :2], np.zeros(len(m)), b[:, 3:5], np.full(len(m), 1.5), lb[:, 2]],
                           gt_names=np.array([c.obj_types[i] for i in m], dtype=object),
-                          gt_velocity_3d=np.c_[real.rotate(real.rotate(b[:, 5:7], p0[2]), -pose[2]), np.zeros(len(m))],
+                          gt_velocity_3d=np.c_[real.scene.rotate(real.scene.rotate(b[:, 5:7], p0[2]), -pose[2]),
+                                               np.zeros(len(m))],
                           track_tokens=np.array([c.obj_tokens[i] for i in m], dtype=object))))
-        g = lambda p: real.to_global(np.asarray(p, np.float64), p0)
-        maps[s.token] = real._map_dict(
+        g = lambda p: real.scene.to_global(np.asarray(p, np.float64), p0)
+        maps[s.token] = real.scene._map_dict(
             drivable=[g(p) for p in c.drivable_polygons], drivable_types=list(c.drivable_types),
             lanes=[g(p) for p in c.lane_polygons], lane_ids=list(c.lane_ids),
             lane_centers=[g(np.c_[p, np.zeros(len(p))]) for p in c.lane_polygons], centerline=g(c.centerline),
@@ -80,23 +85,23 @@ def test_openscene_round_trip(synthetic, tmp_path, protocol):
     scenes, frames, maps = synthetic
     path = tmp_path / "synthetic_log.pkl"
     path.write_bytes(pickle.dumps(frames, protocol=protocol))
-    windows = real.scene_windows(real.read_log(path))
+    windows = real.openscene.scene_windows(real.openscene.read_log(path))
     assert [t for t, _ in windows] == [s.token for s in scenes]              # SceneFilter: token = frame index 3
-    assert len(real.scene_windows(frames, frame_interval=1)) == len(frames) - 13
-    assert [t for t, _ in real.scene_windows(frames, tokens={"tok01"})] == ["tok01"]
+    assert len(real.openscene.scene_windows(frames, frame_interval=1)) == len(frames) - 13
+    assert [t for t, _ in real.openscene.scene_windows(frames, tokens={"tok01"})] == ["tok01"]
     for (token, w), s in zip(windows, scenes):
-        got = real.scene_from_window(token, w, CFG, real.static_maps(maps))
+        got = real.openscene.scene_from_window(token, w, CFG, real.openscene.static_maps(maps))
         for field in ("ego_history", "expert", "velocity", "acceleration", "command"):
             d = np.asarray(getattr(got, field), np.float64) - getattr(s, field)
             if d.ndim == 2:
-                d[:, 2] = real.wrap(d[:, 2])
+                d[:, 2] = real.scene.wrap(d[:, 2])
             np.testing.assert_allclose(d, 0, atol=1e-6, err_msg=field)
         a, b = got.metric_cache, s.metric_cache
         order = [b.obj_tokens.index(t) for t in a.obj_tokens]
         assert sorted(a.obj_tokens) == sorted(b.obj_tokens) and [b.obj_types[i] for i in order] == a.obj_types
         np.testing.assert_array_equal(a.obj_present, b.obj_present[order])
         d = a.obj_boxes - b.obj_boxes[order]
-        d[..., 2] = real.wrap(d[..., 2])                                      # headings equal modulo 2 pi
+        d[..., 2] = real.scene.wrap(d[..., 2])                                # headings equal modulo 2 pi
         np.testing.assert_allclose(d, 0, atol=1e-6)
         np.testing.assert_allclose(a.centerline, b.centerline, atol=1e-6)
         np.testing.assert_allclose(a.ego, b.ego, atol=1e-9)
@@ -129,19 +134,19 @@ def test_scene_filter_yaml(tmp_path):
     """NAVSIM's scene-filter YAMLs read without PyYAML (their subset: comments, Null / True, quotes, trailing blanks);
     the same values as PyYAML where it is installed."""
     (tmp_path / "navtest.yaml").write_text(NAVTEST_YAML)
-    filt = real.read_scene_filter(tmp_path / "navtest.yaml")
+    filt = real.openscene.read_scene_filter(tmp_path / "navtest.yaml")
     assert filt == dict(num_history_frames=4, num_future_frames=10, frame_interval=1, has_route=True, max_scenes=None,
                         log_names=["log"], tokens=["tok02", "tok00"])
-    assert real.read_tokens(tmp_path / "navtest.yaml") == {"tok00", "tok02"}
+    assert real.openscene.read_tokens(tmp_path / "navtest.yaml") == {"tok00", "tok02"}
     if importlib.util.find_spec("yaml") is not None:
         import yaml
         want = yaml.safe_load(NAVTEST_YAML)
         assert {k: want[k] for k in filt} == filt
     (tmp_path / "bad.yaml").write_text("num_history_frames: four\n")
-    with pytest.raises(real.LogFormatError, match="bad.yaml: num_history_frames 'four' is not a count"):
-        real.read_scene_filter(tmp_path / "bad.yaml")
+    with pytest.raises(real.scene.LogFormatError, match="bad.yaml: num_history_frames 'four' is not a count"):
+        real.openscene.read_scene_filter(tmp_path / "bad.yaml")
     with pytest.raises(FileNotFoundError, match="NAVSIM_DEVKIT_ROOT"):
-        real.read_scene_filter(tmp_path / "missing.yaml")
+        real.openscene.read_scene_filter(tmp_path / "missing.yaml")
 
 
 def test_navsim_source_and_token_lists(synthetic, tmp_path):
@@ -151,36 +156,36 @@ def test_navsim_source_and_token_lists(synthetic, tmp_path):
     (tmp_path / "navsim_logs" / "test").mkdir(parents=True)
     (tmp_path / "navsim_logs" / "test" / "log.pkl").write_bytes(pickle.dumps(frames, protocol=5))
     (tmp_path / "navtest.yaml").write_text(NAVTEST_YAML)
-    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml",
-                           provider=real.static_maps(maps))
+    got = real.logs.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml",
+                                provider=real.openscene.static_maps(maps))
     assert [s.token for s in got] == ["tok00", "tok02"] and all(s.family == "navsim-synthetic" for s in got)
-    report = real.Report()
-    every = real.load_source("navsim", tmp_path, "test", CFG, frame_interval=14, provider=real.static_maps(maps),
-                             report=report)
+    report = real.logs.Report()
+    every = real.logs.load_source("navsim", tmp_path, "test", CFG, frame_interval=14,
+                                  provider=real.openscene.static_maps(maps), report=report)
     assert len(every) == 3 and report.counts() == {}
     cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,))
-    root = real.build_cache("navsim", tmp_path, cfg, {"train": dict(split="test"), "test": dict(
-        split="test", scene_filter=tmp_path / "navtest.yaml")}, n_anchors=4, provider=real.static_maps(maps))
+    root = real.logs.build_cache("navsim", tmp_path, cfg, {"train": dict(split="test"), "test": dict(
+        split="test", scene_filter=tmp_path / "navtest.yaml")}, n_anchors=4, provider=real.openscene.static_maps(maps))
     assert len(data.SceneDataset(root, "train", 4)) == 3 and len(data.load_scenes(root, "test")) == 2
     np.testing.assert_allclose(np.load(root / "anchors_4.npy").shape, (4, 8, 3))      # fitted on the train split
     meta = json.loads((root / "meta.json").read_text())
     assert meta["report"]["skipped"] == {} and (root / "skipped.tsv").read_text().startswith("split\tlog")
     if importlib.util.find_spec("nuplan") is None:
         with pytest.raises(RuntimeError, match="python -m real.navsim_bridge export"):
-            real.load_source("navsim", tmp_path, "test", CFG)                          # no nuPlan: one-line error
+            real.logs.load_source("navsim", tmp_path, "test", CFG)                     # no nuPlan: one-line error
 
 
 def test_navsim_splits_hold_out_navtrain_logs():
     """Validation comes from held-out navtrain logs; navtest is only the test split."""
-    sp = real.navsim_splits("/devkit")
+    sp = real.logs.navsim_splits("/devkit")
     assert [sp[k]["split"] for k in ("train", "val", "test")] == ["trainval", "trainval", "test"]
     assert sp["test"]["scene_filter"].name == "navtest.yaml" and "holdout" not in sp["test"]
     logs = [f"2021.05.12.22.00.38_veh-35_{i:05d}_{i + 9:05d}" for i in range(2000)]
-    val, train = real.held_out(logs, sp["val"]["holdout"]), real.held_out(logs, sp["train"]["holdout"])
+    val, train = real.logs.held_out(logs, sp["val"]["holdout"]), real.logs.held_out(logs, sp["train"]["holdout"])
     assert not val & train and len(val) + len(train) == len(logs) and 5 <= len(val) <= 40
-    assert real.held_out(logs[:1500], sp["val"]["holdout"]) == {lg for lg in val if lg in logs[:1500]}  # per log
+    assert real.logs.held_out(logs[:1500], sp["val"]["holdout"]) == {lg for lg in val if lg in logs[:1500]}  # per log
     few = logs[:3]                                         # a small export: still one validation log
-    assert len(real.held_out(few, ("val", 100))) == 1 and len(real.held_out(few, ("train", 100))) == 2
+    assert len(real.logs.held_out(few, ("val", 100))) == 1 and len(real.logs.held_out(few, ("train", 100))) == 2
 
 
 # ------------------------------------------------------------------------------------------------ malformed inputs
@@ -266,11 +271,11 @@ def test_malformed_navsim_logs_are_counted(two_logs, tmp_path, case, breakage, c
     write_tree(tmp_path, a, b)
     log_b, cfg = tmp_path / "navsim_logs" / "test" / "log_b.pkl", data.DataConfig(
         root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,), workers=1, shard_size=2)
-    kw = dict(provider=real.static_maps(maps))
+    kw = dict(provider=real.openscene.static_maps(maps))
     if breakage == "protocol 4":
         log_b.write_bytes(pickle.dumps(b, protocol=4))
     elif breakage == "no map":
-        kw = dict(provider=real.static_maps({k: v for k, v in maps.items() if k != "tik01"}))
+        kw = dict(provider=real.openscene.static_maps({k: v for k, v in maps.items() if k != "tik01"}))
     elif breakage == "blob":                         # camera input: every blob there but one
         cfg = dataclasses.replace(cfg, image_hw=(16, 64))
         img = np.zeros((1080, 1920, 3), np.uint8)
@@ -289,8 +294,8 @@ def test_malformed_navsim_logs_are_counted(two_logs, tmp_path, case, breakage, c
         broken = breakage(b)
         log_b.write_bytes(broken if isinstance(broken, bytes) else pickle.dumps(broken, protocol=5))
     before = sha1_tree(tmp_path)
-    root = real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, anchors_root=tmp_path / "anchors",
-                            n_anchors=4, **kw)
+    root = real.logs.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")},
+                                 anchors_root=tmp_path / "anchors", n_anchors=4, **kw)
     meta = json.loads((root / "meta.json").read_text())
     assert meta["report"]["skipped"] == counts, meta["report"]
     n_lost = {"unreadable_log": 3}.get(next(iter(counts), None), sum(counts.values()))
@@ -305,14 +310,14 @@ def test_malformed_navsim_logs_are_counted(two_logs, tmp_path, case, breakage, c
 
 @pytest.mark.parametrize("case", [c[0] for c in LOG_CASES if c[2].get("unreadable_log")])
 def test_malformed_log_is_a_one_line_error_naming_it(two_logs, tmp_path, case):
-    """real.read_log on the same broken files: one line naming the file (and the frame where there is one)."""
+    """real.openscene.read_log on the same broken files: one line naming the file (and the frame where there is one)."""
     _, b, _ = two_logs
     breakage, _, says = next(c[1:] for c in LOG_CASES if c[0] == case)
     broken = breakage(b)
     path = tmp_path / "log_b.pkl"
     path.write_bytes(broken if isinstance(broken, bytes) else pickle.dumps(broken, protocol=5))
-    with pytest.raises(real.LogFormatError) as e:
-        real.read_log(path)
+    with pytest.raises(real.scene.LogFormatError) as e:
+        real.openscene.read_log(path)
     assert str(e.value).startswith(str(path)) and "\n" not in str(e.value) and says in str(e.value)
 
 
@@ -322,19 +327,19 @@ def test_nothing_readable_is_one_line_and_keeps_the_old_cache(two_logs, tmp_path
     a, b, maps = two_logs
     write_tree(tmp_path, a, b)
     cfg = data.DataConfig(root=str(tmp_path / "cache"), image_hw=None, anchor_sizes=(4,), workers=1)
-    kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.static_maps(maps))
-    real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.openscene.static_maps(maps))
+    real.logs.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
     for name in ("log_a", "log_b"):
         p = tmp_path / "navsim_logs" / "test" / f"{name}.pkl"
         p.write_bytes(p.read_bytes()[:3000])
     before = sha1_tree(tmp_path)
-    with pytest.raises(real.LogFormatError) as e:
-        real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    with pytest.raises(real.scene.LogFormatError) as e:
+        real.logs.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
     msg = str(e.value)
     assert "\n" not in msg and "no scene of split test" in msg and "unreadable_log 2" in msg and "log_a" in msg
     assert sha1_tree(tmp_path) == before and not (tmp_path / "cache.building").exists()
     with pytest.raises(FileNotFoundError, match="no OpenScene logs in .*nowhere/navsim_logs/test") as e:
-        real.build_cache("navsim", tmp_path / "nowhere", cfg, {"test": dict(split="test")}, **kw)
+        real.logs.build_cache("navsim", tmp_path / "nowhere", cfg, {"test": dict(split="test")}, **kw)
     assert "\n" not in str(e.value) and sha1_tree(tmp_path) == before
 
 
@@ -343,26 +348,26 @@ def test_interrupted_conversion_resumes_to_the_same_cache(two_logs, tmp_path, mo
     only the rest and ends with the cache an uninterrupted run writes."""
     a, b, maps = two_logs
     write_tree(tmp_path, a, b)
-    kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.static_maps(maps))
+    kw = dict(anchors_root=tmp_path / "anchors", n_anchors=4, provider=real.openscene.static_maps(maps))
     cfg = data.DataConfig(root=str(tmp_path / "ref"), image_hw=None, anchor_sizes=(4,), workers=1, shard_size=2)
-    ref = real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    ref = real.logs.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
     cfg = dataclasses.replace(cfg, root=str(tmp_path / "cache"))
-    calls, convert = [], real.scene_from_window
+    calls, convert = [], real.openscene.scene_from_window
 
     def stop_at_the_fifth(*args, **kwargs):
         calls.append(args[0])
         if len(calls) == 5:
             raise KeyboardInterrupt
         return convert(*args, **kwargs)
-    monkeypatch.setattr(real, "scene_from_window", stop_at_the_fifth)
+    monkeypatch.setattr(real.logs, "scene_from_window", stop_at_the_fifth)
     with pytest.raises(RuntimeError, match="interrupted; its complete shards are kept in .*cache.building: run the "
                        "same command again to continue"):
-        real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+        real.logs.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
     building = tmp_path / "cache.building" / "test"                        # log_a's 3 scenes: one shard of 2
     assert sorted(f.name for f in building.iterdir()) == ["S_star_4.part_000.npy", "shard_000.npz"]
     assert not (tmp_path / "cache").exists()
     calls.clear()
-    root = real.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
+    root = real.logs.build_cache("navsim", tmp_path, cfg, {"test": dict(split="test")}, **kw)
     assert len(calls) == 4                                                   # the 2 scenes of the shard were kept
     got, want = data.SceneDataset(root, "test", 4), data.SceneDataset(ref, "test", 4)
     for k in ("bev", "status", "expert", "S_star"):
@@ -380,11 +385,11 @@ def write_export(folder, scenes, log="log_x", origin=(664_000.0, 3_997_000.0, 0.
     rows = []
     for n, s in enumerate(scenes):
         c, p0 = s.metric_cache, np.array([origin[0] + 300.0 * n, origin[1] + 40.0 * n, origin[2] - 1.1 * n])
-        g = lambda a: real.to_global(np.asarray(a, np.float64), p0)                  # noqa: E731
+        g = lambda a: real.scene.to_global(np.asarray(a, np.float64), p0)            # noqa: E731
         polys = [(f"d{i}", t, p) for i, (t, p) in enumerate(zip(c.drivable_types, c.drivable_polygons))] + \
             [(i, "LANE", p) for i, p in zip(c.lane_ids, c.lane_polygons)]
         boxes = np.concatenate([g(c.obj_boxes[..., :3]), c.obj_boxes[..., 3:5],
-                                real.rotate(c.obj_boxes[..., 5:7], p0[2])], -1) * c.obj_present[..., None]
+                                real.scene.rotate(c.obj_boxes[..., 5:7], p0[2])], -1) * c.obj_present[..., None]
         meta = dict(format="emplan-navsim-export/2", token=s.token, log_name=log, map_location="synthetic",
                     cameras=[{} for _ in range(4)])
         arrays = dict(meta=np.array(json.dumps(meta)), history=s.ego_history, future=np.r_[s.expert, s.expert[-2:]],
@@ -412,8 +417,8 @@ def test_export_reads_back_to_the_same_scenes(synthetic, tmp_path):
         s.metric_cache))) for s in synthetic[0]]
     write_export(tmp_path / "navtest", scenes)
     (tmp_path / "navtest" / "skipped.tsv").write_text("log_name\ttoken\treason\nlog_x\tgone\tno_metric_cache\n")
-    report = real.Report()
-    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
+    report = real.logs.Report()
+    got = real.logs.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
     assert [s.token for s in got] == [s.token for s in scenes]
     assert report.counts() == {"no_metric_cache": 1} and "navsim_bridge.py export" in report.rows[0][3]
     for a, b in zip(got, scenes):
@@ -423,7 +428,7 @@ def test_export_reads_back_to_the_same_scenes(synthetic, tmp_path):
         assert ca.obj_tokens == cb.obj_tokens and ca.lane_ids == cb.lane_ids and ca.drivable_types == cb.drivable_types
         for x, y in ((ca.obj_boxes, cb.obj_boxes), (ca.centerline, cb.centerline)):
             d = x - y
-            d[..., 2] = real.wrap(d[..., 2])                                  # headings equal modulo 2 pi
+            d[..., 2] = real.scene.wrap(d[..., 2])                            # headings equal modulo 2 pi
             np.testing.assert_allclose(d, 0, atol=1e-8)
         for pa, pb in zip(ca.drivable_polygons + ca.lane_polygons, cb.drivable_polygons + cb.lane_polygons):
             np.testing.assert_allclose(pa, pb, atol=1e-8)
@@ -433,14 +438,14 @@ def test_export_reads_back_to_the_same_scenes(synthetic, tmp_path):
         np.testing.assert_allclose(ra.score, rb.score, atol=1e-9)
         assert a.bev.shape == tuple(CFG.bev_hw) and (a.bev == 1).any() and a.camera is None
     (tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz").write_bytes(b"PK\x03\x04 cut")
-    report = real.Report()
-    assert len(real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml",
-                                report=report)) == 2
+    report = real.logs.Report()
+    assert len(real.logs.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml",
+                                     report=report)) == 2
     assert report.counts() == {"no_metric_cache": 1, "unreadable_export": 1}
-    with pytest.raises(real.LogFormatError, match=f"{scenes[1].token}.npz: not a readable export file"):
-        real.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz", CFG)
-    with pytest.raises(real.SkipScene, match="missing_sensor_blob"):              # camera input, no blobs
-        real.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[0].token}.npz", data.DataConfig())
+    with pytest.raises(real.scene.LogFormatError, match=f"{scenes[1].token}.npz: not a readable export file"):
+        real.openscene.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz", CFG)
+    with pytest.raises(real.openscene.SkipScene, match="missing_sensor_blob"):    # camera input, no blobs
+        real.openscene.scene_from_export(tmp_path / "navtest" / "log_x" / f"{scenes[0].token}.npz", data.DataConfig())
 
 
 def exportable(scenes):
@@ -477,8 +482,8 @@ def test_export_values_are_checked(synthetic, tmp_path, field, change, says):
     scenes = exportable(synthetic[0][:3])
     write_export(tmp_path / "navtest", scenes)
     edit_export(tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz", **{field: change})
-    report = real.Report()
-    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
+    report = real.logs.Report()
+    got = real.logs.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
     assert [s.token for s in got] == [scenes[0].token, scenes[2].token] and report.counts() == {"bad_value": 1}
     assert scenes[1].token in report.rows[0][3] and says in report.rows[0][3], report.rows
 
@@ -489,8 +494,8 @@ def test_a_token_in_two_logs_is_read_once(synthetic, tmp_path):
     scenes = exportable(synthetic[0][:3])
     write_export(tmp_path / "navtest", scenes, log="log_a")
     write_export(tmp_path / "navtest", scenes[1:2], log="log_b")
-    report = real.Report()
-    got = real.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
+    report = real.logs.Report()
+    got = real.logs.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
     assert [s.token for s in got] == [s.token for s in scenes] and report.counts() == {"duplicate_token": 1}
     assert report.rows[0][1:3] == ("log_b", scenes[1].token) and "also in log log_a" in report.rows[0][3]
 
@@ -498,19 +503,20 @@ def test_a_token_in_two_logs_is_read_once(synthetic, tmp_path):
 def test_restricted_unpickler(tmp_path):
     ok = {"a": np.arange(3.0), "b": [np.float32(1)], "c": "x"}
     (tmp_path / "ok.pkl").write_bytes(pickle.dumps(ok))
-    np.testing.assert_array_equal(real.safe_load(tmp_path / "ok.pkl", real.OPENSCENE_GLOBALS)["a"], ok["a"])
+    np.testing.assert_array_equal(real.scene.safe_load(tmp_path / "ok.pkl", real.openscene.OPENSCENE_GLOBALS)["a"],
+                                  ok["a"])
     for obj in (os.system, Path("x"), {"inner": pickle.loads}):
         (tmp_path / "evil.pkl").write_bytes(pickle.dumps(obj))
         with pytest.raises(pickle.UnpicklingError, match="blocked global"):
-            real.safe_load(tmp_path / "evil.pkl")
-    with pytest.raises(real.LogFormatError, match="not a readable OpenScene log"):
-        real.read_log(tmp_path / "evil.pkl")
+            real.scene.safe_load(tmp_path / "evil.pkl")
+    with pytest.raises(real.scene.LogFormatError, match="not a readable OpenScene log"):
+        real.openscene.read_log(tmp_path / "evil.pkl")
 
 
 def test_missing_navsim_gives_one_line_error(tmp_path):
     if importlib.util.find_spec("navsim") is not None:
         pytest.skip("navsim is installed")
-    for call in (lambda: real.nuplan_maps(str(tmp_path)), lambda: real.metric_cache_maps(tmp_path)):
+    for call in (lambda: real.openscene.nuplan_maps(str(tmp_path)), lambda: real.openscene.metric_cache_maps(tmp_path)):
         with pytest.raises(RuntimeError) as e:
             call()
         msg = str(e.value)
@@ -520,7 +526,7 @@ def test_missing_navsim_gives_one_line_error(tmp_path):
 def test_missing_pyarrow_gives_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyarrow.feather", None)                 # import -> ImportError
     with pytest.raises(RuntimeError, match="^reading Argoverse 2 feather files needs pyarrow: pip install pyarrow$"):
-        real.load_av2(REAL / "av2" / "any", CFG)
+        real.av2.load_av2(REAL / "av2" / "any", CFG)
 
 
 def test_transfuser_camera_stitch(tmp_path):
@@ -532,7 +538,7 @@ def test_transfuser_camera_stitch(tmp_path):
         img[:28], img[-28:] = 255, 255                                         # must be cropped away
         cv2.imwrite(str(tmp_path / f"{cam}.png"), img)
         cams[cam] = {"data_path": f"{cam}.png"}
-    strip = real.stitch_cameras({"cams": cams, "log_name": "l", "token": "t"}, tmp_path, (64, 256))
+    strip = real.openscene.stitch_cameras({"cams": cams, "log_name": "l", "token": "t"}, tmp_path, (64, 256))
     assert strip.shape == (64, 256, 3) and strip.max() < 255
     left, front, right = round(256 * 1088 / 4096), round(256 * 1920 / 4096), round(256 * 1088 / 4096)
     np.testing.assert_array_equal(strip[:, 2:left - 2].reshape(-1, 3).max(0), [200, 0, 0])   # RGB: L0 red
@@ -540,8 +546,8 @@ def test_transfuser_camera_stitch(tmp_path):
     assert (strip[:, left + 2:left + 20] == 0).all()                                     # F0's own dark border
     np.testing.assert_array_equal(strip[:, -right + 2:-2].reshape(-1, 3).max(0), [0, 0, 200])
     with pytest.raises(FileNotFoundError, match="sensor blob"):
-        real.stitch_cameras({"cams": {**cams, "CAM_F0": {"data_path": "nope.jpg"}}, "log_name": "l", "token": "t"},
-                            tmp_path, (64, 256))
+        real.openscene.stitch_cameras({"cams": {**cams, "CAM_F0": {"data_path": "nope.jpg"}}, "log_name": "l",
+                                       "token": "t"}, tmp_path, (64, 256))
 
 
 # ------------------------------------------------------------------------------------------------ real logs
@@ -557,8 +563,9 @@ def skip_without_real():
 @pytest.fixture(scope="module")
 def real_scenes():
     skip_without_real()
-    av2 = real.load_av2(next((REAL / "av2").iterdir()), CFG)
-    nus = {n: real.load_scenarionet(REAL / "nuscenes_scenarionet" / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl", CFG)
+    av2 = real.av2.load_av2(next((REAL / "av2").iterdir()), CFG)
+    nus = {n: real.nuscenes.load_scenarionet(REAL / "nuscenes_scenarionet" / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl",
+                                             CFG)
            for n in ("0103", "0553")}
     return av2, nus
 
@@ -569,7 +576,7 @@ def test_real_sample_counts_and_frames(real_scenes):
     # 19 AV2 samples with a 5 s window; nuScenes 5 s clean: 0103 26, 0553 28 (no fall-back steps reached)
     assert len(av2) == 19 and len(nus["0103"]) == 26 and len(nus["0553"]) == 28
     # independent transcription of the local-frame transform on the raw ScenarioNet file, sample i = 40
-    sd = real.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
+    sd = real.scene.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
     st = sd["tracks"]["ego"]["state"]
     (x0, y0), psi0 = st["position"][40, :2], st["heading"][40]
     x, y, psi = st["position"][45:81:5, 0], st["position"][45:81:5, 1], st["heading"][45:81:5]
@@ -603,7 +610,7 @@ def test_real_expert_scores(real_scenes):
     moves (parked, both plans stand still)."""
     av2, nus = real_scenes
     scenes = av2 + nus["0103"] + nus["0553"]
-    sd = real.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
+    sd = real.scene.safe_load(REAL / "nuscenes_scenarionet" / "sd_nuscenes_v1.0-mini_scene-0103.pkl")
     size = sd["tracks"]["ego"]["state"]["length"][0, 0], sd["tracks"]["ego"]["state"]["width"][0, 0]
     assert np.allclose(size, (1.73, 4.08), atol=0.01)                              # the swap is in the file
     for s in scenes:
@@ -643,7 +650,7 @@ def test_build_cache_feeds_the_dataset(tmp_path):
     straight = np.stack([np.stack([np.arange(1, 9) * v, np.zeros(8), np.zeros(8)], 1) for v in np.linspace(0, 7, 16)])
     np.save(anchors / "anchors_16.npy", straight)                             # 16 straight anchors, 0..14 m/s
     cfg = data.DataConfig(root=str(tmp_path / "real"), image_hw=None, anchor_sizes=(16,), workers=1)
-    root = real.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16)
+    root = real.logs.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16)
     scenes = data.load_scenes(root, "test")
     assert len(scenes) == 19 and scenes[0].metric_cache.reference is not None
     ds = data.SceneDataset(root, "test", n_anchors=16)
@@ -653,7 +660,7 @@ def test_build_cache_feeds_the_dataset(tmp_path):
     r = scorer.score(scenes[3].metric_cache, straight)                        # targets = the scorer on those anchors
     np.testing.assert_allclose(item["S_star"][:, 0].numpy(), r.no_at_fault_collisions, atol=1e-6)
     np.testing.assert_allclose(item["S_star"][:, 2].numpy(), r.ego_progress, atol=1e-6)
-    assert real.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16) == root   # cached: no reload
+    assert real.logs.build_cache("av2", REAL, cfg, anchors_root=anchors, n_anchors=16) == root  # cached: no reload
 
 
 # ------------------------------------------------------------------------------------------------ broken real logs
@@ -737,8 +744,8 @@ def test_broken_real_logs_are_counted_or_named(real_copy, case, breakage, kind, 
     d, n = real_copy / "av2" / AV2_LOG, real_copy / "nuscenes_scenarionet"
     breakage(d, n)
     before = sha1_tree(real_copy)
-    report = real.Report()
-    units = real.real_units("real", real_copy, "test", CFG, report)
+    report = real.logs.Report()
+    units = real.logs.real_units("real", real_copy, "test", CFG, report)
     hit = [u for u in units if (SN_FILE if case.startswith("sn_") else AV2_LOG) in u.name]
     for u in hit if kind == "unreadable_log" else []:   # the broken log (loading a healthy one costs seconds)
         assert u.load() == []
@@ -746,8 +753,8 @@ def test_broken_real_logs_are_counted_or_named(real_copy, case, breakage, kind, 
     line = report.line("real")
     assert "\n" not in line and f"{kind} 1" in line
     if error is not None:
-        load = real.load_scenarionet if case.startswith("sn_") else real.load_av2
-        with pytest.raises(real.LogFormatError) as e:
+        load = real.nuscenes.load_scenarionet if case.startswith("sn_") else real.av2.load_av2
+        with pytest.raises(real.scene.LogFormatError) as e:
             load(n / SN_FILE if case.startswith("sn_") else d, CFG)
         msg = str(e.value)
         assert "\n" not in msg and error[0] in msg.split(": ")[0] and error[1] in msg, msg
@@ -762,21 +769,21 @@ def test_av2_annotation_table_recognised_by_its_columns(real_copy, real_scenes):
     the one line build_cache prints; a table that lacks a needed column is skipped and counted, with the column named."""
     import pyarrow as pa
     d = real_copy / "av2" / AV2_LOG
-    want = real.AV2_COLUMNS["annotations"]
-    table = real.read_feather(d / "annotations.feather", want)
+    want = real.av2.AV2_COLUMNS["annotations"]
+    table = real.av2.read_feather(d / "annotations.feather", want)
     old = d / "annotations.feather"
     for name in ("sm_annotations.feather", "val_annotations.feather", "annotations_v2.feather", "boxes.feather"):
         old = old.rename(d / name)
-        found, why = real.av2_annotations(d)
+        found, why = real.av2.av2_annotations(d)
         assert (found, why) == (old, "")
-        got = real.read_feather(found, want)
+        got = real.av2.read_feather(found, want)
         assert all(np.array_equal(got[c], table[c]) for c in want)
     name = "boxes.feather"
     feather_edit(d / name, lambda t: t.append_column("num_interior_pts", pa.array(np.arange(t.num_rows))))
     (real_copy / "av2" / "not-a-log").mkdir()
     (real_copy / "nuscenes_scenarionet" / SN_FILE).unlink()
-    report = real.Report()
-    got = real.load_source("real", real_copy, cfg=CFG, report=report)
+    report = real.logs.Report()
+    got = real.logs.load_source("real", real_copy, cfg=CFG, report=report)
     assert [s.token for s in got] == [s.token for s in real_scenes[0]]
     np.testing.assert_array_equal(np.stack([s.expert for s in got]), np.stack([s.expert for s in real_scenes[0]]))
     for a, b in zip(got, real_scenes[0]):
@@ -785,10 +792,10 @@ def test_av2_annotation_table_recognised_by_its_columns(real_copy, real_scenes):
     assert "read test 1 logs (av2 1) / 19 scenes" in line and "no_annotations 1" in line and "av2/not-a-log" in line
     feather_edit(d / name, lambda t: t.drop(["tz_m"]))
     (real_copy / "av2" / "not-a-log").rmdir()
-    report = real.Report()
+    report = real.logs.Report()
     with pytest.raises(FileNotFoundError):
-        real.real_units("real", real_copy, "test", CFG, report)
+        real.logs.real_units("real", real_copy, "test", CFG, report)
     assert report.counts() == {"no_annotations": 1}
     assert f"{name} lacks column(s) tz_m" in report.rows[0][3], report.rows
-    with pytest.raises(real.LogFormatError, match=f"{name} lacks column.s. tz_m; it needs timestamp_ns"):
-        real.load_av2(d, CFG)
+    with pytest.raises(real.scene.LogFormatError, match=f"{name} lacks column.s. tz_m; it needs timestamp_ns"):
+        real.av2.load_av2(d, CFG)
