@@ -8,13 +8,14 @@ running a model over a split (`predict`); opening a run's dataset cache to read 
 both stages share (`run_stage`). The training loops themselves, with their
 `loss.backward()` and `optimizer.step()`, stay in the stage files.
 """
-import atexit
 import csv
+import errno
 import io
 import json
 import math
 import os
 import random
+import re
 import signal
 import sys
 import tempfile
@@ -141,7 +142,7 @@ def load_checkpoint(path, device="cpu"):
 
 
 # fields that may differ at --resume: they do not change the numbers (a moved data folder: its anchors are compared)
-RUN_ONLY = ("resume", "epochs", "workers", "device", "run_dir", "eval_every", "root")
+RUN_ONLY = ("out", "resume", "overwrite", "epochs", "workers", "device", "run_dir", "eval_every", "root")
 
 
 def config_diff(saved, cfg):
@@ -187,8 +188,8 @@ def check_writable(*folders, flag="--out / --run_dir"):
 
 
 def check_target_file(path, flag):
-    """Before any work: `path` names a file (not a folder) in a folder we can write."""
-    if Path(path).is_dir():
+    """Before any work: `path` names a file (not a folder, nor a name ending in a slash) in a folder we can write."""
+    if Path(path).is_dir() or str(path).endswith(("/", os.sep)):
         raise SystemExit(f"{flag} {path} is a folder; name the file to write (nothing was changed)")
     check_writable(Path(path).parent, flag=flag)
 
@@ -220,6 +221,44 @@ def is_run_file(path) -> bool:
     return isinstance(obj, list)
 
 
+# what evaluate.py writes into --out_dir: these files, and anything in these folders
+RESULT_FILES = ("table1.md", "table1_epdms.md", "table2.md", "ablations.md", "diagnosis.md", "invalid_scenes.tsv")
+RESULT_FOLDERS = ("csv", "csv_v2", "figures", "show")
+TABLE_TITLES = ("Table I", "Our recipe", "Further design rows", "Diagnosis on ")
+PNG_STAMP = {"Source": "emplan"}                             # written into every PNG of ours (matplotlib metadata)
+
+
+def is_result_file(path) -> bool:
+    """Whether a file of --out_dir is one evaluate.py wrote: a table opening with one of its titles, a NAVSIM CSV
+    (its header), the invalid-scene log (token and reason per line), a PNG carrying PNG_STAMP."""
+    path = Path(path)
+    try:
+        if path.suffix == ".png":
+            stamp = b"tEXt" + "\0".join(next(iter(PNG_STAMP.items()))).encode()
+            return stamp in path.read_bytes()[:4096]
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return False
+    if path.suffix == ".md":
+        return text.startswith(TABLE_TITLES)
+    if path.suffix == ".csv":
+        head = text.splitlines()[0] if text else ""                        # NAVSIM's unnamed index column first
+        return head in ("," + ",".join(scorer.CSV_COLUMNS), "," + ",".join(scorer.CSV_COLUMNS_V2))
+    return all(len(line.split("\t")) == 3 for line in text.splitlines())     # invalid_scenes.tsv
+
+
+def check_results(out):
+    """--out_dir: every file evaluate.py may write over there is one of ours (is_result_file); a user's table, CSV or
+    figure in it stops the evaluation before any work, naming the file."""
+    out = Path(out)
+    files = [out / n for n in RESULT_FILES] + [p for d in RESULT_FOLDERS if (out / d).is_dir() for p in
+                                                (out / d).rglob("*") if p.is_file()]
+    alien = [str(p.relative_to(out)) for p in files if p.exists() and not is_result_file(p)]
+    if alien:
+        raise SystemExit(f"--out_dir {out} holds {', '.join(alien[:3])}{', ...' if len(alien) > 3 else ''}, not "
+                         "written by evaluate.py; nothing was changed: move it away or choose another --out_dir")
+
+
 def check_outputs(outputs, inputs):
     """The one rule for what a run writes, checked before any work: no output (flag -> path) is one of the run's
     inputs (flag -> path), nor a file inside an input folder, nor anything inside a dataset cache folder (only its
@@ -227,9 +266,9 @@ def check_outputs(outputs, inputs):
     for oflag, out in outputs.items():
         if not out:
             continue
-        o = Path(os.path.abspath(out))
+        o = Path(os.path.realpath(out))                          # real paths: a symbolic link is what it points to
         for iflag, inp in inputs.items():
-            i = Path(os.path.abspath(inp)) if inp else None
+            i = Path(os.path.realpath(inp)) if inp else None
             if i is not None and (o == i or i in o.parents):
                 where = "is" if o == i else "is inside"
                 raise SystemExit(f"{oflag} {out} {where} {iflag} {inp}, an input of this run; nothing was changed: "
@@ -240,58 +279,23 @@ def check_outputs(outputs, inputs):
                              f"nothing was changed: choose another {oflag}")
 
 
-CLAIMED = []  # the locks this process holds (released when its run ends: run_stage, or at exit)
-
-
-def release_claims():
-    """Remove the locks this process took."""
-    while CLAIMED:
-        lock = CLAIMED.pop()
-        try:
-            if lock.read_text() == str(os.getpid()):
-                lock.unlink()
-        except OSError:
-            pass
-
-
-atexit.register(release_claims)
-
-
-def claim(path):
-    """Hold <path>.lock (this process's pid) until the run ends, so that a second run writing the same file stops at
-    once with one line naming the first; a lock whose process is gone is taken over."""
-    lock = Path(f"{path}.lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                pid = int(lock.read_text() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and store.alive(pid):
-                raise SystemExit(f"{path} is being written by another run (pid {pid}); nothing was changed: wait for "
-                                 "it to end, or choose another path") from None
-            lock.unlink(missing_ok=True)                                     # stale: its run is gone
-            continue
-        with os.fdopen(fd, "w") as fh:
-            fh.write(str(os.getpid()))
-        CLAIMED.append(lock)
-        return lock
-    raise SystemExit(f"{lock}: cannot take the lock of {path}; remove it if no run writes {path}")
-
-
 def check_run_paths(cfg, inputs):
     """Before any work (rank 0): --out names a file that is absent or one of our checkpoints, --run_dir a folder
     whose config.json / log.json / log.csv are absent or ours; both writable, neither one of the run's inputs (flag ->
     path) nor inside a cache (check_outputs). A user's file is never overwritten. Then --out is claimed for the run
     (claim): a second run on it stops at once."""
-    check_outputs({"--out": cfg.out, "--run_dir": cfg.run_dir}, inputs)
+    replayed = getattr(cfg, "replayed_from", "")
+    check_outputs({"--out": cfg.out, "--run_dir": cfg.run_dir}, {**inputs, "--config": replayed})
+    if replayed and os.path.realpath(replayed) == os.path.realpath(Path(cfg.run_dir) / "config.json"):
+        raise SystemExit(f"--run_dir {cfg.run_dir} holds --config {replayed}, which this run would write over; "
+                         "nothing was changed: pass another --run_dir (or --out)")
     check_target_file(cfg.out, "--out")
     if Path(cfg.out).exists() and not is_checkpoint(cfg.out):
         raise SystemExit(f"--out {cfg.out} exists and is not a checkpoint of ours; nothing was changed: choose "
                          "another --out")
+    if Path(cfg.out).exists() and not cfg.resume and not cfg.overwrite:
+        raise SystemExit(f"--out {cfg.out} holds {held_run(cfg)}; nothing was changed: choose another --out, or pass "
+                         "--overwrite true to train this run over it")
     run = Path(cfg.run_dir)
     if run.exists() and not run.is_dir():
         raise SystemExit(f"--run_dir {run} is a file, not a folder; nothing was changed: choose another --run_dir")
@@ -300,7 +304,33 @@ def check_run_paths(cfg, inputs):
             raise SystemExit(f"--run_dir {run} holds a {name} that is not one of our run logs; nothing was changed: "
                              "choose another --run_dir")
     check_writable(run, flag="--run_dir")
-    claim(cfg.out)
+    store.claim(cfg.out)
+    for folder, name in ((Path(cfg.out).parent, Path(cfg.out).name), (run, "*")):   # what killed writers left
+        remove_dead_temporaries(folder, name)
+
+
+def held_run(cfg) -> str:
+    """What an existing --out holds, said for the refusal: this run (finished, or stopped: --resume) or another."""
+    ck = read_checkpoint(cfg.out)
+    diff = config_diff(ck["config"], cfg)
+    done, total = ck.get("epoch", 0), ck["config"].get("epochs", 0)
+    if diff:
+        return f"a {ck.get('stage')} run of another config ({'; '.join(diff[:3])})"
+    if done < total:
+        return f"this run, stopped after epoch {done} of {total} (pass --resume true to continue it)"
+    return f"this run, finished ({done} epochs)"
+
+
+def remove_dead_temporaries(folder, name):
+    """Remove <name>.<pid>.tmp[.*] files in folder (name "*": any) whose writer (that pid) is gone: an atomic write
+    (save_checkpoint, write_text) killed midway."""
+    if not Path(folder).is_dir():
+        return
+    for tmp in Path(folder).glob(f"{name}.*.tmp*"):
+        m = re.fullmatch(r"(.+)\.(\d+)\.tmp(\..*)?", tmp.name)
+        if tmp.is_file() and m and (name == "*" or m[1] == name) and int(m[2]) != os.getpid() and \
+                not store.alive(int(m[2])):
+            tmp.unlink(missing_ok=True)
 
 
 def check_finite(terms, where, ckpt_path):
@@ -440,11 +470,13 @@ class Run:
         if ck is None:
             return None
         restore(ck, net, optimizer, data_rng, anchors)
+        self.history, self.start_epoch, self.start_step = ck["history"], ck["epoch"] + 1, ck.get("step", 0)
+        self.values, self.saved = ck.get("partial") or {}, True
+        if self.rank == 0:                                    # a kill between checkpoint and logs: the logs follow it
+            write_run(self.cfg.run_dir, self.cfg, self.history)
         if ck["epoch"] >= self.cfg.epochs:
             raise NothingToDo(f"{self.cfg.out} has finished its {self.cfg.epochs} epochs; nothing to resume (raise "
                               "--epochs to go on)")
-        self.history, self.start_epoch, self.start_step = ck["history"], ck["epoch"] + 1, ck.get("step", 0)
-        self.values, self.saved = ck.get("partial") or {}, True
         self.print(f"resumed {self.cfg.out}: epoch {ck['epoch']} done"
                    + f", {self.start_step} steps of the next" * bool(self.start_step))
         return ck
@@ -535,8 +567,14 @@ def run_stage(train, cfg):
         if rank == 0:
             print(e)
         return
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        kept = f"the last checkpoint {cfg.out} is kept" if Path(cfg.out).is_file() else "no checkpoint was written"
+        raise SystemExit(f"no space left on the device writing {e.filename or cfg.out}; {kept}: free some space and "
+                         "run again (with --resume true if a checkpoint exists)") from None
     finally:
-        release_claims()
+        store.release_locks()
         for s, h in handlers.items():
             signal.signal(s, h)
         STOP["signal"] = 0
@@ -549,10 +587,13 @@ def run_stage(train, cfg):
 # ----------------------------------------------------------------------------- run logs
 
 def default_run_dir(out):
-    """checkpoints/pretrain.pt -> runs/pretrain; checkpoints/seed1/finetune.pt -> runs/seed1/finetune."""
+    """The run folder of an --out: checkpoints/pretrain.pt -> runs/pretrain, checkpoints/seed1/finetune.pt ->
+    runs/seed1/finetune; a checkpoint anywhere else gets one beside it, named after it (elsewhere/x.pt ->
+    elsewhere/x_run), so that two --out never share a run folder."""
     p = Path(out).with_suffix("")
-    parts = p.parts[1:] if len(p.parts) > 1 and p.parts[0] == "checkpoints" else (p.name,)
-    return str(Path("runs", *parts))
+    if len(p.parts) > 1 and p.parts[0] == "checkpoints":
+        return str(Path("runs", *p.parts[1:]))
+    return str(p.with_name(p.name + "_run"))
 
 
 def write_text(path, text):

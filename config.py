@@ -265,11 +265,13 @@ def parse_config(cls, argv=None, doc=None, presets=None, base=None, recipes=None
                 except ConfigError as e:
                     raise ConfigError(f"--config {path}: {e}" if path and overlay is overlays[-1] else str(e)) from None
         check_config(cfg)
+        cfg.replayed_from = path                      # the --config file (not a field): a run never writes over it
         for k in outputs if path and not args.get("resume") else ():          # a replay over a finished run
             value = getattr(cfg, k)
             if k not in args and isinstance(value, str) and value and Path(value).is_file():
                 raise ConfigError(f"--config {path} replays a run, and --{k} {value} exists; nothing was changed: "
-                                  f"pass --{k} (a new path, or this one to write over it) or --resume")
+                                  f"pass --{k} (a new path; or this one with --overwrite true to write over it) or "
+                                  "--resume")
     except ConfigError as e:
         p.error(str(e))
     return cfg

@@ -38,8 +38,8 @@ import world
 from analysis import figures
 from analysis.tables import (ABLATIONS, METHODS, OURS, PAPER, TABLE1_FILES, TABLE1_PAIRS, mismatch, planned_runs,
                              role, seed_paths, train_command)
-from common import (check_outputs, check_writable, load_checkpoint, markdown, model_config, pick_device,
-                    predict, read_checkpoint, score_many, summarise, to_device, write_text)
+from common import (check_outputs, check_results, check_writable, load_checkpoint, markdown, model_config,
+                    pick_device, predict, read_checkpoint, score_many, summarise, to_device, write_text)
 from config import arg, from_dict, parse_config
 from pdm import geometry
 from store import cache as store
@@ -448,6 +448,7 @@ class Bench:
 
     def __init__(self, cfg, root, out, device):
         self.cfg, self.root, self.out, self.device = cfg, root, out, device
+        store.reading(root)                                                   # no build replaces it meanwhile
         self.scenes = data.load_scenes(root, cfg.split)
         self.dataset = data.SceneDataset(root, cfg.split)
         self.caches, self.tokens = [s.metric_cache for s in self.scenes], [s.token for s in self.scenes]
@@ -670,6 +671,13 @@ def real_cache(cfg, root):
 
 def main(argv=None):
     cfg = parse_config(Config, argv, __doc__, outputs=("out_dir", "export"))
+    try:
+        evaluate(cfg)
+    finally:
+        store.release_locks()                     # the cache read, the outputs held
+
+
+def evaluate(cfg):
     if cfg.export:  # the NAVSIM agent's checkpoint, and nothing else
         from real import export
         print("exported {} -> {} (real.navsim_bridge.EMPlanAgent)".format(*export.export_agent(cfg.ckpt_dir,
@@ -700,7 +708,9 @@ def main(argv=None):
         raise SystemExit(f"--diagnose: {root} was built with --data.metric {metric}, and the diagnosis compares the "
                          "heads with NAVSIM v1.1 scores; nothing was diagnosed: pass a v1.1 cache as --data_root")
     check_outputs({"--out_dir": out}, {"--ckpt_dir": ckdir, "--data_root": root,
+                                       **({"--source_root": cfg.source_root} if cfg.source == "real" else {}),
                                        **{f"--diagnose_ckpts {p}": p for p in cfg.diagnose_ckpts}})
+    check_results(out)                                                        # only files of ours are replaced
     try:
         if cfg.source == "real":
             root = real_cache(cfg, root)

@@ -27,6 +27,7 @@ import torch
 
 import data
 import losses
+from store import cache as store
 from common import (Run, collate, default_run_dir, epoch_batches, load_checkpoint, open_source, read_checkpoint,
                     run_stage, score_candidates, seed_everything, val_pdms, wrap_ddp)
 from config import arg, flatten, nested, parse_config, to_dict
@@ -57,6 +58,8 @@ class Config:
     workers: int = arg(2, "processes that score candidates with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out (weights, optimiser, pi_ref, the round's policy, epoch and "
                               "step, data order, RNG states)")
+    overwrite: bool = arg(False, "train a new run over an --out that holds a run of ours (without it, or --resume, such "
+                                 "an --out stops the run before any work)")
     # --- losses of Stage II; the data and model configs come from the Stage I checkpoint (of the model, only the
     # reward weights w of Eq. 6 are a flag here: R and R* aggregate with them)
     loss: LossConfig = nested(LossConfig)
@@ -65,7 +68,7 @@ class Config:
 
 
 PRESETS = {"cpu": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
-OUTPUTS = ("out", "run_dir")              # what a run writes: a --config replay never takes them from its file
+OUTPUTS = ("out", "run_dir", "resume", "overwrite")   # where and how a run writes: never from a --config replay
 # --recipe: "paper" is the dataclass defaults; "ours" keeps Stage I's per-metric and imitation losses beside them
 RECIPES = {
     "paper": {},
@@ -172,6 +175,7 @@ def stage2_data(cfg, rank):
     """-> (the training scenes with their rounds of candidates, the validation set, its scenes (rank 0))."""
     try:
         root = open_source(cfg.data)
+        store.reading(root)                                                   # no build replaces it during the run
         train_set = CandidateRounds(data.SceneDataset(root, "train"),
                                     [s.metric_cache for s in data.load_scenes(root, "train")], cfg.round_every,
                                     cfg.workers)

@@ -61,6 +61,8 @@ class Config:
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)", lo=1)
     workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out: weights, optimiser, epoch and step, data order, RNG states")
+    overwrite: bool = arg(False, "train a new run over an --out that holds a run of ours (without it, or --resume, such "
+                                 "an --out stops the run before any work)")
     refine_every: int = arg(0, "ours (--recipe ours: 3): every k epochs (from epoch k + 1) score the model's refined "
                                "candidates V_hat of every training scene with scorer.py; the scorer head then scores "
                                "those V_hat against their evaluator scores; 0 = the paper's S*_sim, precomputed for "
@@ -92,7 +94,7 @@ PRESETS = {
               "data.image_hw": (256, 1024), "data.bev_hw": (128, 256), "data.bev_res": 0.25,
               **{"model." + k: v for k, v in model_lib.PRESETS["paper"].items()}},
 }
-OUTPUTS = ("out", "run_dir")              # what a run writes: a --config replay never takes them from its file
+OUTPUTS = ("out", "run_dir", "resume", "overwrite")   # where and how a run writes: never from a --config replay
 # --recipe: "paper" is the dataclass defaults; "ours" the four Stage I departures of README "Where we differ from the
 # paper" (Stage II's two are finetune.RECIPES). Its anchors differ, so its cache has a folder of its own.
 RECIPES = {
@@ -131,7 +133,7 @@ def parse(argv=None):
 # ----------------------------------------------------------------------------- Stage I
 
 def train(cfg, rank, world_size, device):
-    run = Run(cfg, "pretrain", rank, world_size, device, {"--data.root": cfg.data.root}, summary)
+    run = Run(cfg, "pretrain", rank, world_size, device, data_inputs(cfg), summary)
     seed_everything(cfg.seed)
 
     # data: the cache is built once (rank 0), then read: scenes, the anchors V and their targets S*_sim
@@ -186,6 +188,7 @@ def stage1_data(cfg, rank, world_size):
     torch.distributed.barrier() if rank > 0 else None
     try:
         root = build_source(cfg, cfg.model.n_anchors if uses_anchors else None, targets=n_targets is not None)
+        store.reading(root)                                                   # no build replaces it during the run
         scenes = data.SceneDataset(root, "train", n_anchors=n_targets)
         val_set = data.SceneDataset(root, "val")
         val_scenes = data.load_scenes(root, "val") if rank == 0 else None
@@ -203,6 +206,14 @@ def stage1_data(cfg, rank, world_size):
         raise SystemExit(str(e)) from None
     torch.distributed.barrier() if rank == 0 and world_size > 1 else None
     return root, train_set, val_set, val_scenes, anchors
+
+
+def data_inputs(cfg):
+    """The folders a run reads its data from (flag -> path): its outputs are never inside them."""
+    navsim = {"--navsim_root": cfg.navsim_root or os.environ.get("OPENSCENE_DATA_ROOT", ""),
+              "--navsim_maps": cfg.navsim_maps or os.environ.get("NUPLAN_MAPS_ROOT", ""),
+              "--navsim_metric_cache": cfg.navsim_metric_cache}
+    return {"--data.root": cfg.data.root, **(navsim if cfg.source == "navsim" else {})}
 
 
 def build_source(cfg, n_anchors=None, targets=True):

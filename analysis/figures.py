@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 import scorer  # noqa: E402
+from common import PNG_STAMP  # noqa: E402
 import world  # noqa: E402
 
 OBJ_COLORS = {"vehicle": "tab:blue", "pedestrian": "tab:orange", "bicycle": "tab:cyan"}
@@ -74,7 +75,7 @@ def qualitative(path, scenes, picks, plans, scores, candidates):
     fig.suptitle("Chosen trajectories on challenging test scenes (per-scene PDMS in brackets; grey: EMPlan's "
                  "refined candidates)", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=130, bbox_inches="tight")
+    fig.savefig(path, dpi=130, bbox_inches="tight", metadata=PNG_STAMP)
     plt.close(fig)
 
 
@@ -98,7 +99,7 @@ def rewards(path, scenes, picks, V_hat, R, unsafe):
     fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[0].tolist(), shrink=0.8,
                  label="predicted reward R (Eq. 6)")
     fig.suptitle("EMPlan: candidates coloured by predicted reward", fontsize=10)
-    fig.savefig(path, dpi=130, bbox_inches="tight")
+    fig.savefig(path, dpi=130, bbox_inches="tight", metadata=PNG_STAMP)
     plt.close(fig)
 
 
@@ -127,7 +128,7 @@ def curves(path, hist1, hist2):
              "Stage II: z0, beta*r and evaluator reward R* of D+ / D-")
         plot(ax[1, 2], hist2, ["n_pos", "n_neg", "n_ref"], "Stage II: |D+|, |D-|, |D_ref| per epoch")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, metadata=PNG_STAMP)
     plt.close(fig)
 
 
@@ -149,6 +150,6 @@ def human_failures(out, scenes, human, n):
         ax.set_title(f"{s.token}: NC {r.no_at_fault_collisions[0]:g}, DAC {r.drivable_area_compliance[0]:g}",
                      fontsize=9)
         ax.legend(fontsize=7, loc="lower left")
-        fig.savefig(out / f"{s.token}.png", dpi=110)
+        fig.savefig(out / f"{s.token}.png", dpi=110, metadata=PNG_STAMP)
         plt.close(fig)
     return bad

@@ -118,17 +118,14 @@ ABLATIONS = {
 
 def train_command(fname, flags, folder, seed=None):
     """The command that trains a row's checkpoint folder/fname: its script (finetune*.pt: Stage II from the Stage I
-    checkpoint of its recipe in the same folder), --seed when given, the row's flags, --out. A folder outside
-    checkpoints/ also gets its own --run_dir (the default run folder follows checkpoints/ only)."""
+    checkpoint of its recipe in the same folder), --seed when given, the row's flags, --out (its run folder is the
+    default one of that --out)."""
     folder, stage2 = Path(folder), "finetune" in fname
     argv = ["python", "finetune.py" if stage2 else "pretrain.py"] + (["--seed", str(seed)] if seed is not None else [])
     argv += flags.split()
     if stage2:
         argv += ["--init", str(folder / ("ours_pretrain.pt" if "--recipe ours" in flags else "pretrain.pt"))]
-    argv += ["--out", str(folder / fname)]
-    if folder.parts[:1] != ("checkpoints",):
-        argv += ["--run_dir", str(folder / "runs" / Path(fname).stem)]
-    return argv
+    return argv + ["--out", str(folder / fname)]
 
 
 TABLE1_FILES = tuple(how for *_, how, flags in METHODS if flags is not None)   # the trained rows of Table I

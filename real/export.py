@@ -35,6 +35,10 @@ def export_agent(ckdir, path):
     if net.cfg.input_mode == "bev" and net.cfg.variant != "ego_mlp":
         raise SystemExit(f"--export: {src} reads the ground-truth BEV raster (--model.input_mode bev), a privileged "
                          "input no NAVSIM agent gets; export a camera-input planner")
+    bad = [k for k, v in net.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise SystemExit(f"--export: {src} has non-finite weights ({', '.join(bad[:2])}); nothing was exported: "
+                         "retrain it")
     data_cfg = ckpt["config"].get("data", {})
     config = dict(format="emplan-navsim-agent/1", model=json.loads(json.dumps(dataclasses.asdict(net.cfg))),
                   data={k: data_cfg.get(k) for k in ("image_hw", "bev_hw", "bev_res")}, checkpoint=str(src),

@@ -11,6 +11,8 @@ only folders provably ours (OUR_FILES, the BUILDING and RETIRED markers) are eve
 build of one root stops in one line naming the first. What the files mean (scenes, anchors, targets) and how a
 synthetic cache is built: data.py, which reads them with the helpers here.
 """
+import atexit
+import fcntl
 import fnmatch
 import json
 import os
@@ -162,6 +164,131 @@ def remove_ours(folder, marker):
     folder.rmdir()
 
 
+# ----------------------------------------------------------------------------- locks
+
+# Every lock is an fcntl.flock on a file: the kernel holds it for the process and drops it when the process ends,
+# however it ends (a kill -9 leaves no live lock), and it works across pid namespaces on one file system. An
+# output's lock file <out>.lock holds LOCK_MARK and its holder's pid (for the message); a file of that name without
+# the marker is a user's and is never taken or removed. A reader of a cache holds a shared lock on its meta.json,
+# which a rebuild of that cache must take exclusively before it starts and while it swaps.
+LOCK_MARK = "emplan lock"
+HELD = []                                                # (path or None, fd) of the locks this process holds
+
+
+def _try_lock(fd, mode):
+    try:
+        fcntl.flock(fd, mode | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+
+
+def _lock_text(path) -> str:
+    try:
+        return Path(path).read_text()
+    except (OSError, UnicodeDecodeError):
+        return "\0"
+
+
+def _holder(text) -> str:
+    try:
+        return f"pid {int(json.loads(text)['pid'])}"
+    except (ValueError, KeyError, TypeError):
+        return "pid unknown"
+
+
+def claim(path, what="run"):
+    """Hold <path>.lock exclusively until release_locks() (or the end of this process), so that a second writer of
+    `path` stops at once with one line naming the first. A lock file appears only whole (written, locked, then
+    linked into place); one left by a process that ended is taken over, and of two claimers only one wins."""
+    lock = Path(f"{path}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(20):
+        if not lock.exists():                                  # a new lock: whole and held before it is visible
+            tmp = lock.with_name(f"{lock.name}.{os.getpid()}.tmp")
+            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            os.write(fd, json.dumps({"kind": LOCK_MARK, "pid": os.getpid()}).encode())
+            try:
+                os.link(tmp, lock)                             # atomic: fails if another claimer linked first
+            except FileExistsError:
+                os.close(fd)
+                continue
+            finally:
+                tmp.unlink(missing_ok=True)
+            HELD.append((lock, fd))
+            return lock
+        text = _lock_text(lock)
+        try:
+            ours = json.loads(text).get("kind") == LOCK_MARK
+        except (ValueError, AttributeError):
+            ours = False
+        if not ours:
+            raise SystemExit(f"{lock} exists and is not a lock of ours; nothing was changed: move it away (or choose "
+                             f"another path than {path})")
+        try:
+            fd = os.open(lock, os.O_RDWR)
+        except FileNotFoundError:                              # released this instant
+            continue
+        if not _try_lock(fd, fcntl.LOCK_EX):
+            os.close(fd)
+            raise SystemExit(f"{path} is being written by another {what} ({_holder(text)}); nothing was changed: "
+                             "wait for it to end, or choose another path")
+        try:
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:                                           # released and replaced meanwhile: look again
+            os.close(fd)
+            continue
+        os.ftruncate(fd, 0)                                    # a lock whose process ended: taken over
+        os.pwrite(fd, json.dumps({"kind": LOCK_MARK, "pid": os.getpid()}).encode(), 0)
+        HELD.append((lock, fd))
+        return lock
+    raise SystemExit(f"{lock}: cannot take the lock of {path} (it keeps changing); nothing was changed")
+
+
+def reading(root):
+    """Mark the cache at root as read by this process (a shared lock on its meta.json) until release_locks(): no
+    build replaces it meanwhile. A cache being swapped by a build this instant is a CacheError."""
+    read_meta(root)                                            # one of our caches, or a CacheError naming it
+    fd = os.open(Path(root) / "meta.json", os.O_RDONLY)
+    if not _try_lock(fd, fcntl.LOCK_SH):
+        os.close(fd)
+        raise CacheError(f"{root} is being replaced by a build right now; nothing was changed: run again when it ends")
+    HELD.append((None, fd))
+
+
+def readers_of(root):
+    """None if no process reads the cache at root; else a CacheError to raise. Takes its meta.json exclusively and
+    returns that fd in the error-free case (the caller holds it while it swaps, then closes it)."""
+    meta = Path(root) / "meta.json"
+    if not meta.is_file():
+        return None
+    fd = os.open(meta, os.O_RDONLY)
+    if _try_lock(fd, fcntl.LOCK_EX):
+        return fd
+    os.close(fd)
+    raise CacheError(f"{root} is read by a running run (training or evaluation); nothing was changed: wait for it "
+                     "to end, or build into another --data.root")
+
+
+def release_locks():
+    """Give up every lock this process holds (an output's lock file is removed while still held)."""
+    while HELD:
+        path, fd = HELD.pop()
+        if path is not None:
+            try:
+                if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                    os.unlink(path)
+            except OSError:
+                pass
+        os.close(fd)
+
+
+atexit.register(release_locks)
+
+
 def alive(pid) -> bool:
     """Whether a process of this pid runs (and is not a zombie)."""
     try:
@@ -177,12 +304,19 @@ def alive(pid) -> bool:
 
 
 def builder_pid(folder) -> int:
-    """The pid of the build of ours that holds <root>.building (its marker), if that process still runs; else 0."""
+    """The pid of the build of ours that holds <root>.building (its marker, flock-held by the builder while it
+    builds), if that build still runs; else 0."""
+    marker = Path(folder) / BUILDING
     try:
-        pid = int(json.loads((Path(folder) / BUILDING).read_text()).get("pid", 0))
+        pid = int(json.loads(marker.read_text()).get("pid", 0))
+        fd = os.open(marker, os.O_RDONLY)
     except (OSError, ValueError, AttributeError, TypeError):
         return 0
-    return pid if pid != os.getpid() and alive(pid) else 0
+    try:
+        free = _try_lock(fd, fcntl.LOCK_SH)
+    finally:
+        os.close(fd)
+    return 0 if free or pid == os.getpid() else (pid or -1)
 
 
 class CacheWriter:
@@ -209,10 +343,12 @@ class CacheWriter:
         self.final, self.config, self.shard_size = Path(root), config, shard_size
         self.dir, self.old = side_folders(root)
         check_replaceable(root)
-        if builder_pid(self.dir):                                         # two builds of one root: the second stops
-            raise CacheError(f"{self.dir} is being written by another build (pid {builder_pid(self.dir)}); nothing "
-                             f"was changed: wait for it to end, or choose another --data.root")
-        self.buf, self.n_shards, self.targets, self.closed = {}, {}, {}, False
+        if pid := builder_pid(self.dir):                                   # two builds of one root: the second stops
+            raise CacheError(f"{self.dir} is being written by another build (pid {pid}); nothing was changed: wait "
+                             "for it to end, or choose another --data.root")
+        fd = readers_of(root)                                              # a cache being read is never replaced
+        os.close(fd) if fd is not None else None
+        self.buf, self.n_shards, self.targets, self.closed, self.marker_fd = {}, {}, {}, False, None
         self.resume, self.done = resume, {}
         if resume is not None and self._reopen():
             return
@@ -225,6 +361,15 @@ class CacheWriter:
         mark = {"pid": os.getpid(), "started": time.time()}
         (self.dir / BUILDING).write_text(json.dumps(mark if resume is None else
                                                        dict(mark, config=config, resume=resume)))
+        self._hold_marker()
+
+    def _hold_marker(self):
+        """Hold the BUILDING marker (a flock) while this build runs: a second build sees it, a dead one's is free."""
+        self.marker_fd = os.open(self.dir / BUILDING, os.O_RDONLY)
+        if not _try_lock(self.marker_fd, fcntl.LOCK_EX):
+            self._release_marker()
+            raise CacheError(f"{self.dir} is being written by another build; nothing was changed: wait for it to "
+                             "end, or choose another --data.root")
 
     def _reopen(self) -> bool:
         """Resume mode: continue an interrupted build of the same config and input (True), keeping the shards its
@@ -236,6 +381,7 @@ class CacheWriter:
             return False
         if not isinstance(mark, dict) or mark.get("config") != self.config or mark.get("resume") != self.resume:
             return False
+        self._hold_marker()
         keep = set()
         for line in lines:
             try:
@@ -256,6 +402,7 @@ class CacheWriter:
     def __exit__(self, exc_type, *exc):
         if exc_type is not None and not self.closed and (self.resume is None or not self.n_shards):
             remove_ours(self.dir, BUILDING)           # a failed build leaves nothing (resume mode: but its shards)
+        self._release_marker()
 
     def add(self, split, scenes: list, S_star: Optional[Dict[int, np.ndarray]] = None):
         """Append scenes to a split (full shards are written at once), with their S*_sim per N ({N: (n, N, 5)})."""
@@ -336,17 +483,27 @@ class CacheWriter:
         check_replaceable(self.final)                                      # again: the build took a while
         remove_ours(self.old, RETIRED)                                     # a swap of ours that was killed
         if self.final.exists():
-            self.final.rename(self.old)                                    # the complete new cache is ready
-            (self.old / RETIRED).write_text(json.dumps({"pid": os.getpid(), "retired": time.time()}))
-            self.dir.rename(self.final)
-            (self.final / BUILDING).unlink()
+            held = readers_of(self.final)                                  # held through the swap: no new reader
+            try:
+                self.final.rename(self.old)                                # the complete new cache is ready
+                (self.old / RETIRED).write_text(json.dumps({"pid": os.getpid(), "retired": time.time()}))
+                self.dir.rename(self.final)
+                (self.final / BUILDING).unlink()
+            finally:
+                os.close(held) if held is not None else None
             remove_ours(self.old, RETIRED)
         else:
             self.final.parent.mkdir(parents=True, exist_ok=True)
             self.dir.rename(self.final)
             (self.final / BUILDING).unlink()
+        self._release_marker()
         self.closed = True
         return self.final
+
+    def _release_marker(self):
+        if self.marker_fd is not None:
+            os.close(self.marker_fd)
+            self.marker_fd = None
 
 
 def sensors_before(scenes, prefix):

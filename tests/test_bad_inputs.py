@@ -429,15 +429,24 @@ def replay_over_finished_run(w, d):           # --config of a finished run: its 
     return ["--config", run / "config.json", "--seed", "1", "--data.root", w / "data"]
 
 
-def out_locked_by_another_run(w, d):          # two runs on one --out: the second stops at once
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+def holder(code):
+    """Another process that runs `code` (with store.cache imported as `cache`), then holds what it took for 60 s."""
+    sleeper = subprocess.Popen([sys.executable, "-c", f"import sys, time; sys.path.insert(0, {str(REPO)!r}); "
+                                f"from store import cache; {code}; print('held', flush=True); time.sleep(60)"],
+                               stdout=subprocess.PIPE, text=True)
     LIVE.append(sleeper)
-    (d / "ck.pt.lock").write_text(str(sleeper.pid))
+    assert sleeper.stdout.readline().strip() == "held"
+
+
+def out_locked_by_another_run(w, d):          # two runs on one --out: the second stops at once
+    holder(f"cache.claim({str(d / 'ck.pt')!r})")
     return stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
 def build_locked_by_another_build(w, d):      # two builds of one root
     folder(d / "data.building", **{store.BUILDING: json.dumps({"pid": os.getppid()})})
+    holder(f"import fcntl, os; fcntl.flock(os.open({str(d / 'data.building' / store.BUILDING)!r}, os.O_RDONLY), "
+           "fcntl.LOCK_EX)")
     return stage1(w, d / "data", "--out", d / "ck.pt", "--run_dir", d / "run")
 
 
@@ -480,6 +489,76 @@ def diagnose_v2_cache(w, d):                  # the diagnosis compares with v1.1
     data.main([str(a) for a in ["--data.root", d / "v2", *TINY_DATA, "--data.metric", "v2", "--data.workers", "1",
                                 "--n_anchors", "32"]])
     return evaluation(w, w / "ck", "--diagnose", "--data_root", d / "v2", "--out_dir", d / "res")
+
+
+def rerun_without_out(w, d):                  # `python pretrain.py --seed 1` after the main job, at its defaults
+    checkpoint(w, d / "checkpoints" / "pretrain.pt")
+    shutil.copytree(w / "runs" / "pretrain", d / "runs" / "pretrain")
+    os.chdir(d)
+    return stage1(w, None, "--seed", "1")
+
+
+def rerun_same_run(w, d):                     # the same command again after it finished
+    checkpoint(w, d / "ck.pt")
+    return stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def out_is_init_via_linked_file(w, d):        # Stage II's --out a symbolic link to its --init
+    checkpoint(w, d / "ck" / "pretrain.pt")
+    (d / "link.pt").symlink_to(d / "ck" / "pretrain.pt")
+    return ["--init", d / "ck" / "pretrain.pt", "--out", d / "link.pt", "--run_dir", d / "run", *RUN]
+
+
+def out_is_init_via_linked_folder(w, d):      # ... or inside a symbolic link to its folder
+    checkpoint(w, d / "ck" / "pretrain.pt")
+    (d / "cklink").symlink_to(d / "ck")
+    return ["--init", d / "ck" / "pretrain.pt", "--out", d / "cklink" / "pretrain.pt", "--run_dir", d / "run", *RUN]
+
+
+def out_dir_holds_user_tables(w, d):          # a user's table1.md and csv/human.csv in --out_dir
+    folder(d / "res", **{"table1.md": "my own notes on Table I\n"})
+    folder(d / "res" / "csv", **{"human.csv": "a,b\n1,2\n"})
+    return evaluation(w, w / "ck", "--out_dir", d / "res")
+
+
+def user_file_at_lock(w, d):                  # a user's file at <out>.lock is never taken for a stale lock
+    (d / "ck.pt.lock").write_text("12345\n")
+    return stage1(w, None, "--out", d / "ck.pt", "--run_dir", d / "run")
+
+
+def out_with_trailing_slash(w, d):            # was an epoch trained, then a failed save
+    return stage1(w, None, "--out", f"{d / 'newdir'}/", "--run_dir", d / "run")
+
+
+def replay_over_its_own_config(w, d):         # a replay whose checkpoint was moved away: its config.json stays
+    shutil.copytree(w / "runs" / "pretrain", d / "runs" / "pretrain")
+    os.chdir(d)
+    return ["--config", "runs/pretrain/config.json"]
+
+
+def out_dir_in_source_root(w, d):             # --source real never writes into the user's logs folder
+    folder(d / "logs" / "av2")
+    return evaluation(w, w / "ck", "--source", "real", "--source_root", d / "logs", "--out_dir", d / "logs" / "res")
+
+
+def out_in_navsim_root(w, d):                 # --source navsim never writes into the user's OpenScene folder
+    folder(d / "openscene" / "navsim_logs")
+    return stage1(w, None, "--source", "navsim", "--navsim_root", d / "openscene", "--out",
+                  d / "openscene" / "ck.pt", "--run_dir", d / "run")
+
+
+def export_nan_weights(w, d):                 # a NaN network is never exported as a NAVSIM agent
+    checkpoint(w, d / "ck" / "pretrain.pt")
+    ck = torch.load(d / "ck" / "pretrain.pt", weights_only=False)
+    next(v for v in ck["model"].values() if v.is_floating_point()).fill_(float("nan"))
+    torch.save(ck, d / "ck" / "pretrain.pt")
+    return ["--ckpt_dir", d / "ck", "--export", d / "agent.pt"]
+
+
+def cache_read_by_a_running_run(w, d):        # a rebuild (another seed) of a cache a run is reading
+    root = copy_cache(w, d / "data")
+    holder(f"cache.reading({str(root)!r})")
+    return ["--data.root", root, *TINY_DATA, "--data.seed", "5", "--data.workers", "1", "--n_anchors", "32"]
 
 
 def config_unknown_group(w, d):
@@ -565,6 +644,19 @@ PATH_CASES = [  # script, setup, status, what the one line says
     ("pretrain", config_unknown_group, 2, "unknown group optim"),
     ("pretrain", config_group_as_number, 2, "model is a group of fields"),
     ("pretrain", config_method_as_key, 2, "unknown field loss.check"),
+    # a finished run or a user's file is never replaced by accident
+    ("pretrain", rerun_without_out, 1, "holds a pretrain run of another config (seed 0 -> 1); nothing was changed"),
+    ("pretrain", rerun_same_run, 1, "holds this run, finished (1 epochs); nothing was changed"),
+    ("finetune", out_is_init_via_linked_file, 1, "is --init"),
+    ("finetune", out_is_init_via_linked_folder, 1, "is --init"),
+    ("evaluate", out_dir_holds_user_tables, 1, "holds table1.md, csv/human.csv, not written by evaluate.py"),
+    ("pretrain", user_file_at_lock, 1, "ck.pt.lock exists and is not a lock of ours"),
+    ("pretrain", out_with_trailing_slash, 1, "is a folder; name the file"),
+    ("pretrain", replay_over_its_own_config, 1, "holds --config runs/pretrain/config.json, which this run would write"),
+    ("evaluate", out_dir_in_source_root, 1, "is inside --source_root"),
+    ("pretrain", out_in_navsim_root, 1, "is inside --navsim_root"),
+    ("evaluate", export_nan_weights, 1, "non-finite weights"),
+    ("data", cache_read_by_a_running_run, 1, "is read by a running run"),
 ]
 
 
@@ -639,8 +731,8 @@ def test_readers_never_write(world, tmp_path, capsys, reader):
 # ----------------------------------------------------------------------------- a run's files stay together
 
 def test_failed_run_leaves_its_run_folder_as_it_was(world, tmp_path, monkeypatch, capsys):
-    """A new run into an earlier run's --out and --run_dir that fails at its first step (a NaN loss) changes
-    neither: config.json, log and checkpoint still describe the earlier run (config.json was written at start-up)."""
+    """A new run told to train over an earlier run's --out and --run_dir (--overwrite) that fails at its first step
+    (a NaN loss) changes neither: config.json, log and checkpoint still describe the earlier run."""
     ck, run = tmp_path / "ck.pt", tmp_path / "run"
     shutil.copy(world / "ck" / "pretrain.pt", ck)
     shutil.copytree(world / "runs" / "pretrain", run)
@@ -650,7 +742,8 @@ def test_failed_run_leaves_its_run_folder_as_it_was(world, tmp_path, monkeypatch
         return loss(out, dict(batch, expert=batch["expert"] * float("nan")), cfg)
     monkeypatch.setattr(pretrain.losses, "L_total", nan_loss)
     before = snapshot(tmp_path)
-    status, msg = outcome(pretrain.main, stage1(world, None, "--lr", "3e-4", "--out", ck, "--run_dir", run), capsys)
+    status, msg = outcome(pretrain.main, stage1(world, None, "--lr", "3e-4", "--out", ck, "--run_dir", run,
+                                                "--overwrite", "true"), capsys)
     assert status == 1 and "non-finite loss at epoch 1 step 1" in msg, msg
     assert snapshot(tmp_path) == before
 

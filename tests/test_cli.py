@@ -188,7 +188,8 @@ def test_presets_and_config_replay(stage1):
     replay = config.to_dict(pretrain.parse(["--config", str(tmp / "run_pre" / "config.json"), *new]))
     assert {k: v for k, v in replay.items() if k not in ("out", "run_dir")} == \
         {k: v for k, v in saved.items() if k not in ("out", "run_dir")}
-    assert (replay["out"], replay["run_dir"]) == (str(tmp / "replay.pt"), "runs/replay")   # its paths not replayed
+    assert (replay["out"], replay["run_dir"]) == (str(tmp / "replay.pt"), str(tmp / "replay_run"))   # not replayed:
+    # the run folder follows --out (outside checkpoints/: beside it, named after it)
     assert pretrain.parse(["--config", str(tmp / "run_pre" / "config.json"), "--lr", "0.001", *new]).lr == 0.001
 
 

@@ -97,7 +97,6 @@ def test_every_ablation_row_has_a_command_that_writes_its_checkpoint():
                 cfg = pretrain.parse(argv) if script == "pretrain.py" else \
                     parse_config(finetune.Config, argv, finetune.__doc__, finetune.PRESETS, recipes=finetune.RECIPES)
                 assert Path(cfg.out) == Path(folder) / fname and cfg.seed == (seed or 0), (tab, label)
-                assert folder.startswith("checkpoints") or cfg.run_dir == f"{folder}/runs/{Path(fname).stem}"
                 recipe = "ours" if fname.startswith("ours_") else "paper"               # named for its recipe
                 assert cfg.recipe == recipe and ("--recipe ours" in flags) == (recipe == "ours"), (tab, label)
                 assert tables.role(fname)[0] == script[:-3], (tab, label, fname)    # the stage the row's file holds
