@@ -23,7 +23,10 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 import navsim_v11_check as check  # noqa: E402
 
-HAS_NAVSIM = importlib.util.find_spec("navsim") is not None and importlib.util.find_spec("nuplan") is not None
+# NAVSIM's environment: navsim and nuplan importable under NAVSIM's numpy 1.23 (a project shell with env.sh sourced
+# has them on PYTHONPATH but numpy 2: that is not NAVSIM's environment, and its live tests would fail there)
+HAS_NAVSIM = importlib.util.find_spec("navsim") is not None and importlib.util.find_spec("nuplan") is not None \
+    and int(np.__version__.split(".")[0]) < 2
 LIVE = "source $NV/env.sh && $NV/venv/bin/python -m pytest -q tests/test_navsim_bridge.py"
 needs_navsim = pytest.mark.skipif(not HAS_NAVSIM, reason="NAVSIM v1.1 + nuplan-devkit not importable here: build their "
                                   f"environment as docs/navsim.md says, then run `{LIVE}`")
@@ -145,7 +148,7 @@ def test_bridge_runs_under_navsims_pins():
     library; all three parse as Python 3.9; nothing of ours imports the bridge."""
     if not hasattr(sys, "stdlib_module_names"):
         pytest.skip("needs Python >= 3.10 (sys.stdlib_module_names)")
-    ours = {p.stem for p in REPO.glob("*.py")} | {"pdm", "analysis", "real"}
+    ours = {p.stem for p in REPO.glob("*.py")} | {"pdm", "store", "analysis", "real"}
     stdlib = set(sys.stdlib_module_names) | {"__future__"}
     bridge = REPO / "real" / "navsim_bridge.py"
     assert imports(bridge) & ours == {"config", "model"}
@@ -155,10 +158,19 @@ def test_bridge_runs_under_navsims_pins():
         ast.parse(path.read_text(), feature_version=(3, 9))
     assert not [n for n in ast.walk(ast.parse((REPO / "real" / "__init__.py").read_text()))     # the package loads
                 if isinstance(n, (ast.Import, ast.ImportFrom))]                                    # nothing
-    files = [p for p in REPO.rglob("*.py") if p != bridge and "tests" not in p.parts]
+    files = [p for p in project_files("*.py") if p != bridge and "tests" not in p.relative_to(REPO).parts]
     assert not [p.name for p in files if "navsim_bridge" in {a for n in ast.walk(ast.parse(p.read_text()))
                                                              if isinstance(n, ast.ImportFrom) for a in
                                                              [n.module or ""] + [x.name for x in n.names]}]
+
+
+def project_files(pattern):
+    """The project's files matching pattern: what git tracks (never a .venv, site-packages or a build folder), or,
+    outside a git checkout, the top level and the project's folders."""
+    git = subprocess.run(["git", "ls-files", "-z", "--", pattern], cwd=REPO, capture_output=True)
+    if git.returncode == 0 and git.stdout:
+        return [REPO / f for f in git.stdout.decode().split("\0") if f and (REPO / f).is_file()]
+    return [p for d in ("", "pdm", "store", "analysis", "real", "tests") for p in (REPO / d).glob(pattern)]
 
 
 def python39():
