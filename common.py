@@ -110,6 +110,10 @@ def read_checkpoint(path):
         ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file: RNG states and the config
         ckpt["config"]["model"], ckpt["model"]                           # noqa: B018 (the keys every reader needs)
     except Exception as e:  # noqa: BLE001 (unpickling a damaged file can raise almost anything)
+        if "numpy._core" in str(e) and int(np.__version__.split(".")[0]) < 2:   # NAVSIM's environment, numpy 1.23
+            raise SystemExit(f"checkpoint {path} was written under numpy 2 (the project's environment) and this Python "
+                             f"has numpy {np.__version__} (NAVSIM's?); nothing is wrong with the file: run this "
+                             "command in the project's environment") from None
         raise SystemExit(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e}); retrain it "
                          "(or --resume from an intact copy)") from None
     return ckpt

@@ -40,9 +40,9 @@ import world
 from data import DataConfig, Scene
 from real.av2 import AV2_POSES, av2_annotations, load_av2
 from real.nuscenes import SN_INDEX, load_scenarionet
-from real.openscene import (SCENE_FILTER, SkipScene, export_index, export_summary, frame_pose, metric_cache_maps,
-                            nuplan_maps, read_log, read_scene_filter, read_tokens, scene_from_export,
-                            scene_from_window, scene_windows)
+from real.openscene import (LOCAL_BOUND, SCENE_FILTER, SkipScene, check_export_values, export_index, export_summary,
+                            frame_pose, metric_cache_maps, nuplan_maps, read_log, read_scene_filter, read_tokens,
+                            scene_from_export, scene_from_window, scene_windows)
 from real.scene import FUT, HIST, LogFormatError
 from store import cache as store
 
@@ -241,8 +241,10 @@ def navsim_units(root, name, cfg, report, split="test", scene_filter=None, token
                 wins = windows(log)
             except LogFormatError:
                 return np.zeros((0, FUT, 3))
-            return np.array([world.to_local(np.stack([frame_pose(f) for f in w[HIST:HIST + FUT]]),
-                                            frame_pose(w[HIST - 1])) for _, w in wins]).reshape(-1, FUT, 3)
+            futures = np.array([world.to_local(np.stack([frame_pose(f) for f in w[HIST:HIST + FUT]]),
+                                               frame_pose(w[HIST - 1])) for _, w in wins]).reshape(-1, FUT, 3)
+            ok = np.isfinite(futures).all((1, 2)) & (np.abs(futures[..., :2]) <= LOCAL_BOUND).all((1, 2))
+            return futures[ok]                   # a window load() would skip for its values never fits the anchors
         return Unit(log.stem, load, experts, [log])
 
     return [unit(log) for log in logs]
@@ -289,13 +291,15 @@ def export_units(folder, name, cfg, report, holdout=None, sensor_root=None) -> L
             report.ok(name, log, len(out) + done)
             return out
 
-        def experts():
+        def experts():                    # the futures of the tokens whose values pass, as load() reads them
             out = []
             for token in tokens:
                 try:
                     with np.load(folder / log / f"{token}.npz", allow_pickle=False) as z:
-                        out.append(np.asarray(z["future"], np.float64)[:FUT])
-                except Exception:  # noqa: BLE001 (load() reports the file)
+                        a = {k: z[k] for k in z.files}
+                    check_export_values(a, token)
+                    out.append(np.asarray(a["future"], np.float64)[:FUT])
+                except Exception:  # noqa: BLE001 (load() reports the file, or the value, it skips)
                     continue
             return np.array([f for f in out if f.shape == (FUT, 3)]).reshape(-1, FUT, 3)
         return Unit(log, load, experts, [folder / log / f"{t}.npz" for t in tokens])

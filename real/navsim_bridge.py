@@ -328,7 +328,7 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
     except (OSError, IndexError) as e:
         raise BridgeError(f"{metric_cache}/metadata: no readable metric-cache index ({type(e).__name__})") from None
     cached = set(cache.tokens)
-    logs = sorted(p for p in navsim_logs.iterdir() if p.suffix == ".pkl")
+    logs = all_logs = sorted(p for p in navsim_logs.iterdir() if p.suffix == ".pkl")
     if scene_filter.log_names is not None:
         logs = [p for p in logs if p.stem in set(scene_filter.log_names)]
     index_path = out / "index.tsv"
@@ -384,9 +384,7 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
             index_path.unlink()
         if new_out and not any(out.iterdir()):
             out.rmdir()
-        unreadable = f" ({counts['unreadable_log']} of them unreadable)" if counts["unreadable_log"] else ""
-        raise BridgeError(f"{filter_name} matches no token of the {len(logs)} log(s) in {navsim_logs.resolve()}"
-                          f"{unreadable}; nothing was written")
+        raise BridgeError(no_token(filter_name, scene_filter, all_logs, navsim_logs, counts["unreadable_log"]))
     with open(out / "skipped.tsv", "w") as fh:
         fh.write("log_name\ttoken\treason\n" + "".join("\t".join(row) + "\n" for row in skipped))
     summary = dict(format=FORMAT, written=counts.pop("written", 0), resumed=counts.pop("resumed", 0),
@@ -395,6 +393,15 @@ def export(navsim_logs, sensor_blobs, metric_cache, scene_filter: SceneFilter, o
                                                                                                         "log_names")})
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def no_token(filter_name, scene_filter, all_logs, navsim_logs, unreadable=0) -> str:
+    """The one line for a scene filter that matches no token: the logs in the folder, those the filter names."""
+    named = "" if scene_filter.log_names is None else \
+        f", {sum(p.stem in set(scene_filter.log_names) for p in all_logs)} of them named by the filter"
+    bad = f", {unreadable} unreadable" if unreadable else ""
+    return (f"{filter_name} matches no token of the {len(all_logs)} log(s) in {Path(navsim_logs).resolve()}{named}"
+            f"{bad}; nothing was written")
 
 
 # ------------------------------------------------------------------------------------------------ agent
@@ -512,7 +519,15 @@ def split_tokens(split, navsim_logs=None) -> List[str]:
     """The tokens a submission must cover: NAVSIM's SceneLoader over navsim_logs with the scene-filter YAML `split`
     (what run_create_submission_pickle.py iterates), or, without logs, the YAML's tokens list / a text file's lines."""
     if navsim_logs is not None:
-        return list(SceneLoader(Path(navsim_logs), None, load_scene_filter(split)).tokens)
+        scene_filter = load_scene_filter(split)
+        try:
+            tokens = list(SceneLoader(Path(navsim_logs), None, scene_filter).tokens)
+        except ValueError:                    # NAVSIM's loader on a filter that keeps nothing
+            tokens = []
+        if not tokens:
+            all_logs = sorted(p for p in Path(navsim_logs).iterdir() if p.suffix == ".pkl")
+            raise BridgeError(no_token(f"split {Path(split).resolve()}", scene_filter, all_logs, navsim_logs))
+        return tokens
     try:
         text = Path(split).read_text()
     except OSError as e:
@@ -527,10 +542,18 @@ def agent_plans(checkpoint, navsim_logs, sensor_blobs, split) -> tuple:
     """Our agent over the split's scenes, as run_create_submission_pickle.py runs it -> (tokens, plans (N, 8, 3)).
     A scene the agent fails on is an error naming it (NAVSIM's script logs it and leaves the token out)."""
     agent = EMPlanAgent(str(checkpoint))
-    loader = SceneLoader(Path(navsim_logs), Path(sensor_blobs), load_scene_filter(split), agent.get_sensor_config())
+    scene_filter = load_scene_filter(split)
+    all_logs = sorted(p for p in Path(navsim_logs).iterdir() if p.suffix == ".pkl")
+    try:
+        loader = SceneLoader(Path(navsim_logs), Path(sensor_blobs), scene_filter, agent.get_sensor_config())
+        tokens = list(loader.tokens)
+    except ValueError:                        # NAVSIM's loader on a filter that keeps nothing
+        tokens = []
+    if not tokens:
+        raise BridgeError(no_token(f"split {Path(split).resolve()}", scene_filter, all_logs, navsim_logs))
     agent.initialize()
     tokens, plans = [], []
-    for token in tqdm(loader.tokens, desc="EMPlanAgent", unit="token"):
+    for token in tqdm(tokens, desc="EMPlanAgent", unit="token"):
         try:
             plans.append(agent.compute_trajectory(loader.get_agent_input_from_token(token)).poses)
         except Exception as e:  # noqa: BLE001 (name the token, whatever failed)
@@ -577,18 +600,20 @@ def write_submission(path, tokens, plans, team_name, authors, email, institution
 
 
 # ------------------------------------------------------------------------------------------------ CLI
+# the lines the commands print next: this interpreter, and every output under $NAVSIM_EXP_ROOT/emplan (as the page)
 SCORE_HINT = """score it before uploading (NAVSIM v1.1, needs the split's metric cache):
-  python $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_pdm_score_from_submission.py train_test_split=navtest \\
-      submission_file_path={sub} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_navtest output_dir=$NAVSIM_EXP_ROOT/emplan_sub
+  {py} $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_pdm_score_from_submission.py train_test_split=navtest \\
+      submission_file_path={sub} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_navtest \\
+      output_dir=$NAVSIM_EXP_ROOT/emplan/submission_score
 (every metric-cache token must have a plan, or that script stops at its average row)"""
 
-HYDRA_HINT = """NAVSIM's scripts with this agent (this repository's root on PYTHONPATH):
+HYDRA_HINT = """NAVSIM's scripts with this agent (this repository's root on PYTHONPATH: env.sh puts it there):
   S=$NAVSIM_DEVKIT_ROOT/navsim/planning/script
   SP='hydra.searchpath=[pkg://navsim.planning.script.config.common,file://{folder}]'
-  python $S/run_pdm_score.py "$SP" agent=emplan_agent agent.checkpoint_path={ckpt} worker=sequential \\
-      train_test_split=navtest experiment_name=emplan metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_navtest
-  python $S/run_create_submission_pickle.py "$SP" agent=emplan_agent agent.checkpoint_path={ckpt} \\
-      train_test_split=navtest experiment_name=emplan_sub team_name=EMPlan "authors='A. One, B. Two'" \\
+  {py} $S/run_pdm_score.py "$SP" agent=emplan_agent agent.checkpoint_path={ckpt} worker=sequential \\
+      train_test_split=navtest experiment_name=emplan/pdm_score metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_navtest
+  {py} $S/run_create_submission_pickle.py "$SP" agent=emplan_agent agent.checkpoint_path={ckpt} \\
+      train_test_split=navtest experiment_name=emplan/submission team_name=EMPlan "authors='A. One, B. Two'" \\
       email=a@b.c institution=X country=Y
   ({ckpt}: python evaluate.py --export PATH, in the project's environment)"""
 
@@ -639,10 +664,12 @@ def main(argv=None):
                 tokens, plans = read_plans(a.plans)
             path = write_submission(a.out, tokens, plans, a.team_name, a.authors, a.email, a.institution, a.country,
                                     split_tokens(a.split, a.navsim_logs))
-            print(f"submission: {len(tokens)} plans -> {path.resolve()}\n" + SCORE_HINT.format(sub=path.resolve()))
+            print(f"submission: {len(tokens)} plans -> {path.resolve()}\n" + SCORE_HINT.format(sub=path.resolve(),
+                                                                                            py=sys.executable))
         else:
             print(f"wrote {write_agent_yaml(a.out).resolve()}\n" +
-                  HYDRA_HINT.format(folder=Path(a.out).resolve(), ckpt=Path(a.checkpoint).resolve()))
+                  HYDRA_HINT.format(folder=Path(a.out).resolve(), ckpt=Path(a.checkpoint).resolve(),
+                                    py=sys.executable))
     except (BridgeError, FileNotFoundError) as e:
         sys.exit(f"navsim_bridge {a.cmd}: {e}")
 

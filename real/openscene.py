@@ -386,6 +386,11 @@ EXPORT_BOUNDS = {"mc_ego": 1e7, "ego_poses": 1e7, "history": 1e7, "future": 1e7,
                  "pdm_closed": 1e7, "ring_xy": 1e7, "obj_boxes": 1e7, "ego_velocity": 100.0, "ego_acceleration": 100.0}
 
 
+LOCAL_POSES = ("history", "future", "pdm_closed")   # relative to the ego's rear axle
+LOCAL_BOUND = 1e3          # m: 5 s of driving stays well within it
+HEADING_BOUND = 2 * np.pi + 1e-6   # rad: a quaternion yaw or a wrapped difference of two
+
+
 def check_export_values(a, token):
     """Raise SkipScene ('bad_value: token, field, what') for a non-finite or absurd number in an export file."""
     for key, bound in EXPORT_BOUNDS.items():
@@ -404,6 +409,20 @@ def check_export_values(a, token):
     if sizes.size and (sizes.min() <= 0 or sizes.max() > 100):
         raise SkipScene(f"bad_value: token {token}: obj_boxes holds an object sized {sizes.min():.3g} .. "
                         f"{sizes.max():.3g} m")
+    for key in LOCAL_POSES:                          # poses relative to the ego: within a km, headings within 2 pi
+        v = np.asarray(a[key], np.float64) if key in a else np.zeros((0, 3))
+        if v.size and np.abs(v[..., :2]).max() > LOCAL_BOUND:
+            raise SkipScene(f"bad_value: token {token}: {key} holds a local pose {np.abs(v[..., :2]).max():.3g} m "
+                            f"from the ego, beyond {LOCAL_BOUND:g}")
+        if v.size and np.abs(v[..., 2]).max() > HEADING_BOUND:
+            raise SkipScene(f"bad_value: token {token}: {key} holds a heading of {np.abs(v[..., 2]).max():.3g} rad")
+    heads = np.r_[np.asarray(a["mc_ego"], np.float64)[2:3], np.asarray(a.get("ego_poses", np.zeros((0, 3))))[:, 2]]
+    if heads.size and np.abs(heads).max() > HEADING_BOUND:
+        raise SkipScene(f"bad_value: token {token}: an ego heading of {np.abs(heads).max():.3g} rad")
+    if "driving_command" in a:
+        cmd = np.asarray(a["driving_command"], np.float64)
+        if cmd.size and (not np.isin(cmd, (0.0, 1.0)).all() or not (cmd.sum(-1) == 1).all()):
+            raise SkipScene(f"bad_value: token {token}: driving_command is not one-hot")
 
 
 def _export_scene(a, meta, cfg, sensor_root) -> Scene:

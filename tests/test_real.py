@@ -475,7 +475,11 @@ def set_at(index, value):
     ("history", set_at((0, 0), 1e300), "history holds 1e+300, beyond 1e+07"),
     ("future", set_at((3, 1), np.inf), "future holds NaN or inf"),
     ("obj_boxes", set_at((0, 0, 3), -2.0), "obj_boxes holds an object sized -2"),
-    ("mc_ego", set_at(3, 400.0), "a velocity or acceleration beyond 100")])
+    ("mc_ego", set_at(3, 400.0), "a velocity or acceleration beyond 100"),
+    ("history", set_at((0, 0), 5e3), "history holds a local pose 5e+03 m from the ego, beyond 1000"),
+    ("future", set_at((2, 2), 40.0), "future holds a heading of 40 rad"),
+    ("mc_ego", set_at(2, -9.0), "an ego heading of 9 rad"),
+    ("driving_command", set_at((3, 1), 0.5), "driving_command is not one-hot")])
 def test_export_values_are_checked(synthetic, tmp_path, field, change, says):
     """A non-finite or absurd number in an exported token (a pose, a velocity, a box size) skips that token, named
     with the field, and the others are read; nothing reaches the anchors or the scorer."""
@@ -486,6 +490,18 @@ def test_export_values_are_checked(synthetic, tmp_path, field, change, says):
     got = real.logs.load_source("navsim", tmp_path, "test", CFG, scene_filter=tmp_path / "navtest.yaml", report=report)
     assert [s.token for s in got] == [scenes[0].token, scenes[2].token] and report.counts() == {"bad_value": 1}
     assert scenes[1].token in report.rows[0][3] and says in report.rows[0][3], report.rows
+
+
+def test_a_skipped_tokens_future_never_reaches_the_anchors(synthetic, tmp_path):
+    """The expert futures the anchors are fitted on (a unit's experts()) are those of the tokens load() keeps: a
+    token skipped for a NaN or absurd value feeds nothing to the k-means."""
+    scenes = exportable(synthetic[0][:3])
+    write_export(tmp_path / "navtest", scenes)
+    edit_export(tmp_path / "navtest" / "log_x" / f"{scenes[1].token}.npz", future=set_at((0, 0), np.nan))
+    edit_export(tmp_path / "navtest" / "log_x" / f"{scenes[2].token}.npz", mc_ego=set_at(0, 1e300))
+    units = real.logs.export_units(tmp_path / "navtest", "navsim", CFG, real.logs.Report())
+    experts = np.concatenate([u.experts() for u in units])
+    assert experts.shape == (1, 8, 3) and np.allclose(experts[0], scenes[0].expert, atol=1e-4)
 
 
 def test_a_token_in_two_logs_is_read_once(synthetic, tmp_path):
