@@ -80,8 +80,9 @@ def set_rng_state(rng):
 
 def save_checkpoint(path, stage, net, optimizer, epoch, anchors, cfg, history, data_rng=None, **extra):
     """Everything needed to evaluate or resume: weights, optimiser, epoch, RNG states (incl. the data-order generator),
-    anchors, resolved config and the log; `extra`: e.g. step and partial sums of an interrupted epoch. Written to a
-    temporary file, flushed to disk, then renamed (atomic), so a kill leaves the old checkpoint or the new one."""
+    anchors, resolved config and the log; `extra`: e.g. the step and the terms so far of an interrupted epoch.
+    Written to a temporary file, flushed to disk, then renamed (atomic), so a kill leaves the old checkpoint or the new
+    one."""
     if not all(torch.isfinite(v).all() for v in net.state_dict().values() if v.is_floating_point()):
         raise SystemExit(f"non-finite weights at epoch {epoch} (an exploding update?); {path} was not overwritten")
     rng = {**rng_state(), "data": None if data_rng is None else data_rng.get_state()}
@@ -229,7 +230,7 @@ def is_run_file(path) -> bool:
 RESULT_FILES = ("table1.md", "table1_epdms.md", "table2.md", "ablations.md", "diagnosis.md", "invalid_scenes.tsv")
 RESULT_FOLDERS = ("csv", "csv_v2", "figures", "show")
 TABLE_TITLES = ("Table I", "Our recipe", "Further design rows", "Diagnosis on ")
-PNG_STAMP = {"Source": "emplan"}                             # written into every PNG of ours (matplotlib metadata)
+PNG_STAMP = {"Source": "emplan"}                 # written into every PNG this project draws (matplotlib metadata)
 
 
 def is_result_file(path) -> bool:
@@ -252,8 +253,8 @@ def is_result_file(path) -> bool:
 
 
 def check_results(out):
-    """--out_dir: every file evaluate.py may write over there is one of ours (is_result_file); a user's table, CSV or
-    figure in it stops the evaluation before any work, naming the file."""
+    """--out_dir: every file evaluate.py may write over there is one this project wrote (is_result_file); a user's
+    table, CSV or figure in it stops the evaluation before any work, naming the file."""
     out = Path(out)
     files = [out / n for n in RESULT_FILES] + [p for d in RESULT_FOLDERS if (out / d).is_dir() for p in
                                                 (out / d).rglob("*") if p.is_file()]
@@ -284,9 +285,10 @@ def check_outputs(outputs, inputs):
 
 
 def check_run_paths(cfg, inputs):
-    """Before any work (rank 0): --out names a file that is absent or one of our checkpoints, --run_dir a folder
-    whose config.json / log.json / log.csv are absent or ours; both writable, neither one of the run's inputs (flag ->
-    path) nor inside a cache (check_outputs). A user's file is never overwritten. Then --out is claimed for the run
+    """Before any work (rank 0): --out names a file that is absent or a checkpoint of the project (and then only
+    with --resume or --overwrite), --run_dir a folder whose config.json / log.json / log.csv are absent or the
+    project's; both writable, neither one of the run's inputs (flag -> path) nor inside a cache (check_outputs). A
+    user's file is never overwritten. Then --out is claimed for the run
     (claim): a second run on it stops at once."""
     replayed = getattr(cfg, "replayed_from", "")
     check_outputs({"--out": cfg.out, "--run_dir": cfg.run_dir}, {**inputs, "--config": replayed})
@@ -295,8 +297,8 @@ def check_run_paths(cfg, inputs):
                          "nothing was changed: pass another --run_dir (or --out)")
     check_target_file(cfg.out, "--out")
     if Path(cfg.out).exists() and not is_checkpoint(cfg.out):
-        raise SystemExit(f"--out {cfg.out} exists and is not a checkpoint of ours; nothing was changed: choose "
-                         "another --out")
+        raise SystemExit(f"--out {cfg.out} exists and is not a checkpoint this project wrote; nothing was changed: "
+                         "choose another --out")
     if Path(cfg.out).exists() and not cfg.resume and not cfg.overwrite:
         raise SystemExit(f"--out {cfg.out} holds {held_run(cfg)}; nothing was changed: choose another --out, or pass "
                          "--overwrite true to train this run over it")
@@ -475,7 +477,7 @@ class Run:
             return None
         restore(ck, net, optimizer, data_rng, anchors)
         self.history, self.start_epoch, self.start_step = ck["history"], ck["epoch"] + 1, ck.get("step", 0)
-        self.values, self.saved = ck.get("partial") or {}, True
+        self.values, self.saved = ck.get("epoch_terms") or {}, True
         if self.rank == 0:                                    # a kill between checkpoint and logs: the logs follow it
             write_run(self.cfg.run_dir, self.cfg, self.history)
         if ck["epoch"] >= self.cfg.epochs:
@@ -518,7 +520,7 @@ class Run:
             if step + 1 < len(batches) and self.stop_requested():
                 if self.rank == 0 and self.saved:
                     self.save(self.epoch - 1, torch.Generator().set_state(self.epoch_rng), step=step + 1,
-                              partial=self.values)
+                              epoch_terms=self.values)
                 raise stopped(f"at epoch {self.epoch} step {step + 1}", self.cfg.out if self.saved else None)
 
     def log(self, terms):

@@ -700,7 +700,7 @@ def evaluate(cfg):
     check_writable(out / "csv", out / "figures", *([out / "csv_v2"] if cfg.metric != "pdms" else []))
     torch.manual_seed(0)
 
-    # before any work: every input checked, and every output where only files of ours are replaced
+    # before any work: every input checked, and every output where only files this project wrote are replaced
     root = data_root(cfg, ckdir)
     check_inputs(cfg, ckdir, root)
     metric = (data.read_meta(root).get("config") or {}).get("metric", "v1.1") if cfg.source != "real" else "v1.1"
@@ -710,7 +710,7 @@ def evaluate(cfg):
     check_outputs({"--out_dir": out}, {"--ckpt_dir": ckdir, "--data_root": root,
                                        **({"--source_root": cfg.source_root} if cfg.source == "real" else {}),
                                        **{f"--diagnose_ckpts {p}": p for p in cfg.diagnose_ckpts}})
-    check_results(out)                                                        # only files of ours are replaced
+    check_results(out)                                              # only files this project wrote are replaced
     try:
         if cfg.source == "real":
             root = real_cache(cfg, root)

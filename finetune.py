@@ -58,8 +58,8 @@ class Config:
     workers: int = arg(2, "processes that score candidates with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out (weights, optimiser, pi_ref, the round's policy, epoch and "
                               "step, data order, RNG states)")
-    overwrite: bool = arg(False, "train a new run over an --out that holds a run of ours (without it, or --resume, such "
-                                 "an --out stops the run before any work)")
+    overwrite: bool = arg(False, "train a new run over an --out that holds a run of this project (without it, or "
+                                 "--resume, such an --out stops the run before any work)")
     # --- losses of Stage II; the data and model configs come from the Stage I checkpoint (of the model, only the
     # reward weights w of Eq. 6 are a flag here: R and R* aggregate with them)
     loss: LossConfig = nested(LossConfig)
@@ -126,8 +126,8 @@ def train(cfg, rank, world_size, device):
         # a round ("iterative manner"): the policy's refined candidates V_hat of every training scene, scored by
         # the offline evaluator (scorer.py) -> S_eval
         train_set.round(epoch, pi_theta, run)
-        # BatchNorm keeps its Stage I statistics (eval mode) so that pi_theta = pi_ref exactly at the start (r = 0);
-        # the model has no dropout, so eval mode changes nothing else and gradients flow as usual.
+        # (our choice, the paper is silent) BatchNorm keeps its Stage I statistics: eval mode, so that pi_theta =
+        # pi_ref exactly at the start (r = 0); the model has no dropout, so nothing else changes and gradients flow.
         pi_theta.eval()
         for idx in run.batches(train_set.batches(cfg.batch_size, data_rng)):
             batch = collate(train_set, idx, device)                          # with the round's V_hat and S_eval

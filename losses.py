@@ -148,6 +148,9 @@ def L_im(S_im_logits: Tensor, target: Tensor) -> Tensor:
 
 # Eq. (4): L_sim = Mask_EP * SFLoss(S_sim, S*_sim) if sim = EP else SFLoss(S_sim, S*_sim),
 #          Mask_EP = (S*_NC > 0.5) and (S*_DAC > 0.5)
+# (the paper writes the mask with S_NC, S_DAC; its reason, "EP [...] is set to zero when either NC or DAC is zero",
+# is about the simulator's scores, so the mask reads the targets S*; lambda_sim is per metric (Sec. IV-A), so it
+# weights each metric's term here, inside L_sim, and Eq. (5) adds L_sim with weight 1)
 def L_sim(S_sim_logits: Tensor, S_star: Tensor, cfg: LossConfig) -> Tuple[Tensor, Tensor]:
     """S_sim_logits, S_star (B, N, 5) -> (sum_m lambda_sim[m] L_m, per-metric L_m (5,)).
     Each L_m is the mean over its unmasked (scene, anchor) entries; targets are used as they come (NC = 0.5 and the
@@ -167,6 +170,7 @@ def L_sim(S_sim_logits: Tensor, S_star: Tensor, cfg: LossConfig) -> Tuple[Tensor
 
 
 # Eq. (5): L_total = lambda_map L_map + lambda_traj L_traj + lambda_im L_im + lambda_sim L_sim
+#          (lambda_sim L_sim = sum_m lambda_sim,m L_sim,m: applied in L_sim)
 def L_total(out: Dict[str, Tensor], batch: Dict[str, Tensor], cfg: LossConfig) -> Tuple[Tensor, Dict[str, float]]:
     """Stage I loss for model(batch) output `out`.
     variant "emplan": out V_hat, V, S_im_logits, S_sim_logits, bev_logits; batch bev, expert, S_star.

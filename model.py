@@ -315,7 +315,8 @@ class EMPlan(nn.Module):
             nn.init.zeros_(self.offset_head[-1].weight)
             nn.init.zeros_(self.offset_head[-1].bias)
         self.scorer_head = mlp(d, d, 1 + 5)                                  # S_im logit, S_sim logits NC..C
-        # what the scorer head sees of the trajectory it scores (created last: the paper's form inits as before)
+        # ours: what the scorer head sees of the trajectory it scores (created last, so that the paper's form, without
+        # these layers, draws the same initial weights for everything above)
         if cfg.score_refined:
             self.refined_mlp = mlp(T * (3 + 6 * cfg.L), d, d)                # Gamma(scored trajectory) -> d
         if cfg.traj_bev:

@@ -61,8 +61,8 @@ class Config:
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)", lo=1)
     workers: int = arg(2, "processes that score trajectories with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out: weights, optimiser, epoch and step, data order, RNG states")
-    overwrite: bool = arg(False, "train a new run over an --out that holds a run of ours (without it, or --resume, such "
-                                 "an --out stops the run before any work)")
+    overwrite: bool = arg(False, "train a new run over an --out that holds a run of this project (without it, or "
+                                 "--resume, such an --out stops the run before any work)")
     refine_every: int = arg(0, "ours (--recipe ours: 3): every k epochs (from epoch k + 1) score the model's refined "
                                "candidates V_hat of every training scene with scorer.py; the scorer head then scores "
                                "those V_hat against their evaluator scores; 0 = the paper's S*_sim, precomputed for "
@@ -223,7 +223,7 @@ def build_source(cfg, n_anchors=None, targets=True):
     if cfg.source == "synthetic":
         return data.build_cache(cfg.data, n_anchors, targets)
     from real import logs
-    if not data.is_cache(cfg.data.root):                  # a file, a folder not ours: refused before reading the logs
+    if not data.is_cache(cfg.data.root):                  # a file, a folder not the project's: refused before the logs
         store.check_replaceable(cfg.data.root)
     try:
         return logs.build_cache("navsim", cfg.navsim_root, cfg.data, logs.navsim_splits(cfg.navsim_devkit or None),

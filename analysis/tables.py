@@ -177,7 +177,7 @@ SKIP = ("data.root",)      # a cache may be moved or copied: where it lies is no
 
 
 def flag_values(flags):
-    """'--model.use_offset false --loss.lambda_sim 1 2' -> {'model.use_offset': False, 'loss.lambda_sim': [1.0, 2.0]}."""
+    """'--model.use_offset false --loss.lambda_sim 1 2' -> {'model.use_offset': False, 'loss.lambda_sim': [1, 2]}."""
     out, key = {}, None
     for tok in shlex.split(flags):
         if tok.startswith("--"):

@@ -3,7 +3,7 @@
     python evaluate.py --export $NAVSIM_EXP_ROOT/emplan/emplan_navsim.pt   # EMPlan of checkpoints/ (docs/navsim.md)
 
 A dict of plain tensors and a JSON string that torch.load(weights_only=True) reads under NAVSIM v1.1's torch 2.0.1 /
-numpy 1.23: no numpy arrays, no pickled classes of ours.
+numpy 1.23: no numpy arrays, no pickled classes of this project.
 """
 import dataclasses
 import json
@@ -24,8 +24,8 @@ def export_agent(ckdir, path):
     if Path(path).is_dir():
         raise SystemExit(f"--export {path} is a folder; name the file to write (nothing was changed)")
     if Path(path).exists() and not is_agent_export(path):
-        raise SystemExit(f"--export {path} exists and is not a planner export of ours; nothing was changed: choose "
-                         "another --export")
+        raise SystemExit(f"--export {path} exists and is not a planner export this project wrote; nothing was "
+                         "changed: choose another --export")
     check_writable(Path(path).parent, flag="--export")
     src = next((Path(ckdir) / n for n in ("finetune.pt", "pretrain.pt") if (Path(ckdir) / n).is_file()), None)
     if src is None:
@@ -58,7 +58,8 @@ def export_agent(ckdir, path):
 
 
 def is_agent_export(path) -> bool:
-    """Whether a file is a planner export of ours (export_agent: weights only, its config naming our format)."""
+    """Whether a file is a planner export this project wrote (export_agent: weights only, its config naming the
+    format)."""
     try:
         ex = torch.load(path, map_location="cpu", weights_only=True)
         return json.loads(ex["config"])["format"].startswith("emplan-navsim-agent/")

@@ -7,9 +7,9 @@
 
 A cache folder holds meta.json (kind, format, config, counts), <split>/shard_NNN.npz (the scenes' arrays and their
 pickled records), <split>/S_star_<N>.npz (the anchor targets) and anchors_<N>.npy. Every file is written atomically;
-only folders provably ours (OUR_FILES, the BUILDING and RETIRED markers) are ever replaced or removed, and a second
-build of one root stops in one line naming the first. What the files mean (scenes, anchors, targets) and how a
-synthetic cache is built: data.py, which reads them with the helpers here.
+only folders provably the project's (PROJECT_FILES, the BUILDING and RETIRED markers) are ever replaced or removed,
+and a second build of one root stops in one line naming the first. What the files mean (scenes, anchors, targets)
+and how a synthetic cache is built: data.py, which reads them with the helpers here.
 """
 import atexit
 import fcntl
@@ -90,18 +90,18 @@ def is_cache(root) -> bool:
 
 # ----------------------------------------------------------------------------- what a build may replace or remove
 
-BUILDING = ".emplan-building"        # marker of a <root>.building folder: a build of ours is writing it
+BUILDING = ".emplan-building"        # marker of a <root>.building folder: a build of this project is writing it
 RETIRED = ".emplan-retired"          # marker of a <root>.old folder: our cache, retired by a swap, to be removed
 # every file our writers put into a cache folder (CacheWriter, add_missing, pretrain's dense targets, --show PNGs,
 # the temporary files of their atomic writes); a folder holding anything else is never replaced or removed
-OUR_FILES = ("meta.json", "anchors_*.npy", "anchor_experts.npy", "dense_targets_*.npz", "*.tmp.npy", "*.tmp.npz",
+PROJECT_FILES = ("meta.json", "anchors_*.npy", "anchor_experts.npy", "dense_targets_*.npz", "*.tmp.npy", "*.tmp.npz",
              "show/*.png", "skipped.tsv", ".emplan-journal", BUILDING, RETIRED,
              *(f"{sp}/{f}" for sp in SPLIT_NAMES for f in ("*.npz", "*.tmp.npz", "S_star_*.part_*.npy")))
 
 
-def is_our_file(rel: Path) -> bool:
-    """Whether a path inside a cache folder matches one of OUR_FILES (part by part: a * never crosses a /)."""
-    for pattern in OUR_FILES:
+def is_project_file(rel: Path) -> bool:
+    """Whether a path inside a cache folder matches one of PROJECT_FILES (part by part: a * never crosses a /)."""
+    for pattern in PROJECT_FILES:
         parts = pattern.split("/")
         if len(parts) == len(rel.parts) and all(fnmatch.fnmatch(a, b) for a, b in zip(rel.parts, parts)):
             return True
@@ -111,7 +111,7 @@ def is_our_file(rel: Path) -> bool:
 def foreign_files(folder) -> List[Path]:
     """Files under folder that none of our writers makes (a user's notes, another tool's output)."""
     folder = Path(folder)
-    return [p for p in sorted(folder.rglob("*")) if not p.is_dir() and not is_our_file(p.relative_to(folder))]
+    return [p for p in sorted(folder.rglob("*")) if not p.is_dir() and not is_project_file(p.relative_to(folder))]
 
 
 def side_folders(root) -> Tuple[Path, Path]:
@@ -122,8 +122,9 @@ def side_folders(root) -> Tuple[Path, Path]:
 
 def check_replaceable(root):
     """Raise CacheError, with nothing changed, unless every folder a build of `root` replaces or removes is provably
-    ours: root itself (absent, empty, or one of our caches holding only our files), <root>.building (with our
-    BUILDING marker) and <root>.old (with our RETIRED marker). Called before any work and again before the swap."""
+    the project's: root itself (absent, empty, or a cache of the project holding only its files), <root>.building
+    (with the BUILDING marker) and <root>.old (with the RETIRED marker). Called before any work and again before the
+    swap."""
     root = Path(root)
     parent = next(p for p in Path(os.path.abspath(root)).parents if p.exists())
     if not parent.is_dir():
@@ -135,21 +136,22 @@ def check_replaceable(root):
     if root.exists() and not root.is_dir():
         raise CacheError(f"{root} is a file, not a folder; nothing was changed: choose another --data.root")
     if root.is_dir() and any(root.iterdir()) and not is_cache(root):
-        raise CacheError(f"{root} is not empty and holds no dataset cache of ours (no meta.json of ours); "
+        raise CacheError(f"{root} is not empty and holds no dataset cache of this project (no meta.json it wrote); "
                          "nothing was changed: choose another --data.root or empty it")
     for folder, marker in ((building, BUILDING), (old, RETIRED)):
         if folder.exists() and not (folder / marker).is_file():
-            raise CacheError(f"{folder} exists and is not ours; nothing was changed: move it away first")
+            raise CacheError(f"{folder} exists and was not made by this project; nothing was changed: move it away "
+                             "first")
     for folder in (root, building, old):
         alien = [str(p.relative_to(folder)) for p in foreign_files(folder)] if folder.is_dir() else []
         if alien:
-            raise CacheError(f"{folder} holds files that are not ours ({', '.join(alien[:3])}"
+            raise CacheError(f"{folder} holds files this project did not write ({', '.join(alien[:3])}"
                              f"{', ...' if len(alien) > 3 else ''}); nothing was changed: move them away or choose "
                              "another --data.root")
 
 
-def remove_ours(folder, marker):
-    """Remove a folder check_replaceable proved ours, its marker last: a kill midway leaves it still marked ours."""
+def remove_marked(folder, marker):
+    """Remove a folder check_replaceable proved the project's, its marker last: a kill midway leaves it marked."""
     folder = Path(folder)
     if not folder.exists():
         return
@@ -220,12 +222,12 @@ def claim(path, what="run"):
             return lock
         text = _lock_text(lock)
         try:
-            ours = json.loads(text).get("kind") == LOCK_MARK
+            marked = json.loads(text).get("kind") == LOCK_MARK
         except (ValueError, AttributeError):
-            ours = False
-        if not ours:
-            raise SystemExit(f"{lock} exists and is not a lock of ours; nothing was changed: move it away (or choose "
-                             f"another path than {path})")
+            marked = False
+        if not marked:
+            raise SystemExit(f"{lock} exists and is not a lock this project took; nothing was changed: move it away "
+                             f"(or choose another path than {path})")
         try:
             fd = os.open(lock, os.O_RDWR)
         except FileNotFoundError:                              # released this instant
@@ -304,7 +306,7 @@ def alive(pid) -> bool:
 
 
 def builder_pid(folder) -> int:
-    """The pid of the build of ours that holds <root>.building (its marker, flock-held by the builder while it
+    """The pid of the build of this project that holds <root>.building (its marker, flock-held by the builder while it
     builds), if that build still runs; else 0."""
     marker = Path(folder) / BUILDING
     try:
@@ -322,9 +324,9 @@ def builder_pid(folder) -> int:
 class CacheWriter:
     """The one writer of every cache (synthetic or converted from logs). It builds in <root>.building and swaps the
     result in at `close()`, so a failing or killed build leaves `root` as it was. Only folders that are provably
-    ours are ever replaced or removed (check_replaceable): `root` if it holds one of our caches and nothing else, a
-    `.building` folder holding our BUILDING marker, an `.old` folder holding our RETIRED marker; anything else is
-    refused with CacheError before any work.
+    the project's are ever replaced or removed (check_replaceable): `root` if it holds a cache of the project and
+    nothing else, a `.building` folder holding the BUILDING marker, an `.old` folder holding the RETIRED marker;
+    anything else is refused with CacheError before any work.
 
         with CacheWriter(root, cache_config(cfg)) as w:
             w.add("train", scenes, S_star={256: S})     # shards of `shard_size` scenes, appended
@@ -337,7 +339,7 @@ class CacheWriter:
     written beside it as it is flushed (so `add` then takes S_star for every scene) and joined at `close`.
     """
     MARKER = BUILDING
-    JOURNAL = ".emplan-journal"                          # resume mode: one JSON line per complete shard (OUR_FILES)
+    JOURNAL = ".emplan-journal"                          # resume mode: one JSON line per complete shard (PROJECT_FILES)
 
     def __init__(self, root, config: dict, shard_size: int = 256, resume=None):
         self.final, self.config, self.shard_size = Path(root), config, shard_size
@@ -352,7 +354,7 @@ class CacheWriter:
         self.resume, self.done = resume, {}
         if resume is not None and self._reopen():
             return
-        remove_ours(self.dir, BUILDING)                                    # an interrupted build of ours
+        remove_marked(self.dir, BUILDING)                                    # an interrupted build of this project
         try:
             self.dir.mkdir(parents=True)
         except FileExistsError:                                            # another build started this instant
@@ -401,7 +403,7 @@ class CacheWriter:
 
     def __exit__(self, exc_type, *exc):
         if exc_type is not None and not self.closed and (self.resume is None or not self.n_shards):
-            remove_ours(self.dir, BUILDING)           # a failed build leaves nothing (resume mode: but its shards)
+            remove_marked(self.dir, BUILDING)           # a failed build leaves nothing (resume mode: but its shards)
         self._release_marker()
 
     def add(self, split, scenes: list, S_star: Optional[Dict[int, np.ndarray]] = None):
@@ -481,7 +483,7 @@ class CacheWriter:
         (self.dir / "meta.json").write_text(json.dumps(meta, indent=1))
         (self.dir / self.JOURNAL).unlink(missing_ok=True)
         check_replaceable(self.final)                                      # again: the build took a while
-        remove_ours(self.old, RETIRED)                                     # a swap of ours that was killed
+        remove_marked(self.old, RETIRED)                                     # a swap of this project's that was killed
         if self.final.exists():
             held = readers_of(self.final)                                  # held through the swap: no new reader
             try:
@@ -491,7 +493,7 @@ class CacheWriter:
                 (self.final / BUILDING).unlink()
             finally:
                 os.close(held) if held is not None else None
-            remove_ours(self.old, RETIRED)
+            remove_marked(self.old, RETIRED)
         else:
             self.final.parent.mkdir(parents=True, exist_ok=True)
             self.dir.rename(self.final)
