@@ -49,7 +49,8 @@ class Config:
     device: str = arg("auto", "auto (CUDA when present, else CPU) | cpu | cuda", choices=("auto", "cpu", "cuda"))
     # --- optimisation (paper Sec. IV-A)
     epochs: int = arg(10, "Stage II epochs (paper 10)", lo=1)
-    batch_size: int = arg(16, "batch size (paper 16 per GPU, 2 GPUs)", lo=1)
+    batch_size: int = arg(16, "the global batch over all processes (paper: 16 per GPU on 2 GPUs, i.e. 32: "
+                               "--preset paper; CPU sizes: 16)", lo=1)
     lr: float = arg(5e-5, "AdamW learning rate (paper 5e-5)", positive=True)
     weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)", lo=0.0)
     round_every: int = arg(1, "regenerate and rescore the candidates with the current policy every k epochs "
@@ -67,7 +68,8 @@ class Config:
     model: ModelConfig = nested(ModelConfig, only=("w",))
 
 
-PRESETS = {"cpu": {"epochs": 10, "round_every": 2}, "paper": {"epochs": 10, "round_every": 1, "workers": 16}}
+PRESETS = {"cpu": {"epochs": 10, "round_every": 2},
+           "paper": {"epochs": 10, "batch_size": 32, "round_every": 1, "workers": 16}}
 OUTPUTS = ("out", "run_dir", "resume", "overwrite")   # where and how a run writes: never from a --config replay
 # --recipe: "paper" is the dataclass defaults; "ours" keeps Stage I's per-metric and imitation losses beside them
 RECIPES = {

@@ -55,7 +55,8 @@ class Config:
                        choices=("emplan", "single", "ego_mlp", "dense"))
     # --- optimisation (paper Sec. IV-A)
     epochs: int = arg(35, "Stage I epochs (paper 35)", lo=1)
-    batch_size: int = arg(16, "batch size (paper 16 per GPU, 2 GPUs)", lo=1)
+    batch_size: int = arg(16, "the global batch over all processes (paper: 16 per GPU on 2 GPUs, i.e. 32: "
+                               "--preset paper; CPU sizes: 16)", lo=1)
     lr: float = arg(1e-4, "AdamW learning rate (paper 1e-4)", positive=True)
     weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)", lo=0.0)
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last (paper silent)", lo=1)
@@ -90,7 +91,7 @@ class Config:
 # --preset: the CPU-sized default ("cpu") and the paper's sizes ("paper", GPU); explicit flags override a preset.
 PRESETS = {
     "cpu": {"epochs": 12},
-    "paper": {"epochs": 35, "batch_size": 16, "workers": 16,
+    "paper": {"epochs": 35, "batch_size": 32, "workers": 16,
               "data.image_hw": (256, 1024), "data.bev_hw": (128, 256), "data.bev_res": 0.25,
               **{"model." + k: v for k, v in model_lib.PRESETS["paper"].items()}},
 }
