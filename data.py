@@ -51,7 +51,8 @@ class DataConfig:
     n_val: int = arg(100, "validation scenes", lo=1)
     n_test: int = arg(400, "test scenes (NAVSIM navtest has 12k)", lo=1)
     seed: int = arg(0, "master seed; splits use disjoint seed streams", lo=0)
-    image_hw: Tuple[int, int] = arg((64, 256), "stitched L0|F0|R0 strip (NAVSIM/TransFuser: 256 x 1024)", lo=8)
+    image_hw: Tuple[int, int] = arg((64, 256), "stitched L0|F0|R0 strip (paper and TransFuser: 256 x 1024, --preset "
+                                               "paper; CPU sizes: 64 x 256)", lo=8)
     bev_hw: Tuple[int, int] = arg((64, 128), "BEV rows (forward) x cols (left); TransFuser: 128 x 256", lo=8)
     bev_res: float = arg(0.5, "m per BEV pixel (TransFuser: 0.25)", positive=True)
     anchor_sizes: Tuple[int, ...] = arg((128, 256, 512), "anchor vocabularies fitted with the data (others, e.g. "

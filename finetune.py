@@ -53,8 +53,9 @@ class Config:
                                "--preset paper; CPU sizes: 16)", lo=1)
     lr: float = arg(5e-5, "AdamW learning rate (paper 5e-5)", positive=True)
     weight_decay: float = arg(0.01, "AdamW weight decay (paper silent; PyTorch default 0.01)", lo=0.0)
-    round_every: int = arg(1, "regenerate and rescore the candidates with the current policy every k epochs "
-                              "(paper: 'iterative manner', k not given)", lo=1)
+    round_every: int = arg(1, "regenerate and rescore the candidates with the current policy every k epochs (paper: "
+                              "'the pretrained model pi_ref' generates them 'in an iterative manner', k not given; "
+                              ">= --epochs: every epoch on pi_ref's candidates, the literal reading)", lo=1)
     eval_every: int = arg(1, "validation PDMS every k epochs and after the last", lo=1)
     workers: int = arg(2, "processes that score candidates with scorer.py (1 = in process)", lo=1)
     resume: bool = arg(False, "continue the run in --out (weights, optimiser, pi_ref, the round's policy, epoch and "

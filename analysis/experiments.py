@@ -12,7 +12,7 @@ if this process is killed outright: it gets SIGTERM when its parent dies). Every
 the remaining runs is estimated (the mean time of the finished runs of the same script).
 
 Why one run at a time, at torch's default threads (one per core): on the 2-core machine of docs/experiments.md two
-runs at one thread each finished 6 % more work per hour than one run at two threads, too little to pay for runs
+runs at one thread each finished 7 % more work per hour than one run at two threads, too little to pay for runs
 whose digits differ from what `python pretrain.py` prints at the default thread count, and for two runs building
 the same dataset cache at once.
 """
