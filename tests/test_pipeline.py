@@ -73,6 +73,10 @@ def test_pretrain_finetune_evaluate(tmp_path, capsys):
         nums = [float(x) for x in line.strip("|").split("|")[-6:]]
         assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
     assert "missing TransFuser-like" in table and "--variant single" in table
+    # Table II: the anchor-based planners there are, with their PDMS and latency (no Hydra-MDP-like run here)
+    table2 = (res / "table2.md").read_text().splitlines()
+    assert table2[0].startswith("Table II") and [line.split(" | ")[0] for line in table2[4:]] == \
+        ["| EMPlan (paper recipe)"] and table2[4].endswith(" ms |")
     assert "missing EMPlan (--recipe ours)" in table and "python finetune.py --recipe ours" in table
     # --metric both: Table I in EPDMS beside it, NAVSIM v2's CSV columns per method, EC from the previous frames
     for method in ("human", "pdm_closed", "constant_velocity", "ego_status_mlp", "emplan_wo_ft_paper_recipe",
