@@ -552,14 +552,13 @@ def agent_plans(checkpoint, navsim_logs, sensor_blobs, split) -> tuple:
     if not tokens:
         raise BridgeError(no_token(f"split {Path(split).resolve()}", scene_filter, all_logs, navsim_logs))
     agent.initialize()
-    tokens, plans = [], []
+    plans = []
     for token in tqdm(tokens, desc="EMPlanAgent", unit="token"):
         try:
             plans.append(agent.compute_trajectory(loader.get_agent_input_from_token(token)).poses)
         except Exception as e:  # noqa: BLE001 (name the token, whatever failed)
             raise BridgeError(f"EMPlanAgent failed on token {token} ({type(e).__name__}: {e})") from None
-        tokens.append(token)
-    return tokens, np.stack(plans) if plans else np.zeros((0, 8, 3), np.float32)
+    return tokens, np.stack(plans)
 
 
 def write_submission(path, tokens, plans, team_name, authors, email, institution, country, expected=None) -> Path:
