@@ -27,13 +27,13 @@ import torch
 
 import data
 import losses
-from store import cache as store
 from common import (Run, collate, default_run_dir, epoch_batches, load_checkpoint, open_source, read_checkpoint,
                     run_stage, score_candidates, seed_everything, val_pdms, wrap_ddp)
 from config import arg, flatten, nested, parse_config, to_dict
 from data import DataConfig
 from losses import LossConfig
 from model import ModelConfig
+from store import cache as store
 
 
 @dataclass

@@ -31,13 +31,13 @@ import torch
 import data
 import losses
 import model as model_lib
-from store import cache as store
 from common import (Run, collate, default_run_dir, epoch_batches, run_stage, score_candidates, score_many,
                     seed_everything, val_pdms, wrap_ddp)
 from config import arg, nested, parse_config
 from data import DataConfig
 from losses import LossConfig
 from model import ModelConfig
+from store import cache as store
 
 
 @dataclass
