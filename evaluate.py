@@ -36,8 +36,8 @@ import data
 import scorer
 import world
 from analysis import figures
-from analysis.tables import (ABLATIONS, METHODS, OURS, PAPER, TABLE1_FILES, TABLE1_PAIRS, mismatch, planned_runs,
-                             role, seed_paths, train_command)
+from analysis.tables import (ABLATIONS, METHODS, OURS, PAPER, PAPER_PDMS, TABLE1_FILES, TABLE1_PAIRS, mismatch,
+                             planned_runs, role, seed_paths, train_command)
 from common import (check_outputs, check_results, check_writable, load_checkpoint, markdown, model_config,
                     pick_device, predict, read_checkpoint, score_many, summarise, to_device, write_text)
 from config import arg, from_dict, parse_config
@@ -159,13 +159,16 @@ def per_seed(per_row, score="PDMS"):
 
 
 def comparisons(per_row, pairs, score="PDMS"):
-    """One line per pair (A, B) with both rows present: the paired difference, its CI, and whether A > B holds."""
+    """One line per pair (A, B) with both rows present: the paired difference, its CI, and whether A > B holds (the
+    paper's difference beside it where the paper has both rows: analysis.tables.PAPER_PDMS)."""
     lines = []
     for a, b in pairs:
         if a in per_row and b in per_row:
             m, lo, hi = paired_ci(per_row[a], per_row[b])
             verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "not shown (the CI contains 0)")
-            lines.append(f"- {a} − {b}: {m:+.1f} {score}, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
+            paper = f"paper {PAPER_PDMS[a] - PAPER_PDMS[b]:+.1f}; here " if score == "PDMS" and \
+                a in PAPER_PDMS and b in PAPER_PDMS else ""
+            lines.append(f"- {a} − {b}: {paper}{m:+.1f} {score}, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
                          f"{per_row[a].shape[1]} scenes, {per_row[a].shape[0]} / {per_row[b].shape[0]} seeds): "
                          f"{a} > {b} {verdict}")
     return lines
@@ -557,6 +560,9 @@ def table2(b, rows):
         return ""
     text = (f"Table II (efficiency; batch 1, median of {b.cfg.latency_repeats}, {b.device.type}, "
             f"{torch.get_num_threads()} threads)\n\n" + markdown(["Method", "PDMS ↑", "Latency ↓"], cells) + "\n")
+    if "Hydra-MDP-like" in rows and PAPER in rows:                     # the paper: 104.7 / 21.4 ms on an RTX A6000
+        text += (f"\nHydra-MDP-like / {PAPER}: {rows['Hydra-MDP-like'][8] / rows[PAPER][8]:.1f} x the latency "
+                 "(paper: 104.7 / 21.4 ms = 4.9 x, on a GPU)\n")
     write_text(b.out / "table2.md", text)
     return text
 

@@ -132,8 +132,18 @@ TABLE1_FILES = tuple(how for *_, how, flags in METHODS if flags is not None)   #
 # Table I directions reported with their paired CI
 TABLE1_PAIRS = [(PAPER, "EMPlan w/o FT (paper recipe)"), (OURS, "EMPlan w/o FT (--recipe ours)"), (OURS, PAPER),
                 ("EMPlan w/o FT (--recipe ours)", "EMPlan w/o FT (paper recipe)"), (PAPER, "Hydra-MDP-like"),
-                ("EMPlan w/o FT (paper recipe)", "TransFuser-like"), (PAPER, "Anchor nearest the expert"),
+                ("EMPlan w/o FT (paper recipe)", "TransFuser-like"), (PAPER, "TransFuser-like"),
+                (PAPER, "Anchor nearest the expert"),
                 (OURS, "Anchor nearest the expert")]
+
+
+# The paper's PDMS of the rows it has (navtest; Table I, and Tables IV, V, VI for the ablations): a compared pair of
+# two such rows is printed beside the paper's difference. EMPlan w/o FT is Table VI's "w/o Fine-tuning".
+PAPER_PDMS = {"Human": 94.8, "PDM-Closed": 89.1, "TransFuser-like": 84.0, "Hydra-MDP-like": 86.5, PAPER: 89.6,
+              "EMPlan w/o FT (paper recipe)": 88.3,
+              "offset off, SFLoss off": 81.6, "offset on, SFLoss off": 87.8, "offset on, SFLoss on (paper recipe)": 88.3,
+              "N = 128": 88.2, "N = 256": 88.3, "N = 512": 88.4,
+              W_O_FT: 88.3, "KTO + Score Sup.": 89.0, KTO_RS: 89.6}
 
 
 def seed_paths(ckdir, fname, seeds):
