@@ -546,6 +546,7 @@ class Run:
         self.print(f"epoch {epoch:3d}/{cfg.epochs} | {self.summary(row)}{val} | {row['time_s']:.0f} s")
         if self.rank == 0:
             self.save(epoch, self.data_rng)
+        self.saved = True                                      # on every rank: the run has a checkpoint now
         if self.stop_requested() and epoch < cfg.epochs:
             raise stopped(f"after epoch {epoch}", cfg.out)
 
@@ -554,7 +555,6 @@ class Run:
         save_checkpoint(self.cfg.out, self.stage, self.net, self.optimizer, epoch, self.anchors, self.cfg,
                         self.history, data_rng, **self.kept, **extra)
         write_run(self.cfg.run_dir, self.cfg, self.history)
-        self.saved = True
 
     def stop_requested(self):
         """Whether a process was asked to stop (every process answers alike, so all stop at the same step)."""
