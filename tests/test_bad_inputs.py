@@ -34,11 +34,11 @@ MAINS = {"pretrain": pretrain.main, "finetune": finetune.main, "evaluate": evalu
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def made(tmp_path_factory):
     """The tiny cache, a Stage I EMPlan checkpoint and a Stage I single-trajectory (TransFuser-like) one."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    tmp = tmp_path_factory.mktemp("world")
+    tmp = tmp_path_factory.mktemp("made")
     base = [*TINY_DATA, *TINY_MODEL, *RUN, "--data.root", str(tmp / "data")]
     pretrain.main(base + ["--out", str(tmp / "ck" / "pretrain.pt"), "--run_dir", str(tmp / "runs" / "pretrain")])
     pretrain.main(base + ["--variant", "single", "--out", str(tmp / "single.pt"), "--run_dir", str(tmp / "runs" / "s")])
@@ -53,12 +53,12 @@ def snapshot(*folders):
 
 
 def stage1(w, root=None, *extra):
-    """pretrain.py flags of the tiny run on `root` (the world's cache by default)."""
+    """pretrain.py flags of the tiny run on `root` (the fixture's cache by default)."""
     return [*TINY_DATA, *TINY_MODEL, *RUN, "--data.root", root or w / "data", *extra]
 
 
 def evaluation(w, ckdir, *extra):
-    """evaluate.py flags on the world's cache (a later --data_root wins)."""
+    """evaluate.py flags on the fixture's cache (a later --data_root wins)."""
     return ["--ckpt_dir", ckdir, "--data_root", w / "data", "--workers", "1", "--device", "cpu", "--figures",
             "false", "--latency_repeats", "1", *extra]
 
@@ -69,7 +69,7 @@ def copy_cache(w, dst):
 
 
 def checkpoint(w, dst, src="ck/pretrain.pt", edit=None):
-    """A copy of a world checkpoint, its config changed by edit(config) (e.g. another image size)."""
+    """A copy of a fixture checkpoint, its config changed by edit(config) (e.g. another image size)."""
     ck = torch.load(w / src, weights_only=False)
     if edit:
         edit(ck["config"])
@@ -141,16 +141,16 @@ FLAG_CASES = [  # script, flags, what the one line says
 
 
 @pytest.mark.parametrize("script, flags, says", FLAG_CASES, ids=[f"{s}{' '.join(f)}" for s, f, _ in FLAG_CASES])
-def test_impossible_flags(world, tmp_path, capsys, script, flags, says):
-    argv = safe_flags(script, world, tmp_path) + flags                       # the bad flag last: it wins
-    before = snapshot(world, tmp_path)
+def test_impossible_flags(made, tmp_path, capsys, script, flags, says):
+    argv = safe_flags(script, made, tmp_path) + flags                       # the bad flag last: it wins
+    before = snapshot(made, tmp_path)
     status, msg = outcome(MAINS[script], argv, capsys)
     assert status == 2 and "error:" in msg and says in msg, msg
-    assert snapshot(world, tmp_path) == before
+    assert snapshot(made, tmp_path) == before
 
 
 # ----------------------------------------------------------------------------- bad paths and files: status 1 or 2
-# each case: (script, setup(world, case folder) -> argv, status, what the one line says)
+# each case: (script, setup(made, case folder) -> argv, status, what the one line says)
 
 def foreign_meta(w, d):                       # another tool's meta.json beside the user's files: kept
     root = folder(d / "data", **{"meta.json": '{"tool": "other"}', "notes.txt": "mine"})
@@ -664,14 +664,14 @@ LIVE = []          # processes a case starts (a run that holds a lock), ended af
 
 
 @pytest.mark.parametrize("script, setup, status, says", PATH_CASES, ids=[c[1].__name__ for c in PATH_CASES])
-def test_bad_paths(world, tmp_path, capsys, monkeypatch, script, setup, status, says):
+def test_bad_paths(made, tmp_path, capsys, monkeypatch, script, setup, status, says):
     monkeypatch.chdir(os.getcwd())                                           # a case may chdir; restored after it
     try:
-        argv = setup(world, tmp_path)
-        before = snapshot(world, tmp_path)
+        argv = setup(made, tmp_path)
+        before = snapshot(made, tmp_path)
         got, msg = outcome(MAINS[script], argv, capsys)
         assert (got, says in msg) == (status, True), msg
-        assert snapshot(world, tmp_path) == before
+        assert snapshot(made, tmp_path) == before
     finally:
         while LIVE:
             LIVE.pop().kill()
@@ -684,14 +684,14 @@ def data_py_root_is_file(w, d):
 
 @pytest.mark.parametrize("script, setup, says", [("data.py", data_py_root_is_file, "is a file, not a folder"),
                                                   ("evaluate.py", single_as_finetune, "its row takes a finetune")])
-def test_a_real_process_exits_1_with_one_line(world, tmp_path, script, setup, says):
-    argv = setup(world, tmp_path)
-    before = snapshot(world, tmp_path)
+def test_a_real_process_exits_1_with_one_line(made, tmp_path, script, setup, says):
+    argv = setup(made, tmp_path)
+    before = snapshot(made, tmp_path)
     proc = subprocess.run([sys.executable, script, *map(str, argv)], cwd=REPO, capture_output=True, text=True,
                           env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120)
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 1 and len(err) == 1 and says in err[0], proc.stderr[-2000:]
-    assert snapshot(world, tmp_path) == before
+    assert snapshot(made, tmp_path) == before
 
 
 # ----------------------------------------------------------------------------- readers never write
@@ -710,13 +710,13 @@ def as_navsim(root):
 
 
 @pytest.mark.parametrize("reader", ["finetune", "evaluate", "evaluate --source navsim", "data --stats"])
-def test_readers_never_write(world, tmp_path, capsys, reader):
-    root = reader_cache(world, tmp_path)
-    ck = checkpoint(world, tmp_path / "ck" / "pretrain.pt", edit=lambda c: c["data"].update(root=str(root)))
+def test_readers_never_write(made, tmp_path, capsys, reader):
+    root = reader_cache(made, tmp_path)
+    ck = checkpoint(made, tmp_path / "ck" / "pretrain.pt", edit=lambda c: c["data"].update(root=str(root)))
     if reader == "finetune":
         argv = ["--init", ck, "--out", tmp_path / "ft.pt", "--run_dir", tmp_path / "run", *RUN]
     elif reader.startswith("evaluate"):
-        argv = evaluation(world, ck.parent, "--data_root", root, "--out_dir", tmp_path / "res")
+        argv = evaluation(made, ck.parent, "--data_root", root, "--out_dir", tmp_path / "res")
         if reader.endswith("navsim"):
             as_navsim(root)
             argv += ["--source", "navsim"]
@@ -730,19 +730,19 @@ def test_readers_never_write(world, tmp_path, capsys, reader):
 
 # ----------------------------------------------------------------------------- a run's files stay together
 
-def test_failed_run_leaves_its_run_folder_as_it_was(world, tmp_path, monkeypatch, capsys):
+def test_failed_run_leaves_its_run_folder_as_it_was(made, tmp_path, monkeypatch, capsys):
     """A new run told to train over an earlier run's --out and --run_dir (--overwrite) that fails at its first step
     (a NaN loss) changes neither: config.json, log and checkpoint still describe the earlier run."""
     ck, run = tmp_path / "ck.pt", tmp_path / "run"
-    shutil.copy(world / "ck" / "pretrain.pt", ck)
-    shutil.copytree(world / "runs" / "pretrain", run)
+    shutil.copy(made / "ck" / "pretrain.pt", ck)
+    shutil.copytree(made / "runs" / "pretrain", run)
     loss = pretrain.losses.L_total
 
     def nan_loss(out, batch, cfg):
         return loss(out, dict(batch, expert=batch["expert"] * float("nan")), cfg)
     monkeypatch.setattr(pretrain.losses, "L_total", nan_loss)
     before = snapshot(tmp_path)
-    status, msg = outcome(pretrain.main, stage1(world, None, "--lr", "3e-4", "--out", ck, "--run_dir", run,
+    status, msg = outcome(pretrain.main, stage1(made, None, "--lr", "3e-4", "--out", ck, "--run_dir", run,
                                                 "--overwrite", "true"), capsys)
     assert status == 1 and "non-finite loss at epoch 1 step 1" in msg, msg
     assert snapshot(tmp_path) == before
@@ -750,15 +750,15 @@ def test_failed_run_leaves_its_run_folder_as_it_was(world, tmp_path, monkeypatch
 
 # ----------------------------------------------------------------------------- the swap of a rebuild
 
-def test_rebuild_removes_only_the_folders_it_marked(world, tmp_path):
+def test_rebuild_removes_only_the_folders_it_marked(made, tmp_path):
     """Rebuilding over our cache: the leftovers of an earlier killed swap (a marked .building and .old) are removed,
     the new cache is swapped in, and no .building / .old is left."""
-    root = copy_cache(world, tmp_path / "data")
+    root = copy_cache(made, tmp_path / "data")
     building, old = store.side_folders(root)
     folder(building, **{store.BUILDING: "{}", "meta.json": "{}"})
-    copy_cache(world, old)
+    copy_cache(made, old)
     (old / store.RETIRED).write_text("{}")
-    scenes = data.load_scenes(world / "data", "test")
+    scenes = data.load_scenes(made / "data", "test")
     conf = {**data.cache_config(data.DataConfig(root=str(root))), "seed": 7}
     with store.CacheWriter(root, conf, shard_size=1) as w:
         w.add("test", scenes)
@@ -767,14 +767,14 @@ def test_rebuild_removes_only_the_folders_it_marked(world, tmp_path):
     assert not building.exists() and not old.exists() and not (root / store.BUILDING).exists()
 
 
-def test_an_unfinished_run_is_not_scored_as_its_row(world, tmp_path, capsys):
+def test_an_unfinished_run_is_not_scored_as_its_row(made, tmp_path, capsys):
     """A checkpoint saved at the end of an epoch of a run that has more to go (interrupted, or still running) is
     listed as missing with how far it got, never scored as the finished row; the finished one beside it is."""
-    ck = checkpoint(world, tmp_path / "ck" / "finetune.pt", edit=lambda c: c.update(epochs=3))
+    ck = checkpoint(made, tmp_path / "ck" / "finetune.pt", edit=lambda c: c.update(epochs=3))
     raw = torch.load(ck, weights_only=False)
     torch.save({**raw, "stage": "finetune"}, ck)                           # Stage II, 1 of its 3 epochs done
-    shutil.copy(world / "ck" / "pretrain.pt", tmp_path / "ck" / "pretrain.pt")
-    evaluate.main([str(a) for a in evaluation(world, tmp_path / "ck", "--out_dir", tmp_path / "res")])
+    shutil.copy(made / "ck" / "pretrain.pt", tmp_path / "ck" / "pretrain.pt")
+    evaluate.main([str(a) for a in evaluation(made, tmp_path / "ck", "--out_dir", tmp_path / "res")])
     table = (tmp_path / "res" / "table1.md").read_text()
     assert f"missing EMPlan (paper recipe): {ck} has 1 of its 3 epochs (an interrupted or running run" in table
     assert (tmp_path / "res" / "csv" / "emplan_wo_ft_paper_recipe.csv").is_file()
