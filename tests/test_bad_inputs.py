@@ -25,10 +25,8 @@ import evaluate  # noqa: E402
 import finetune  # noqa: E402
 import pretrain  # noqa: E402
 from store import cache as store  # noqa: E402
+from tiny import TINY_DATA, TINY_MODEL  # noqa: E402
 
-TINY_DATA = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32"]
-TINY_MODEL = ["--model.n_anchors", "32", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
-              "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32"]
 RUN = ["--epochs", "1", "--batch_size", "4", "--workers", "1", "--device", "cpu"]
 MAINS = {"pretrain": pretrain.main, "finetune": finetune.main, "evaluate": evaluate.main, "data": data.main}
 

@@ -10,11 +10,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from analysis import tables  # noqa: E402
 from analysis import experiments  # noqa: E402
-
-TINY = ["--data.n_train", "8", "--data.n_val", "2", "--data.n_test", "2", "--data.anchor_sizes", "32",
-        "--model.n_anchors", "32", "--model.d_model", "32", "--model.n_heads", "2", "--model.n_layers", "1",
-        "--model.d_ffn", "64", "--model.cnn_channels", "8", "16", "16", "32", "--batch_size", "4", "--workers", "1",
-        "--device", "cpu"]
+from tiny import TINY  # noqa: E402
 
 
 def tiny_run(ck, root, name, epochs, *flags):
