@@ -158,16 +158,20 @@ def per_seed(per_row, score="PDMS"):
     return [f"{score} per seed: " + "; ".join(rows)] if rows else []
 
 
-def comparisons(per_row, pairs, score="PDMS"):
+def comparisons(per_row, pairs, score="PDMS", claims=None, table=""):
     """One line per pair (A, B) with both rows present: the paired difference, its CI, and whether A > B holds (the
-    paper's difference beside it where the paper has both rows: analysis.tables.PAPER_PDMS)."""
+    paper's difference beside it where the paper has both rows: analysis.tables.PAPER_PDMS). Each such paper claim
+    is also appended to the list claims as (table, A, B, paper, here, CI low, CI high)."""
     lines = []
     for a, b in pairs:
         if a in per_row and b in per_row:
             m, lo, hi = paired_ci(per_row[a], per_row[b])
             verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "not shown (the CI contains 0)")
-            paper = f"paper {PAPER_PDMS[a] - PAPER_PDMS[b]:+.1f}; here " if score == "PDMS" and \
-                a in PAPER_PDMS and b in PAPER_PDMS else ""
+            paper = ""
+            if score == "PDMS" and a in PAPER_PDMS and b in PAPER_PDMS:
+                paper = f"paper {PAPER_PDMS[a] - PAPER_PDMS[b]:+.1f}; here "
+                if claims is not None:
+                    claims.append((table, a, b, PAPER_PDMS[a] - PAPER_PDMS[b], m, lo, hi))
             lines.append(f"- {a} − {b}: {paper}{m:+.1f} {score}, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
                          f"{per_row[a].shape[1]} scenes, {per_row[a].shape[0]} / {per_row[b].shape[0]} seeds): "
                          f"{a} > {b} {verdict}")
@@ -457,6 +461,7 @@ class Bench:
         self.caches, self.tokens = [s.metric_cache for s in self.scenes], [s.token for s in self.scenes]
         self.invalid_log = io.StringIO()  # method, token, reason of every scene with valid=False (written at the end)
         self.memo = {}                    # checkpoint path -> (summary, per-scene scores, plans, net)
+        self.claims = []                  # every paper claim measured, for figures/claims.png (see comparisons)
 
     def checkpoint(self, path, csv_name):
         """Plan with a checkpoint over the split, score with scorer.py, write its CSV -> (summary, per-scene
@@ -543,7 +548,7 @@ def table1(b, ckdir, anchors):
     head += [f"{name}: {k} invalid scene(s) (valid=False, left out of the averages; reasons in "
              f"{b.out / 'invalid_scenes.tsv'})" for name, k in n_invalid.items() if k]
     scores = {name: r[5] for name, r in rows.items()}
-    notes = head + notes + per_seed(scores) + comparisons(scores, TABLE1_PAIRS)
+    notes = head + notes + per_seed(scores) + comparisons(scores, TABLE1_PAIRS, claims=b.claims, table="Table I")
     if cfg.source == "real":
         notes += real_log_notes(b.scenes, rows["Human"][7], {name: s[0] for name, s in scores.items()})
     title = "Table I layout on the real logs (AV2 + nuScenes)" if cfg.source == "real" else "Table I (our benchmark)"
@@ -596,18 +601,21 @@ def ablation_table(b, ckdir, tab, spec):
             rows.append([label] + [fmt([summarise(rs)[c] for rs in res]) for c in COLS] + extra)
     head = ["Setting"] + [c + " ↑" for c in COLS] + (["Latency ↓", "Param."] if tab == "V" else [])
     return (f"{spec.get('name', 'Table ' + tab)}: {spec['title']}\n\n" + markdown(head, rows) + "\n\n"
-            + "\n".join(per_seed(scores) + comparisons(scores, spec["pairs"]) + notes))
+            + "\n".join(per_seed(scores) + comparisons(scores, spec["pairs"], claims=b.claims,
+                                                        table=spec.get("name", "Table " + tab)) + notes))
 
 
 def draw_figures(b, ckdir, rows):
     """Fig. 3 (chosen trajectories) and Fig. 5 (candidates by reward) on the most challenging scenes (lowest
     TransFuser-like, else EMPlan w/o FT, score; one per scenario family), and both stages' training curves, of the
-    first seed's EMPlan (paper recipe)."""
+    first seed's EMPlan (paper recipe); and every paper claim the tables measured (claims.png)."""
     cfg, scenes, fig = b.cfg, b.scenes, b.out / "figures"
     own = ckdir / f"seed{cfg.seeds[0]}" if cfg.seeds else ckdir
     emplan = own / "finetune.pt" if (own / "finetune.pt").is_file() else own / "pretrain.pt"
     hist = {n: read_checkpoint(own / n)["history"] for n in ("pretrain.pt", "finetune.pt") if (own / n).is_file()}
     figures.curves(fig / "training_curves.png", hist.get("pretrain.pt"), hist.get("finetune.pt"))
+    if b.claims:
+        figures.claims(fig / "claims.png", b.claims)
     ref = next((n for n in ("TransFuser-like", "EMPlan w/o FT (paper recipe)", PAPER) if n in rows), None)
     if not emplan.is_file() or ref is None:
         return

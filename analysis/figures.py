@@ -1,8 +1,10 @@
 """The figures evaluate.py draws: Fig. 3 (chosen trajectories), Fig. 5 (candidates by predicted reward), the training
-curves of both stages, and the real-log samples where the logged human fails NC or DAC.
+curves of both stages, the paper's claims beside ours, and the real-log samples where the logged human fails NC or
+DAC.
 
-    python evaluate.py                          # results/figures/{fig3_qualitative,fig5_rewards,training_curves}.png
-    python evaluate.py --source real --show 12  # results/real/show/<token>.png
+    python evaluate.py                # results/figures/{fig3_qualitative,fig5_rewards,training_curves,claims}.png
+    python evaluate.py --seeds 0 1 2 --ablations   # claims.png then holds every paper claim of Tables I, IV, V, VI
+    python evaluate.py --source real --show 12     # results/real/show/<token>.png
 
 Every view is the scene's rear-axle frame drawn with forward = up and left = left (plot x = -y, plot y = x).
 """
@@ -129,6 +131,29 @@ def curves(path, hist1, hist2):
         plot(ax[1, 2], hist2, ["n_pos", "n_neg", "n_ref"], "Stage II: |D+|, |D-|, |D_ref| per epoch")
     fig.tight_layout()
     fig.savefig(path, dpi=120, metadata=PNG_STAMP)
+    plt.close(fig)
+
+
+def claims(path, rows):
+    """The paper's claims beside ours: for each pair A - B that a table measured and the paper reports, the paper's
+    PDMS difference (an open diamond) and ours (a dot and its 95 % paired bootstrap CI: green where the CI lies above
+    0, red below, grey across it). rows: (table, A, B, paper, here, CI low, CI high), drawn top to bottom."""
+    fig, ax = plt.subplots(figsize=(8, 0.42 * len(rows) + 1.3))
+    y = np.arange(len(rows))[::-1]                                             # the first row on top
+    for yi, (_, _, _, paper, here, lo, hi) in zip(y, rows):
+        colour = "tab:green" if lo > 0 else ("tab:red" if hi < 0 else "tab:gray")
+        ax.plot([lo, hi], [yi, yi], color=colour, lw=3, solid_capstyle="butt")
+        ax.plot(here, yi, "o", color=colour, ms=6)
+        ax.plot(paper, yi, "D", mfc="none", mec="black", ms=6)
+    ax.axvline(0, color="black", lw=0.8)
+    ax.set_yticks(y, [f"{table}: {a} − {b}" for table, a, b, *_ in rows], fontsize=8)
+    ax.set_xlabel("PDMS difference A − B (points)")
+    ax.plot([], [], "o-", color="tab:gray", label="here: paired per-scene difference, 95 % CI")
+    ax.plot([], [], "D", mfc="none", mec="black", label="the paper (navtest)")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(axis="x", alpha=0.3)
+    ax.set_title("The paper's claims on the paper's recipe (green holds, red reversed, grey not shown)", fontsize=10)
+    fig.savefig(path, dpi=130, bbox_inches="tight", metadata=PNG_STAMP)
     plt.close(fig)
 
 

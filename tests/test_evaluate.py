@@ -60,6 +60,23 @@ def test_paired_ci_on_constructed_differences():
     assert len(lines) == 2 and lines[0].endswith("A > B holds") and lines[1].endswith("C > B reversed")
 
 
+def test_comparisons_collect_the_paper_claims_with_the_papers_difference(tmp_path):
+    """A pair of two rows the paper reports is a claim: the paper's difference (its Table IV: 87.8 - 81.6 = +6.2)
+    beside ours; a pair the paper lacks is printed but is no claim. figures.claims draws them."""
+    b = np.random.default_rng(2).random((3, 400))
+    per_row = {"offset on, SFLoss off": b - 0.014, "offset off, SFLoss off": b, "ours": b + 0.01}
+    claims = []
+    lines = evaluate.comparisons(per_row, [("offset on, SFLoss off", "offset off, SFLoss off"),
+                                           ("ours", "offset off, SFLoss off")], claims=claims, table="Table IV")
+    assert len(lines) == 2 and "paper +6.2; here -1.4 PDMS" in lines[0] and "paper" not in lines[1]
+    assert len(claims) == 1 and claims[0][:3] == ("Table IV", "offset on, SFLoss off", "offset off, SFLoss off")
+    paper, here, lo, hi = claims[0][3:]
+    assert paper == pytest.approx(6.2) and here == pytest.approx(-1.4)
+    assert lo == pytest.approx(-1.4) and hi == pytest.approx(-1.4)           # the same difference in every scene
+    figures.claims(tmp_path / "claims.png", claims)
+    assert (tmp_path / "claims.png").stat().st_size > 5_000
+
+
 def test_pdms_of_subscores_is_the_scorers_aggregate():
     cache, trajs = load_case(load_cases()[3])
     r = scorer.score(cache, trajs)

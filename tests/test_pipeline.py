@@ -95,7 +95,7 @@ def test_pretrain_finetune_evaluate(tmp_path, capsys):
         line = next(l for l in table_v2.splitlines() if l.startswith(f"| {method} |"))
         nums = [float(x) for x in line.strip("|").split("|")[-10:]]
         assert all(math.isfinite(x) and 0 <= x <= 100 for x in nums), line
-    for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png"):
+    for fig in ("fig3_qualitative.png", "fig5_rewards.png", "training_curves.png", "claims.png"):
         assert (res / "figures" / fig).stat().st_size > 10_000
     # the diagnosis of both EMPlan checkpoints: every section, the selection rows within [0, 100], the oracle on top
     capsys.readouterr()
