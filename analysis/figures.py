@@ -150,7 +150,7 @@ def claims(path, rows):
     ax.set_xlabel("PDMS difference A − B (points)")
     ax.plot([], [], "o-", color="tab:gray", label="here: paired per-scene difference, 95 % CI")
     ax.plot([], [], "D", mfc="none", mec="black", label="the paper (navtest)")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)   # below: clear of every bar
     ax.grid(axis="x", alpha=0.3)
     ax.set_title("The paper's claims on the paper's recipe (green holds, red reversed, grey not shown)", fontsize=10)
     fig.savefig(path, dpi=130, bbox_inches="tight", metadata=PNG_STAMP)
