@@ -138,7 +138,7 @@ def claims(path, rows):
     """The paper's claims beside ours: for each pair A - B that a table measured and the paper reports, the paper's
     PDMS difference (an open diamond) and ours (a dot and its 95 % paired bootstrap CI: green where the CI lies above
     0, red below, grey across it). rows: (table, A, B, paper, here, CI low, CI high), drawn top to bottom."""
-    fig, ax = plt.subplots(figsize=(8, 0.42 * len(rows) + 1.3))
+    fig, ax = plt.subplots(figsize=(10, 0.42 * len(rows) + 1.3))
     y = np.arange(len(rows))[::-1]                                             # the first row on top
     for yi, (_, _, _, paper, here, lo, hi) in zip(y, rows):
         colour = "tab:green" if lo > 0 else ("tab:red" if hi < 0 else "tab:gray")
@@ -150,7 +150,8 @@ def claims(path, rows):
     ax.set_xlabel("PDMS difference A − B (points)")
     ax.plot([], [], "o-", color="tab:gray", label="here: paired per-scene difference, 95 % CI")
     ax.plot([], [], "D", mfc="none", mec="black", label="the paper (navtest)")
-    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)   # below: clear of every bar
+    fig.tight_layout()                                                         # the axis label inside the figure
+    fig.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2)  # and the legend under it
     ax.grid(axis="x", alpha=0.3)
     ax.set_title("The paper's claims on the paper's recipe (green holds, red reversed, grey not shown)", fontsize=10)
     fig.savefig(path, dpi=130, bbox_inches="tight", metadata=PNG_STAMP)
