@@ -169,9 +169,10 @@ def comparisons(per_row, pairs, score="PDMS", claims=None, table=""):
             verdict = "holds" if lo > 0 else ("reversed" if hi < 0 else "not shown (the CI contains 0)")
             paper = ""
             if score == "PDMS" and a in PAPER_PDMS and b in PAPER_PDMS:
-                paper = f"paper {PAPER_PDMS[a] - PAPER_PDMS[b]:+.1f}; here "
+                d_paper = PAPER_PDMS[a] - PAPER_PDMS[b]
+                paper = f"paper {d_paper:+.1f}; here "
                 if claims is not None:
-                    claims.append((table, a, b, PAPER_PDMS[a] - PAPER_PDMS[b], m, lo, hi))
+                    claims.append((table, a, b, d_paper, m, lo, hi))
             lines.append(f"- {a} − {b}: {paper}{m:+.1f} {score}, 95 % CI [{lo:+.1f}, {hi:+.1f}] (paired over "
                          f"{per_row[a].shape[1]} scenes, {per_row[a].shape[0]} / {per_row[b].shape[0]} seeds): "
                          f"{a} > {b} {verdict}")
